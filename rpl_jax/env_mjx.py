@@ -1,0 +1,200 @@
+"""The Franka kitchen (FrankaKitchen-v1) as a pure-functional MJX environment, Playground/Brax style.
+
+`KitchenEnv(config)` gives `reset(rng, goal=None) -> State` and `step(state, action) -> State`, both pure and
+jit/vmap/scan-able. Control follows the reference exactly (gymnasium-robotics `FrankaRobot.step`):
+  a in [-1, 1]^9 (clipped) -> joint velocity 2a, clipped to franka_config's velocity bounds
+  -> position target = last *observed* robot qpos + velocity * 0.08 s, clipped to the position bounds
+  -> position actuators track the target for round(0.08 / timestep) physics substeps.
+The observed robot qpos carries uniform noise (robot_noise_ratio x pos_noise_amp, 0.01 x 0.1 rad by default), and
+that noisy reading also feeds the next target, as in the reference (adept/D4RL did the same). The noise RNG lives
+in the state so that rollouts stay pure.
+
+A physics NaN or blow-up in one world must not poison a vmapped batch: after the substeps the new data is checked
+(finite, |qvel| below a bound); a bad world keeps its previous data, is marked done and `metrics["invalid"] = 1`,
+and the batch continues.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from rpl_jax import goals as G
+from rpl_jax import kitchen_model
+
+REWARDS = ("sparse", "euclidean", "elementwise")
+CONTROL_DT = 0.08
+_QVEL_LIMIT = 1e3  # rad/s or m/s; nothing in the kitchen moves near this unless the solver has diverged
+
+
+@dataclasses.dataclass(frozen=True)
+class KitchenConfig:
+    """Kitchen environment configuration.
+
+    Attributes:
+      model: physics (timestep, solver, collision options) of the edited kitchen.
+      goal: default compound goal for `reset` (CLI form or names).
+      reward: "sparse" (all goal elements within eps), "euclidean" (-distance over the goal elements' entries),
+        "elementwise" (number of goal elements within eps; Appendix B).
+      eps: element completion threshold (BONUS_THRESH).
+      episode_length: steps per episode (the paper's path length, 22.4 s).
+      robot_noise_ratio: reference default 0.01 (x 0.1 rad amplitude); 0 for noiseless.
+      object_noise_ratio: reference default 0.0005 on object qpos observations.
+    """
+
+    model: kitchen_model.KitchenModelConfig = kitchen_model.KitchenModelConfig()
+    goal: str = "microwave,kettle,light switch,slide cabinet"
+    reward: str = "sparse"
+    eps: float = G.BONUS_THRESH
+    episode_length: int = 280
+    robot_noise_ratio: float = 0.01
+    object_noise_ratio: float = 0.0005
+
+    def __post_init__(self):
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {list(REWARDS)}, got {self.reward!r}")
+        if self.episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+        G.parse_goal(self.goal)
+
+
+@struct.dataclass
+class State:
+    """Environment state (Playground's protocol).
+
+    Attributes:
+      data: mjx.Data of the physics.
+      obs: {"state": [S] noisy observed qpos, "goal": [S] goal state}.
+      reward: [] float32.
+      done: [] float32 0/1 (episode over: time limit or invalid physics).
+      metrics: {"success", "step_completion", "invalid", "element/<name>"} float32 scalars.
+      info: {"rng", "step" (int32), "last_robot_qpos" [9], "goal_elements" [7], "truncation"}.
+    """
+
+    data: mjx.Data
+    obs: dict
+    reward: jnp.ndarray
+    done: jnp.ndarray
+    metrics: dict
+    info: dict
+
+
+class KitchenEnv:
+    """Pure-functional MJX FrankaKitchen. `mj_model` is the compiled physics model (C MuJoCo uses the same one)."""
+
+    def __init__(self, config: KitchenConfig = KitchenConfig()):
+        self.config = config
+        self.mj_model = kitchen_model.build_model(config.model)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self.n_substeps = config.model.substeps
+        pos_bound, vel_bound = kitchen_model.robot_bounds()
+        self._pos_lo, self._pos_hi = jnp.asarray(pos_bound[:, 0], jnp.float32), jnp.asarray(pos_bound[:, 1], jnp.float32)
+        self._vel_lo, self._vel_hi = jnp.asarray(vel_bound[:, 0], jnp.float32), jnp.asarray(vel_bound[:, 1], jnp.float32)
+        amp = kitchen_model.robot_pos_noise_amp()
+        self._robot_noise = jnp.asarray(config.robot_noise_ratio * amp[:9], jnp.float32)
+        # The reference indexes the object amplitudes one entry early (robot_pos_noise_amp[8:]); kept for parity.
+        obj_amp = kitchen_model.pos_noise_amp_all()[8:8 + self.mj_model.nq - 9]
+        self._object_noise = jnp.asarray(config.object_noise_ratio * obj_amp, jnp.float32)
+        self.default_goal = G.make_goal(config.goal)
+        self._init_qpos = jnp.asarray(G.INIT_QPOS, jnp.float32)
+
+    @property
+    def observation_size(self) -> dict:
+        return {"state": (G.STATE_SIZE,), "goal": (G.STATE_SIZE,)}
+
+    @property
+    def action_size(self) -> int:
+        return G.ACTION_SIZE
+
+    @functools.cached_property
+    def render_model(self) -> mujoco.MjModel:
+        """The full-visual model (same qpos layout) for `mujoco.Renderer`."""
+        return kitchen_model.build_model(self.config.model, render=True)
+
+    def _observe(self, rng: jax.Array, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Noisy 30-D observation of qpos (reference: uniform noise, robot and objects separately)."""
+        k_robot, k_obj = jax.random.split(rng)
+        robot = qpos[:9] + self._robot_noise * jax.random.uniform(k_robot, (9,), minval=-1.0, maxval=1.0)
+        objects = qpos[9:] + self._object_noise * jax.random.uniform(
+            k_obj, qpos[9:].shape, minval=-1.0, maxval=1.0)
+        return jnp.concatenate([robot, objects]), robot
+
+    def reset(self, rng: jax.Array, goal: G.Goal | None = None) -> State:
+        """Reference initial state (qvel 0, no reset noise). `goal` defaults to the config's compound goal."""
+        goal = self.default_goal if goal is None else goal
+        data = mjx.make_data(self.mjx_model)
+        data = data.replace(qpos=self._init_qpos, qvel=jnp.zeros_like(data.qvel), ctrl=self._init_qpos[:9])
+        data = mjx.forward(self.mjx_model, data)
+        rng, k_obs = jax.random.split(rng)
+        obs_state, robot = self._observe(k_obs, data.qpos)
+        reward, metrics = self._reward_and_metrics(data.qpos, goal)
+        metrics["invalid"] = jnp.zeros((), jnp.float32)
+        info = {
+            "rng": rng,
+            "step": jnp.zeros((), jnp.int32),
+            "last_robot_qpos": robot,
+            "goal_elements": goal.elements,
+            "truncation": jnp.zeros((), jnp.float32),
+        }
+        return State(data=data, obs={"state": obs_state, "goal": goal.state}, reward=reward,
+                     done=jnp.zeros((), jnp.float32), metrics=metrics, info=info)
+
+    def control(self, last_robot_qpos: jax.Array, action: jax.Array) -> jax.Array:
+        """[9] observed robot qpos, [9] action -> [9] position-actuator targets (the reference's mapping)."""
+        action = jnp.clip(action, -1.0, 1.0)
+        velocity = jnp.clip(2.0 * action, self._vel_lo, self._vel_hi)
+        return jnp.clip(last_robot_qpos + velocity * CONTROL_DT, self._pos_lo, self._pos_hi)
+
+    def physics(self, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
+        """Run the substeps of one control period with the actuator targets held."""
+        data = data.replace(ctrl=ctrl)
+        return jax.lax.fori_loop(0, self.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One 0.08 s control step. action: [9] in [-1, 1]."""
+        ctrl = self.control(state.info["last_robot_qpos"], action.astype(jnp.float32))
+        new_data = self.physics(state.data, ctrl)
+        ok = jnp.isfinite(new_data.qpos).all() & jnp.isfinite(new_data.qvel).all()
+        ok = ok & (jnp.abs(new_data.qvel).max() < _QVEL_LIMIT)
+        # A diverged world keeps its last good data so that later steps (and batch statistics) stay finite.
+        data = jax.tree_util.tree_map(lambda new, old: jnp.where(ok, new, old), new_data, state.data)
+        rng, k_obs = jax.random.split(state.info["rng"])
+        obs_state, robot = self._observe(k_obs, data.qpos)
+        goal = G.Goal(state=state.obs["goal"], elements=state.info["goal_elements"])
+        reward, metrics = self._reward_and_metrics(data.qpos, goal)
+        invalid = jnp.maximum(state.metrics["invalid"], 1.0 - ok.astype(jnp.float32))
+        metrics["invalid"] = invalid
+        step = state.info["step"] + 1
+        truncation = (step >= self.config.episode_length).astype(jnp.float32)
+        done = jnp.maximum(truncation, invalid)
+        info = dict(state.info, rng=rng, step=step, last_robot_qpos=robot, truncation=truncation)
+        return state.replace(data=data, obs={"state": obs_state, "goal": state.obs["goal"]},
+                             reward=jnp.where(ok, reward, 0.0), done=done, metrics=metrics, info=info)
+
+    def _reward_and_metrics(self, qpos: jax.Array, goal: G.Goal) -> tuple[jax.Array, dict]:
+        # Completion is judged on the true qpos (as the reference's compute_reward does), not the noisy observation.
+        dist = G.element_distances(qpos, goal.state)
+        done_e = (dist < self.config.eps).astype(jnp.float32)
+        n_goal = jnp.maximum(goal.elements.sum(), 1.0)
+        completed = (done_e * goal.elements).sum()
+        success = (completed >= n_goal).astype(jnp.float32)
+        if self.config.reward == "sparse":
+            reward = success
+        elif self.config.reward == "elementwise":
+            reward = completed
+        else:
+            entry_mask = goal.elements @ jnp.asarray(G.element_index_mask())
+            reward = -jnp.sqrt((entry_mask * (qpos - goal.state) ** 2).sum())
+        metrics = {"success": success, "step_completion": completed}
+        # Per-element completion against the fixed element goals, whatever the compound goal is.
+        done_fixed = G.element_goal_distances(qpos) < self.config.eps
+        for k, e in enumerate(G.ELEMENTS):
+            metrics[f"element/{e.replace(' ', '_')}"] = done_fixed[k].astype(jnp.float32)
+        return reward.astype(jnp.float32), metrics

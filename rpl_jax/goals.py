@@ -1,0 +1,145 @@
+"""Kitchen elements, compound goals and goal-name parsing (paper Section 5; ../shared/KITCHEN.md).
+
+A compound goal is an ordered tuple of four element names. The goal handed to a policy is a full 30-D state (the
+paper's goals are states): the reference initial state with the goal elements' entries set to their goal values.
+We use the initial state rather than D4RL's zeros because every non-goal entry then equals what an undisturbed
+scene shows, so a goal-conditioned policy sees goals on the same manifold as the relabelled play states; the robot
+part of the goal is arbitrary and ignored by the success test.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+STATE_SIZE = 30
+ACTION_SIZE = 9
+BONUS_THRESH = 0.3
+
+# FrankaKitchen-v1's init_qpos (kitchen_env.py; the same as adept's). Joint 2 starts just past its range limit.
+INIT_QPOS = np.array([
+    1.48388023e-01, -1.76848573e00, 1.84390296e00, -2.47685760e00, 2.60252026e-01, 7.12533105e-01,
+    1.59515394e00, 4.79267505e-02, 3.71350919e-02, -2.66279850e-04, -5.18043486e-05, 3.12877220e-05,
+    -4.51199853e-05, -3.90842156e-06, -4.22629655e-05, 6.28065475e-05, 4.04984708e-05, 4.62730939e-04,
+    -2.26906415e-04, -4.65501369e-04, -6.44129196e-03, -1.77048263e-03, 1.08009684e-03, -2.69397440e-01,
+    3.50383255e-01, 1.61944683e00, 1.00618764e00, 4.06395120e-03, -6.62095997e-03, -2.68278933e-04,
+], dtype=np.float64)
+
+ELEMENTS = ("bottom burner", "top burner", "light switch", "slide cabinet", "hinge cabinet", "microwave", "kettle")
+ELEMENT_INDICES = {
+    "bottom burner": (11, 12),
+    "top burner": (15, 16),
+    "light switch": (17, 18),
+    "slide cabinet": (19,),
+    "hinge cabinet": (20, 21),
+    "microwave": (22,),
+    "kettle": (23, 24, 25, 26, 27, 28, 29),
+}
+ELEMENT_GOALS = {
+    "bottom burner": (-0.88, -0.01),
+    "top burner": (-0.92, -0.01),
+    "light switch": (-0.69, -0.05),
+    "slide cabinet": (0.37,),
+    "hinge cabinet": (0.0, 1.45),
+    "microwave": (-0.75,),
+    "kettle": (-0.23, 0.75, 1.62, 0.99, 0.0, 0.0, -0.06),
+}
+ALIASES = {
+    "bottomknob": "bottom burner", "bottom_burner": "bottom burner", "bottomburner": "bottom burner",
+    "topknob": "top burner", "top_burner": "top burner", "topburner": "top burner",
+    "light": "light switch", "switch": "light switch", "light_switch": "light switch", "lightswitch": "light switch",
+    "slide": "slide cabinet", "slider": "slide cabinet", "slide_cabinet": "slide cabinet",
+    "hinge": "hinge cabinet", "hinge_cabinet": "hinge cabinet",
+    "microwave": "microwave", "kettle": "kettle",
+}
+
+# The 23 sequences of the human demos, in KITCHEN.md's numbering; 1-17 are the evaluation goals.
+_S = {"k": "kettle", "b": "bottom burner", "t": "top burner", "l": "light switch", "s": "slide cabinet",
+      "h": "hinge cabinet", "m": "microwave"}
+SEQUENCES: tuple[tuple[str, ...], ...] = tuple(tuple(_S[c] for c in code) for code in (
+    "kbhs", "kbls", "klhs", "ktbs", "ktls", "mbhs", "mbls", "mkbh", "mkbs", "mkhs", "mkls", "mkth", "mktl",
+    "mtbh", "mtbs", "tbls", "mklh", "kblh", "ktbh", "ktbl", "mlhs", "mtbl", "mtlh"))
+EVAL_GOALS = SEQUENCES[:17]
+PAPER_GOAL_A = ("microwave", "kettle", "light switch", "slide cabinet")
+
+
+def _valid_names() -> str:
+    return ", ".join(sorted(set(ELEMENTS) | set(ALIASES)))
+
+
+def parse_element(name: str) -> str:
+    """One element name (full name or alias, case and '-'/'_'/' ' insensitive) -> the canonical name."""
+    key = name.strip().lower().replace("-", " ")
+    if key in ELEMENTS:
+        return key
+    alias = ALIASES.get(key.replace(" ", "_")) or ALIASES.get(key.replace(" ", ""))
+    if alias is None:
+        raise ValueError(f"unknown kitchen element {name!r}; valid names: {_valid_names()}")
+    return alias
+
+
+def parse_goal(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """'microwave,kettle,light,slider' (or a sequence of names) -> canonical element names, in order."""
+    parts = [p for p in text.split(",")] if isinstance(text, str) else list(text)
+    parts = [p for p in (s.strip() for s in parts) if p]
+    if not parts:
+        raise ValueError(f"empty goal; give comma-separated element names from: {_valid_names()}")
+    names = tuple(parse_element(p) for p in parts)
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"goal names an element twice ({', '.join(dup)}); valid names: {_valid_names()}")
+    return names
+
+
+@struct.dataclass
+class Goal:
+    """A compound goal as arrays, so it can be vmapped over.
+
+    Attributes:
+      state: [S] the goal state given to policies.
+      elements: [7] float 0/1, which of ELEMENTS the goal contains (order of ELEMENTS).
+    """
+
+    state: jnp.ndarray
+    elements: jnp.ndarray
+
+
+def make_goal(elements: str | tuple[str, ...] | list[str]) -> Goal:
+    """The 30-D goal state and element mask of a compound goal (names or the CLI's comma form)."""
+    names = parse_goal(elements)
+    state = INIT_QPOS.copy()
+    mask = np.zeros(len(ELEMENTS), np.float32)
+    for n in names:
+        state[list(ELEMENT_INDICES[n])] = ELEMENT_GOALS[n]
+        mask[ELEMENTS.index(n)] = 1.0
+    return Goal(state=jnp.asarray(state, jnp.float32), elements=jnp.asarray(mask))
+
+
+def stack_goals(goals: list[Goal]) -> Goal:
+    """[K] goals -> one Goal with a leading K axis."""
+    return Goal(state=jnp.stack([g.state for g in goals]), elements=jnp.stack([g.elements for g in goals]))
+
+
+def element_distances(state: jnp.ndarray, goal_state: jnp.ndarray) -> jnp.ndarray:
+    """[..., S], [..., S] -> [..., 7] Euclidean distance of each element to its goal value."""
+    chex.assert_equal_shape([state, goal_state])
+    return jnp.stack(
+        [jnp.linalg.norm(state[..., list(ELEMENT_INDICES[e])] - goal_state[..., list(ELEMENT_INDICES[e])], axis=-1)
+         for e in ELEMENTS], axis=-1)
+
+
+def element_goal_distances(state: jnp.ndarray) -> jnp.ndarray:
+    """[..., S] -> [..., 7] distance of each element to its fixed ELEMENT_GOALS value (the reference's test)."""
+    return jnp.stack(
+        [jnp.linalg.norm(state[..., list(ELEMENT_INDICES[e])] - jnp.asarray(ELEMENT_GOALS[e], state.dtype), axis=-1)
+         for e in ELEMENTS], axis=-1)
+
+
+def element_index_mask() -> np.ndarray:
+    """[7, S] float 0/1: which state entries belong to each element."""
+    mask = np.zeros((len(ELEMENTS), STATE_SIZE), np.float32)
+    for k, e in enumerate(ELEMENTS):
+        mask[k, list(ELEMENT_INDICES[e])] = 1.0
+    return mask

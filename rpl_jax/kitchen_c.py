@@ -1,0 +1,125 @@
+"""The same kitchen stepped by C MuJoCo (numpy), and the FrankaKitchen-v1 reference.
+
+`CKitchen` applies KitchenEnv's control law to the same `mj_model` with `mujoco.mj_step`: on this CPU MJX takes tens
+of ms per step, so long checks (parity over hundreds of steps, scripted-play development, the CPU reference of the
+benchmark) run here, and the MJX env is checked against it over a few steps.
+
+`make_reference_env()` builds gymnasium-robotics' FrankaKitchen-v1 with the shim it needs under mujoco 3.17:
+gymnasium-robotics 1.4.2 tests `model.jnt_type[j] in (mjtJoint.mjJNT_HINGE, ...)`, which is False for numpy
+integers under mujoco 3.17's enums, so building the env fails in `get_joint_qpos`. The shim compares int values.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from rpl_jax import goals as G
+from rpl_jax import kitchen_model
+
+CONTROL_DT = 0.08
+
+
+class CKitchen:
+    """C MuJoCo stepping of an (edited or stock) kitchen model with the reference's control law.
+
+    Args:
+      model: an MjModel with the kitchen's qpos layout (KitchenEnv.mj_model, or the stock model).
+      robot_noise_ratio, object_noise_ratio: observation noise (reference 0.01 / 0.0005; 0 for none).
+      seed: numpy seed of the noise.
+    """
+
+    def __init__(self, model: mujoco.MjModel, robot_noise_ratio: float = 0.0, object_noise_ratio: float = 0.0,
+                 seed: int = 0):
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.n_substeps = int(round(CONTROL_DT / model.opt.timestep))
+        pos_bound, vel_bound = kitchen_model.robot_bounds()
+        self.pos_bound, self.vel_bound = pos_bound, vel_bound
+        amp = kitchen_model.pos_noise_amp_all()
+        self.robot_noise = robot_noise_ratio * amp[:9]
+        self.object_noise = object_noise_ratio * amp[8:8 + model.nq - 9]
+        self.rng = np.random.default_rng(seed)
+        self.reset()
+
+    def reset(self, qpos: np.ndarray | None = None) -> np.ndarray:
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = G.INIT_QPOS if qpos is None else qpos
+        self.data.ctrl[:] = self.data.qpos[:9]
+        mujoco.mj_forward(self.model, self.data)
+        return self.observe()
+
+    def observe(self) -> np.ndarray:
+        robot = self.data.qpos[:9] + self.robot_noise * self.rng.uniform(-1, 1, 9)
+        objects = self.data.qpos[9:] + self.object_noise * self.rng.uniform(-1, 1, self.model.nq - 9)
+        self.last_robot_qpos = robot
+        return np.concatenate([robot, objects])
+
+    def control(self, action: np.ndarray) -> np.ndarray:
+        velocity = np.clip(2.0 * np.clip(action, -1.0, 1.0), self.vel_bound[:, 0], self.vel_bound[:, 1])
+        return np.clip(self.last_robot_qpos + velocity * CONTROL_DT, self.pos_bound[:, 0], self.pos_bound[:, 1])
+
+    def step(self, action: np.ndarray) -> np.ndarray:
+        self.data.ctrl[:] = self.control(action)
+        mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+        return self.observe()
+
+    def rollout(self, actions: np.ndarray) -> np.ndarray:
+        """[T, 9] actions from the current state -> [T, nq] true qpos after each step."""
+        out = np.empty((len(actions), self.model.nq))
+        for t, a in enumerate(actions):
+            self.step(a)
+            out[t] = self.data.qpos
+        return out
+
+
+def _patch_gymnasium_robotics() -> None:
+    import gymnasium_robotics.utils.mujoco_utils as mu
+
+    if getattr(mu, "_rpl_patched", False):
+        return
+    n_qpos = {int(mujoco.mjtJoint.mjJNT_FREE): 7, int(mujoco.mjtJoint.mjJNT_BALL): 4}
+    n_qvel = {int(mujoco.mjtJoint.mjJNT_FREE): 6, int(mujoco.mjtJoint.mjJNT_BALL): 3}
+
+    def get_joint_qpos(model, data, name):
+        j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        adr = model.jnt_qposadr[j]
+        return data.qpos[adr:adr + n_qpos.get(int(model.jnt_type[j]), 1)].copy()
+
+    def get_joint_qvel(model, data, name):
+        j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        adr = model.jnt_dofadr[j]
+        return data.qvel[adr:adr + n_qvel.get(int(model.jnt_type[j]), 1)].copy()
+
+    mu.get_joint_qpos, mu.get_joint_qvel = get_joint_qpos, get_joint_qvel
+    mu._rpl_patched = True
+
+
+def make_reference_env(robot_noise_ratio: float = 0.0, object_noise_ratio: float = 0.0):
+    """gymnasium-robotics FrankaKitchen-v1 (C MuJoCo, stock model, 0.002 s x 40), shimmed for mujoco 3.17."""
+    _patch_gymnasium_robotics()
+    from gymnasium_robotics.envs.franka_kitchen.kitchen_env import KitchenEnv as GymKitchen
+
+    return GymKitchen(robot_noise_ratio=robot_noise_ratio, object_noise_ratio=object_noise_ratio,
+                      terminate_on_tasks_completed=False)
+
+
+def reference_rollout(env, actions: np.ndarray, seed: int = 0) -> np.ndarray:
+    """[T, 9] actions through FrankaKitchen-v1 from its reset -> [T, 30] true qpos after each step."""
+    env.reset(seed=seed)
+    out = np.empty((len(actions), 30))
+    for t, a in enumerate(actions):
+        env.step(np.asarray(a, np.float64))
+        out[t] = env.unwrapped.data.qpos if hasattr(env, "unwrapped") else env.data.qpos
+    return out
+
+
+def smooth_random_actions(seed: int, steps: int, scale: float = 0.6, smoothing: float = 0.9) -> np.ndarray:
+    """[T, 9] smooth random actions (first-order filtered uniform noise) for parity tests and benchmarks."""
+    rng = np.random.default_rng(seed)
+    a = np.zeros(9)
+    out = np.empty((steps, 9))
+    for t in range(steps):
+        a = smoothing * a + (1 - smoothing) * rng.uniform(-1, 1, 9) * scale / (1 - smoothing) ** 0.5
+        out[t] = np.clip(a, -1, 1)
+    return out

@@ -1,0 +1,323 @@
+"""The Franka kitchen model, edited in code with `mujoco.MjSpec` so that MJX accepts it and runs it fast.
+
+The scene is the adept/D4RL kitchen of the paper as shipped by `gymnasium-robotics` (FrankaKitchen-v1). The XML is
+read from the installed package (its folder is located without importing it) or from `$RPL_KITCHEN_ASSETS`, which
+points at a `kitchen_franka/` folder. Every edit below keeps the qpos/qvel/ctrl layout (nq=30, nv=29, nu=9), so the
+reference's initial state, element indices and goals carry over unchanged.
+
+Edits, and why (see ../shared/KITCHEN.md for the measurements behind them):
+1. Inertias frozen. Every moving body gets an explicit inertial equal to the stock compiled one, so that replacing,
+   resizing or dropping geoms below cannot change the dynamics (the stock model derives inertia from its geoms).
+2. Collision whitelist. The stock scene makes ~3,700 candidate geom pairs (7,445 contact slots); MJX evaluates every
+   candidate pair every step with fixed-size arrays, so slots set the cost. Three contype/conaffinity bits keep
+   only the contacts the seven manipulations need:
+     SUPPORT  kettle body/spout <-> floor, oven top and counter tops (the kettle rests on them);
+     INTERACT gripper <-> microwave door and handle, slide door and handle, right hinge door and handle, the bars
+              of knobs 2 and 4 (bottom and top burner), the light-switch lever;
+     KETTLE   gripper <-> kettle body and handle;
+     ARM      links 5-6 and the hand <-> links 0-1 and the pedestal (capsules fitted to the link meshes), the
+              self-contacts a folded arm makes in the stock model.
+   Otherwise the arm links and the pedestal collide with nothing (as the gripper does not collide with static furniture by
+   default: `KitchenModelConfig.gripper_vs_furniture` turns that on, at the price of more slots).
+3. MJX-supported shapes. MJX has no cylinder-box/cylinder-mesh colliders and needs zero margins on mesh pairs:
+   collision cylinders become capsules of the same radius and length, the hand's collision mesh becomes its
+   bounding box, and each finger's stack of 12 capsules becomes one pad box fitted around them.
+4. Lean physics model. Static bodies are fused into their parents and purely visual geoms dropped from the physics
+   model (`fuse_static`, `discard_visual`), which makes fewer kinematic tree levels and geoms for every step; the
+   render model keeps all visual geoms and has the same qpos layout, so rendering uses the physics qpos directly.
+5. Solver options (timestep, iterations, line-search iterations, cone) are configurable; the defaults are chosen by
+   the parity test against FrankaKitchen-v1 and by the GPU benchmark (BENCHMARKS.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import os
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+ASSETS_ENV_VAR = "RPL_KITCHEN_ASSETS"
+_SCENE_XML = "kitchen_assets/kitchen_env_model.xml"
+_ROBOT_CONFIG_XML = "franka_assets/franka_config.xml"
+
+SUPPORT, INTERACT, KETTLE, ARM = 1, 2, 4, 8
+
+# Arm self-collision (bit ARM): folding the arm drives link 5/6 and the hand into the base, which the stock model
+# resolves with mesh contacts (seen in the parity test with random actions). Capsules fitted to the link meshes.
+_ARM_MOVING = ("panda0_link5", "panda0_link6")
+_ARM_BASE = ("panda0_link0", "panda0_link1")
+_PEDESTAL_BODY = ""
+
+# Bodies whose collision geoms the gripper may touch (bit INTERACT), by the element they belong to.
+_INTERACTIVE_BODIES = ("microdoorroot", "slidelink", "hingerightdoor", "knob 2", "knob 4", "lightswitchroot")
+# Static furniture: only its top/support boxes hold the kettle (bit SUPPORT).
+_SUPPORT_BODIES = ("world", "ovenroot", "counters")
+# Furniture the gripper may also be made to collide with (gripper_vs_furniture).
+_FURNITURE_BODIES = ("ovenroot", "counters", "microroot", "hoodroot", "hingecab", "slide", "wallroot", "wall2")
+_FINGER_BODIES = ("panda0_leftfinger", "panda0_rightfinger")
+_HAND_BODY = "panda0_link7"
+_KETTLE_BODY = "kettleroot"
+
+_G = mujoco.mjtGeom
+
+
+@dataclasses.dataclass(frozen=True)
+class KitchenModelConfig:
+    """Physics of the edited kitchen.
+
+    Attributes:
+      timestep: physics timestep in seconds; the env runs round(0.08 / timestep) substeps per control step.
+      iterations: constraint solver iterations.
+      ls_iterations: line-search iterations of the Newton solver.
+      solver: "newton" or "cg".
+      cone: "pyramidal" (stock) or "elliptic" friction cone.
+      gripper_vs_furniture: also collide the gripper with static furniture (counters, cabinets, walls).
+      lean: fuse static bodies and drop visual geoms in the physics model (render model keeps them).
+    """
+
+    timestep: float = 0.008
+    iterations: int = 4
+    ls_iterations: int = 8
+    solver: str = "newton"
+    cone: str = "pyramidal"
+    gripper_vs_furniture: bool = False
+    lean: bool = True
+
+    def __post_init__(self):
+        if self.solver not in ("newton", "cg"):
+            raise ValueError(f"solver must be one of ['newton', 'cg'], got {self.solver!r}")
+        if self.cone not in ("pyramidal", "elliptic"):
+            raise ValueError(f"cone must be one of ['pyramidal', 'elliptic'], got {self.cone!r}")
+        n = 0.08 / self.timestep
+        if self.timestep <= 0 or abs(n - round(n)) > 1e-6:
+            raise ValueError(f"timestep must divide the 0.08 s control period, got {self.timestep}")
+
+    @property
+    def substeps(self) -> int:
+        return int(round(0.08 / self.timestep))
+
+
+def assets_dir() -> Path:
+    """The `kitchen_franka/` asset folder: `$RPL_KITCHEN_ASSETS`, else the installed gymnasium-robotics package.
+
+    The package is located with `importlib.util.find_spec`, which does not import it (gymnasium-robotics imports
+    gymnasium and its MuJoCo env machinery, which the GPU machine lacks and which we do not need for the assets).
+    """
+    override = os.environ.get(ASSETS_ENV_VAR)
+    if override:
+        path = Path(override)
+        if not (path / _SCENE_XML).is_file():
+            raise FileNotFoundError(f"${ASSETS_ENV_VAR}={override} has no {_SCENE_XML}")
+        return path
+    spec = importlib.util.find_spec("gymnasium_robotics")
+    if spec is None or not spec.submodule_search_locations:
+        raise FileNotFoundError(
+            "kitchen assets not found: install gymnasium-robotics==1.4.2 or set "
+            f"${ASSETS_ENV_VAR} to a kitchen_franka/ folder"
+        )
+    path = Path(list(spec.submodule_search_locations)[0]) / "envs" / "assets" / "kitchen_franka"
+    if not (path / _SCENE_XML).is_file():
+        raise FileNotFoundError(f"gymnasium-robotics at {path.parent} has no kitchen_franka/{_SCENE_XML}")
+    return path
+
+
+def scene_xml() -> Path:
+    return assets_dir() / _SCENE_XML
+
+
+def load_stock_model() -> mujoco.MjModel:
+    """The unedited FrankaKitchen-v1 model (timestep 0.002, NEWTON 100/50), as the reference env compiles it."""
+    return mujoco.MjModel.from_xml_path(str(scene_xml()))
+
+
+def robot_bounds() -> tuple[np.ndarray, np.ndarray]:
+    """Position and velocity bounds [9, 2] of the robot joints, read from the reference's franka_config.xml."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(assets_dir() / _ROBOT_CONFIG_XML).getroot()
+    pos, vel = [], []
+    for i in range(9):
+        node = root.find(f"qpos{i}")
+        pos.append([float(x) for x in node.get("pos_bound").split()])
+        vel.append([float(x) for x in node.get("vel_bound").split()])
+    return np.asarray(pos, np.float64), np.asarray(vel, np.float64)
+
+
+def pos_noise_amp_all() -> np.ndarray:
+    """Observation-noise amplitudes [29] of every dof (franka_config.xml; 0.1 rad for the robot joints)."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(assets_dir() / _ROBOT_CONFIG_XML).getroot()
+    return np.asarray([float(root.find(f"qpos{i}").get("pos_noise_amp")) for i in range(29)], np.float64)
+
+
+def robot_pos_noise_amp() -> np.ndarray:
+    """Observation-noise amplitudes [9] of the robot joints."""
+    return pos_noise_amp_all()[:9]
+
+
+def _rotmat(quat: np.ndarray) -> np.ndarray:
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(quat, np.float64))
+    return mat.reshape(3, 3)
+
+
+def _mesh_to_capsule(g, stock: mujoco.MjModel, i: int) -> None:
+    """Replace a mesh geom by a capsule along the principal axis of its vertices (body frame)."""
+    mesh = stock.geom_dataid[i]
+    start = stock.mesh_vertadr[mesh]
+    verts = stock.mesh_vert[start:start + stock.mesh_vertnum[mesh]].astype(np.float64)
+    verts = verts @ _rotmat(stock.geom_quat[i]).T + stock.geom_pos[i]
+    center = verts.mean(0)
+    axis = np.linalg.svd(verts - center)[2][0]
+    along = (verts - center) @ axis
+    radial = np.linalg.norm((verts - center) - np.outer(along, axis), axis=1)
+    radius = float(np.percentile(radial, 75))  # a tight fit; the extreme vertices are flanges
+    lo, hi = along.min() + radius, along.max() - radius
+    if hi < lo:
+        lo = hi = 0.5 * (along.min() + along.max())
+    g.type = _G.mjGEOM_CAPSULE
+    g.meshname = ""
+    g.fromto = np.concatenate([center + lo * axis, center + hi * axis])
+    g.size = np.array([radius, 0.0, 0.0])
+
+
+def _edit_collisions(spec: mujoco.MjSpec, stock: mujoco.MjModel, config: KitchenModelConfig) -> None:
+    geoms = list(spec.geoms)
+    if len(geoms) != stock.ngeom:
+        raise RuntimeError("spec and compiled model disagree on the geom count")
+    for i, g in enumerate(geoms):  # spec order is compiled order; checked so index-based lookups below are sound
+        if int(g.type) != int(stock.geom_type[i]):
+            raise RuntimeError(f"spec geom {i} has another type than the compiled model's")
+    collides = [bool(stock.geom_contype[i] or stock.geom_conaffinity[i]) for i in range(stock.ngeom)]
+    body_of = [stock.body(stock.geom_bodyid[i]).name for i in range(stock.ngeom)]
+    gripper_bits = INTERACT | KETTLE | ARM | (SUPPORT if config.gripper_vs_furniture else 0)
+    support_bodies = _FURNITURE_BODIES + ("world",) if config.gripper_vs_furniture else _SUPPORT_BODIES
+
+    def capsule_from_cylinder(g, i):
+        radius, half = stock.geom_size[i][:2]
+        g.type = _G.mjGEOM_CAPSULE
+        # Same end points: a capsule's half-length excludes its caps.
+        g.size = np.array([radius, max(half - radius, 1e-3), 0.0])
+
+    doomed = []
+    for i, g in enumerate(geoms):
+        g.contype, g.conaffinity = 0, 0
+        g.margin = 0.0  # MJX requires zero margin/gap on mesh pairs; kept zero everywhere for uniform slots.
+        if not collides[i]:
+            continue
+        body, gtype = body_of[i], int(stock.geom_type[i])
+        if body in _FINGER_BODIES:
+            if gtype == _G.mjGEOM_CAPSULE:
+                doomed.append(g)  # replaced by one pad box per finger below
+            else:
+                g.contype = gripper_bits
+        elif body == _HAND_BODY and gtype == _G.mjGEOM_MESH:
+            center, half = stock.geom_aabb[i][:3], stock.geom_aabb[i][3:]
+            g.type = _G.mjGEOM_BOX
+            g.meshname = ""
+            g.size = half.copy()
+            g.pos = stock.geom_pos[i] + _rotmat(stock.geom_quat[i]) @ center
+            g.quat = stock.geom_quat[i].copy()
+            g.contype = gripper_bits
+        elif body in _ARM_MOVING + _ARM_BASE and gtype == _G.mjGEOM_MESH:
+            _mesh_to_capsule(g, stock, i)
+            g.contype, g.conaffinity = (ARM, 0) if body in _ARM_MOVING else (0, ARM)
+        elif body == _PEDESTAL_BODY and gtype == _G.mjGEOM_CYLINDER:
+            capsule_from_cylinder(g, i)
+            g.conaffinity = ARM
+        elif body in _INTERACTIVE_BODIES:
+            if gtype == _G.mjGEOM_CYLINDER:
+                if body.startswith("knob"):
+                    continue  # the knob's flat disk is never touched; the bar (a box) is what the fingers twist
+                capsule_from_cylinder(g, i)
+            g.conaffinity = INTERACT
+        elif body == _KETTLE_BODY:
+            if gtype == _G.mjGEOM_CYLINDER:
+                capsule_from_cylinder(g, i)  # the spout
+            rests_on_support = gtype in (int(_G.mjGEOM_BOX), int(_G.mjGEOM_CYLINDER))
+            g.contype = SUPPORT if rests_on_support else 0
+            g.conaffinity = KETTLE
+        elif body in support_bodies:
+            if gtype == _G.mjGEOM_CYLINDER:
+                continue  # decorative oven/counter handles
+            g.conaffinity = SUPPORT
+
+    for finger in _FINGER_BODIES:
+        b = stock.body(finger).id
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        for i in range(stock.body_geomadr[b], stock.body_geomadr[b] + stock.body_geomnum[b]):
+            if stock.geom_type[i] == _G.mjGEOM_CAPSULE and collides[i]:
+                radius, half = stock.geom_size[i][:2]
+                axis = _rotmat(stock.geom_quat[i])[:, 2]
+                for end in (stock.geom_pos[i] + half * axis, stock.geom_pos[i] - half * axis):
+                    lo, hi = np.minimum(lo, end - radius), np.maximum(hi, end + radius)
+        pad = spec.body(finger).add_geom()
+        pad.name = finger + "_pad"
+        pad.type = _G.mjGEOM_BOX
+        pad.pos, pad.size = (lo + hi) / 2, (hi - lo) / 2
+        pad.contype, pad.conaffinity = gripper_bits, 0
+        # The stock finger capsules' contact parameters (condim 4 keeps torsional friction for knob twists).
+        pad.condim = 4
+        pad.friction = np.array([1.0, 0.5, 0.0001])
+        pad.solref = np.array([0.01, 1.0])
+        pad.solimp = np.array([0.8, 0.9, 0.001, 0.5, 2.0])
+        pad.group = 3
+        pad.rgba = np.array([0.9, 0.2, 0.2, 0.0])
+    for g in doomed:
+        spec.delete(g)
+
+
+def build_spec(config: KitchenModelConfig = KitchenModelConfig(), render: bool = False) -> mujoco.MjSpec:
+    """The edited kitchen as an MjSpec (physics model, or the render model with every visual geom kept)."""
+    stock = load_stock_model()
+    spec = mujoco.MjSpec.from_file(str(scene_xml()))
+    for b, sb in enumerate(spec.bodies):
+        if sb.name != stock.body(b).name:
+            raise RuntimeError("spec and compiled model disagree on body order")
+        if b > 0 and stock.body_mass[b] > 0:
+            sb.explicitinertial = True
+            sb.mass = float(stock.body_mass[b])
+            sb.ipos = stock.body_ipos[b].copy()
+            sb.iquat = stock.body_iquat[b].copy()
+            sb.inertia = stock.body_inertia[b].copy()
+    _edit_collisions(spec, stock, config)
+    opt = spec.option
+    opt.timestep = config.timestep
+    opt.iterations = config.iterations
+    opt.ls_iterations = config.ls_iterations
+    opt.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}[config.solver]
+    opt.cone = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}[config.cone]
+    if config.lean and not render:
+        spec.compiler.fusestatic = True
+        spec.compiler.discardvisual = True
+    return spec
+
+
+def build_model(config: KitchenModelConfig = KitchenModelConfig(), render: bool = False) -> mujoco.MjModel:
+    """Compile the edited kitchen. Same nq/nv/nu and joint order as the stock model."""
+    model = build_spec(config, render=render).compile()
+    stock = load_stock_model()
+    if (model.nq, model.nv, model.nu) != (stock.nq, stock.nv, stock.nu):
+        raise RuntimeError("edited model changed the state layout")
+    return model
+
+
+def candidate_pairs(model: mujoco.MjModel) -> list[tuple[str, str]]:
+    """Geom pairs that contype/conaffinity allow to collide (bodies differ, not parent/child), by body name."""
+    pairs = []
+    for i in range(model.ngeom):
+        for j in range(i + 1, model.ngeom):
+            bi, bj = model.geom_bodyid[i], model.geom_bodyid[j]
+            if bi == bj:
+                continue
+            if not ((model.geom_contype[i] & model.geom_conaffinity[j]) or
+                    (model.geom_contype[j] & model.geom_conaffinity[i])):
+                continue
+            if model.body_weldid[bi] == model.body_weldid[bj]:
+                continue
+            pairs.append((model.body(bi).name, model.body(bj).name))
+    return pairs
