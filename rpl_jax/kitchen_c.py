@@ -123,3 +123,55 @@ def smooth_random_actions(seed: int, steps: int, scale: float = 0.6, smoothing: 
         a = smoothing * a + (1 - smoothing) * rng.uniform(-1, 1, 9) * scale / (1 - smoothing) ** 0.5
         out[t] = np.clip(a, -1, 1)
     return out
+
+
+def reach_action(model: mujoco.MjModel, data: mujoco.MjData, target: np.ndarray, gripper: float = 1.0,
+                 gain: float = 4.0, max_speed: float = 0.4, damping: float = 0.05) -> np.ndarray:
+    """A 9-D action moving the end-effector site toward `target` [3] (damped least squares, position only).
+
+    Includes the gravity feed-forward a = qfrc_bias / (2 kp dt): the position target is rebuilt from the observed
+    qpos every step, so without it the arm sags under gravity. Used to script the parity tests' contact sequences.
+    """
+    site = model.site("end_effector").id
+    err = np.asarray(target) - data.site_xpos[site]
+    vel = gain * err
+    speed = np.linalg.norm(vel)
+    if speed > max_speed:
+        vel *= max_speed / speed
+    jacp = np.zeros((3, model.nv))
+    mujoco.mj_jacSite(model, data, jacp, None, site)
+    jac = jacp[:, :7]
+    qdot = jac.T @ np.linalg.solve(jac @ jac.T + damping ** 2 * np.eye(3), vel)
+    action = np.zeros(9)
+    action[:7] = qdot / 2.0 + data.qfrc_bias[:7] / (model.actuator_gainprm[:7, 0] * 2.0 * CONTROL_DT)
+    scale = np.abs(action[:7]).max()
+    if scale > 1.0:
+        action[:7] /= scale
+    action[7:] = gripper
+    return action
+
+
+def scripted_contact_actions(name: str, steps: int = 120) -> np.ndarray:
+    """[T, 9] actions that push the hand into an element (closed loop on the stock model, 0 noise).
+
+    name: "microwave" (the handle, pulled outwards), "slide" (the slide door, pushed sideways) or "kettle" (pushed
+    along the stove). The same actions then drive both FrankaKitchen-v1 and KitchenEnv in the parity tests.
+    """
+    waypoints = {
+        "microwave": ("microhandle_site", [(0.0, -0.15, 0.02), (0.0, -0.01, 0.02), (-0.15, -0.12, 0.02)]),
+        "slide": ("slide_site", [(-0.08, -0.12, 0.0), (-0.07, -0.005, 0.0), (0.30, -0.005, 0.0)]),
+        "kettle": ("kettle_site", [(0.0, -0.2, 0.12), (0.0, -0.12, 0.05), (0.04, 0.25, 0.05)]),
+    }
+    if name not in waypoints:
+        raise ValueError(f"unknown contact sequence {name!r}; valid: {sorted(waypoints)}")
+    site, offsets = waypoints[name]
+    sim = CKitchen(kitchen_model.load_stock_model())
+    anchor = sim.data.site_xpos[sim.model.site(site).id].copy()
+    actions = []
+    per = steps // len(offsets)
+    for k, off in enumerate(offsets):
+        for _ in range(per if k < len(offsets) - 1 else steps - per * (len(offsets) - 1)):
+            a = reach_action(sim.model, sim.data, anchor + np.asarray(off), gripper=-1.0)
+            actions.append(a)
+            sim.step(a)
+    return np.asarray(actions)

@@ -1,0 +1,193 @@
+"""KitchenEnv: the edited model, MJX vs C MuJoCo, parity with FrankaKitchen-v1, API, NaN isolation, goal parsing."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from rpl_jax import goals as G
+from rpl_jax import kitchen_c, kitchen_model
+from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
+
+# Parity tolerances, set from the measured errors (BENCHMARKS.md, "Parity"): max |qpos error| over the rollout.
+# Default physics (0.008 s x 10, NEWTON 4/8) vs FrankaKitchen-v1 (0.002 s x 40, NEWTON 100/50, stock geoms).
+_FREE_MOTION_TOL = 0.05      # robot, smooth random actions away from self-contact (measured <= 0.026)
+_SELF_CONTACT_TOL = 0.25     # robot, random actions that fold the arm into its base (measured <= 0.154)
+_CONTACT_ROBOT_TOL = 0.15    # robot, pushing microwave handle / slide door / kettle (measured <= 0.11)
+_CONTACT_OBJECT_TOL = 0.10   # objects, same sequences (measured <= 0.07; the slide door moves 0.36)
+_EDITS_ONLY_TOL = 0.04       # the edits alone at the reference physics (measured <= 0.03)
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return kitchen_c.make_reference_env()
+
+
+@pytest.fixture(scope="module")
+def contact_actions():
+    return {n: kitchen_c.scripted_contact_actions(n, 150) for n in ("microwave", "slide", "kettle")}
+
+
+def test_model_edits_keep_dynamics():
+    model, stock = kitchen_model.build_model(), kitchen_model.load_stock_model()
+    assert (model.nq, model.nv, model.nu) == (30, 29, 9)
+    mats = []
+    for m in (model, stock):
+        d = mujoco.MjData(m)
+        d.qpos[:] = G.INIT_QPOS
+        mujoco.mj_forward(m, d)
+        full = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, full)
+        mats.append((full, d.qfrc_bias.copy()))
+    np.testing.assert_allclose(mats[0][0], mats[1][0], atol=1e-10)
+    np.testing.assert_allclose(mats[0][1], mats[1][1], atol=1e-10)
+    assert len(kitchen_model.candidate_pairs(model)) < 250  # stock: ~3,700
+    render = kitchen_model.build_model(render=True)
+    assert render.ngeom > model.ngeom and render.nq == model.nq
+    mjx.put_model(model)  # the stock model is rejected; ours must load
+
+
+def test_model_config_errors():
+    with pytest.raises(ValueError, match="solver"):
+        kitchen_model.KitchenModelConfig(solver="pgs")
+    with pytest.raises(ValueError, match="timestep"):
+        kitchen_model.KitchenModelConfig(timestep=0.003)
+    with pytest.raises(ValueError, match="reward must be one of"):
+        KitchenConfig(reward="dense")
+
+
+def test_assets_override(monkeypatch, tmp_path):
+    monkeypatch.delenv(kitchen_model.ASSETS_ENV_VAR, raising=False)
+    package_assets = kitchen_model.assets_dir()
+    monkeypatch.setenv(kitchen_model.ASSETS_ENV_VAR, str(package_assets))
+    assert kitchen_model.assets_dir() == package_assets
+    monkeypatch.setenv(kitchen_model.ASSETS_ENV_VAR, str(tmp_path))
+    with pytest.raises(FileNotFoundError, match="RPL_KITCHEN_ASSETS"):
+        kitchen_model.assets_dir()
+
+
+def test_stock_twin_is_the_reference(reference):
+    """CKitchen on the stock model reproduces FrankaKitchen-v1 exactly: it is a valid CPU reference."""
+    actions = kitchen_c.smooth_random_actions(0, 30)
+    ref = kitchen_c.reference_rollout(reference, actions)
+    sim = kitchen_c.CKitchen(kitchen_model.load_stock_model())
+    np.testing.assert_allclose(sim.rollout(actions), ref, atol=1e-12)
+
+
+# Seeds 0/3/5/8 never touch anything in the stock model; 1/2/4/6 fold the arm into its base (self-contact), which
+# our capsule-fitted arm collision shapes resolve only approximately.
+@pytest.mark.parametrize("seed,robot_tol", [(0, _FREE_MOTION_TOL), (3, _FREE_MOTION_TOL), (5, _FREE_MOTION_TOL),
+                                            (8, _FREE_MOTION_TOL), (1, _SELF_CONTACT_TOL), (2, _SELF_CONTACT_TOL),
+                                            (4, _SELF_CONTACT_TOL), (6, _SELF_CONTACT_TOL)])
+def test_parity_random_actions(reference, seed, robot_tol):
+    actions = kitchen_c.smooth_random_actions(seed, 100, scale=0.3)
+    ref = kitchen_c.reference_rollout(reference, actions)
+    sim = kitchen_c.CKitchen(kitchen_model.build_model())
+    err = np.abs(sim.rollout(actions) - ref)
+    assert err[:, :9].max() < robot_tol, err[:, :9].max()
+    assert err[:, 9:].max() < _CONTACT_OBJECT_TOL
+
+
+@pytest.mark.parametrize("name", ["microwave", "slide", "kettle"])
+def test_parity_contact(reference, contact_actions, name):
+    actions = contact_actions[name]
+    ref = kitchen_c.reference_rollout(reference, actions)
+    moved = np.abs(ref[-1, 9:] - G.INIT_QPOS[9:]).max()
+    if name != "microwave":
+        assert moved > 0.05  # the sequence really pushes its element
+    for config, robot_tol, obj_tol in [
+        (kitchen_model.KitchenModelConfig(), _CONTACT_ROBOT_TOL, _CONTACT_OBJECT_TOL),
+        (kitchen_model.KitchenModelConfig(timestep=0.002, iterations=100, ls_iterations=50), _EDITS_ONLY_TOL,
+         _EDITS_ONLY_TOL),
+    ]:
+        sim = kitchen_c.CKitchen(kitchen_model.build_model(config))
+        err = np.abs(sim.rollout(actions) - ref)
+        assert err[:, :9].max() < robot_tol, (config, err[:, :9].max())
+        assert err[:, 9:].max() < obj_tol, (config, err[:, 9:].max())
+
+
+# ---------------------------------------------------------------- MJX (few steps: MJX is slow on this CPU)
+
+@pytest.fixture(scope="module")
+def env():
+    return KitchenEnv(KitchenConfig(robot_noise_ratio=0.0, object_noise_ratio=0.0))
+
+
+@pytest.fixture(scope="module")
+def batched(env):
+    reset = jax.jit(chex.assert_max_traces(lambda keys: jax.vmap(env.reset)(keys), n=1))
+    step = jax.jit(chex.assert_max_traces(lambda s, a: jax.vmap(env.step)(s, a), n=1))
+    return reset, step
+
+
+def test_mjx_matches_c_and_api(env, batched):
+    reset, step = batched
+    state = reset(jax.random.split(jax.random.PRNGKey(0), 2))
+    chex.assert_shape([state.obs["state"], state.obs["goal"]], (2, 30))
+    assert state.obs["state"].dtype == jnp.float32 and state.reward.shape == (2,)
+    assert env.observation_size == {"state": (30,), "goal": (30,)} and env.action_size == 9
+    actions = kitchen_c.smooth_random_actions(3, 4, scale=0.5).astype(np.float32)
+    sim = kitchen_c.CKitchen(env.mj_model)
+    for t in range(4):
+        state = step(state, jnp.stack([actions[t]] * 2))
+        sim.step(actions[t])
+    qpos = np.asarray(state.data.qpos)
+    assert np.isfinite(qpos).all()
+    np.testing.assert_allclose(qpos[0], qpos[1])  # vmapped worlds with equal inputs agree
+    np.testing.assert_allclose(qpos[0], sim.data.qpos, atol=2e-3)  # float32 MJX vs float64 C MuJoCo
+    assert np.asarray(state.info["step"]).tolist() == [4, 4]
+    assert set(state.metrics) >= {"success", "step_completion", "invalid", "element/microwave"}
+    # jit-once: another call with new values does not retrace (assert_max_traces raises otherwise)
+    step(state, jnp.zeros((2, 9)))
+
+
+def test_nan_world_is_isolated(env, batched):
+    reset, step = batched
+    state = reset(jax.random.split(jax.random.PRNGKey(1), 2))
+    bad_qvel = state.data.qvel.at[0].set(jnp.nan)
+    state = state.replace(data=state.data.replace(qvel=bad_qvel))
+    state = step(state, jnp.zeros((2, 9)))
+    assert np.asarray(state.metrics["invalid"]).tolist() == [1.0, 0.0]
+    assert np.asarray(state.done).tolist() == [1.0, 0.0]
+    assert np.isfinite(np.asarray(state.data.qpos[1])).all()
+    assert np.isfinite(np.asarray(state.reward)).all()
+
+
+def test_rewards_and_metrics():
+    goal = G.make_goal("microwave,kettle,light,slider")
+    qpos = jnp.asarray(G.INIT_QPOS, jnp.float32)
+    done_qpos = qpos
+    for e in ("microwave", "kettle", "light switch", "slide cabinet"):
+        done_qpos = done_qpos.at[np.asarray(G.ELEMENT_INDICES[e])].set(jnp.asarray(G.ELEMENT_GOALS[e]))
+    partial = qpos.at[22].set(-0.75)
+    for reward, expect in [("sparse", (0.0, 0.0, 1.0)), ("elementwise", (0.0, 1.0, 4.0))]:
+        env = KitchenEnv.__new__(KitchenEnv)
+        env.config = KitchenConfig(reward=reward)
+        got = [float(env._reward_and_metrics(q, goal)[0]) for q in (qpos, partial, done_qpos)]
+        assert got == list(expect), (reward, got)
+    env.config = KitchenConfig(reward="euclidean")
+    r0, m0 = env._reward_and_metrics(qpos, goal)
+    r1, m1 = env._reward_and_metrics(done_qpos, goal)
+    assert float(r0) < float(r1) == pytest.approx(0.0, abs=1e-6)
+    assert float(m1["step_completion"]) == 4.0 and float(m1["success"]) == 1.0
+    assert float(m0["element/bottom_burner"]) == 0.0 and float(m1["element/kettle"]) == 1.0
+
+
+def test_goal_parsing():
+    assert G.parse_goal("microwave,kettle,light,slider") == G.PAPER_GOAL_A
+    assert G.parse_goal("topknob, bottomknob,switch,hinge") == (
+        "top burner", "bottom burner", "light switch", "hinge cabinet")
+    assert G.parse_goal(["Slide Cabinet", "bottom_burner"]) == ("slide cabinet", "bottom burner")
+    with pytest.raises(ValueError, match="valid names:.*microwave"):
+        G.parse_goal("microwave,toaster")
+    with pytest.raises(ValueError, match="twice"):
+        G.parse_goal("light,switch")
+    with pytest.raises(ValueError, match="empty goal"):
+        G.parse_goal(" , ")
+    goal = G.make_goal("kettle")
+    assert goal.state.shape == (30,) and float(goal.elements.sum()) == 1.0
+    np.testing.assert_allclose(goal.state[23:30], G.ELEMENT_GOALS["kettle"], atol=1e-6)
+    assert len(G.SEQUENCES) == 23 and len(G.EVAL_GOALS) == 17 and len(set(G.SEQUENCES)) == 23
