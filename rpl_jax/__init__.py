@@ -1,11 +1,27 @@
-"""rpl_jax: Relay Policy Learning (Gupta et al., CoRL 2019) in JAX/MJX."""
+"""rpl_jax: Relay Policy Learning (Gupta et al., CoRL 2019) in JAX/MJX.
 
-from rpl_jax.env_mjx import KitchenConfig, KitchenEnv, State
+Public names are re-exported here; see README.md for the environment and training APIs.
+"""
+
+from rpl_jax.env_mjx import REWARDS, KitchenConfig, KitchenEnv, State
 from rpl_jax.goals import (ELEMENTS, EVAL_GOALS, PAPER_GOAL_A, SEQUENCES, Goal, make_goal, parse_goal,
                            stack_goals)
 from rpl_jax.kitchen_model import KitchenModelConfig, build_model
+from rpl_jax.networks import (HierarchicalParams, PolicyConfig, PolicyParams, gaussian_kl, gaussian_log_prob,
+                              gaussian_sample, hierarchical_act, init_hierarchical, init_policy, policy_act,
+                              policy_apply)
+from rpl_jax.npg import NPGConfig, conjugate_gradient, dapg_lambda, gae, make_fisher_vector_product, npg_update, whiten
+from rpl_jax.relabel import (RelayBatch, RelayData, append_rollouts, make_relay_data, sample_gcbc, sample_high,
+                             sample_low)
+from rpl_jax.ril import RILConfig, TrainState, make_ril
+from rpl_jax.value import ValueConfig, ValueState, make_value
 
 __all__ = [
-    "ELEMENTS", "EVAL_GOALS", "PAPER_GOAL_A", "SEQUENCES", "Goal", "KitchenConfig", "KitchenEnv",
-    "KitchenModelConfig", "State", "build_model", "make_goal", "parse_goal", "stack_goals",
+    "ELEMENTS", "EVAL_GOALS", "PAPER_GOAL_A", "REWARDS", "SEQUENCES", "Goal", "HierarchicalParams",
+    "KitchenConfig", "KitchenEnv", "KitchenModelConfig", "NPGConfig", "PolicyConfig", "PolicyParams", "RILConfig",
+    "RelayBatch", "RelayData", "State", "TrainState", "ValueConfig", "ValueState", "append_rollouts", "build_model",
+    "conjugate_gradient", "dapg_lambda", "gae", "gaussian_kl", "gaussian_log_prob", "gaussian_sample",
+    "hierarchical_act", "init_hierarchical", "init_policy", "make_fisher_vector_product", "make_goal",
+    "make_relay_data", "make_ril", "make_value", "npg_update", "parse_goal", "policy_act", "policy_apply",
+    "sample_gcbc", "sample_high", "sample_low", "stack_goals", "whiten",
 ]
