@@ -56,6 +56,9 @@ _INTERACTIVE_BODIES = ("microdoorroot", "slidelink", "hingerightdoor", "knob 2",
 # Static furniture: only its top/support boxes hold the kettle (bit SUPPORT).
 _SUPPORT_BODIES = ("world", "ovenroot", "counters")
 # Furniture the gripper may also be made to collide with (gripper_vs_furniture).
+# Only the large volume boxes of the oven and counters (and the floor) hold the kettle; the thin slabs on them add
+# candidate pairs (MJX evaluates every one every step) without changing where the kettle can rest.
+_SUPPORT_MIN_HALF_HEIGHT = 0.3
 _FURNITURE_BODIES = ("ovenroot", "counters", "microroot", "hoodroot", "hingecab", "slide", "wallroot", "wall2")
 _FINGER_BODIES = ("panda0_leftfinger", "panda0_rightfinger")
 _HAND_BODY = "panda0_link7"
@@ -206,7 +209,8 @@ def _edit_collisions(spec: mujoco.MjSpec, stock: mujoco.MjModel, config: Kitchen
     doomed = []
     for i, g in enumerate(geoms):
         g.contype, g.conaffinity = 0, 0
-        g.margin = 0.0  # MJX requires zero margin/gap on mesh pairs; kept zero everywhere for uniform slots.
+        if int(stock.geom_type[i]) == _G.mjGEOM_MESH:
+            g.margin = 0.0  # MJX requires zero margin/gap on mesh pairs; primitives keep the stock 0.001
         if not collides[i]:
             continue
         body, gtype = body_of[i], int(stock.geom_type[i])
@@ -244,6 +248,9 @@ def _edit_collisions(spec: mujoco.MjSpec, stock: mujoco.MjModel, config: Kitchen
         elif body in support_bodies:
             if gtype == _G.mjGEOM_CYLINDER:
                 continue  # decorative oven/counter handles
+            if (gtype == _G.mjGEOM_BOX and stock.geom_size[i][2] < _SUPPORT_MIN_HALF_HEIGHT
+                    and not config.gripper_vs_furniture):
+                continue  # trim slabs and rails inside the big volumes: the volumes' tops carry the kettle
             g.conaffinity = SUPPORT
 
     for finger in _FINGER_BODIES:
@@ -265,6 +272,7 @@ def _edit_collisions(spec: mujoco.MjSpec, stock: mujoco.MjModel, config: Kitchen
         pad.friction = np.array([1.0, 0.5, 0.0001])
         pad.solref = np.array([0.01, 1.0])
         pad.solimp = np.array([0.8, 0.9, 0.001, 0.5, 2.0])
+        pad.margin = float(stock.geom_margin[stock.body_geomadr[b]])
         pad.group = 3
         pad.rgba = np.array([0.9, 0.2, 0.2, 0.0])
     for g in doomed:
