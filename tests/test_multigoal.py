@@ -1,0 +1,131 @@
+"""Goal-batched RRF: vmap over K goals equals K separate runs, padding is harmless, and the goal axis sharded
+over 2 forced CPU devices (subprocess) equals the single-device run."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rpl_jax import multigoal as MG
+from rpl_jax.goals import stack_goals
+from rpl_jax.networks import PolicyConfig, init_hierarchical
+from rpl_jax.npg import NPGConfig
+from rpl_jax.rrf import RRFConfig, make_rrf
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_rollout import GOAL_A, GOAL_B, ToyKitchen, toy_goal  # noqa: E402
+
+GOALS = [GOAL_A, GOAL_B, toy_goal([0, 0, 0.5, 0, 0, 0, 0.5, 0, 0], ("hinge cabinet",))]
+CONFIG = RRFConfig(num_rollouts=4, num_steps=12, high_period=4, low_reward="euclidean",
+                   npg=NPGConfig(delta=0.05))
+
+
+def _close(a, b, old, tol=1e-2):
+    """Two trees agree: equal where nothing was trained, and the updates (a - old, b - old) agree to a relative
+    L2 `tol` over the whole tree. Vmapped and separate runs differ in float reduction order, which the
+    conjugate-gradient solve amplifies to ~0.5 % of the NPG step; a wrong key or goal would differ by ~100 %."""
+    flat = [np.concatenate([np.ravel(np.asarray(x, np.float64)) for x in jax.tree.leaves(t)]) for t in (a, b, old)]
+    da, db = flat[0] - flat[2], flat[1] - flat[2]
+    assert np.linalg.norm(da - db) <= tol * np.linalg.norm(db) + 1e-7, (np.linalg.norm(da - db), np.linalg.norm(db))
+
+
+def _setup():
+    env = ToyKitchen()
+    init, train_iteration = make_rrf(env, CONFIG)
+    params = init_hierarchical(jax.random.PRNGKey(0), PolicyConfig(hidden=(16, 16)))
+    states = MG.init_goals(init, jax.random.PRNGKey(1), params, stack_goals(GOALS))
+    return init, train_iteration, params, states
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return _setup()
+
+
+def test_init_goals_shapes_and_keys(setup):
+    init, _, params, states = setup
+    assert MG.num_goals(states) == 3
+    np.testing.assert_array_equal(states.goal.state[1], GOAL_B.state)
+    # goal 1's state is what init gives with fold_in(key, 1) on its own
+    alone = init(jax.random.fold_in(jax.random.PRNGKey(1), 1), params, None, GOAL_B)
+    for a, b in zip(jax.tree.leaves(MG.index_tree(states, 1)), jax.tree.leaves(alone)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_batched_equals_separate_and_padding(setup):
+    _, train_iteration, _, states = setup
+    key = jax.random.PRNGKey(7)
+    batched = jax.jit(MG.make_goal_batched(train_iteration))
+    new, metrics = batched(states, key)
+    assert metrics["rrf/success"].shape == (3,)
+    single = jax.jit(train_iteration)
+    for k in range(3):
+        want, want_m = single(MG.index_tree(states, k), jax.random.fold_in(key, k))
+        _close(MG.index_tree(new, k), want, MG.index_tree(states, k))
+        np.testing.assert_allclose(metrics["npg/kl"][k], want_m["npg/kl"], rtol=1e-2)
+    # padded to 4 goals: the 3 real goals are unchanged, the pad is flagged
+    padded, valid = MG.pad_goals(states, 2)
+    np.testing.assert_array_equal(valid, [True, True, True, False])
+    new_p, _ = batched(padded, key)
+    _close(MG.index_tree(new_p, 2), MG.index_tree(new, 2), MG.index_tree(states, 2))
+
+
+def test_single_device_mesh_is_plain_vmap(setup):
+    _, train_iteration, _, states = setup
+    mesh = MG.goal_mesh(jax.devices()[:1])
+    sharded, valid = MG.shard_goals(states, mesh)
+    assert valid.all()
+    a, ma = jax.jit(MG.make_goal_batched(train_iteration, mesh))(sharded, jax.random.PRNGKey(3))
+    b, mb = jax.jit(MG.make_goal_batched(train_iteration))(states, jax.random.PRNGKey(3))
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+
+
+_SHARDED_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax, numpy as np
+    sys.path.insert(0, {tests!r})
+    from test_multigoal import _setup
+    from rpl_jax import multigoal as MG
+    assert jax.device_count() == 2, jax.devices()
+    _, train_iteration, _, states = _setup()
+    mesh = MG.goal_mesh()
+    sharded, valid = MG.shard_goals(states, mesh)
+    assert len(sharded.iteration.sharding.device_set) == 2
+    fn = jax.jit(MG.make_goal_batched(train_iteration, mesh))
+    key = jax.random.PRNGKey(11)
+    for i in range(2):
+        sharded, metrics = fn(sharded, jax.random.fold_in(key, i))
+    out = MG.index_tree(jax.device_get(sharded), slice(0, 3))
+    np.savez({out!r}, *[np.asarray(x) for x in jax.tree.leaves(out)])
+    print(json.dumps({{"valid": valid.tolist(), "success": np.asarray(metrics["rrf/success"]).tolist()}}))
+""")
+
+
+def test_sharded_over_two_cpu_devices_equals_single_device(setup, tmp_path):
+    _, train_iteration, _, states = setup
+    out = tmp_path / "sharded.npz"
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS="--xla_force_host_platform_device_count=2 --xla_cpu_use_fusion_emitters=false")
+    script = _SHARDED_SCRIPT.format(tests=str(Path(__file__).parent), out=str(out))
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["valid"] == [True, True, True, False]
+    fn = jax.jit(MG.make_goal_batched(train_iteration))
+    key = jax.random.PRNGKey(11)
+    start = states
+    for i in range(2):
+        states, metrics = fn(states, jax.random.fold_in(key, i))
+    got = np.load(out)
+    assert len(got.files) == len(jax.tree.leaves(states))
+    got_tree = jax.tree.unflatten(jax.tree.structure(states), [got[f"arr_{i}"] for i in range(len(got.files))])
+    _close(got_tree, states, start)
+    np.testing.assert_allclose(report["success"][:3], np.asarray(metrics["rrf/success"]), atol=1e-6)
