@@ -1,0 +1,173 @@
+"""Training throughput: RIL steps/s, the 17-goal evaluation, one RRF iteration, one 17-goal RRF iteration.
+
+    python -m benchmarks.train_throughput --out train_throughput.json          # paper sizes (GPU)
+    python -m benchmarks.train_throughput --small                              # CPU smoke sizes
+
+Each jitted function is called once to compile (reported separately) and then timed on fresh keys; times are
+wall clock after `block_until_ready`. Sizes (paper): RIL batch 128 per level with 400 x 280-step demos; the
+evaluation is 17 goals x 100 rollouts x 280 steps in one call; an RRF iteration is 100 rollouts x 280 steps
+plus relabelling, advantages, value fit and the NPG/DAPG update (`rrf.make_rrf`), timed as a `lax.scan` chunk
+of iterations divided by their number; the 17-goal iteration is `multigoal.make_goal_batched` over K = 17.
+The demos are synthetic (random states and actions of the right shapes): speed does not depend on them.
+
+Reference in the same run: C MuJoCo FrankaKitchen-v1 physics (stock model, reference control law) stepping
+the same number of env steps as one iteration (28,000), spread over all CPU cores (one process per core).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks.env_throughput import time_c
+from rpl_jax import goals as G
+from rpl_jax import multigoal as MG
+from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
+from rpl_jax.networks import PolicyConfig
+from rpl_jax.relabel import make_relay_data
+from rpl_jax.ril import RILConfig, make_ril
+from rpl_jax.rollout import evaluate
+from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf
+
+
+def _timed(fn, *args, repeats: int = 1):
+    """(compile + first run seconds, mean seconds of `repeats` further runs, last output)."""
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        out = jax.block_until_ready(fn(*args))
+    return first, (time.perf_counter() - t0) / repeats, out
+
+
+def synthetic_relay_data(num_demos: int, length: int, seed: int = 0, capacity: int = 0, horizon=None):
+    rng = np.random.default_rng(seed)
+    states = np.asarray(G.INIT_QPOS, np.float32) + 0.1 * rng.standard_normal((num_demos, length, 30), np.float32)
+    actions = rng.uniform(-1, 1, (num_demos, length, 9)).astype(np.float32)
+    return make_relay_data(states, actions, np.full(num_demos, length), capacity=capacity, horizon=horizon)
+
+
+def bench_ril(data, steps: int) -> dict:
+    init, train_chunk = make_ril(RILConfig(), PolicyConfig())
+    state = jax.jit(init)(jax.random.PRNGKey(0), data)
+    chunk = jax.jit(train_chunk, static_argnames="num_steps")
+    first, run, _ = _timed(lambda s, k: chunk(s, data, k, num_steps=steps), state, jax.random.PRNGKey(1))
+    return {"steps": steps, "batch_per_level": 128, "compile_s": first - run, "steps_per_s": steps / run}
+
+
+def bench_eval(env, params, num_goals: int, rollouts: int, steps: int) -> dict:
+    goals = G.stack_goals([G.make_goal(g) for g in G.EVAL_GOALS[:num_goals]])
+    fn = jax.jit(lambda p, k: evaluate(env, p, k, goals, rollouts, num_steps=steps))
+    first, run, out = _timed(fn, params, jax.random.PRNGKey(2))
+    worlds = num_goals * rollouts
+    return {"goals": num_goals, "rollouts_per_goal": rollouts, "worlds": worlds, "compile_s": first - run,
+            "seconds": run, "env_steps_per_s": worlds * steps / run,
+            "success_random_policy": float(out["eval/mean_success"])}
+
+
+def _chunk(train_iteration, n: int):
+    def run(state, key):
+        def body(s, k):
+            s, m = train_iteration(s, k)
+            return s, m["rrf/success"]
+
+        return jax.lax.scan(body, state, jax.random.split(key, n))
+
+    return jax.jit(run)
+
+
+def bench_rrf(env, params, data, config: RRFConfig, iterations: int) -> dict:
+    goal = G.make_goal(G.PAPER_GOAL_A)
+    init, train_iteration = make_rrf(env, config, goal)
+    state = init(jax.random.PRNGKey(3), params, data)
+    first, run, _ = _timed(_chunk(train_iteration, iterations), state, jax.random.PRNGKey(4))
+    return {"variant": config.variant, "rollouts": config.num_rollouts, "steps": config.num_steps,
+            "iterations_timed": iterations, "compile_s": first - run, "seconds_per_iteration": run / iterations,
+            "env_steps_per_s": config.num_rollouts * config.num_steps * iterations / run}
+
+
+def bench_multigoal(env, params, data, config: RRFConfig, num_goals: int, iterations: int) -> dict:
+    init, train_iteration = make_rrf(env, config)
+    goals = G.stack_goals([G.make_goal(g) for g in G.EVAL_GOALS[:num_goals]])
+    states = MG.init_goals(init, jax.random.PRNGKey(5), params, goals, data)
+    mesh = MG.goal_mesh()
+    states, _ = MG.shard_goals(states, mesh)
+    step = MG.make_goal_batched(train_iteration, mesh if mesh.size > 1 else None)
+
+    def run(s, key):
+        def body(s, k):
+            s, m = step(s, k)
+            return s, m["rrf/success"]
+
+        return jax.lax.scan(body, s, jax.random.split(key, iterations))
+
+    first, t, _ = _timed(jax.jit(run), states, jax.random.PRNGKey(6))
+    return {"variant": config.variant, "goals": num_goals, "devices": mesh.size, "rollouts_per_goal":
+            config.num_rollouts, "compile_s": first - t, "seconds_per_iteration": t / iterations,
+            "env_steps_per_s": num_goals * config.num_rollouts * config.num_steps * iterations / t}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--small", action="store_true", help="CPU smoke sizes")
+    p.add_argument("--variants", default="npg,dapg,iril")
+    p.add_argument("--skip", default="", help="comma list of ril,eval,rrf,multigoal,c to skip")
+    p.add_argument("--out", default="train_throughput.json")
+    args = p.parse_args()
+    variants = [v for v in args.variants.split(",") if v]
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad:
+        raise SystemExit(f"unknown variant(s) {bad}; valid: {list(VARIANTS)}")
+    skip = set(args.skip.split(","))
+    if args.small:
+        demos, length, ril_steps, rollouts, steps, goals, iters, eval_rollouts = 8, 40, 50, 2, 12, 2, 1, 2
+    else:
+        demos, length, ril_steps, rollouts, steps, goals, iters, eval_rollouts = 400, 280, 2000, 100, 280, 17, 3, 100
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    res = {"date": time.strftime("%Y-%m-%d"), "commit": commit or os.environ.get("RPL_COMMIT", "unknown"),
+           "device": str(jax.devices()[0].device_kind), "num_devices": jax.device_count(),
+           "cpu_count": os.cpu_count()}
+    print(f"device {res['device']} x{res['num_devices']}, {os.cpu_count()} CPU cores, commit {res['commit']}",
+          flush=True)
+    env = KitchenEnv(KitchenConfig(episode_length=steps))
+    data = synthetic_relay_data(demos, length)
+    init_ril, _ = make_ril(RILConfig(), PolicyConfig())
+    params = jax.jit(init_ril)(jax.random.PRNGKey(0), data).params
+    if "ril" not in skip:
+        res["ril"] = bench_ril(data, ril_steps)
+        print("RIL", res["ril"], flush=True)
+    if "eval" not in skip:
+        res["eval"] = bench_eval(env, params, goals, eval_rollouts, steps)
+        print("eval", res["eval"], flush=True)
+    if "rrf" not in skip:
+        res["rrf"] = []
+        for v in variants:
+            cfg = RRFConfig(variant=v, num_rollouts=rollouts, num_steps=steps, iril_capacity=10 * rollouts)
+            # IRIL's init rebuilds the relay data with iril_capacity rollout slots.
+            res["rrf"].append(bench_rrf(env, params, data, cfg, iters))
+            print("RRF", res["rrf"][-1], flush=True)
+    if "multigoal" not in skip:
+        cfg = RRFConfig(variant="dapg", num_rollouts=rollouts, num_steps=steps)
+        res["multigoal"] = bench_multigoal(env, params, data, cfg, goals, max(1, iters - 1))
+        print("17-goal", res["multigoal"], flush=True)
+    if "c" not in skip:
+        n = os.cpu_count() or 1
+        per_proc = max(1, rollouts * steps // n)
+        c = time_c(True, per_proc, n)
+        c["seconds_for_one_iteration_of_env_steps"] = rollouts * steps / c["steps_per_s"]
+        res["c_reference"] = c
+        print("C MuJoCo FrankaKitchen-v1 physics", c, flush=True)
+    with open(args.out, "w") as f:
+        json.dump(res, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
