@@ -14,9 +14,15 @@ from rpl_jax.npg import NPGConfig, conjugate_gradient, dapg_lambda, gae, make_fi
 from rpl_jax.relabel import (RelayBatch, RelayData, append_rollouts, make_relay_data, sample_gcbc, sample_high,
                              sample_low)
 from rpl_jax.ril import RILConfig, TrainState, make_ril
+from rpl_jax.rollout import Rollout, evaluate, flat_rollout, hierarchical_rollout
+from rpl_jax.rrf import RRFConfig, RRFState, make_rrf
+from rpl_jax.distill import DistillConfig, make_distill
+from rpl_jax.multigoal import goal_mesh, init_goals, make_goal_batched, shard_goals
 from rpl_jax.value import ValueConfig, ValueState, make_value
 
 __all__ = [
+    "DistillConfig", "RRFConfig", "RRFState", "Rollout", "evaluate", "flat_rollout", "goal_mesh",
+    "hierarchical_rollout", "init_goals", "make_distill", "make_goal_batched", "make_rrf", "shard_goals",
     "ELEMENTS", "EVAL_GOALS", "PAPER_GOAL_A", "REWARDS", "SEQUENCES", "Goal", "HierarchicalParams",
     "KitchenConfig", "KitchenEnv", "KitchenModelConfig", "NPGConfig", "PolicyConfig", "PolicyParams", "RILConfig",
     "RelayBatch", "RelayData", "State", "TrainState", "ValueConfig", "ValueState", "append_rollouts", "build_model",

@@ -106,12 +106,13 @@ def make_play_data(states: list[np.ndarray], actions: list[np.ndarray], sequence
 
 
 def save_play_data(path: str | Path, data: PlayData) -> None:
-    """Write one .npz file (uncompressed arrays plus version, generator, seed and sequences)."""
+    """Write one compressed .npz file (arrays plus version, generator, seed and sequences)."""
     validate(data)
     seqs = np.array(["|".join(q) for q in data.sequences], dtype=np.str_)
-    np.savez(path, format_version=np.int32(FORMAT_VERSION), states=data.states.astype(np.float32),
-             actions=data.actions.astype(np.float32), lengths=data.lengths.astype(np.int32), sequences=seqs,
-             generator=np.str_(data.generator), seed=np.int64(data.seed))
+    # Compressed: most object coordinates sit still for most of a demo (400 demos: ~17 MB raw).
+    np.savez_compressed(path, format_version=np.int32(FORMAT_VERSION), states=data.states.astype(np.float32),
+                        actions=data.actions.astype(np.float32), lengths=data.lengths.astype(np.int32),
+                        sequences=seqs, generator=np.str_(data.generator), seed=np.int64(data.seed))
 
 
 def load_play_data(path: str | Path) -> PlayData:
