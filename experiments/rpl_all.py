@@ -1,0 +1,409 @@
+"""All compound goals in one program: RIL -> goal-batched RRF -> distillation -> evaluation.
+
+  python -m experiments.rpl_all                          # tiny CPU setting (2 goals, a few minutes)
+  python -m experiments.rpl_all --preset paper           # the 17 evaluation goals x 100 rollouts (GPU)
+  python -m experiments.rpl_all ... --resume             # continue a killed run
+
+1. The RIL initialisation is shared with experiments.rpl (same cache: same data and imitation settings give
+   the same cached policy).
+2. Fine-tuning: `multigoal.make_goal_batched` vmaps `rrf.train_iteration` over the K goals (each with its own
+   policy, baselines and IRIL buffer), the goal axis sharded over all local devices (`multigoal.goal_mesh`;
+   K padded to a multiple of the device count, padded goals dropped from every report). `iters_per_chunk`
+   iterations per jitted `lax.scan`; per-goal training metrics to metrics.jsonl after every chunk;
+   checkpoints (the whole goal-batched state and the PRNG key) every `checkpoint_every` iterations.
+3. Distillation (`rpl_jax.distill`): round 0 labels the teachers' own rollouts, each DAgger round labels the
+   student's rollouts on every goal with that goal's teacher; KL loss, Adam, jitted chunks. Deterministic
+   given the fine-tuned teachers, so a resume that lands after fine-tuning simply redoes it.
+4. Evaluation with the policy means: RIL, each fine-tuned teacher on its own goal, and the student, per goal;
+   `<run-dir>/all_goals.md` and `.json` (and a copy in `--out-dir`, default results/), with iterations,
+   wall-clock and the command.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+from flax import struct
+
+from experiments import common
+from experiments.imitation import DataConfig, load_relay_data
+from experiments.rpl import ril_initialisation
+from rpl_jax import goals as G
+from rpl_jax import multigoal as MG
+from rpl_jax.distill import DistillConfig, add_samples, empty_buffer, label_goals, make_distill
+from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
+from rpl_jax.networks import PolicyConfig
+from rpl_jax.npg import NPGConfig
+from rpl_jax.ril import RILConfig
+from rpl_jax.rollout import hierarchical_rollout
+from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf
+
+_VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir")
+
+
+@dataclasses.dataclass(frozen=True)
+class RPLAllConfig:
+    """RPL on many compound goals at once. Defaults are the `tiny` preset (a CPU smoke run).
+
+    Attributes:
+      goals: compound goals (each comma-separated element names); empty: the 17 evaluation goals.
+      num_goals: use only the first N of `goals` (0: all).
+      iterations: RRF iterations in total (a resumed run may raise it).
+      iters_per_chunk: iterations per jitted chunk.
+      checkpoint_every: iterations between checkpoints (a multiple of iters_per_chunk).
+      keep_checkpoints: newest checkpoints kept.
+      success_target: a goal counts as reached at the first iteration whose training success >= this.
+      eval_rollouts: rollouts per goal of the final evaluations (policy means).
+      distill_rollouts: rollouts per goal per distillation round.
+      seed: seed of everything.
+      run_dir: output directory; empty: runs/rpl_all/<variant>_seed<seed>.
+      out_dir: where all_goals.md/json are copied.
+      resume: continue from the newest checkpoint in run_dir.
+      stop_after: stop after this many iterations of this invocation, as if killed (0: never; tests).
+      ril_steps, ril_chunk_steps, ril_checkpoint: the RIL initialisation (as experiments.rpl).
+      progress: progress bars.
+      data, ril, policy, env: as experiments.rpl.
+      rrf: fine-tuning settings (flags without prefix: --variant, --num-rollouts, ...).
+      distill: distillation settings.
+    """
+
+    goals: tuple[str, ...] = ()
+    num_goals: int = 2
+    iterations: int = 2
+    iters_per_chunk: int = 1
+    checkpoint_every: int = 1
+    keep_checkpoints: int = 2
+    success_target: float = 0.9
+    eval_rollouts: int = 2
+    distill_rollouts: int = 2
+    seed: int = 0
+    run_dir: str = ""
+    out_dir: str = "results"
+    resume: bool = False
+    stop_after: int = 0
+    ril_steps: int = 200
+    ril_chunk_steps: int = 100
+    ril_checkpoint: str = ""
+    progress: bool = True
+    data: DataConfig = DataConfig(num_demos=23)
+    ril: RILConfig = RILConfig()
+    policy: PolicyConfig = PolicyConfig()
+    env: KitchenConfig = KitchenConfig(episode_length=30)
+    rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(
+        num_rollouts=2, num_steps=30, demo_batch_size=32, iril_capacity=4)
+    distill: DistillConfig = DistillConfig(batch_size=64, capacity=4096, dagger_rounds=1, steps_per_round=20)
+
+
+PRESETS: dict[str, RPLAllConfig] = {
+    "tiny": RPLAllConfig(),
+    "paper": RPLAllConfig(
+        num_goals=0, iterations=200, iters_per_chunk=5, checkpoint_every=10, eval_rollouts=100,
+        distill_rollouts=100, out_dir="results", ril_steps=20_000, ril_chunk_steps=1_000,
+        data=DataConfig(num_demos=400), env=KitchenConfig(), rrf=RRFConfig(npg=NPGConfig(delta=0.05)),
+        distill=DistillConfig()),
+}
+
+
+@struct.dataclass
+class DriverState:
+    """Checkpointed for --resume: the goal-batched RRF states [K'] and the training PRNG key."""
+
+    rrf: Any
+    key: jax.Array
+
+
+def goal_names(config: RPLAllConfig) -> list[tuple[str, ...]]:
+    names = [G.parse_goal(g) for g in config.goals] if config.goals else [tuple(g) for g in G.EVAL_GOALS]
+    return names[: config.num_goals] if config.num_goals else names
+
+
+def run_directory(config: RPLAllConfig) -> Path:
+    return Path(config.run_dir) if config.run_dir else Path("runs/rpl_all") / f"{config.rrf.variant}_seed{config.seed}"
+
+
+def fingerprint(config: RPLAllConfig) -> str:
+    fields = {k: v for k, v in common.to_jsonable(config).items() if k not in _VOLATILE}
+    fields["goals"] = [list(g) for g in goal_names(config)]
+    return common.config_hash(fields)
+
+
+def validate(config: RPLAllConfig) -> None:
+    """Every check that needs no compile."""
+    req = common.require
+    names = goal_names(config)
+    req(len(set(names)) == len(names), f"goals repeat: {[', '.join(g) for g in names]}")
+    req(bool(names), "no goals")
+    req(config.num_goals >= 0, f"--num-goals must be >= 0, got {config.num_goals}")
+    req(config.rrf.variant in VARIANTS, f"--variant must be one of {', '.join(VARIANTS)}, got {config.rrf.variant!r}")
+    req(config.ril.method == "ril", f"--ril.method must be 'ril' for RPL (got {config.ril.method!r})")
+    for name in ("iterations", "iters_per_chunk", "checkpoint_every", "keep_checkpoints", "eval_rollouts",
+                 "distill_rollouts", "ril_steps", "ril_chunk_steps"):
+        req(getattr(config, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(config, name)}")
+    c = config.iters_per_chunk
+    for name in ("iterations", "checkpoint_every"):
+        req(getattr(config, name) % c == 0,
+            f"--{name.replace('_', '-')} ({getattr(config, name)}) must be a multiple of --iters-per-chunk ({c})")
+    req(config.stop_after >= 0 and config.stop_after % c == 0,
+        f"--stop-after ({config.stop_after}) must be 0 or a multiple of --iters-per-chunk ({c})")
+    req(config.env.episode_length >= config.rrf.num_steps,
+        f"--env.episode-length ({config.env.episode_length}) must be >= --num-steps ({config.rrf.num_steps})")
+    samples = len(names) * config.distill_rollouts * config.rrf.num_steps
+    req(samples <= config.distill.capacity, f"--distill.capacity ({config.distill.capacity}) must hold one "
+        f"round of samples ({len(names)} goals x {config.distill_rollouts} rollouts x {config.rrf.num_steps} steps"
+        f" = {samples})")
+    if config.data.dataset and not Path(config.data.dataset).exists():
+        raise FileNotFoundError(f"--data.dataset {config.data.dataset} does not exist")
+    run_dir = run_directory(config)
+    ckpt = run_dir / "checkpoints"
+    steps = sorted(p for p in ckpt.glob("[0-9]" * 12) if (p / "meta").exists())
+    if steps and not config.resume:
+        raise ValueError(f"{run_dir} already has checkpoints (newest: iteration {int(steps[-1].name)}); pass "
+                         "--resume to continue it, or choose another --run-dir (nothing was deleted)")
+    if steps and config.resume:
+        import orbax.checkpoint as ocp
+
+        meta = ocp.Checkpointer(ocp.JsonCheckpointHandler()).restore(steps[-1] / "meta")
+        req(meta.get("fingerprint") == fingerprint(config), f"--resume: {run_dir} was started with other "
+            f"settings; only {', '.join(_VOLATILE)} may change on resume")
+        req(int(steps[-1].name) <= config.iterations,
+            f"--resume: {run_dir} is at iteration {int(steps[-1].name)}, past --iterations {config.iterations}")
+
+
+def make_chunk(iteration, num_iterations: int):
+    def chunk(ds: DriverState):
+        def body(carry, _):
+            states, key = carry
+            key, sub = jax.random.split(key)
+            states, metrics = iteration(states, sub)
+            return (states, key), metrics
+
+        (states, key), metrics = jax.lax.scan(body, (ds.rrf, ds.key), None, length=num_iterations)
+        return DriverState(rrf=states, key=key), metrics
+
+    return chunk
+
+
+def broadcast_params(params, k: int):
+    """One policy -> the same policy stacked K times, so shared and per-goal policies use one compiled program."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (k,) + x.shape), params)
+
+
+def make_goal_evaluator(env, rollouts: int, steps: int, high_period: int):
+    """Jitted (params [K], goals [K], key) -> per goal "eval/success", "eval/success_ever",
+    "eval/step_completion" [K]: goal k evaluated with params k (policy means, `rollouts` worlds each)."""
+    from rpl_jax.rollout import evaluate
+
+    def one(params, goal, key):
+        out = evaluate(env, params, key, jax.tree.map(lambda x: x[None], goal), rollouts, steps,
+                       high_period=high_period)
+        return {k: out[k][0] for k in ("eval/success", "eval/success_ever", "eval/step_completion")}
+
+    return jax.jit(lambda p, g, k: jax.vmap(one)(p, g, jax.random.split(k, g.state.shape[0])))
+
+
+def distill_teachers(env, config: RPLAllConfig, teachers, student, goals, key, log=print):
+    """Round 0 on teacher rollouts, then DAgger rounds on student rollouts; returns (student, metrics list)."""
+    r, t, h = config.distill_rollouts, config.rrf.num_steps, config.rrf.high_period
+    k_goals = goals.state.shape[0]
+
+    def rollouts(params, key):
+        def one(p, g, k):
+            ro = hierarchical_rollout(env, p, k, jax.tree.map(lambda x: jnp.broadcast_to(x, (r,) + x.shape), g),
+                                      t, h, deterministic=False)
+            return ro.states[:-1], ro.subgoals, ro.valid
+
+        return jax.vmap(one)(params, goals, jax.random.split(key, k_goals))
+
+    # One compiled program for both: the student is broadcast to K copies.
+    collect = jax.jit(rollouts)
+    label = jax.jit(lambda states, subgoals, valid: label_goals(teachers, states, goals.state, subgoals, valid))
+    init, train_chunk = make_distill(config.distill)
+    chunk = jax.jit(train_chunk, static_argnames="num_steps")
+    state = init(student)
+    buffer = empty_buffer(config.distill.capacity)
+    history = []
+    for round_ in range(config.distill.dagger_rounds + 1):
+        k_roll, k_train = jax.random.split(jax.random.fold_in(key, round_))
+        states, subgoals, valid = collect(teachers if round_ == 0 else broadcast_params(state.params, k_goals),
+                                          k_roll)
+        buffer = jax.jit(add_samples)(buffer, label(states, subgoals, valid))
+        state, metrics = chunk(state, buffer, k_train, num_steps=config.distill.steps_per_round)
+        m = common.scalars(metrics)
+        history.append({"round": round_, **m})
+        log(f"distill round {round_} ({'teacher' if round_ == 0 else 'student'} rollouts): loss "
+            f"{m['distill/loss']:.3f}, low KL {m['distill/low_kl']:.3f}, high KL {m['distill/high_kl']:.3f}")
+    return state.params, history
+
+
+def _git_commit() -> str:
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def format_table(rows: list[dict], info: dict) -> str:
+    lines = ["# RPL on all goals: RIL -> goal-batched fine-tuning -> distillation", "",
+             "| goal | RIL success | fine-tuned success | distilled success | iterations to target | "
+             "fine-tuned step completion |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        reached = r["iterations_to_target"] if r["iterations_to_target"] is not None else f"> {info['iterations']}"
+        lines.append(f"| {r['goal']} | {100 * r['ril_success']:.0f} % | {100 * r['finetuned_success']:.0f} % | "
+                     f"{100 * r['distilled_success']:.0f} % | {reached} | {r['finetuned_step_completion']:.2f} |")
+    mean = lambda k: 100 * float(np.mean([r[k] for r in rows]))  # noqa: E731
+    lines.append(f"| **mean** | {mean('ril_success'):.1f} % | {mean('finetuned_success'):.1f} % | "
+                 f"{mean('distilled_success'):.1f} % | | |")
+    lines += ["", f"- {len(rows)} goals, {info['eval_rollouts']} evaluation rollouts per goal (policy means), "
+              f"{info['iterations']} {info['variant']}-RPL iterations of {info['num_rollouts']} rollouts x "
+              f"{info['num_steps']} steps per goal; iterations to target: first iteration whose training success "
+              f">= {info['success_target']:.0%}",
+              f"- wall-clock: fine-tuning {info['finetune_seconds']:.0f} s ({info['seconds_per_iteration']:.2f} s "
+              f"per {len(rows)}-goal iteration), distillation {info['distill_seconds']:.0f} s, total "
+              f"{info['seconds']:.0f} s on {info['device']} x{info['devices']}",
+              f"- data: {info['data_version']} ({info['num_demos']} demos); seed {info['seed']}; commit "
+              f"{info['commit']}", f"- command: `{info['command']}`", ""]
+    return "\n".join(lines)
+
+
+def main(config: RPLAllConfig, env: Any = None) -> dict:
+    """Runs the pipeline; `env` replaces KitchenEnv(config.env) (any env of the same protocol; tests)."""
+    validate(config)
+    t_start = time.time()
+    names = goal_names(config)
+    run_dir = run_directory(config)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
+    log = print
+    relay, play, version, source = load_relay_data(config.data, log=log)
+    ril_params, ril_source = ril_initialisation(config, relay, version, log=log)
+
+    env = KitchenEnv(config.env) if env is None else env
+    goals = G.stack_goals([G.make_goal(g) for g in names])
+    k = len(names)
+    init, train_iteration = make_rrf(env, config.rrf)
+    root = jax.random.PRNGKey(config.seed)
+    states = MG.init_goals(init, jax.random.fold_in(root, 1), ril_params, goals, relay)
+    mesh = MG.goal_mesh(jax.local_devices())
+    padded, valid = MG.pad_goals(states, mesh.size)
+    state = DriverState(rrf=padded, key=jax.random.fold_in(root, 2))
+
+    ckpt = common.Checkpointer(run_dir / "checkpoints", keep=config.keep_checkpoints)
+    metrics_path = run_dir / "metrics.jsonl"
+    start = 0
+    if config.resume and ckpt.latest_step() is not None:
+        start, state, _ = ckpt.restore_train_state(state)
+        log(f"resumed {run_dir} at iteration {start}")
+    common.truncate_metrics(metrics_path, start, key="iteration")
+    state = state.replace(rrf=MG.shard_goals(state.rrf, mesh)[0])
+    meta = {"kind": "goal_batched_rrf", "goals": [list(g) for g in names], "variant": config.rrf.variant,
+            "fingerprint": fingerprint(config), "data_version": version, "ril_init": ril_source,
+            "config": common.to_jsonable(config)}
+    common.write_json(run_dir / "config.json", {**meta, "command": common.command_line()})
+
+    iteration = MG.make_goal_batched(train_iteration, mesh if mesh.size > 1 else None)
+    chunk = jax.jit(make_chunk(iteration, config.iters_per_chunk), donate_argnums=0)
+    bar = common.Progress(config.iterations, desc=f"rpl_all {config.rrf.variant} x{k}", initial=start,
+                          disable=not config.progress)
+    it, t_ft, chunk_times = start, time.time(), []
+    while it < config.iterations:
+        t0 = time.time()
+        state, metrics = chunk(state)
+        host = jax.device_get(metrics)
+        chunk_times.append((time.time() - t0) / config.iters_per_chunk)
+        for i in range(config.iters_per_chunk):
+            row = {"iteration": it + i + 1}
+            for name in ("rrf/success", "rrf/step_completion", "npg/kl"):
+                row[name] = [float(x) for x in np.asarray(host[name][i])[valid]]
+            common.append_metrics(metrics_path, row)
+        it += config.iters_per_chunk
+        bar.update(config.iters_per_chunk, {"success": float(np.mean(row["rrf/success"])),
+                                            "step_completion": float(np.mean(row["rrf/step_completion"]))})
+        if it % config.checkpoint_every == 0 or it == config.iterations:
+            ckpt.save(it, ril_params, {**meta, "iteration": it}, train_state=jax.device_get(state))
+        if config.stop_after and it - start >= config.stop_after and it < config.iterations:
+            bar.close()
+            ckpt.close()
+            log(f"stopped after iteration {it} (--stop-after {config.stop_after}); continue with --resume")
+            return {"stopped_at": it}
+    bar.close()
+    ckpt.close()
+    finetune_seconds = time.time() - t_ft
+
+    teachers = MG.index_tree(jax.device_get(state.rrf.params), slice(0, k))
+    t_d = time.time()
+    student, distill_history = distill_teachers(env, config, teachers, ril_params, goals,
+                                                jax.random.fold_in(root, 3), log=log)
+    distill_seconds = time.time() - t_d
+    student_ckpt = common.Checkpointer(run_dir / "student", keep=1)
+    student_ckpt.save(config.iterations, student, common.policy_meta(student, goals=[list(g) for g in names],
+                                                                      data_version=version))
+    student_ckpt.close()
+
+    evaluate = make_goal_evaluator(env, config.eval_rollouts, config.rrf.num_steps, config.rrf.high_period)
+    k_eval = jax.random.fold_in(root, 4)
+    ev_ril = jax.device_get(evaluate(broadcast_params(ril_params, k), goals, k_eval))
+    ev_ft = jax.device_get(evaluate(teachers, goals, k_eval))
+    ev_st = jax.device_get(evaluate(broadcast_params(student, k), goals, k_eval))
+    history = common.read_metrics(metrics_path)
+    rows = []
+    for j, g in enumerate(names):
+        reached = next((r["iteration"] for r in history if r["rrf/success"][j] >= config.success_target), None)
+        rows.append({"goal": ", ".join(g), "ril_success": float(ev_ril["eval/success"][j]),
+                     "finetuned_success": float(ev_ft["eval/success"][j]),
+                     "distilled_success": float(ev_st["eval/success"][j]),
+                     "finetuned_step_completion": float(ev_ft["eval/step_completion"][j]),
+                     "distilled_step_completion": float(ev_st["eval/step_completion"][j]),
+                     "iterations_to_target": reached})
+    info = {"command": common.command_line(), "iterations": config.iterations, "variant": config.rrf.variant,
+            "num_rollouts": config.rrf.num_rollouts, "num_steps": config.rrf.num_steps,
+            "eval_rollouts": config.eval_rollouts, "success_target": config.success_target,
+            "finetune_seconds": finetune_seconds, "distill_seconds": distill_seconds,
+            # The first chunk of this invocation includes the compile.
+            "seconds_per_iteration": float(np.median(chunk_times[1:] or chunk_times or [float("nan")])),
+            "seconds": time.time() - t_start, "device": jax.devices()[0].device_kind, "devices": mesh.size,
+            "data_version": version, "data_source": source, "num_demos": play.num, "seed": config.seed,
+            "commit": _git_commit(),
+            "distill_history": distill_history}
+    report = {"rows": rows, "info": info}
+    text = format_table(rows, info)
+    for out in {run_dir, Path(config.out_dir)}:
+        out.mkdir(parents=True, exist_ok=True)
+        common.write_json(out / "all_goals.json", report)
+        common.atomic_write_text(out / "all_goals.md", text)
+    log(text)
+    return report
+
+
+def cli(args: list[str] | None = None):
+    args = sys.argv[1:] if args is None else list(args)
+    preset, rest, i = "tiny", [], 0
+    while i < len(args):
+        a = args[i]
+        if a == "--preset" and i + 1 < len(args):
+            preset, i = args[i + 1], i + 2
+            continue
+        if a.startswith("--preset="):
+            preset = a.split("=", 1)[1]
+        else:
+            rest.append(a)
+        i += 1
+    if preset not in PRESETS:
+        print(f"error: unknown --preset {preset!r}; valid presets: {', '.join(PRESETS)}", file=sys.stderr)
+        raise SystemExit(2)
+    return common.run_cli(main, RPLAllConfig, validate, args=rest, default=PRESETS[preset],
+                          description=f"RPL on all goals (preset {preset}; --preset {'|'.join(PRESETS)}).")
+
+
+if __name__ == "__main__":
+    cli()

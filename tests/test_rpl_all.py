@@ -1,0 +1,112 @@
+"""experiments.rpl_all end to end on the toy env (RIL -> goal-batched RRF -> distillation -> table), kill/resume
+bit-for-bit, and one-line errors before any compile. The MJX kitchen path of the same code is the KitchenEnv that
+`main` builds when no env is given (covered by test_env, test_experiments and the GPU runs)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import rpl_all
+from rpl_jax import goals as G
+from rpl_jax.play_data import PlayData, save_play_data
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_rollout import ToyKitchen  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _dataset(path: Path) -> Path:
+    """12 synthetic 40-step demos (random-walk states near the initial pose) in the play-data format."""
+    rng = np.random.default_rng(0)
+    n, t = 12, 40
+    states = np.asarray(G.INIT_QPOS, np.float32) + np.cumsum(0.02 * rng.standard_normal((n, t, 30)), 1)
+    actions = rng.uniform(-1, 1, (n, t, 9)).astype(np.float32)
+    data = PlayData(states=states.astype(np.float32), actions=actions, lengths=np.full(n, t, np.int32),
+                    sequences=tuple(G.SEQUENCES[i % 23] for i in range(n)), generator="test-synthetic", seed=0)
+    save_play_data(path, data)
+    return path
+
+
+def _config(tmp: Path, **kw) -> rpl_all.RPLAllConfig:
+    base = rpl_all.PRESETS["tiny"]
+    fields = dict(run_dir=str(tmp / "run"), out_dir=str(tmp / "results"), progress=False, iterations=4,
+                  iters_per_chunk=2, checkpoint_every=2, ril_steps=20, ril_chunk_steps=10,
+                  data=rpl_all.DataConfig(dataset=str(_dataset(tmp / "play.npz")), cache_dir=str(tmp / "cache"),
+                                          w_low=10, w_high=30),
+                  rrf=rpl_all.RRFConfig(num_rollouts=2, num_steps=12, high_period=4, demo_batch_size=8,
+                                        variant="dapg"))
+    fields.update(kw)
+    import dataclasses
+
+    return dataclasses.replace(base, **fields)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    env = ToyKitchen()
+    full_dir = tmp_path_factory.mktemp("full")
+    full = rpl_all.main(_config(full_dir), env=env)
+    part_dir = tmp_path_factory.mktemp("part")
+    stopped = rpl_all.main(_config(part_dir, stop_after=2), env=env)
+    resumed = rpl_all.main(_config(part_dir, resume=True), env=env)
+    return full_dir, full, part_dir, stopped, resumed
+
+
+def test_pipeline_writes_table_and_student(runs):
+    full_dir, full, *_ = runs
+    assert len(full["rows"]) == 2
+    for row in full["rows"]:
+        for k in ("ril_success", "finetuned_success", "distilled_success"):
+            assert 0.0 <= row[k] <= 1.0
+    text = (full_dir / "results" / "all_goals.md").read_text()
+    assert "| **mean** |" in text and "command:" in text
+    assert len(full["info"]["distill_history"]) == 2  # teacher round + 1 DAgger round
+    from experiments.common import load_policy
+
+    student, meta = load_policy(full_dir / "run" / "student")
+    assert meta["kind"] == "hierarchical" and len(meta["goals"]) == 2
+    lines = (full_dir / "run" / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 4
+
+
+def test_kill_and_resume_is_bit_identical(runs):
+    full_dir, full, part_dir, stopped, resumed = runs
+    assert stopped == {"stopped_at": 2}
+    a = (full_dir / "run" / "metrics.jsonl").read_text()
+    b = (part_dir / "run" / "metrics.jsonl").read_text()
+    assert a == b
+    assert [r["finetuned_success"] for r in full["rows"]] == [r["finetuned_success"] for r in resumed["rows"]]
+    from experiments.common import load_policy
+
+    sa, _ = load_policy(full_dir / "run" / "student")
+    sb, _ = load_policy(part_dir / "run" / "student")
+    import jax
+
+    for x, y in zip(jax.tree.leaves(sa), jax.tree.leaves(sb)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_existing_run_is_not_overwritten(runs):
+    full_dir, *_ = runs
+    cfg = _config(full_dir)
+    before = sorted(p.name for p in (full_dir / "run" / "checkpoints").iterdir())
+    with pytest.raises(ValueError, match="--resume"):
+        rpl_all.validate(cfg)
+    assert sorted(p.name for p in (full_dir / "run" / "checkpoints").iterdir()) == before
+
+
+@pytest.mark.parametrize("flag,needle", [("--goals=kettle,lamp", "valid"), ("--variant=ppo", "dapg"),
+                                         ("--preset=huge", "tiny, paper"), ("--iterations=3", "multiple")])
+def test_bad_flags_fail_in_one_line(flag, needle, tmp_path):
+    args = [sys.executable, "-m", "experiments.rpl_all", flag, "--run-dir", str(tmp_path / "r")]
+    if flag.startswith("--iterations"):
+        args += ["--iters-per-chunk=2"]
+    proc = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    err = [ln for ln in proc.stderr.strip().splitlines() if "warp" not in ln.lower()]
+    assert len(err) == 1 and err[0].startswith("error:") and needle in err[0], proc.stderr
+    assert not (tmp_path / "r").exists()
