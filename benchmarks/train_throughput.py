@@ -23,7 +23,6 @@ import subprocess
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.env_throughput import time_c
