@@ -105,6 +105,7 @@ def main():
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--steps", type=int, default=280)
     p.add_argument("--c-steps", type=int, default=280)
+    p.add_argument("--no-check", action="store_true", help="skip the MJX vs C MuJoCo slide check")
     p.add_argument("--out", default="env_throughput.json")
     args = p.parse_args()
     variants = args.variants.split(",")
@@ -128,7 +129,7 @@ def main():
             print(f"MJX {name:28s} B={b:5d} compile {row['compile_s']:6.1f}s rollout {row['rollout_s']:7.3f}s "
                   f"{row['ms_per_env_step']:7.2f} ms/step {row['steps_per_s']:11.0f} steps/s "
                   f"invalid {row['invalid_worlds']}", flush=True)
-        if name == variants[0]:
+        if name == variants[0] and not args.no_check:
             result["mjx_vs_c_slide"] = mjx_vs_c(env, kitchen_c.scripted_contact_actions("slide", 150))
             print("MJX vs C MuJoCo, slide contact sequence:", result["mjx_vs_c_slide"], flush=True)
     n = os.cpu_count() or 1
