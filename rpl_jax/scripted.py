@@ -5,29 +5,56 @@ The paper learns from ~400 unstructured VR play sequences (Section 5), each mani
 controller driving C MuJoCo (`kitchen_c.CKitchen`) on the env's own physics model, through the env's exact action
 mapping (a in [-1, 1]^9 -> velocity 2a -> target = observed robot qpos + 2a * 0.08 -> position actuators).
 
-Controller: end-effector waypoints (site "end_effector"), damped-least-squares differential IK on mujoco's site
-Jacobian (position and orientation), a null-space pull towards the initial posture, and the gravity feed-forward
-a_hold = qfrc_bias[:7] / (2 * kp * 0.08) without which the position servo sags (KITCHEN.md). Every primitive keeps
-the initial hand orientation (gripper pointing forward, fingers closing along world x) except where an element
-turns the hand with it, so transitions need no re-orientation; a primitive starts from wherever the previous one left
-the hand and moves there directly (a short retreat away from the element it just manipulated first).
+Controller (`_Arm.action`): end-effector waypoints (site "end_effector"), damped-least-squares differential IK on
+mujoco's site Jacobian (position and orientation), a null-space pull towards the initial posture plus a push away
+from joint limits (a wrist at its limit drops out of the solve and the hand drifts off target), a speed floor (a
+proportional approach crawls over its last centimetres), and the gravity feed-forward
+a_hold = qfrc_bias[:7] / (2 * kp * 0.08) without which the position servo sags (KITCHEN.md). Joint damping
+(100 on joints 1-4, 10 on 5-7) makes a joint move at only kp dt / (kp dt + b) of the commanded 2a (0.41 / 0.49), so
+the IK velocities are divided by that ratio; joint 2 starts past its limit, so joints at a limit are dropped from the
+DLS solve. Grasps approach along a funnel (`_Arm.insert`: line up first, then slide on), so the open fingers never
+sweep into a bar sideways. Element angles are driven closed loop on the element's measured angle (`_follow`, the knob
+twist), with the command running a lead past the measured angle (clipped at the end angle, friction loss stalls the
+element just short of it).
 
-Primitives and their status (C MuJoCo, env physics 0.008 x 10; "works" = completes from the initial state and
-after another primitive for the seeds tried):
-  kettle         works: closed fingers push the kettle body from behind along +y onto the top-left burner.
-  light switch   works: closed fingers sweep the lever towards -x.
-  slide cabinet  works: closed fingers push the handle's left side towards +x.
-  hinge cabinet  works, marginally (distance 0.25-0.29 of 0.3): grasp the handle bar and follow the door's arc
-                 closed-loop on the door angle (`_follow`), ~87 steps.
-  bottom/top burner  unreliable: lever push on the left side of the knob bar above its axis, following the arc
-                 closed-loop on the knob angle; passes for some seeds only (knob damping 2 on a 3 cm lever needs
-                 more force than the pad keeps without slipping; a stiffer push made it worse).
-  microwave      NOT WORKING. A friction grasp on the handle slips (the pull runs along the fingers' approach axis);
-                 the current attempt (hand pointing down behind the door's free edge) is out of the arm's reach.
-Measured facts used above: joint damping (100 on joints 1-4, 10 on 5-7) makes a joint move at only
-kp dt / (kp dt + b) of the commanded 2a (0.41 / 0.49), so the IK velocities are divided by that ratio; joint 2
-starts past its limit, so joints at a limit are dropped from the DLS solve.
-Open-loop replay with fresh observation noise often fails where the closed-loop run succeeded (the gate catches it).
+Primitives (C MuJoCo, env physics 0.008 x 10, observation noise on; measured over 10 seeds each: from the initial
+state, closed loop and in open-loop replay with fresh noise, and after each element that precedes it in some
+sequence, 20 transitions; steps include the approach from the initial state):
+  kettle         open fingers, hand pitched 0.8 rad down and yawed -0.15 rad, push the body from behind onto the
+                 top-left burner; the two pads 11 cm apart hold its yaw (closed fingers, one contact point, let it
+                 yaw +-0.4 rad), the pitch keeps the arm out of joint 7's limit. 10/10 and 10/10 replayed, 45 steps,
+                 distance 0.06-0.09; after the microwave 19/20 (one push lets the kettle turn 0.7 rad).
+  microwave      grasp the handle (hand pitched down 0.3 rad) and pull the door along its arc to -0.85 rad while the
+                 hand counter-turns 0.8x the door angle (pads across the pull, not along it): 10/10, 10/10 replayed,
+                 63-65 steps, distance 0.07-0.16. Only ever first in a sequence.
+  bottom / top burner  grasp-twist on the knob's axis: open fingers over the bar (2.8 x 9.6 x 3.6 cm), close, turn
+                 the hand about the knob axis 0.3-0.6 rad ahead of the knob angle (closed loop), release at -0.9 /
+                 -0.95. 10/10 each, replayed 10/10, 63-64 steps, after every predecessor 50/50. Off-axis grasps and
+                 lever pushes slipped or forced a finger open (the finger servos squeeze with ~7 N); a hand pitched
+                 for the lower knob met joint limits. The site stops 0.60 / 0.605 in y so the hand's collision box
+                 stays in front of the light-switch lever's tip and the fingertips below the hinge door's edge: the box
+                 brushing the lever at the bottom knob was the largest single cause of replay failures (top-then-
+                 bottom chains kept 59 % before, 95 % after).
+  light switch   fingers turned vertical (7 cm tall pads) sweep the lever's tip towards -x at the lever's axis
+                 height (off it, the contact normal tilts and the pads slip under or over the lever); fingertips stay
+                 short of the knob bars. 10/10, 10/10 replayed, 45 steps, after every predecessor 40/40.
+  slide cabinet  fingers turned vertical (the hand 6 cm wide) push the handle's left side towards +x. With the hinge
+                 door open there is no room in front of the handle (the hinge handle stands 20 cm before it, the
+                 hand is 21 cm long): the hand is yawed 0.4 rad and comes in from the front right along its axis,
+                 swinging the wrist clear of the hinge handle (dragging the door by pad friction moved it 2-3 cm).
+                 10/10, 10/10 replayed, 67-70 steps, after every predecessor 30/30.
+  hinge cabinet  grasp the handle bar, pull along the door's arc (closed loop) to 1.29 rad (goal 1.45, done above
+                 1.15: wider leaves the slide handle no room), release, back off along -y (backing off sideways
+                 dragged the door from 1.45 back to 1.19). 10/10, 10/10 replayed, 86-89 steps, distance 0.09-0.17,
+                 after every predecessor 40/40.
+Open-loop replay: the servo target is rebuilt from the observed qpos every step, so the arm integrates every
+disturbance and nothing pulls a replay back onto the recorded path. In free space two noisy replays drift apart by
+only ~0.01 rad in 170 steps; contacts are what amplify it (a slipping grasp or a stray touch leaves 0.05-0.3 rad),
+and the late elements of a chain then miss. So every primitive avoids touching anything but its element (checked
+with a contact audit over generated demos) and takes its element with centimetres of margin. End to end
+(`generate_play_data`): one attempt per slot over 230 slots kept 97 %; `make_play_data --num 400 --seed 0` kept
+400 of 417 generated (95.9 %, 17-18 per sequence) in 145 s on a 2-core CPU. What is left is mostly a hinge grasp
+missed late in a chain after two knob twists, and a kettle push that lets the kettle turn.
 
 Unstructured: each demo draws a `_Style` from its own seed (speed, approach offsets, pauses, a detour waypoint
 between elements, push depths and action noise), so demos of the same sequence differ.
@@ -49,7 +76,7 @@ import numpy as np
 from rpl_jax import goals as G
 from rpl_jax.kitchen_c import CONTROL_DT, CKitchen
 
-GENERATOR_VERSION = "scripted-v1"
+GENERATOR_VERSION = "scripted-v2"
 MAX_STEPS = 280
 _EE_SITE = "end_effector"
 # The initial hand orientation (columns: world z, x, y): gripper pointing forward, fingers closing along world x.
@@ -104,16 +131,21 @@ class ControllerConfig:
     Attributes:
       kp_pos, kp_rot: proportional gains (1/s) on position and orientation errors.
       v_max, w_max: caps on the commanded end-effector speed (m/s) and angular speed (rad/s), before style scaling.
+      v_min: floor on the commanded end-effector speed (m/s) while away from the target.
       damping: damped-least-squares lambda.
       posture_gain: null-space pull (1/s) towards the initial arm posture.
+      limit_gain, limit_margin: null-space push (1/s) away from a joint limit once within limit_margin (rad) of it.
     """
 
     kp_pos: float = 9.0
     kp_rot: float = 5.0
     v_max: float = 0.9
+    v_min: float = 0.08
     w_max: float = 2.5
     damping: float = 0.05
     posture_gain: float = 0.5
+    limit_gain: float = 4.0
+    limit_margin: float = 0.3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,7 +204,7 @@ class _Arm:
     def joint_anchor(self, body: str) -> np.ndarray:
         return self.d.xanchor[self.m.body_jntadr[self.m.body(body).id]].copy()
 
-    def action(self, p_target: np.ndarray, r_target: np.ndarray, grip: float, v_max: float | None,
+    def action(self, p_target: np.ndarray, r_target: np.ndarray, grip: float, v_max: float | None = None,
                gain: float = 1.0) -> np.ndarray:
         """The 9-D env action moving the hand towards (p_target, r_target); grip +1 open, -1 closed."""
         c = self.config
@@ -180,7 +212,8 @@ class _Arm:
         v = gain * c.kp_pos * (p_target - p)
         cap = (c.v_max if v_max is None else v_max) * self.style.speed
         n = np.linalg.norm(v)
-        v = v if n < cap else v * cap / n
+        # A floor on the commanded speed: a purely proportional approach crawls over its last centimetres.
+        v = v * min(cap, max(n, c.v_min)) / n if n > 1e-9 else v
         w = c.kp_rot * _rot_error(r_target, r)
         nw = np.linalg.norm(w)
         w = w if nw < c.w_max else w * c.w_max / nw
@@ -188,13 +221,17 @@ class _Arm:
         jac = np.vstack([self._jp, self._jr])[:, :7]
         q = self.d.qpos[:7]
         free = np.ones(7)
+        # Null-space motion: towards the initial posture, and away from any joint limit within limit_margin (a
+        # wrist at its limit drops out of the solve and the hand then drifts off its target).
+        lo, hi = self.m.jnt_range[:7, 0] + c.limit_margin, self.m.jnt_range[:7, 1] - c.limit_margin
+        null = c.posture_gain * (self.q_rest - q) + c.limit_gain * (np.maximum(lo - q, 0) - np.maximum(q - hi, 0))
         # DLS knows no joint limits: a joint pushed against its limit (joint 2 starts there) is taken out of the
         # Jacobian and the task is re-solved with the others, a few passes.
         for _ in range(3):
             jw = jac * free
             jpinv = jw.T @ np.linalg.inv(jw @ jw.T + c.damping ** 2 * np.eye(6))
             qd = jpinv @ np.concatenate([v, w])
-            qd += (np.eye(7) - jpinv @ jw) @ (c.posture_gain * (self.q_rest - q)) * free
+            qd += (np.eye(7) - jpinv @ jw) @ (null * free)
             blocked = ((q < self.q_lo) & (qd < 0)) | ((q > self.q_hi) & (qd > 0))
             if not (blocked & (free > 0)).any():
                 break
@@ -221,11 +258,30 @@ class _Arm:
         self.obs = self.sim.step(a)
 
     def move(self, p: np.ndarray, r: np.ndarray | None = None, grip: float = -1.0, steps: int = 40,
-             tol: float = 0.01, v_max: float | None = None) -> float:
-        """Servo to a waypoint; stop when within tol (m) or after `steps` steps. Returns the final distance."""
+             tol: float = 0.01, v_max: float | None = None, rtol: float = 0.0) -> float:
+        """Servo to a waypoint; stop when within tol (m) (and rtol rad of r where rtol > 0) or after `steps`
+        steps. Returns the final distance."""
         r = self.r_home if r is None else r
         for _ in range(steps):
             self.step(self.action(p, r, grip, v_max))
+            if np.linalg.norm(self.ee()[0] - p) < tol and (
+                    rtol <= 0 or np.linalg.norm(_rot_error(r, self.ee()[1])) < rtol):
+                break
+        return float(np.linalg.norm(self.ee()[0] - p))
+
+    def insert(self, p: np.ndarray, u: np.ndarray, r: np.ndarray, grip: float, steps: int = 14,
+               tol: float = 0.008) -> float:
+        """Servo to p arriving along the unit direction u (the fingers slide onto a bar straight, never sweep into
+        it sideways): the hand corrects its distance from the approach line first and advances along u only in
+        proportion to how well it is lined up (fully within 5 mm, not at all beyond 2 cm). Returns the final
+        distance."""
+        for _ in range(steps):
+            x = self.ee()[0]
+            e = p - x
+            along = float(e @ u)
+            lat = e - along * u
+            advance = float(np.clip((0.02 - np.linalg.norm(lat)) / 0.015, 0.0, 1.0))
+            self.step(self.action(x + lat + advance * along * u, r, grip, None))
             if np.linalg.norm(self.ee()[0] - p) < tol:
                 break
         return float(np.linalg.norm(self.ee()[0] - p))
@@ -235,16 +291,20 @@ class _Arm:
         for _ in range(steps):
             self.step(self.action(p, r, grip, None))
 
-    def retreat(self, dy: float = 0.08, steps: int = 8) -> None:
+    def grip(self, steps: int, grip: float) -> None:
+        """Open or close the fingers for `steps` steps, holding the hand where it is."""
         p, r = self.ee()
-        self.move(p + np.array([0.0, -dy, 0.0]), r, grip=float(self.actions[-1][7]) if self.actions else -1.0,
-                  steps=steps, tol=0.03)
+        for _ in range(steps):
+            self.step(self.action(p, r, grip, None))
 
 
 _OPEN, _CLOSED = 1.0, -1.0
+_X = np.array([1.0, 0.0, 0.0])
 _Y = np.array([0.0, 1.0, 0.0])
-# Hand pointing down (site z = -world z), fingers closing along world x.
-_R_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+_Z = np.array([0.0, 0.0, 1.0])
+# Reach of the fingertips beyond the end-effector site along the pointing axis, and how far the hand's collision box
+# starts behind it (measured on the edited model): the pads span site z -0.02..+0.05, the hand box ends at -0.032.
+_TIP = 0.05
 
 
 def _k(name: str) -> int:
@@ -263,132 +323,187 @@ def _follow(arm: _Arm, body: str, qadr: int, center: np.ndarray, r0: np.ndarray,
         th = float(arm.d.qpos[qadr]) - q0
         if sign * th >= sign * th_end:
             break
-        cmd = sign * min(sign * th + lead, sign * th_end)
+        # The command runs `lead` past the measured angle even near th_end: clipped at th_end, the element's
+        # friction loss stalls it just short of the end.
+        cmd = sign * (sign * th + lead)
         rot = _rot(axis, cmd)
         arm.step(arm.action(center + rot @ r0, _rot(axis, turn_hand * cmd) @ r_hand, grip, None, gain))
 
 
-def _door_frame(arm: _Arm, body: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
-    """The door panel (largest box geom of `body`): centre, unit vector towards its free edge, unit vector into the
-    cabinet (away from the robot), half length along the edge direction, half thickness."""
-    bid = arm.m.body(body).id
-    geoms = [g for g in range(arm.m.ngeom) if arm.m.geom_bodyid[g] == bid and arm.m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX]
-    g = max(geoms, key=lambda i: float(np.prod(arm.m.geom_size[i])))
-    centre, mat, size = arm.d.geom_xpos[g].copy(), arm.d.geom_xmat[g].reshape(3, 3), arm.m.geom_size[g]
-    hinge = arm.joint_anchor(body)
-    u = mat[:, 0] * np.sign(mat[:, 0] @ (centre - hinge))
-    inward = mat[:, 1] * np.sign(mat[:, 1] @ np.array([0.0, 1.0, 0.0]) + 1e-9)
-    return centre, u, inward, float(size[0]), float(size[1])
-
-
-def _pull_door(arm: _Arm, body: str, qadr: int, name: str, th_end: float, turn_hand: float) -> None:
-    """Reach round the door's free edge, put the hand against the panel's inner face and pull the door open along
-    its arc (contact pressure instead of a friction grasp on the handle, which slipped: see the module docstring)."""
-    k = _k(name)
-    o, dep = arm.style.offset[k], arm.style.depth[k]
-    centre, u, inward, half, thick = _door_frame(arm, body)
-    hinge = arm.joint_anchor(body)
-    yaw = float(np.arctan2(-u[1], -u[0]) if u[0] < 0 else np.arctan2(u[1], u[0]))
-    # Hand pointing down behind the panel, fingers closing along the door: only the pads' thin side faces the door.
-    r_hand = _rot([0, 0, 1], yaw) @ _R_DOWN
-    behind = thick + 0.04 + 0.005 * dep
-    z = np.array([0.0, 0.0, 0.06 + o[2] * 2])
-    outside = centre + (half + 0.08) * u + behind * inward + z
-    arm.move(outside - 0.12 * inward, r_hand, _CLOSED, steps=30, tol=0.03)
-    arm.move(outside, r_hand, _CLOSED, steps=14, tol=0.015)
-    contact = centre + (half - 0.06 + o[0]) * u + behind * inward + z
-    arm.move(contact, r_hand, _CLOSED, steps=14, tol=0.01)
-    _follow(arm, body, qadr, hinge, contact - hinge, th_end - float(arm.d.qpos[qadr]), r_hand, turn_hand, _CLOSED,
-            lead=0.2, steps=45)
+def _back_off(arm: _Arm, dist: float, grip: float, steps: int = 6) -> None:
+    """Withdraw the hand along its pointing axis (fingers slide off whatever they held or pushed)."""
     p, r = arm.ee()
-    arm.move(p + 0.06 * u - 0.04 * _Y, r, _CLOSED, steps=6, tol=0.03)
+    arm.move(p - dist * r[:, 2], r, grip, steps=steps, tol=0.02)
+
+
+# Grasps insert the site this far past the bar's axis along the approach, so the bar sits against the palm side
+# of the pads and a pull towards the robot is carried by contact normals, not by pad friction alone.
+_GRASP_DEPTH = 0.005
 
 
 def microwave(arm: _Arm) -> None:
-    """Pull the microwave door open to about -1 rad from behind its free edge."""
-    _pull_door(arm, "microdoorroot", 22, "microwave", -1.05 - 0.1 * arm.style.depth[_k("microwave")], 0.5)
+    """Grasp the microwave handle bar (hand pitched down 0.3 rad, upper part of the bar) and pull the door along its
+    arc to about -0.85 rad while the hand counter-turns by 0.8 times the door angle.
 
-
-def hinge_cabinet(arm: _Arm) -> None:
-    """Grasp the right hinge door's handle bar, pull it along the door's arc to about 1.5 rad, release, back off."""
-    k = _k("hinge cabinet")
+    A hand turning with the door (or held fixed) pulls along the fingers' approach axis, where only pad friction
+    holds the bar and the soft contact creeps: the bar slid out of the fingers at -0.4 to -0.6 rad. Counter-turning
+    the hand swings the pads across the pull direction so the bar wedges between them.
+    """
+    k = _k("microwave")
     o, dep = arm.style.offset[k], arm.style.depth[k]
-    hinge = arm.joint_anchor("hingerightdoor")
-    h = arm.site_pos("hinge_site2") + np.array([0.0, 0.0, o[2]])
-    grasp = h - 0.005 * _Y
-    arm.move(h + np.array([o[0], -0.12, 0.0]), arm.r_home, _OPEN, steps=30, tol=0.03)
-    arm.move(grasp, arm.r_home, _OPEN, steps=14, tol=0.008)
-    for _ in range(3):
-        arm.step(arm.action(grasp, arm.r_home, _CLOSED, None))
-    _follow(arm, "hingerightdoor", 21, hinge, grasp - hinge, 1.5 + 0.05 * dep - float(arm.d.qpos[21]), arm.r_home,
-            0.0, _CLOSED, lead=0.2, steps=40)
-    for _ in range(3):
-        arm.step(arm.action(*arm.ee(), _OPEN, None))
-    p, r = arm.ee()
-    arm.move(p + np.array([-0.1, 0.0, 0.0]), r, _OPEN, steps=8, tol=0.03)
-
-
-_KNOB_LEAD = 0.6
-_KNOB_GAIN = 1.0
-
-
-def _knob(arm: _Arm, site: str, body: str, qadr: int, name: str) -> None:
-    """Lever push: closed fingers press the left side of the knob bar above its axis and follow the arc."""
-    k = _k(name)
-    o, dep = arm.style.offset[k], arm.style.depth[k]
-    axis_pt = arm.joint_anchor(body)
-    c = arm.site_pos(site) + np.array([0.0, -0.005, 0.0])
-    c[0], c[2] = axis_pt[0], axis_pt[2]
-    r0 = np.array([-0.040 - 0.003 * dep, 0.0, 0.035 + 0.006 * o[2] / 0.008])
-    ry = np.array([0.0, 1.0, 0.0])
-    arm.move(c + _rot(ry, -0.3) @ r0 - 0.10 * _Y, arm.r_home, _CLOSED, steps=30, tol=0.03)
-    arm.move(c + _rot(ry, -0.25) @ r0, arm.r_home, _CLOSED, steps=14, tol=0.006)
-    _follow(arm, body, qadr, c, r0, -1.2, arm.r_home, 0.0, _CLOSED, lead=_KNOB_LEAD, steps=30, gain=_KNOB_GAIN)
-    arm.retreat(0.08, steps=6)
-
-
-def bottom_burner(arm: _Arm) -> None:
-    _knob(arm, "knob2_site", "knob 2", 11, "bottom burner")
-
-
-def top_burner(arm: _Arm) -> None:
-    _knob(arm, "knob4_site", "knob 4", 15, "top burner")
-
-
-def light_switch(arm: _Arm) -> None:
-    """Closed fingers sweep the light-switch lever from its right side towards -x."""
-    k = _k("light switch")
-    o = arm.style.offset[k]
-    s = arm.site_pos("light_site") + np.array([0.0, -0.01, o[2]])
-    arm.move(s + np.array([0.07, -0.10, 0.0]), arm.r_home, _CLOSED, steps=30, tol=0.03)
-    arm.move(s + np.array([0.06, 0.0, 0.0]), arm.r_home, _CLOSED, steps=14, tol=0.008)
-    arm.move(s + np.array([-0.13, 0.0, 0.0]), arm.r_home, _CLOSED, steps=14, tol=0.015, v_max=0.5)
-    arm.retreat(0.08, steps=6)
-
-
-def slide_cabinet(arm: _Arm) -> None:
-    """Closed fingers push the slide door's handle from its left side towards +x."""
-    k = _k("slide cabinet")
-    o, dep = arm.style.offset[k], arm.style.depth[k]
-    h = arm.site_pos("slide_site") + np.array([0.0, -0.005, o[2]])
-    arm.move(h + np.array([-0.09, -0.10, 0.0]), arm.r_home, _CLOSED, steps=30, tol=0.03)
-    arm.move(h + np.array([-0.065, 0.0, 0.0]), arm.r_home, _CLOSED, steps=14, tol=0.008)
-    arm.move(h + np.array([0.26 + 0.04 * dep, 0.0, 0.0]), arm.r_home, _CLOSED, steps=20, tol=0.02, v_max=0.6)
-    arm.retreat(0.08, steps=6)
+    hinge = arm.joint_anchor("microdoorroot")
+    r_hand = _rot(_X, -0.3) @ arm.r_home
+    h = arm.site_pos("microhandle_site") + np.array([o[0], 0.0, 0.08 + o[2]])
+    grasp = h + _GRASP_DEPTH * _Y
+    arm.move(h - 0.08 * _Y, r_hand, _OPEN, steps=30, tol=0.02)
+    arm.insert(grasp, _Y, r_hand, _OPEN, steps=14, tol=0.006)
+    for _ in range(4):
+        arm.step(arm.action(grasp, r_hand, _CLOSED, None))
+    _follow(arm, "microdoorroot", 22, hinge, arm.ee()[0] - hinge, -0.85 - 0.05 * dep - float(arm.d.qpos[22]), r_hand,
+            -0.8, _CLOSED, lead=0.15, steps=30)
+    arm.grip(3, _OPEN)
+    _back_off(arm, 0.08, _OPEN)
 
 
 def kettle(arm: _Arm) -> None:
-    """Closed fingers push the kettle body from behind along +y onto the top-left burner."""
+    """Open fingers, hand pitched 0.8 rad down and yawed -0.15 rad, push the kettle body from behind along +y onto
+    the top-left burner.
+
+    The two open pads touch the back face 11 cm apart, a pusher that holds the kettle's yaw (a single contact
+    point, closed fingers, let it yaw by +-0.4 rad from seed to seed); the pitch keeps the arm inside its joint
+    limits low and far out, where the initial orientation runs joint 7 into its limit.
+    """
     k = _k("kettle")
     o, dep = arm.style.offset[k], arm.style.depth[k]
     pos = arm.d.qpos[23:26].copy()
     goal = np.asarray(G.ELEMENT_GOALS["kettle"][:3])
-    back = np.array([pos[0] + o[0], pos[1] - 0.122 - 0.045, pos[2] + 0.06 + o[2]])
-    end = np.array([goal[0], goal[1] - 0.122 - 0.045 + 0.01 * dep, back[2]])
-    arm.move(back - 0.08 * _Y, arm.r_home, _CLOSED, steps=30, tol=0.03)
-    arm.move(back, arm.r_home, _CLOSED, steps=14, tol=0.01)
-    arm.move(end, arm.r_home, _CLOSED, steps=25, tol=0.01, v_max=0.55)
-    arm.retreat(0.08, steps=6)
+    r = _rot(_Z, -0.15 + 2.0 * o[1]) @ _rot(_X, -0.8) @ arm.r_home
+    z = pos[2] + 0.04 + o[2]
+    back = np.array([pos[0] + o[0], pos[1] - 0.172, z])
+    end = np.array([goal[0] + o[0], goal[1] - 0.152 + 0.01 * dep, z])
+    arm.move(back + np.array([0.0, -0.06, 0.05]), r, _OPEN, steps=30, tol=0.03)
+    arm.move(back, r, _OPEN, steps=14, tol=0.01)
+    arm.move(end, r, _OPEN, steps=25, tol=0.01, v_max=0.55)
+    p, r = arm.ee()
+    arm.move(p + np.array([0.0, -0.08, 0.05]), r, _OPEN, steps=6, tol=0.03)
+
+
+_KNOB_LEAD = 0.6        # hand ahead of the knob (rad) ...
+_KNOB_LEAD_MIN = 0.3    # ... tapering to this near the target (4 x the remaining angle)
+_KNOB_STEPS = 24
+
+
+def _knob(arm: _Arm, body: str, qadr: int, name: str, target: float, depth: float) -> None:
+    """Grasp-twist: open fingers slide over the knob's bar on its axis, close, and the hand turns about the knob
+    axis, closed loop on the knob angle (`_KNOB_LEAD` ahead of it, less near `target`); release, withdraw.
+
+    The bar is 2.8 cm wide, 9.6 cm tall and 3.6 cm deep (front face y 0.622): the site stops at `depth`, so the
+    fingertips cover the bar while the hand's collision box (3.2 cm behind the site, 21 cm wide) stays in front of
+    the bar and of the light-switch lever's tip (y 0.577), which it brushed at the bottom knob (depth 0.615) and
+    then dragged the arm off course for the next element.
+    """
+    k = _k(name)
+    o, dep = arm.style.offset[k], arm.style.depth[k]
+    axis = arm.d.xaxis[arm.m.body_jntadr[arm.m.body(body).id]].copy()
+    c = arm.joint_anchor(body)
+    c[1] = depth + 0.5 * o[1]
+    r = arm.r_home
+    # The style offsets move only the approach: the twist must turn the hand about the knob's own axis, or the pads
+    # lever the bar sideways and one finger is forced open.
+    arm.move(c + np.array([o[0], -0.08, o[2]]), r, _OPEN, steps=30, tol=0.02)
+    arm.insert(c, _Y, r, _OPEN, steps=14, tol=0.006)
+    for _ in range(3):
+        arm.step(arm.action(c, r, _CLOSED, None))
+    target = target - 0.05 * dep
+    for _ in range(_KNOB_STEPS):
+        th = float(arm.d.qpos[qadr])
+        if th <= target:
+            break
+        lead = float(np.clip(4.0 * (th - target), _KNOB_LEAD_MIN, _KNOB_LEAD))
+        arm.step(arm.action(c, _rot(axis, th - lead) @ r, _CLOSED, None))
+    arm.grip(3, _OPEN)
+    _back_off(arm, 0.08, _OPEN)
+
+
+def bottom_burner(arm: _Arm) -> None:
+    _knob(arm, "knob 2", 11, "bottom burner", target=-0.9, depth=0.60)
+
+
+def top_burner(arm: _Arm) -> None:
+    # Fingertips stop 1 cm short of the hinge door's lower edge above (y 0.665), which a turned hand brushed.
+    _knob(arm, "knob 4", 15, "top burner", target=-0.95, depth=0.605)
+
+
+def light_switch(arm: _Arm) -> None:
+    """Fingers turned vertical sweep the light-switch lever's tip from its right side towards -x.
+
+    The pads must straddle the lever's axis height: pressing the capsule below or above its equator tilts the
+    contact normal and the pads slide under or over the lever instead of turning it. Vertical fingers make the pads
+    7 cm tall (4 cm with the initial roll), which keeps the sweep working for a hand arriving off by a few cm; the
+    fingertips stop short of the knob bars' front face (y 0.622), so turned knobs are never touched.
+    """
+    k = _k("light switch")
+    o = arm.style.offset[k]
+    s = arm.site_pos("light_site")
+    y, z = 0.565 + 0.5 * o[1], s[2] + 0.4 * o[2]
+    r = _rot(arm.r_home[:, 2], -np.pi / 2) @ arm.r_home
+    start = np.array([s[0] + 0.075, y, z])
+    arm.move(start + np.array([0.01, -0.10, 0.0]), r, _CLOSED, steps=30, tol=0.03)
+    arm.insert(start, _Y, r, _CLOSED, steps=14, tol=0.006)
+    arm.move(np.array([s[0] - 0.13, y, z]), r, _CLOSED, steps=14, tol=0.015, v_max=0.5)
+    p, r = arm.ee()
+    arm.move(p - 0.08 * _Y, r, _CLOSED, steps=6, tol=0.03)
+
+
+_SLIDE_YAW = 0.4
+
+
+def slide_cabinet(arm: _Arm) -> None:
+    """Fingers turned vertical push the slide door's handle from its left side towards +x.
+
+    Vertical fingers keep the hand 6 cm wide in x (20 cm with the initial roll), so it fits beside the handle.
+    An opened hinge door stands 2-6 cm left of the handle with its own handle 20 cm in front of it, and the hand
+    (21 cm long) does not fit between the two handles: then the hand is yawed `_SLIDE_YAW` towards -x and comes
+    in from the front right along its pointing axis, which swings the wrist clear of the hinge door's handle.
+    (Dragging the slide door by pad friction on its face instead moved it only 2-3 cm.)"""
+    k = _k("slide cabinet")
+    o, dep = arm.style.offset[k], arm.style.depth[k]
+    h = arm.site_pos("slide_site")
+    r = _rot(arm.r_home[:, 2], -np.pi / 2) @ arm.r_home
+    if arm.d.qpos[21] > 0.3:
+        r = _rot(_Z, _SLIDE_YAW) @ r
+        p0 = np.array([h[0] - 0.054, h[1] + 0.5 * o[1], h[2] + o[2]])
+        arm.move(p0 - 0.3 * r[:, 2], r, _CLOSED, steps=30, tol=0.03, rtol=0.3)
+        arm.insert(p0, r[:, 2], r, _CLOSED, steps=20, tol=0.008)
+    else:
+        p0 = np.array([h[0] - 0.064, 0.575 + 0.5 * o[1], h[2] + o[2]])
+        arm.move(p0 - 0.12 * _Y, r, _CLOSED, steps=30, tol=0.03, rtol=0.3)
+        arm.insert(p0, _Y, r, _CLOSED, steps=14, tol=0.008)
+    arm.move(np.array([h[0] + 0.25 + 0.04 * dep, p0[1], p0[2]]), r, _CLOSED, steps=20, tol=0.02, v_max=0.6)
+    p, r = arm.ee()
+    arm.move(p - 0.08 * _Y, r, _CLOSED, steps=6, tol=0.03)
+
+
+_HINGE_END = 1.29   # goal 1.45, done above 1.15; wider leaves the slide handle no room (slide_cabinet)
+
+
+def hinge_cabinet(arm: _Arm) -> None:
+    """Grasp the right hinge door's handle bar, pull it along the door's arc to about 1.3 rad, release, back off
+    along -y (sliding the open fingers off the bar; backing off sideways dragged the door shut again)."""
+    k = _k("hinge cabinet")
+    o, dep = arm.style.offset[k], arm.style.depth[k]
+    hinge = arm.joint_anchor("hingerightdoor")
+    r = arm.r_home
+    h = arm.site_pos("hinge_site2") + np.array([0.0, 0.0, o[2]])
+    grasp = h + _GRASP_DEPTH * _Y
+    arm.move(grasp + np.array([o[0], -0.12, 0.0]), r, _OPEN, steps=30, tol=0.03)
+    arm.insert(grasp, _Y, r, _OPEN, steps=16, tol=0.008)
+    for _ in range(3):
+        arm.step(arm.action(grasp, r, _CLOSED, None))
+    _follow(arm, "hingerightdoor", 21, hinge, grasp - hinge, _HINGE_END + 0.03 * dep - float(arm.d.qpos[21]), r,
+            0.0, _CLOSED, lead=0.3, steps=40)
+    arm.grip(3, _OPEN)
+    _back_off(arm, 0.14, _OPEN, steps=8)
 
 
 PRIMITIVES = {

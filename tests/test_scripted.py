@@ -1,5 +1,6 @@
 """Scripted play in C MuJoCo: each primitive, chains of four within 280 steps, randomisation, gates, MJX smoke."""
 
+import itertools
 import os
 
 import numpy as np
@@ -10,9 +11,8 @@ from rpl_jax import kitchen_model
 from rpl_jax import scripted as S
 from rpl_jax.kitchen_c import CKitchen
 
-# Primitives that complete reliably in C MuJoCo; microwave and top burner do not yet (see the report/docstring).
-WORKING = ("light switch", "slide cabinet", "hinge cabinet", "kettle")
-NOT_YET = ("microwave", "top burner", "bottom burner")
+# Every consecutive pair of elements in the 23 sequences (20 transitions).
+TRANSITIONS = sorted({pair for seq in G.SEQUENCES for pair in itertools.pairwise(seq)})
 
 
 @pytest.fixture(scope="module")
@@ -26,44 +26,48 @@ def _arm(model, seed):
     return S._Arm(sim, S._draw_style(rng), rng, S.ControllerConfig(), S.MAX_STEPS, sim.reset())
 
 
-def _done(arm, name):
-    return bool(S.element_done(arm.d.qpos)[G.ELEMENTS.index(name)])
+def _done(qpos, name):
+    return bool(S.element_done(qpos)[G.ELEMENTS.index(name)])
 
 
-@pytest.mark.parametrize("name", WORKING)
+def _replay(model, actions, seed):
+    """Open-loop replay with fresh observation noise -> true qpos after the last action."""
+    sim = CKitchen(model, 0.01, 0.0005, seed)
+    sim.reset()
+    return sim.rollout(np.asarray(actions, np.float64))[-1]
+
+
+@pytest.mark.parametrize("name", G.ELEMENTS)
 def test_primitive_from_initial_state(model, name):
     for seed in range(2):
         arm = _arm(model, seed)
         S.PRIMITIVES[name](arm)
-        assert _done(arm, name), (name, seed)
-        assert arm.t <= 100
+        assert _done(arm.d.qpos, name), (name, seed)
+        assert arm.t <= 95, (name, seed, arm.t)
+        assert _done(_replay(model, arm.actions, seed + 100), name), ("replay", name, seed)
 
 
-@pytest.mark.parametrize("first,second", [("kettle", "light switch"), ("kettle", "slide cabinet"),
-                                          ("light switch", "slide cabinet"), ("light switch", "hinge cabinet")])
+@pytest.mark.parametrize("first,second", TRANSITIONS)
 def test_primitive_after_another(model, first, second):
+    """The second element completes and the first stays completed, closed loop and in open-loop replay."""
     arm = _arm(model, 3)
     S.PRIMITIVES[first](arm)
     S.PRIMITIVES[second](arm)
-    assert _done(arm, second)
+    for qpos in (arm.d.qpos, _replay(model, arm.actions, 103)):
+        assert _done(qpos, first) and _done(qpos, second), (first, second)
 
 
-@pytest.mark.xfail(reason="microwave pull fails; knob lever pushes reach the threshold only for some seeds", strict=False)
-@pytest.mark.parametrize("name", NOT_YET)
-def test_unfinished_primitives(model, name):
-    arm = _arm(model, 0)
-    S.PRIMITIVES[name](arm)
-    assert _done(arm, name)
-
-
-@pytest.mark.parametrize("seq", [G.SEQUENCES[1], G.SEQUENCES[15], G.SEQUENCES[17], G.SEQUENCES[19]])
-def test_chain_of_four_within_280(model, seq):
-    passed = 0
-    for seed in range(3):
-        demo = S.run_sequence(model, seq, seed)
-        assert len(demo.actions) <= S.MAX_STEPS and demo.states.shape == (len(demo.actions), 30)
-        passed += demo.success
-    assert passed >= 1, seq
+def test_chain_of_four_within_280(model):
+    """Chains spanning every element: all complete closed loop within 280 steps; the open-loop replay gate keeps
+    nearly all (it drops ~3 % of demos over the 23 sequences, mostly a missed hinge grasp late in a chain)."""
+    replayed = []
+    for seq in (G.SEQUENCES[1], G.SEQUENCES[7], G.SEQUENCES[13], G.SEQUENCES[20]):
+        for seed in range(2):
+            demo = S.run_sequence(model, seq, seed)
+            assert len(demo.actions) <= S.MAX_STEPS and demo.states.shape == (len(demo.actions), 30)
+            assert demo.success, (seq, seed)
+            replayed.append(S.replay_c(model, demo.actions, seq, seed=seed + 7))
+    assert sum(replayed) >= len(replayed) - 1, replayed
 
 
 def test_demos_of_one_sequence_differ(model):
@@ -87,9 +91,12 @@ def test_completed_in_order():
 
 
 def test_generate_and_c_gate(model):
-    data, report = S.generate_play_data(16, 0, model=model, max_tries=1)
-    assert report["generated"] == 16 and data.states.shape[1:] == (S.MAX_STEPS, 30)
-    assert sum(report["per_sequence"].values()) == report["kept"] == data.num >= 1
+    """One demo per sequence, no retries: nearly all pass the open-loop replay gate."""
+    data, report = S.generate_play_data(23, 0, model=model, max_tries=1)
+    assert report["generated"] == 23 and data.states.shape[1:] == (S.MAX_STEPS, 30)
+    assert sum(report["per_sequence"].values()) == report["kept"] == data.num
+    assert report["kept_fraction"] >= 0.9, report
+    assert data.lengths.max() <= S.MAX_STEPS
     for i in range(data.num):
         n = data.lengths[i]
         np.testing.assert_array_equal(data.actions[i, n:], 0)

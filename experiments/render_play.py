@@ -1,0 +1,222 @@
+"""Render scripted play: a short GIF per element manipulation and a plot of one demo's element distances.
+
+  MUJOCO_GL=egl python -m experiments.render_play              # docs/play/<element>.gif + demo_elements.png
+  python -m experiments.render_play --out-dir /tmp/play --sequence 13 --seed 2
+
+Each GIF shows one primitive of `rpl_jax.scripted` performed from the reference initial state in C MuJoCo on the
+env's physics model; the frames are rendered offscreen (`mujoco.Renderer`) from the render model
+(`kitchen_model.build_model(render=True)`, all visual geoms), its qpos set to the physics run's qpos step by step.
+The two models are checked to share the qpos layout (joint names, types and addresses) before anything is drawn.
+The plot shows, for one full demo of `goals.SEQUENCES[--sequence]`, every element's distance to its goal over the
+control steps (the four goal elements solid, the done threshold 0.3 dashed) and whether the demo passes the open-loop
+C MuJoCo replay gate.
+
+Rendering needs an offscreen OpenGL: MUJOCO_GL=egl (libEGL) or MUJOCO_GL=osmesa. Without MUJOCO_GL set, each is
+probed in a child process (a broken GL stack can abort the process that tries it) and the first that renders is
+used; if none does, the script exits with a one-line message.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+_BACKENDS = ("egl", "osmesa")
+_PROBE = """
+import mujoco
+m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size="0.1"/></worldbody></mujoco>')
+r = mujoco.Renderer(m, 8, 8)
+r.update_scene(mujoco.MjData(m))
+assert r.render().shape == (8, 8, 3)
+r.close()
+print("ok")
+"""
+# Free camera per element: (lookat, distance, azimuth, elevation).
+_VIEWS = {
+    "bottom burner": ((-0.27, 0.6, 2.26), 0.9, 75.0, -15.0),
+    "top burner": ((-0.27, 0.6, 2.3), 0.9, 75.0, -15.0),
+    "light switch": ((-0.36, 0.6, 2.28), 0.9, 70.0, -15.0),
+    "slide cabinet": ((0.0, 0.6, 2.55), 1.4, 80.0, -15.0),
+    "hinge cabinet": ((-0.35, 0.5, 2.5), 1.5, 70.0, -20.0),
+    "microwave": ((-0.75, 0.3, 1.85), 1.4, 110.0, -25.0),
+    "kettle": ((-0.3, 0.45, 1.75), 1.4, 50.0, -35.0),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """render_play options.
+
+    Attributes:
+      out_dir: where the GIFs and the plot go.
+      seed: seed of the scripted demos (style and observation noise).
+      sequence: index into goals.SEQUENCES of the demo whose element distances are plotted.
+      width, height: GIF frame size in pixels.
+      fps: GIF frame rate (one frame per control step of 0.08 s: 12 fps is about real time).
+      elements: elements to film (default: all seven).
+      backend: MUJOCO_GL to use; default $MUJOCO_GL, else the first of egl, osmesa that renders here.
+    """
+
+    out_dir: str = "docs/play"
+    seed: int = 0
+    sequence: int = 0
+    width: int = 240
+    height: int = 180
+    fps: int = 12
+    elements: tuple[str, ...] = ()
+    backend: str | None = None
+
+
+def _gl_env(backend: str) -> dict:
+    env = dict(os.environ, MUJOCO_GL=backend, PYOPENGL_PLATFORM=backend)
+    return env
+
+
+def choose_backend(requested: str | None) -> str:
+    """The MUJOCO_GL backend to render with: the requested one, else $MUJOCO_GL, else the first of egl, osmesa
+    that renders in a child process. SystemExit with a one-line message when none works."""
+    candidates = [requested] if requested else ([os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else
+                                                list(_BACKENDS))
+    errors = []
+    for backend in candidates:
+        try:
+            proc = subprocess.run([sys.executable, "-c", _PROBE], env=_gl_env(backend), capture_output=True,
+                                  text=True, timeout=120, check=False)
+        except subprocess.TimeoutExpired:
+            errors.append(f"{backend}: timed out")
+            continue
+        if proc.returncode == 0 and proc.stdout.strip().endswith("ok"):
+            return backend
+        last = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"])[-1]
+        errors.append(f"{backend}: {last[:120]}")
+    raise SystemExit("render_play: no offscreen OpenGL works here; install libEGL and run with MUJOCO_GL=egl, or "
+                     f"OSMesa with MUJOCO_GL=osmesa (tried {'; '.join(errors)})")
+
+
+def check_same_layout(physics, render) -> None:
+    """Raise ValueError unless both models have the same joints at the same qpos addresses."""
+    def layout(m):
+        return [(m.joint(j).name, int(m.jnt_type[j]), int(m.jnt_qposadr[j])) for j in range(m.njnt)]
+
+    if physics.nq != render.nq or layout(physics) != layout(render):
+        raise ValueError("render model and physics model differ in qpos layout; cannot set render states from the "
+                         "physics run")
+
+
+def _camera(mujoco, element: str):
+    lookat, distance, azimuth, elevation = _VIEWS[element]
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    cam.lookat[:] = lookat
+    cam.distance, cam.azimuth, cam.elevation = distance, azimuth, elevation
+    return cam
+
+
+def render_frames(mujoco, model, qpos: np.ndarray, camera, width: int, height: int) -> list[np.ndarray]:
+    """[T, nq] qpos of the render model -> T RGB frames [height, width, 3] uint8."""
+    data = mujoco.MjData(model)
+    renderer = mujoco.Renderer(model, height, width)
+    frames = []
+    try:
+        for q in qpos:
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=camera)
+            # Shadows and reflections cost ~10x on a software GL and add nothing at this size.
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+            frames.append(renderer.render().copy())
+    finally:
+        renderer.close()
+    return frames
+
+
+def save_gif(frames: list[np.ndarray], path: Path, fps: int) -> Path:
+    """Frames -> an optimised, looping GIF (adaptive 96-colour palette per frame, a few hundred kB)."""
+    from PIL import Image
+
+    images = [Image.fromarray(f).convert("P", palette=Image.Palette.ADAPTIVE, colors=96) for f in frames]
+    tmp = path.with_name(path.name + ".tmp")
+    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0,
+                   optimize=True)
+    os.replace(tmp, path)
+    return path
+
+
+def plot_distances(qpos: np.ndarray, sequence: tuple[str, ...], kept: bool, path: Path, seed: int) -> Path:
+    """Each element's distance to its goal over a demo's steps -> PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rpl_jax import goals as G
+
+    fig, ax = plt.subplots(figsize=(7.5, 3.8), dpi=100)
+    t = np.arange(1, len(qpos) + 1)
+    for name in sequence + tuple(e for e in G.ELEMENTS if e not in sequence):
+        d = np.linalg.norm(qpos[:, list(G.ELEMENT_INDICES[name])] - np.asarray(G.ELEMENT_GOALS[name]), axis=-1)
+        if name in sequence:
+            ax.plot(t, d, lw=2, label=f"{sequence.index(name) + 1}. {name}")
+        else:
+            ax.plot(t, d, lw=1, ls=":", color="0.6")
+    ax.axhline(G.BONUS_THRESH, color="k", ls="--", lw=1, label=f"done < {G.BONUS_THRESH}")
+    ax.set_xlabel("control step (0.08 s)")
+    ax.set_ylabel("distance to goal")
+    ax.set_xlim(0, 280)
+    ax.set_title(f"scripted demo, seed {seed}: {', '.join(sequence)}\n"
+                 f"C MuJoCo replay gate: {'kept' if kept else 'dropped'} (other elements dotted)", fontsize=9)
+    ax.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def main(cfg: Config) -> list[Path]:
+    backend = choose_backend(cfg.backend)
+    os.environ["MUJOCO_GL"] = backend  # read when mujoco is first imported, which happens below
+    os.environ["PYOPENGL_PLATFORM"] = backend
+    import mujoco
+
+    from rpl_jax import goals as G
+    from rpl_jax import kitchen_model
+    from rpl_jax import scripted as S
+
+    unknown = [e for e in cfg.elements if e not in G.ELEMENTS]
+    if unknown:
+        raise SystemExit(f"render_play: unknown elements {unknown}; valid: {', '.join(G.ELEMENTS)}")
+    if not 0 <= cfg.sequence < len(G.SEQUENCES):
+        raise SystemExit(f"render_play: --sequence must lie in [0, {len(G.SEQUENCES) - 1}], got {cfg.sequence}")
+    physics = kitchen_model.build_model()
+    render = kitchen_model.build_model(render=True)
+    check_same_layout(physics, render)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name in cfg.elements or G.ELEMENTS:
+        demo = S.run_sequence(physics, (name,), cfg.seed)
+        qpos = np.concatenate([G.INIT_QPOS[None], demo.qpos])
+        frames = render_frames(mujoco, render, qpos, _camera(mujoco, name), cfg.width, cfg.height)
+        path = save_gif(frames, out / f"{name.replace(' ', '_')}.gif", cfg.fps)
+        written.append(path)
+        print(f"{path}: {len(frames)} frames, {path.stat().st_size / 1e3:.0f} kB, element done: {demo.success}")
+    seq = G.SEQUENCES[cfg.sequence]
+    demo = S.run_sequence(physics, seq, cfg.seed)
+    kept = demo.success and S.replay_c(physics, demo.actions, seq, seed=cfg.seed + 7)
+    path = plot_distances(demo.qpos, seq, kept, out / "demo_elements.png", cfg.seed)
+    written.append(path)
+    print(f"{path}: {len(demo.actions)} steps of {', '.join(seq)}, replay gate {'kept' if kept else 'dropped'}")
+    return written
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))
