@@ -17,10 +17,12 @@ from rpl_jax.ril import RILConfig, TrainState, make_ril
 from rpl_jax.rollout import Rollout, evaluate, flat_rollout, hierarchical_rollout
 from rpl_jax.rrf import RRFConfig, RRFState, make_rrf
 from rpl_jax.distill import DistillConfig, make_distill
+from rpl_jax import baselines
 from rpl_jax.multigoal import goal_mesh, init_goals, make_goal_batched, shard_goals
 from rpl_jax.value import ValueConfig, ValueState, make_value
 
 __all__ = [
+    "baselines",
     "DistillConfig", "RRFConfig", "RRFState", "Rollout", "evaluate", "flat_rollout", "goal_mesh",
     "hierarchical_rollout", "init_goals", "make_distill", "make_goal_batched", "make_rrf", "shard_goals",
     "ELEMENTS", "EVAL_GOALS", "PAPER_GOAL_A", "REWARDS", "SEQUENCES", "Goal", "HierarchicalParams",

@@ -1,0 +1,517 @@
+"""RPL against the fine-tuning baselines and ablations of paper Section 5 (Fig. 5 and Fig. 6), one table.
+
+  python -m experiments.compare                                  # tiny CPU setting (3 methods, 1 goal)
+  python -m experiments.compare --methods rpl_npg hiro nearest --goals microwave,kettle,light,slider --seeds 0 1
+  python -m experiments.compare --preset paper                   # Fig. 5: every baseline, 17 goals, 2 seeds (GPU)
+  python -m experiments.compare --preset ablations               # Fig. 6: W_l in {15, 30, 60, 120}, rewards
+
+Every method gets the same env, play data, goals, seeds, fine-tuning budget (`--iterations` x `--num-rollouts`
+rollouts of `--num-steps` steps per goal, the RRF flags being the shared settings) and evaluation: the policy means
+(open-loop replay for nearest neighbour) on `--eval-rollouts` worlds per goal every `--eval-every` iterations, with
+the same evaluation keys for every method. Per (method, seed) the imitation initialisation is trained once
+(`experiments.imitation.train_imitation`, or `baselines.make_oracle_ril`) and shared by the goals, which are
+fine-tuned at once (`multigoal.make_goal_batched`, one jitted chunk of `--eval-every` iterations).
+
+Methods (`METHODS`): the RPL variants (rpl_npg, rpl_dapg, rpl_iril); flat fine-tuning (bc_npg, gcbc_npg,
+dapg_bc, dapg_gcbc); oracle-segmentation hierarchical imitation + RRF (oracle); on-policy HIRO from scratch
+(hiro); pre-train-low-level (pretrain_low); nearest neighbour (nearest); the window ablation rpl_w15, rpl_w30,
+rpl_w60, rpl_w120 (W_l of imitation and the high-level period of fine-tuning) and the reward ablation
+rpl_sparse, rpl_euclidean, rpl_elementwise.
+
+Writes `<out-dir>/compare_<tag>.md` (summary table), `.png` (success and step completion vs iteration: mean and
++- one std over goals x seeds) and `.json` (every curve), each with the command and the commit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import sys
+import textwrap
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+
+from experiments import common  # sets XLA's CPU flags; importing jax starts no backend yet
+from experiments.imitation import DataConfig, load_relay_data, train_imitation
+from experiments.rpl_all import DriverState, _git_commit, make_chunk
+from rpl_jax import baselines as BL
+from rpl_jax import goals as G
+from rpl_jax import multigoal as MG
+from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
+from rpl_jax.networks import PolicyConfig, init_hierarchical
+from rpl_jax.npg import NPGConfig
+from rpl_jax.relabel import make_relay_data
+from rpl_jax.ril import RILConfig
+from rpl_jax.rollout import flat_rollout, hierarchical_rollout
+from rpl_jax.rrf import LOW_REWARDS, RRFConfig, make_rrf
+
+_VOLATILE = ("progress", "out_dir", "tag")
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """One entry of the comparison.
+
+    Attributes:
+      kind: "rpl" (imitation -> RRF), "flat", "oracle", "hrl" (HIRO / pre-train-low) or "nearest".
+      label: what the table calls it.
+      imitation: the `ril` method of the initialisation ("ril", "gcbc", "gcbc_relabel"; "" none).
+      variant: RRF / flat variant.
+      low_reward: RRF low-level reward (None: the shared --low-reward).
+      window: W_l of imitation and H of fine-tuning (None: --data.w-low and --high-period).
+      relabel: flat DAPG demo tuples relabelled (GCBC) or with the demo's final state (BC).
+      relative_goals, finetune: `baselines.HRLConfig` fields.
+    """
+
+    kind: str
+    label: str
+    imitation: str = "ril"
+    variant: str = "npg"
+    low_reward: str | None = None
+    window: int | None = None
+    relabel: bool = True
+    relative_goals: bool = False
+    finetune: str = "both"
+
+
+WINDOWS = (15, 30, 60, 120)
+METHODS: dict[str, Method] = {
+    "rpl_npg": Method("rpl", "NPG-RPL"),
+    "rpl_dapg": Method("rpl", "DAPG-RPL", variant="dapg"),
+    "rpl_iril": Method("rpl", "IRIL-RPL", variant="iril"),
+    "bc_npg": Method("flat", "BC + NPG", imitation="gcbc", relabel=False),
+    "gcbc_npg": Method("flat", "GCBC + NPG", imitation="gcbc_relabel"),
+    "dapg_bc": Method("flat", "DAPG-BC", imitation="gcbc", variant="dapg", relabel=False),
+    "dapg_gcbc": Method("flat", "DAPG-GCBC", imitation="gcbc_relabel", variant="dapg"),
+    "oracle": Method("oracle", "oracle segmentation + RRF", imitation="oracle"),
+    "hiro": Method("hrl", "HIRO (NPG, from scratch)", imitation="", relative_goals=True, finetune="both"),
+    "pretrain_low": Method("hrl", "pre-train low level", relative_goals=False, finetune="high"),
+    "nearest": Method("nearest", "nearest neighbour (open loop)", imitation=""),
+    **{f"rpl_w{w}": Method("rpl", f"NPG-RPL, W_l = {w}", window=w) for w in WINDOWS},
+    **{f"rpl_{r}": Method("rpl", f"NPG-RPL, {r} reward", low_reward=r) for r in LOW_REWARDS},
+}
+FIG5 = ("rpl_npg", "rpl_dapg", "rpl_iril", "bc_npg", "gcbc_npg", "dapg_bc", "dapg_gcbc", "oracle", "hiro",
+        "pretrain_low", "nearest")
+ABLATIONS = tuple(f"rpl_w{w}" for w in WINDOWS) + tuple(f"rpl_{r}" for r in LOW_REWARDS)
+
+
+@dataclasses.dataclass(frozen=True)
+class CompareConfig:
+    """A comparison run. Defaults are the `tiny` preset (a CPU smoke run on the MJX kitchen).
+
+    Attributes:
+      methods: names from METHODS.
+      goals: compound goals (comma-separated element names each); empty: the 17 evaluation goals.
+      num_goals: use the first N of them (0: all).
+      seeds: seeds; each trains every method's imitation and fine-tuning anew.
+      iterations: fine-tuning iterations per goal (a multiple of eval_every).
+      eval_every: iterations between evaluations (one jitted chunk each).
+      eval_rollouts: evaluation worlds per goal (policy means).
+      imitation_steps: Adam steps of every imitation initialisation (RIL, GCBC, BC, oracle).
+      imitation_chunk_steps: imitation steps per jitted chunk.
+      oracle_threshold: Appendix C's epsilon.
+      hiro_period: HIRO's high-level period (10).
+      hiro_low_reward: HIRO's low-level reward ("euclidean" is HIRO's -||s + g - s'||).
+      flat_reward: the flat baselines' compound-goal reward (`baselines.GOAL_REWARDS`).
+      tag: output name compare_<tag>.*; empty: a hash of the settings.
+      out_dir: where the outputs go.
+      progress: progress bars.
+      data: play data and relabelling windows.
+      ril: imitation settings (the method is set per entry).
+      policy: network shape of every policy (flat ones are the low-level network).
+      env: the kitchen (its episode length must cover --num-steps).
+      rrf: the shared fine-tuning settings (flags without prefix: --num-rollouts, --num-steps, --delta, ...);
+        the method sets variant, finetune and, for ablations, low_reward and high_period.
+    """
+
+    methods: tuple[str, ...] = ("rpl_npg", "gcbc_npg", "nearest")
+    goals: tuple[str, ...] = ()
+    num_goals: int = 1
+    seeds: tuple[int, ...] = (0,)
+    iterations: int = 2
+    eval_every: int = 1
+    eval_rollouts: int = 2
+    imitation_steps: int = 200
+    imitation_chunk_steps: int = 100
+    oracle_threshold: float = 0.3
+    hiro_period: int = 10
+    hiro_low_reward: str = "euclidean"
+    flat_reward: str = "progress"
+    tag: str = ""
+    out_dir: str = "results"
+    progress: bool = True
+    data: DataConfig = DataConfig(num_demos=23)  # noqa: RUF009 (frozen)
+    ril: RILConfig = RILConfig()  # noqa: RUF009 (frozen)
+    policy: PolicyConfig = PolicyConfig()  # noqa: RUF009 (frozen)
+    env: KitchenConfig = KitchenConfig(episode_length=30)  # noqa: RUF009 (frozen)
+    rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(  # noqa: RUF009
+        num_rollouts=2, num_steps=30, demo_batch_size=32, iril_capacity=4)
+
+
+_PAPER = CompareConfig(
+    methods=FIG5, num_goals=0, seeds=(0, 1), iterations=200, eval_every=10, eval_rollouts=100,
+    imitation_steps=20_000, imitation_chunk_steps=1_000, data=DataConfig(num_demos=400), env=KitchenConfig(),
+    rrf=RRFConfig(npg=NPGConfig(delta=0.05)))
+PRESETS: dict[str, CompareConfig] = {
+    "tiny": CompareConfig(),
+    "paper": _PAPER,
+    "ablations": dataclasses.replace(_PAPER, methods=ABLATIONS),
+}
+
+
+def goal_names(config: CompareConfig) -> list[tuple[str, ...]]:
+    names = [G.parse_goal(g) for g in config.goals] if config.goals else [tuple(g) for g in G.EVAL_GOALS]
+    return names[: config.num_goals] if config.num_goals else names
+
+
+def validate(config: CompareConfig) -> None:
+    """Every check that needs no compile (ValueError / FileNotFoundError, one line)."""
+    req = common.require
+    valid = ", ".join(METHODS)
+    bad = [m for m in config.methods if m not in METHODS]
+    req(not bad, f"unknown method(s) {', '.join(bad)}; valid methods: {valid}")
+    req(bool(config.methods), f"no methods given; valid methods: {valid}")
+    req(len(set(config.methods)) == len(config.methods), f"methods repeat: {', '.join(config.methods)}")
+    req(bool(config.seeds) and len(set(config.seeds)) == len(config.seeds),
+        f"--seeds must be distinct and not empty, got {config.seeds}")
+    req(config.num_goals >= 0, f"--num-goals must be >= 0, got {config.num_goals}")
+    names = goal_names(config)
+    req(bool(names) and len(set(names)) == len(names), f"goals empty or repeated: {names}")
+    for name in ("iterations", "eval_every", "eval_rollouts", "imitation_steps", "imitation_chunk_steps",
+                 "hiro_period"):
+        req(getattr(config, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(config, name)}")
+    req(config.iterations % config.eval_every == 0,
+        f"--iterations ({config.iterations}) must be a multiple of --eval-every ({config.eval_every})")
+    req(config.oracle_threshold > 0, f"--oracle-threshold must be > 0, got {config.oracle_threshold}")
+    req(config.flat_reward in BL.GOAL_REWARDS,
+        f"--flat-reward must be one of {', '.join(BL.GOAL_REWARDS)}, got {config.flat_reward!r}")
+    req(config.hiro_low_reward in LOW_REWARDS,
+        f"--hiro-low-reward must be one of {', '.join(LOW_REWARDS)}, got {config.hiro_low_reward!r}")
+    req(config.env.episode_length >= config.rrf.num_steps,
+        f"--env.episode-length ({config.env.episode_length}) must be >= --num-steps ({config.rrf.num_steps})")
+    windows = [METHODS[m].window for m in config.methods if METHODS[m].window] + [config.data.w_low]
+    req(max(windows) <= config.data.w_high,
+        f"W_l up to {max(windows)} needs --data.w-high >= it, got {config.data.w_high}")
+    if any(METHODS[m].variant == "iril" for m in config.methods):
+        req(config.rrf.iril_capacity >= config.rrf.num_rollouts,
+            f"--iril-capacity ({config.rrf.iril_capacity}) must be >= --num-rollouts ({config.rrf.num_rollouts})")
+    if config.data.dataset and not Path(config.data.dataset).exists():
+        raise FileNotFoundError(f"--data.dataset {config.data.dataset} does not exist")
+
+
+def output_stem(config: CompareConfig) -> str:
+    if config.tag:
+        return f"compare_{config.tag}"
+    fields = {k: v for k, v in common.to_jsonable(config).items() if k not in _VOLATILE}
+    return f"compare_{common.config_hash(fields, length=8)}"
+
+
+# --------------------------------------------------------------------------------------------- runners
+
+
+@dataclasses.dataclass
+class Runner:
+    """One method on K goals and one seed.
+
+    Attributes:
+      states: training states [K] (None: nothing is trained).
+      iteration: one goal's (state, key) -> (state, metrics), or None.
+      policy: states -> what `rollout` acts with, [K] leading axis.
+      rollout: (policy of one goal, key, goal [R]) -> deterministic `Rollout`.
+      train_success: the metric of the training rollouts' success.
+      info: what to report about the run (e.g. the oracle period).
+    """
+
+    states: Any
+    iteration: Callable | None
+    policy: Callable
+    rollout: Callable
+    train_success: str = ""
+    info: dict = dataclasses.field(default_factory=dict)
+
+
+class Context:
+    """What the runners share within one `main`: env, goals, data, and the imitation initialisations."""
+
+    def __init__(self, config: CompareConfig, env: Any, goals: G.Goal, relay, play, log=print):
+        self.config, self.env, self.goals, self.play, self.log = config, env, goals, play, log
+        self._relay = {config.data.w_low: relay}
+        self._imitation: dict = {}
+        self.programs: dict = {}  # method -> (jitted chunk or None, jitted evaluation), shared by the seeds
+
+    def relay(self, w_low: int | None = None):
+        w = self.config.data.w_low if w_low is None else w_low
+        if w not in self._relay:
+            p = self.play
+            self._relay[w] = make_relay_data(p.states, p.actions, p.lengths, w_low=w, w_high=self.config.data.w_high)
+        return self._relay[w]
+
+    def imitation(self, method: str, seed: int, w_low: int | None = None):
+        """The imitation policy of (method, seed, W_l), trained on first use."""
+        key = (method, seed, self.config.data.w_low if w_low is None else w_low)
+        if key not in self._imitation:
+            c = self.config
+            t0 = time.time()
+            k = jax.random.fold_in(jax.random.PRNGKey(seed), 11)
+            if method == "oracle":
+                data = BL.make_oracle_data(self.relay(w_low), c.oracle_threshold)
+                init, train_chunk = BL.make_oracle_ril(c.ril, c.policy)
+                chunk = jax.jit(train_chunk, static_argnames="num_steps", donate_argnums=0)
+                k_init, k_train = jax.random.split(k)
+                state, done = jax.jit(init)(k_init, data), 0
+                while done < c.imitation_steps:
+                    n = min(c.imitation_chunk_steps, c.imitation_steps - done)
+                    state, _ = chunk(state, data, jax.random.fold_in(k_train, done), num_steps=n)
+                    done += n
+                self._imitation[key] = (state.params, data)
+            else:
+                params, _ = train_imitation(dataclasses.replace(c.ril, method=method), c.policy, self.relay(w_low), k,
+                                            c.imitation_steps, c.imitation_chunk_steps, progress=c.progress)
+                self._imitation[key] = params
+            self.log(f"imitation {method} (seed {seed}, W_l {key[2]}): {time.time() - t0:.0f}s")
+        return self._imitation[key]
+
+
+def _stack_inits(init, key: jax.Array, goals: G.Goal, *args) -> Any:
+    """K states init(fold_in(key, k), *args, goal=goal k), stacked (as multigoal.init_goals)."""
+    k = goals.state.shape[0]
+    return MG.stack_trees([init(jax.random.fold_in(key, i), *args, goal=MG.index_tree(goals, i)) for i in range(k)])
+
+
+def build_runner(name: str, ctx: Context, seed: int) -> Runner:
+    """The `Runner` of method `name` for one seed (trains its imitation initialisation if not done yet)."""
+    m, c, env = METHODS[name], ctx.config, ctx.env
+    t_len = c.rrf.num_steps
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+
+    def hierarchical(h):
+        return lambda p, k, g: hierarchical_rollout(env, p, k, g, t_len, h, deterministic=True)
+
+    if m.kind in ("rpl", "oracle"):
+        h = m.window or c.rrf.high_period
+        low_reward = m.low_reward or c.rrf.low_reward
+        if m.kind == "oracle":
+            params, odata = ctx.imitation("oracle", seed)
+            h = BL.oracle_period(odata, t_len)
+            relay = None
+        else:
+            params, relay = ctx.imitation("ril", seed, m.window), ctx.relay(m.window)
+        rrf_config = dataclasses.replace(c.rrf, variant=m.variant, finetune="low", low_reward=low_reward,
+                                         high_period=h, w_low=None, w_high=None)
+        init, iteration = make_rrf(env, rrf_config)
+        states = _stack_inits(init, key, ctx.goals, params, relay if rrf_config.uses_demos else None)
+        return Runner(states, iteration, lambda s: s.params, hierarchical(h), "rrf/success",
+                      {"high_period": h})
+    if m.kind == "flat":
+        params = ctx.imitation(m.imitation, seed)
+        flat_config = BL.FlatConfig(variant=m.variant, relabel=m.relabel, reward=c.flat_reward, eps=c.rrf.eps,
+                                    num_rollouts=c.rrf.num_rollouts, num_steps=t_len, npg=c.rrf.npg,
+                                    demo_batch_size=c.rrf.demo_batch_size)
+        init, iteration = BL.make_flat_finetune(env, flat_config)
+        relay = ctx.relay() if m.variant == "dapg" else None
+        states = _stack_inits(init, key, ctx.goals, params, relay)
+        return Runner(states, iteration, lambda s: s.params,
+                      lambda p, k, g: flat_rollout(env, p, k, g, t_len, deterministic=True), "flat/success")
+    if m.kind == "hrl":
+        h = c.hiro_period if m.relative_goals else c.rrf.high_period
+        if m.imitation:
+            params = BL.pretrain_low_params(jax.random.fold_in(key, 7), ctx.imitation(m.imitation, seed))
+        else:
+            params = init_hierarchical(jax.random.fold_in(key, 7), c.policy)
+        hrl_config = BL.HRLConfig(relative_goals=m.relative_goals, finetune=m.finetune,
+                                  low_reward=c.hiro_low_reward if m.relative_goals else c.rrf.low_reward,
+                                  high_reward=c.rrf.high_reward, eps=c.rrf.eps, num_rollouts=c.rrf.num_rollouts,
+                                  num_steps=t_len, high_period=h, npg=c.rrf.npg, npg_high=c.rrf.npg_high)
+        init, iteration = BL.make_hrl(env, hrl_config)
+        states = _stack_inits(init, key, ctx.goals, params)
+        rel = m.relative_goals
+        return Runner(states, iteration, lambda s: s.params,
+                      lambda p, k, g: BL.hrl_rollout(env, p, k, g, t_len, h, rel, deterministic=True),
+                      "hrl/success", {"high_period": h})
+    if m.kind == "nearest":
+        relay = ctx.relay()
+        actions, index = jax.jit(jax.vmap(lambda g: BL.nearest_neighbour_actions(relay, g)))(ctx.goals)
+        return Runner(None, None, lambda s: actions,
+                      lambda a, k, g: BL.replay_rollout(env, a, k, g, t_len), "",
+                      {"demos": [int(i) for i in np.asarray(index)]})
+    raise ValueError(f"unknown method kind {m.kind!r}")
+
+
+def make_goal_eval(rollout: Callable, num_rollouts: int) -> Callable:
+    """Jitted (policies [K], goals [K], key) -> {"eval/success", "eval/success_ever", "eval/step_completion"} [K]."""
+    def one(policy, goal, key):
+        ro = rollout(policy, key, jax.tree.map(lambda x: jnp.broadcast_to(x, (num_rollouts,) + x.shape), goal))
+        out = BL.episode_metrics(ro, "eval")
+        return {k: out[k] for k in ("eval/success", "eval/success_ever", "eval/step_completion")}
+
+    return jax.jit(lambda p, g, k: jax.vmap(one)(p, g, jax.random.split(k, g.state.shape[0])))
+
+
+def run_method(name: str, ctx: Context, seed: int) -> dict:
+    """Fine-tune (or just evaluate) one method on every goal for one seed: its curves, [K, P] / [K, I]."""
+    c = ctx.config
+    t0 = time.time()
+    runner = build_runner(name, ctx, seed)
+    # A method's programs depend on its settings only (the seed is in the states and keys), so every seed after
+    # the first reuses the first one's jitted chunk and evaluation: no retrace, no recompile.
+    if name not in ctx.programs:
+        chunk = None
+        if runner.iteration is not None:
+            chunk = jax.jit(make_chunk(MG.make_goal_batched(runner.iteration), c.eval_every), donate_argnums=0)
+        ctx.programs[name] = (chunk, make_goal_eval(runner.rollout, c.eval_rollouts))
+    chunk, evaluate = ctx.programs[name]
+    eval_root = jax.random.fold_in(jax.random.PRNGKey(seed), 0x5EED)  # the same keys for every method
+
+    def eval_at(point: int, states) -> dict:
+        host = jax.device_get(evaluate(runner.policy(states), ctx.goals, jax.random.fold_in(eval_root, point)))
+        return {k.split("/")[1]: np.asarray(v, np.float64) for k, v in host.items()}
+
+    points = list(range(0, c.iterations + 1, c.eval_every))
+    evals = [eval_at(0, runner.states)]
+    train = []
+    if chunk is not None:
+        ds = DriverState(rrf=runner.states, key=jax.random.fold_in(jax.random.PRNGKey(seed), 2))
+        bar = common.Progress(c.iterations, desc=f"{name} seed {seed}", disable=not c.progress)
+        for point in points[1:]:
+            ds, metrics = chunk(ds)
+            train.append(np.asarray(jax.device_get(metrics[runner.train_success]), np.float64))  # [C, K]
+            evals.append(eval_at(point, ds.rrf))
+            bar.update(c.eval_every, {"eval/success": float(evals[-1]["success"].mean())})
+        bar.close()
+    else:
+        evals += [eval_at(p, None) for p in points[1:]]
+    curves = {k: np.stack([e[k] for e in evals], axis=1) for k in evals[0]}  # [K, P]
+    curves["train_success"] = (np.concatenate(train, axis=0).T if train
+                               else np.full((len(ctx.goals.state), 0), np.nan))  # [K, I]
+    return {"points": points, "curves": curves, "seconds": time.time() - t0, "info": runner.info}
+
+
+# --------------------------------------------------------------------------------------------- reports
+
+
+def aggregate(per_seed: list[dict]) -> dict:
+    """Runs of one method over seeds -> curves [S K, P] and mean / std over goals x seeds."""
+    out = {"points": per_seed[0]["points"], "seconds": float(sum(r["seconds"] for r in per_seed)),
+           "info": [r["info"] for r in per_seed]}
+    for k in ("success", "success_ever", "step_completion", "train_success"):
+        runs = np.concatenate([r["curves"][k] for r in per_seed], axis=0)
+        out[k] = runs
+        out[f"{k}_mean"] = runs.mean(axis=0) if runs.size else np.zeros(runs.shape[1])
+        out[f"{k}_std"] = runs.std(axis=0) if runs.size else np.zeros(runs.shape[1])
+    return out
+
+
+def format_table(results: dict[str, dict], info: dict) -> str:
+    lines = [f"# {info['title']}", "",
+             ("| method | success at iteration 0 | final success | best success | final step completion | "
+              "last training success | seconds |"), "|---|---|---|---|---|---|---|"]
+
+    def pm(r, k, i, scale=100.0, unit=" %"):
+        return f"{scale * r[f'{k}_mean'][i]:.1f} +- {scale * r[f'{k}_std'][i]:.1f}{unit}"
+
+    for name, r in results.items():
+        best = int(np.argmax(r["success_mean"]))
+        train = (f"{100 * r['train_success_mean'][-1]:.1f} %" if r["train_success"].shape[1] else "-")
+        lines.append(f"| {METHODS[name].label} (`{name}`) | {pm(r, 'success', 0)} | {pm(r, 'success', -1)} | "
+                     f"{100 * r['success_mean'][best]:.1f} % (it. {r['points'][best]}) | "
+                     f"{pm(r, 'step_completion', -1, 1.0, '')} | {train} | {r['seconds']:.0f} |")
+    seeds = ", ".join(map(str, info["seeds"]))
+    lines += ["", (f"- {info['num_goals']} goals x {len(info['seeds'])} seeds ({seeds}); mean +- std over goals x "
+                   "seeds; success: every goal element done at the last step of an evaluation episode "
+                   f"({info['eval_rollouts']} worlds per goal, policy means; the same evaluation keys for every "
+                   "method)"),
+              (f"- fine-tuning budget per goal: {info['iterations']} iterations x {info['num_rollouts']} rollouts x "
+               f"{info['num_steps']} steps; imitation: {info['imitation_steps']} Adam steps"),
+              f"- goals: {'; '.join(info['goals'])}",
+              f"- data: {info['data_version']} ({info['num_demos']} demos); device {info['device']}",
+              f"- commit {info['commit']}", f"- command: `{info['command']}`", ""]
+    return "\n".join(lines)
+
+
+def plot(results: dict[str, dict], info: dict, path: Path) -> None:
+    """Success and step completion vs iteration, mean +- std over goals x seeds, command and commit below."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), squeeze=False)
+    for ax, (key, ylabel) in zip(axes[0], (("success", "success rate"), ("step_completion", "step completion"))):
+        for name, r in results.items():
+            x, mean, std = np.asarray(r["points"]), r[f"{key}_mean"], r[f"{key}_std"]
+            (line,) = ax.plot(x, mean, marker="o" if len(x) < 30 else None, label=name)
+            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        ax.set_xlabel("iteration")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(info["title"], fontsize=10)
+    footer = textwrap.fill(f"commit {info['commit']}  |  {info['command']}", width=190)
+    fig.text(0.01, 0.01, footer, fontsize=6, family="monospace")
+    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    common.atomic_write_bytes(path, buf.getvalue())
+
+
+def main(config: CompareConfig, env: Any = None) -> dict:
+    """Runs the comparison; `env` replaces KitchenEnv(config.env) (any env of the same protocol; tests)."""
+    validate(config)
+    t_start = time.time()
+    log = print
+    common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
+    names = goal_names(config)
+    relay, play, version, _ = load_relay_data(config.data, log=log)
+    env = KitchenEnv(config.env) if env is None else env
+    goals = G.stack_goals([G.make_goal(g) for g in names])
+    ctx = Context(config, env, goals, relay, play, log=log)
+    results = {}
+    for name in config.methods:
+        results[name] = aggregate([run_method(name, ctx, seed) for seed in config.seeds])
+        r = results[name]
+        log(f"{name}: success {100 * r['success_mean'][0]:.1f} % -> {100 * r['success_mean'][-1]:.1f} % "
+            f"({r['seconds']:.0f}s)")
+    info = {"title": f"RPL vs baselines: {len(config.methods)} methods, {len(names)} goals, "
+                     f"{len(config.seeds)} seeds",
+            "command": common.command_line(), "commit": _git_commit(), "seeds": list(config.seeds),
+            "num_goals": len(names), "goals": [", ".join(g) for g in names], "iterations": config.iterations,
+            "num_rollouts": config.rrf.num_rollouts, "num_steps": config.rrf.num_steps,
+            "eval_rollouts": config.eval_rollouts, "imitation_steps": config.imitation_steps,
+            "data_version": version, "num_demos": play.num, "device": jax.devices()[0].device_kind,
+            "seconds": time.time() - t_start}
+    out = Path(config.out_dir)
+    stem = output_stem(config)
+    paths = {"md": out / f"{stem}.md", "png": out / f"{stem}.png", "json": out / f"{stem}.json"}
+    text = format_table(results, info)
+    common.atomic_write_text(paths["md"], text)
+    plot(results, info, paths["png"])
+    common.write_json(paths["json"], {"info": info, "config": common.to_jsonable(config),
+                                      "methods": {k: {"label": METHODS[k].label, **v} for k, v in results.items()}})
+    log(text)
+    log(f"wrote {paths['md']}, {paths['png']} and {paths['json']}")
+    return {"results": results, "info": info, "paths": {k: str(v) for k, v in paths.items()}}
+
+
+def cli(args: list[str] | None = None):
+    """`--preset NAME` picks the defaults (tiny), every other flag overrides them."""
+    args = sys.argv[1:] if args is None else list(args)
+    try:
+        preset, rest = common.split_preset(args, PRESETS, "tiny")
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    description = (f"RPL vs the fine-tuning baselines (preset {preset}; --preset {'|'.join(PRESETS)}). "
+                   f"Methods: {', '.join(METHODS)}.")
+    return common.run_cli(main, CompareConfig, validate, args=rest, default=PRESETS[preset], description=description)
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,170 @@
+"""experiments.compare on the toy env: a 3-method smoke run (imitation -> fine-tuning / replay -> curves, table, PNG),
+every method's runner built and traced (no compile), and one-line errors before any compile."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from test_rollout import ToyKitchen
+
+from experiments import compare
+from rpl_jax import baselines as BL
+from rpl_jax import goals as G
+from rpl_jax import multigoal as MG
+from rpl_jax.networks import init_hierarchical, init_policy
+from rpl_jax.play_data import PlayData, save_play_data
+from rpl_jax.rrf import RRFConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+GOALS = ("microwave,kettle", "light,slider")
+
+
+def _dataset(path: Path) -> Path:
+    """8 synthetic 30-step demos (random walks near the initial pose) in the play-data format."""
+    rng = np.random.default_rng(0)
+    n, t = 8, 30
+    states = np.asarray(G.INIT_QPOS, np.float32) + np.cumsum(0.03 * rng.standard_normal((n, t, 30)), 1)
+    actions = rng.uniform(-1, 1, (n, t, 9)).astype(np.float32)
+    data = PlayData(states=states.astype(np.float32), actions=actions, lengths=np.full(n, t, np.int32),
+                    sequences=tuple(G.SEQUENCES[i] for i in range(n)), generator="test-synthetic", seed=0)
+    save_play_data(path, data)
+    return path
+
+
+def _config(tmp: Path, **kw) -> compare.CompareConfig:
+    fields = {
+        "methods": ("rpl_npg", "pretrain_low", "nearest"), "goals": GOALS, "num_goals": 0, "seeds": (0, 1),
+        "iterations": 2, "eval_every": 1, "eval_rollouts": 2, "imitation_steps": 20, "imitation_chunk_steps": 10,
+        "hiro_period": 4, "tag": "smoke", "out_dir": str(tmp / "results"), "progress": False,
+        "data": compare.DataConfig(dataset=str(_dataset(tmp / "play.npz")), cache_dir=str(tmp / "cache"), w_low=10,
+                                   w_high=30),
+        "rrf": RRFConfig(num_rollouts=2, num_steps=12, high_period=4, demo_batch_size=8, iril_capacity=2),
+    }
+    fields.update(kw)
+    return dataclasses.replace(compare.PRESETS["tiny"], **fields)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("compare")
+    mp = pytest.MonkeyPatch()
+    mp.setattr(compare, "_git_commit", lambda: "abc1234")  # no git in tests
+    calls = []
+    train = compare.train_imitation
+    mp.setattr(compare, "train_imitation", lambda cfg, *a, **k: calls.append(cfg.method) or train(cfg, *a, **k))
+    try:
+        report = compare.main(_config(tmp), env=ToyKitchen())
+    finally:
+        mp.undo()
+    return tmp, report, calls
+
+
+def test_smoke_run_writes_curves_table_and_png(smoke):
+    tmp, report, _ = smoke
+    out = tmp / "results"
+    md, png, js = (out / f"compare_smoke.{ext}" for ext in ("md", "png", "json"))
+    assert report["paths"] == {"md": str(md), "png": str(png), "json": str(js)}
+    text = md.read_text()
+    for name in ("rpl_npg", "pretrain_low", "nearest"):
+        assert f"(`{name}`)" in text
+    assert "commit abc1234" in text and "command: `" in text and "2 goals x 2 seeds" in text
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    saved = json.loads(js.read_text())
+    assert saved["info"]["commit"] == "abc1234" and saved["info"]["command"]
+    for name, r in saved["methods"].items():
+        assert r["points"] == [0, 1, 2]
+        for k in ("success", "success_ever", "step_completion"):
+            arr = np.asarray(r[k])
+            assert arr.shape == (4, 3), (name, k, arr.shape)  # [goals x seeds, evaluation points]
+            assert np.all((arr >= 0) & (arr <= (1 if "success" in k else 4)))
+            np.testing.assert_allclose(r[f"{k}_mean"], arr.mean(0))
+            np.testing.assert_allclose(r[f"{k}_std"], arr.std(0))
+        assert np.asarray(r["train_success"]).shape == ((4, 2) if name != "nearest" else (4, 0))
+    assert saved["methods"]["rpl_npg"]["info"][0] == {"high_period": 4}
+    assert len(saved["methods"]["nearest"]["info"][0]["demos"]) == 2
+
+
+def test_smoke_run_shares_the_imitation_between_methods(smoke):
+    # rpl_npg and pretrain_low start from the same RIL policy: one RIL per seed, none for nearest neighbour.
+    _, report, calls = smoke
+    assert calls == ["ril", "ril"]
+    assert set(report["results"]) == {"rpl_npg", "pretrain_low", "nearest"}
+
+
+def _fake_imitation(ctx):
+    """Context.imitation without training (the runners only need the policies' shapes)."""
+    c = ctx.config
+
+    def imitation(method, seed, w_low=None):
+        key = jax.random.PRNGKey(seed)
+        if method == "oracle":
+            return init_hierarchical(key, c.policy), BL.make_oracle_data(ctx.relay(w_low), c.oracle_threshold)
+        if method == "ril":
+            return init_hierarchical(key, c.policy)
+        return init_policy(key, c.policy)
+
+    return imitation
+
+
+def test_every_method_builds_and_its_iteration_traces(tmp_path):
+    config = _config(tmp_path, methods=tuple(compare.METHODS), data=compare.DataConfig(
+        dataset=str(_dataset(tmp_path / "play.npz")), cache_dir=str(tmp_path / "cache"), w_low=10, w_high=130))
+    compare.validate(config)
+    from experiments.imitation import load_relay_data
+
+    relay, play, _, _ = load_relay_data(config.data, log=lambda *_: None)
+    env = ToyKitchen()
+    goals = G.stack_goals([G.make_goal(g) for g in GOALS])
+    ctx = compare.Context(config, env, goals, relay, play, log=lambda *_: None)
+    ctx.imitation = _fake_imitation(ctx)
+    # rpl_npg and pretrain_low run in the smoke test; the ablations differ from rpl_npg in settings only.
+    traced = {"rpl_dapg", "rpl_iril", "bc_npg", "dapg_gcbc", "oracle", "hiro"}
+    for name in compare.METHODS:
+        runner = compare.build_runner(name, ctx, seed=0)
+        policy = runner.policy(runner.states)
+        one = jax.tree.map(lambda x: x[0], policy)
+        goal = jax.tree.map(lambda x: np.broadcast_to(x[0], (2,) + x.shape[1:]), goals)
+        ro = jax.eval_shape(runner.rollout, one, jax.random.PRNGKey(0), goal)
+        assert ro.states.shape == (13, 2, 30), name
+        if name in traced:
+            states, metrics = jax.eval_shape(MG.make_goal_batched(runner.iteration), runner.states,
+                                             jax.random.PRNGKey(0))
+            assert metrics[runner.train_success].shape == (2,), name
+            assert jax.tree.structure(states) == jax.tree.structure(runner.states), name
+    assert compare.build_runner("oracle", ctx, 0).info["high_period"] >= 1
+    assert compare.build_runner("rpl_w60", ctx, 0).info["high_period"] == 60
+    assert compare.build_runner("hiro", ctx, 0).info["high_period"] == 4
+
+
+@pytest.mark.parametrize("change, needle", [
+    ({"methods": ("rpl_npg", "ppo")}, "unknown method(s) ppo; valid methods: rpl_npg, rpl_dapg"),
+    ({"methods": ()}, "no methods given"),
+    ({"methods": ("hiro", "hiro")}, "methods repeat"),
+    ({"iterations": 3, "eval_every": 2}, "must be a multiple of --eval-every"),
+    ({"methods": ("rpl_w60",)}, "W_l up to 60 needs --data.w-high >= it"),
+    ({"flat_reward": "dense"}, "--flat-reward must be one of sparse"),
+    ({"seeds": ()}, "--seeds must be distinct"),
+    ({"goals": ("microwave,lamp",)}, "unknown kitchen element 'lamp'"),
+])
+def test_validate_errors(tmp_path, change, needle):
+    with pytest.raises(ValueError, match=None) as err:
+        compare.validate(_config(tmp_path, **change))
+    assert needle in str(err.value), str(err.value)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--methods", "rpl_npg", "ppo"], "valid methods: rpl_npg, rpl_dapg, rpl_iril, bc_npg"),
+    (["--preset", "huge"], "valid presets: tiny, paper, ablations"),
+])
+def test_cli_errors_are_one_line_exit_2(args, needle, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "experiments.compare", *args, "--out-dir", str(tmp_path / "r")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    err = [ln for ln in proc.stderr.strip().splitlines() if "warp" not in ln.lower()]
+    assert len(err) == 1 and err[0].startswith("error:") and needle in err[0], proc.stderr
+    assert not (tmp_path / "r").exists()
