@@ -5,3 +5,28 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+
+# A persistent JAX compilation cache for the whole session and the subprocesses it starts (they inherit the
+# environment): a program compiled once (the MJX rollouts take minutes on a CPU) is loaded, not recompiled,
+# by a later identical compile, e.g. the --resume run of test_experiments.py, and by the next pytest session.
+# It lives in pytest's cache directory (.pytest_cache/d/jax_compilation_cache; `pytest --cache-clear` or
+# RPL_NO_COMPILATION_CACHE=1 for a cold run); a JAX_COMPILATION_CACHE_DIR set outside wins.
+if not os.environ.get("RPL_NO_COMPILATION_CACHE") and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    from pathlib import Path as _Path
+
+    _JAX_CACHE = _Path(__file__).resolve().parent.parent / ".pytest_cache" / "d" / "jax_compilation_cache"
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(_JAX_CACHE)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+
+
+def pytest_configure(config):
+    """Apply the cache settings above even if something imported JAX before this conftest."""
+    cache_dir = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if not cache_dir or os.environ.get("RPL_NO_COMPILATION_CACHE"):
+        return
+    import jax
+
+    os.makedirs(cache_dir, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", cache_dir)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")))

@@ -1,0 +1,731 @@
+"""Host-side plumbing shared by the experiment CLIs: checkpoints, logs, plots, videos, the play-data cache.
+
+Everything here touches files; `rpl_jax` stays pure computation (STYLE.md).
+
+Checkpoints (Brax layout). A run directory holds `{step:012d}/` checkpoints written by orbax's
+`CheckpointManager`: each has the items
+  policy/      the policy pytree (`HierarchicalParams` or a flat `PolicyParams`), orbax StandardSave;
+  meta/        JSON: {"kind": "hierarchical"|"flat", "policy_config": PolicyConfig fields, ...}, so that
+               the checkpoint alone rebuilds the policy (`load_policy`);
+  train_state/ optional: the whole training state (the driver's, PRNG key included) for `--resume`.
+Orbax writes each checkpoint into a temporary directory and renames it only once all items are
+committed, so a kill -9 at any moment leaves the previous checkpoints intact; an unfinished temporary
+directory (`<step>.orbax-checkpoint-tmp*`) is ignored by `latest_step` and `load_policy`, and deleted when the
+next `Checkpointer` opens the directory. `max_to_keep` keeps the last N.
+
+Other files (JSON, Markdown, PNG, play-data cache) are written to a temporary name and `os.replace`d,
+so a reader never sees half a file. `metrics.jsonl` rows are appended and flushed one line at a time.
+
+Importing this module (every experiment does, before anything runs on a device) turns XLA's CPU fusion
+emitters off (`XLA_FLAGS=--xla_cpu_use_fusion_emitters=false`, ~100x faster MJX kinematics on CPU; no effect
+on GPU) unless XLA_FLAGS already says otherwise. `enable_compilation_cache` turns on JAX's persistent
+compilation cache, so that a resumed or repeated run loads its compiled programs instead of recompiling.
+
+Videos are rendered in a child process (`python -m experiments.common render ...`) with the first of
+MUJOCO_GL = egl, osmesa, glfw that a probe finds working: MuJoCo fixes its GL backend at import, and a
+broken GL stack can abort a process, which must not take a training run with it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+def _jaxlib_has_fusion_emitter_flag() -> bool:
+    """jaxlib 0.11 dropped --xla_cpu_use_fusion_emitters and aborts on unknown XLA flags (the GPU image has it)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        major, minor = (int(x) for x in version("jaxlib").split(".")[:2])
+    except (PackageNotFoundError, ValueError):
+        return False
+    return (major, minor) < (0, 11)
+
+
+if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", "") and _jaxlib_has_fusion_emitter_flag():
+    # Read when the XLA backend starts (first device use), so this must run before any computation.
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rpl_jax.networks import (
+    HierarchicalParams,
+    PolicyConfig,
+    PolicyParams,
+    init_hierarchical,
+    init_policy,
+)
+
+GL_BACKENDS = ("egl", "osmesa", "glfw")
+_POLICY_KINDS = ("hierarchical", "flat")
+DEFAULT_CACHE = Path(os.environ.get("RPL_CACHE", Path.home() / ".cache" / "rpl_jax"))
+
+
+# ----------------------------------------------------------------------------------------------- files
+
+
+def _umask_mode() -> int:
+    """0o666 minus the process umask: the mode `open()` would give a new file (mkstemp gives 0o600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write `data` to `path` through a temporary file in the same directory and an atomic rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, _umask_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    atomic_write_text(path, json.dumps(to_jsonable(obj), indent=1, sort_keys=False) + "\n")
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Dataclasses, numpy/jax scalars and arrays, tuples and paths -> plain JSON types."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Mapping):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, (np.ndarray, jax.Array)):
+        arr = np.asarray(obj)
+        return arr.item() if arr.ndim == 0 else arr.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def config_hash(*objs: Any, length: int = 12) -> str:
+    """A short stable hash of configs (dataclasses or JSON-able values), for cache keys."""
+    text = json.dumps([to_jsonable(o) for o in objs], sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:length]
+
+
+def command_line() -> str:
+    """The command that started this process, as one could retype it."""
+    import shlex
+
+    module = sys.modules["__main__"].__spec__
+    head = ["python", "-m", module.name] if module is not None else ["python", sys.argv[0]]
+    return " ".join(shlex.quote(a) for a in head + sys.argv[1:])
+
+
+def enable_compilation_cache(directory: str | Path, min_compile_secs: float = 1.0) -> str:
+    """Turn on JAX's persistent compilation cache in `directory` (unless one is configured already, e.g. by
+    JAX_COMPILATION_CACHE_DIR or a test harness): a second run of the same program, a --resume after a kill
+    included, then loads the compiled executables (the MJX rollouts take minutes to compile on a CPU).
+    Set RPL_NO_COMPILATION_CACHE=1 to leave it off. Returns the directory in use ("" when off)."""
+    if os.environ.get("RPL_NO_COMPILATION_CACHE"):
+        return ""
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return str(current)
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_secs))
+    return str(directory)
+
+
+# --------------------------------------------------------------------------------------------- metrics
+
+
+def append_metrics(path: str | Path, row: Mapping[str, Any]) -> None:
+    """Append one JSON line (flushed and fsynced, so a killed run loses at most the line being written)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        f.write(json.dumps(to_jsonable(row)) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_metrics(path: str | Path) -> list[dict]:
+    """All complete rows of a metrics.jsonl (a torn last line, from a kill mid-write, is skipped)."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+def truncate_metrics(path: str | Path, max_step: int, key: str = "step") -> None:
+    """Drop rows past `max_step` (logged after the checkpoint a resumed run restarts from)."""
+    path = Path(path)
+    if path.exists():
+        rows = [r for r in read_metrics(path) if r.get(key, -1) <= max_step]
+        atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in rows))
+
+
+def scalars(metrics: Mapping[str, Any]) -> dict[str, float]:
+    """Device metrics (scalars, or per-goal vectors averaged) -> host floats, one transfer."""
+    host = jax.device_get(dict(metrics))
+    return {k: float(np.mean(v)) for k, v in host.items()}
+
+
+class Progress:
+    """A tqdm bar over iterations whose postfix shows success rate and step completion."""
+
+    def __init__(self, total: int, desc: str, initial: int = 0, disable: bool = False):
+        from tqdm import tqdm
+
+        self._bar = tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True, disable=disable,
+                         file=sys.stderr)
+
+    def update(self, n: int, metrics: Mapping[str, float]) -> None:
+        post = {}
+        for name, short in (("success", "succ"), ("step_completion", "steps")):
+            keys = [k for k in metrics if k.endswith(name)]
+            # Evaluation numbers, when present, are the ones to show; training-rollout ones otherwise.
+            keys.sort(key=lambda k: not k.startswith("eval/"))
+            if keys:
+                post[short] = f"{metrics[keys[0]]:.3f}"
+        self._bar.set_postfix(post, refresh=False)
+        self._bar.update(n)
+
+    def close(self) -> None:
+        self._bar.close()
+
+
+def plot_curves(rows: Sequence[Mapping[str, Any]], keys: Sequence[str], path: str | Path,
+                x: str = "step", title: str = "") -> list[str]:
+    """Learning curves of `keys` (one panel each) against `x` as a PNG; returns the keys plotted."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [k for k in keys if any(k in r for r in rows)]
+    if not keys:
+        return []
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.2), squeeze=False)
+    for ax, k in zip(axes[0], keys):
+        pts = [(r[x], r[k]) for r in rows if k in r and x in r]
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o" if len(pts) < 30 else None)
+        ax.set_xlabel(x)
+        ax.set_title(k)
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=100)
+        os.chmod(tmp, _umask_mode())
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        Path(tmp).unlink(missing_ok=True)
+    return keys
+
+
+# ------------------------------------------------------------------------------------------ checkpoints
+
+
+def _ocp():
+    import orbax.checkpoint as ocp
+
+    return ocp
+
+
+def _is_key(x: Any) -> bool:
+    return isinstance(x, jax.Array | jax.ShapeDtypeStruct) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _keys_to_data(tree: Any) -> Any:
+    """Typed PRNG keys -> their uint32 data (orbax stores plain arrays)."""
+    def conv(x):
+        if not _is_key(x):
+            return x
+        if isinstance(x, jax.ShapeDtypeStruct):
+            return jax.eval_shape(jax.random.key_data, x)
+        return jax.random.key_data(x)
+
+    return jax.tree.map(conv, tree)
+
+
+def _data_to_keys(restored: Any, template: Any) -> Any:
+    def conv(r, t):
+        return jax.random.wrap_key_data(r, impl=jax.random.key_impl(t)) if _is_key(t) else r
+
+    return jax.tree.map(conv, restored, template)
+
+
+def _uncommitted(tree: Any) -> Any:
+    """Restored arrays -> uncommitted default-device arrays, like freshly computed ones. Orbax returns arrays
+    committed to a device; jit lowers those with sharding annotations, i.e. to a different program than the
+    one a fresh run compiled, which costs a full recompile (and misses the persistent compilation cache)."""
+    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), tree)
+
+
+def _abstract(tree: Any) -> Any:
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype) if not _is_key(x) else x, tree)
+
+
+def policy_kind(params: Any) -> str:
+    if isinstance(params, HierarchicalParams):
+        return "hierarchical"
+    if isinstance(params, PolicyParams):
+        return "flat"
+    raise TypeError(f"expected HierarchicalParams or PolicyParams, got {type(params).__name__}")
+
+
+def policy_meta(params: Any, **extra: Any) -> dict:
+    """The JSON that rebuilds `params`' structure: kind and the (low-level / flat) PolicyConfig."""
+    config = params.low.config if isinstance(params, HierarchicalParams) else params.config
+    return {"kind": policy_kind(params), "policy_config": to_jsonable(config), **to_jsonable(extra)}
+
+
+def policy_template(meta: Mapping[str, Any]) -> Any:
+    """Abstract (shape-only) policy pytree described by a checkpoint's meta JSON."""
+    kind = meta.get("kind")
+    if kind not in _POLICY_KINDS:
+        raise ValueError(f"checkpoint meta has kind {kind!r}; expected one of {list(_POLICY_KINDS)}")
+    fields = dict(meta["policy_config"])
+    fields["hidden"] = tuple(fields["hidden"])
+    config = PolicyConfig(**fields)
+    init = init_hierarchical if kind == "hierarchical" else init_policy
+    return jax.eval_shape(lambda: init(jax.random.PRNGKey(0), config))
+
+
+class Checkpointer:
+    """`{step:012d}/` checkpoints of one run directory (orbax, synchronous, atomic, last `keep` kept).
+
+    Args:
+      directory: the run's checkpoint directory (created if missing; never emptied here).
+      keep: how many of the newest checkpoints to keep.
+    """
+
+    def __init__(self, directory: str | Path, keep: int = 3):
+        ocp = _ocp()
+        self.directory = Path(directory).absolute()
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, step_format_fixed_length=12, create=True, enable_async_checkpointing=False,
+            cleanup_tmp_directories=True)
+        self._mgr = ocp.CheckpointManager(self.directory, options=options)
+
+    def save(self, step: int, policy: Any, meta: Mapping[str, Any], train_state: Any = None) -> None:
+        """Write checkpoint `step`: the policy, its meta JSON and optionally the full training state."""
+        ocp = _ocp()
+        items = {"policy": ocp.args.StandardSave(policy), "meta": ocp.args.JsonSave(to_jsonable(meta))}
+        if train_state is not None:
+            items["train_state"] = ocp.args.StandardSave(_keys_to_data(train_state))
+        self._mgr.save(int(step), args=ocp.args.Composite(**items), force=True)
+        self._mgr.wait_until_finished()
+
+    def latest_step(self) -> int | None:
+        return self._mgr.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return list(self._mgr.all_steps())
+
+    def restore_train_state(self, template: Any, step: int | None = None) -> tuple[int, Any, dict]:
+        """(step, training state shaped like `template`, meta) of checkpoint `step` (default: latest)."""
+        ocp = _ocp()
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no checkpoint in {self.directory}")
+        abstract = _abstract(_keys_to_data(template))
+        out = self._mgr.restore(step, args=ocp.args.Composite(
+            train_state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
+        return step, _data_to_keys(_uncommitted(out.train_state), template), dict(out.meta)
+
+    def close(self) -> None:
+        self._mgr.close()
+
+
+def _resolve_checkpoint(path: str | Path) -> Path:
+    """A `{step:012d}/` directory, or a run directory (-> its newest complete checkpoint)."""
+    path = Path(path).absolute()
+    if (path / "meta").exists() and (path / "policy").exists():
+        return path
+    steps = sorted(p for p in path.glob("[0-9]" * 12) if (p / "meta").exists() and (p / "policy").exists())
+    if not steps:
+        raise FileNotFoundError(f"{path}: neither a checkpoint nor a directory of checkpoints")
+    return steps[-1]
+
+
+def load_policy(path: str | Path) -> tuple[Any, dict]:
+    """Rebuild a policy from a checkpoint alone.
+
+    Args:
+      path: a `{step:012d}/` checkpoint directory, or a run's checkpoint directory (newest checkpoint).
+
+    Returns:
+      (params, meta): `HierarchicalParams` or `PolicyParams` on the default device, and the meta JSON
+      (kind, policy_config and whatever the run stored beside them).
+    """
+    ocp = _ocp()
+    ckpt = _resolve_checkpoint(path)
+    meta = ocp.Checkpointer(ocp.JsonCheckpointHandler()).restore(ckpt / "meta")
+    template = policy_template(meta)
+    params = ocp.StandardCheckpointer().restore(ckpt / "policy", template)
+    return _uncommitted(params), dict(meta)
+
+
+# ------------------------------------------------------------------------------------------ evaluation
+#
+# The MJX programs take tens of seconds to trace and minutes to compile on a CPU. The environment and the
+# jitted functions below are memoised per configuration, so that several runs in one process (tests, a
+# notebook, the per-method loop of experiments.imitation) trace and compile each program once; across
+# processes the persistent compilation cache (`enable_compilation_cache`) skips the compile.
+
+
+@functools.lru_cache(maxsize=4)
+def kitchen_env(config: Any):
+    """The `KitchenEnv` of a `KitchenConfig` (one per configuration and process)."""
+    from rpl_jax.env_mjx import KitchenEnv
+
+    return KitchenEnv(config)
+
+
+@functools.lru_cache(maxsize=16)
+def make_evaluator(env: Any, num_rollouts: int, num_steps: int, high_period: int = 30,
+                   hierarchical: bool = True):
+    """Jitted evaluation with the policy means, as `rollout.evaluate`, that also returns the first world's
+    trajectory (for a video), so evaluating and filming a policy share one compiled program. Memoised on
+    its (hashable) arguments: pass an env from `kitchen_env` to share it between callers.
+
+    Returns:
+      evaluate(params, key, goals [K]) -> (metrics, states [T + 1, S] of world 0 = goal 0's first rollout);
+      metrics as `rollout.evaluate`'s: per goal [K] "eval/success", "eval/success_ever",
+      "eval/step_completion", "eval/step_completion_std", "eval/invalid", and over all K R worlds the
+      scalars "eval/mean_success", "eval/mean_success_ever", "eval/mean_step_completion",
+      "eval/std_step_completion", "eval/mean_invalid".
+    """
+    from rpl_jax import rollout
+
+    def evaluate(params, key, goals):
+        k = goals.state.shape[0]
+        tiled = jax.tree.map(lambda x: jnp.repeat(x, num_rollouts, axis=0), goals)  # world i: goal i // R
+        if hierarchical:
+            ro = rollout.hierarchical_rollout(env, params, key, tiled, num_steps, high_period, deterministic=True)
+        else:
+            ro = rollout.flat_rollout(env, params, key, tiled, num_steps, deterministic=True)
+        per_world = {
+            "success": ro.success[-1],
+            # After a done the kitchen's metrics are those of a frozen or timed-out world: not counted.
+            "success_ever": jnp.max(ro.success * ro.valid, axis=0),
+            "step_completion": ro.step_completion[-1],
+            "invalid": ro.invalid[-1],
+        }
+        grouped = jax.tree.map(lambda x: x.reshape(k, num_rollouts), per_world)
+        metrics = {f"eval/{name}": jnp.mean(v, axis=1) for name, v in grouped.items()}
+        metrics["eval/step_completion_std"] = jnp.std(grouped["step_completion"], axis=1)
+        for name, v in per_world.items():
+            metrics[f"eval/mean_{name}"] = jnp.mean(v)
+        metrics["eval/std_step_completion"] = jnp.std(per_world["step_completion"])
+        return metrics, ro.states[:, 0]
+
+    return jax.jit(evaluate)
+
+
+# ------------------------------------------------------------------------------------------- play data
+
+
+def play_data_cache_path(num: int, seed: int, cache_dir: str | Path = DEFAULT_CACHE) -> Path:
+    from rpl_jax import scripted
+
+    return Path(cache_dir) / "play_data" / f"{scripted.GENERATOR_VERSION}-seed{seed}-num{num}.npz"
+
+
+def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
+                               cache_dir: str | Path = DEFAULT_CACHE, log=print):
+    """The play data of a run: `dataset` if given (.npz of rpl_jax.play_data, or a D4RL .hdf5), else
+    scripted play generated once into the cache (keyed by generator version, seed and num) and reused.
+
+    Returns:
+      (PlayData, source: the path it was read from).
+    """
+    from rpl_jax import play_data, scripted
+
+    if dataset:
+        path = Path(dataset)
+        if not path.exists():
+            raise FileNotFoundError(f"dataset {path} does not exist")
+        if path.suffix in (".hdf5", ".h5"):
+            return play_data.load_d4rl_hdf5(path), str(path)
+        return play_data.load_play_data(path), str(path)
+    path = play_data_cache_path(num, seed, cache_dir)
+    if path.exists():
+        return play_data.load_play_data(path), str(path)
+    t0 = time.time()
+    data, report = scripted.generate_play_data(num, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
+    os.close(fd)
+    try:
+        play_data.save_play_data(tmp, data)
+        os.chmod(tmp, _umask_mode())
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    log(f"generated {data.num} scripted demos ({report['kept']}/{report['generated']} kept) in "
+        f"{time.time() - t0:.1f}s -> {path}")
+    return data, str(path)
+
+
+def play_data_version(data) -> str:
+    """A short identifier of a dataset's contents (generator, seed, N, and a digest of the arrays)."""
+    digest = hashlib.sha256()
+    for arr in (data.states, data.actions, data.lengths):
+        digest.update(np.ascontiguousarray(arr).tobytes())
+    return f"{data.generator}-seed{data.seed}-n{data.num}-{digest.hexdigest()[:10]}"
+
+
+# --------------------------------------------------------------------------------------------- videos
+
+
+_CAMERA = {"distance": 2.2, "azimuth": 70.0, "elevation": -35.0, "lookat": (-0.2, 0.5, 2.0)}
+_PROBE = """
+import mujoco
+m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size="0.1"/></worldbody></mujoco>')
+r = mujoco.Renderer(m, 8, 8)
+r.update_scene(mujoco.MjData(m))
+r.render()
+r.close()
+"""
+
+
+def _gl_env(backend: str) -> dict:
+    env = dict(os.environ, MUJOCO_GL=backend)
+    if backend in ("egl", "osmesa"):
+        env["PYOPENGL_PLATFORM"] = backend
+    else:
+        env.pop("PYOPENGL_PLATFORM", None)
+    return env
+
+
+def find_gl_backend(backends: Sequence[str] = GL_BACKENDS) -> tuple[str | None, str]:
+    """The first MUJOCO_GL backend that can render here (probed in child processes), and why the others
+    failed: (backend or None, one-line reason)."""
+    errors = []
+    for backend in backends:
+        try:
+            proc = subprocess.run([sys.executable, "-c", _PROBE], env=_gl_env(backend), capture_output=True,
+                                  text=True, timeout=60)
+        except subprocess.TimeoutExpired:
+            errors.append(f"{backend}: timed out")
+            continue
+        if proc.returncode == 0:
+            return backend, ""
+        last = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
+        errors.append(f"{backend}: {last[:100]}")
+    return None, "; ".join(errors)
+
+
+def save_video(qpos: np.ndarray, path: str | Path, backend: str, model_config: Any = None, fps: int = 12,
+               size: tuple[int, int] = (320, 240)) -> Path:
+    """Render a qpos trajectory [T, nq] of the kitchen (render model) with MUJOCO_GL=`backend` in a child
+    process, to `path` with suffix .mp4 if imageio-ffmpeg is installed, else .gif. Returns the file written."""
+    path = Path(path).absolute()  # the child runs in the repository root
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        qfile = Path(tmp) / "qpos.npy"
+        np.save(qfile, np.asarray(qpos, np.float64))
+        cfg = json.dumps(to_jsonable(model_config) if model_config is not None else {})
+        cmd = [sys.executable, "-m", "experiments.common", "render", str(qfile), str(path), cfg, str(fps),
+               str(size[0]), str(size[1])]
+        proc = subprocess.run(cmd, env=_gl_env(backend), capture_output=True, text=True, timeout=1200,
+                              cwd=Path(__file__).resolve().parent.parent)
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"])[-1]
+        raise RuntimeError(f"rendering with MUJOCO_GL={backend} failed: {last[-300:]}")
+    return Path(proc.stdout.strip().splitlines()[-1])
+
+
+def _render_main(qfile: str, out: str, cfg_json: str, fps: str, width: str, height: str) -> None:
+    import imageio.v2 as imageio
+    import mujoco
+
+    from rpl_jax.kitchen_model import KitchenModelConfig, build_model
+
+    fields = json.loads(cfg_json)
+    config = KitchenModelConfig(**fields) if fields else KitchenModelConfig()
+    model = build_model(config, render=True)
+    qpos = np.load(qfile)
+    data = mujoco.MjData(model)
+    renderer = mujoco.Renderer(model, int(height), int(width))
+    camera = mujoco.MjvCamera()  # FrankaKitchen-v1's default view
+    camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+    camera.distance, camera.azimuth, camera.elevation = _CAMERA["distance"], _CAMERA["azimuth"], _CAMERA["elevation"]
+    camera.lookat[:] = _CAMERA["lookat"]
+    frames = []
+    for q in qpos:
+        data.qpos[:] = q
+        mujoco.mj_forward(model, data)
+        renderer.update_scene(data, camera=camera)
+        # Shadows and reflections cost ~10x on a software GL (llvmpipe, OSMesa): ~0.2 s instead of ~2 s a frame.
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        frames.append(renderer.render().copy())
+    renderer.close()
+    out_path = Path(out)
+    try:
+        import imageio_ffmpeg  # noqa: F401
+
+        out_path = out_path.with_suffix(".mp4")
+        imageio.mimsave(out_path, frames, fps=int(fps))
+    except ImportError:
+        out_path = out_path.with_suffix(".gif")
+        imageio.mimsave(out_path, frames, duration=1.0 / int(fps), loop=0)
+    print(out_path)
+
+
+def first_rollout_qpos(qpos: Any) -> np.ndarray:
+    """[T, B, nq] (or [T, nq]) time-major qpos -> [T, nq] of the first rollout, on the host."""
+    q = np.asarray(jax.device_get(qpos))
+    return q[:, 0] if q.ndim == 3 else q
+
+
+def require(condition: bool, message: str) -> None:
+    """Config validation that fails before any compile (ValueError, one line)."""
+    if not condition:
+        raise ValueError(message)
+
+
+def _one_line(text: str) -> str:
+    """tyro's boxed error message -> one line."""
+    keep = []
+    for line in text.splitlines():
+        line = line.strip().strip("│|╭╮╰╯").strip()
+        if line.startswith("For full helptext"):
+            break
+        if line and not set(line) <= set("-─+ "):
+            keep.append(line)
+    # The first line is the box title ("Value error", "Unrecognized options"), repeated by the body.
+    return " ".join(keep[1:] if len(keep) > 1 else keep)
+
+
+def _close_flags(args: Sequence[str], print_help) -> list[str]:
+    """Valid flags (read from the --help text `print_help()` prints) close to the unknown ones in args."""
+    import contextlib
+    import difflib
+    import io
+    import re
+
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(io.StringIO()):
+            print_help()
+    except SystemExit:
+        pass
+    valid = sorted(set(re.findall(r"(?<![\w-])--[a-z][a-z0-9._-]*[a-z0-9]", buf.getvalue())))
+    close = []
+    for a in args:
+        if a.startswith("--"):
+            flag = a.split("=", 1)[0]
+            if flag not in valid:
+                close += [c for c in difflib.get_close_matches(flag, valid, n=2, cutoff=0.75) if c not in close]
+    return close
+
+
+def split_preset(args: Sequence[str], presets: Mapping[str, Any], default: str) -> tuple[str, list[str]]:
+    """Take `--preset NAME` / `--preset=NAME` out of `args`: (NAME or `default`, the other args).
+    An unknown or missing NAME raises ValueError naming the valid presets."""
+    preset, rest, i = default, [], 0
+    valid = ", ".join(presets)
+    while i < len(args):
+        a = args[i]
+        if a == "--preset" or a.startswith("--preset="):
+            if a == "--preset":
+                if i + 1 >= len(args) or args[i + 1].startswith("--"):
+                    raise ValueError(f"--preset needs a value; valid presets: {valid}")
+                preset, i = args[i + 1], i + 2
+            else:
+                preset, i = a.split("=", 1)[1], i + 1
+            if preset not in presets:
+                raise ValueError(f"unknown --preset {preset!r}; valid presets: {valid}")
+            continue
+        rest.append(a)
+        i += 1
+    return preset, rest
+
+
+def run_cli(main_fn, config_cls, validate_fn=None, args: list[str] | None = None, default: Any = None,
+            description: str | None = None):
+    """Parse `config_cls` with tyro, validate, run `main_fn(config)`.
+
+    Any error in the flags or the config (unknown flag, bad value, bad goal name: everything raised before
+    a compile) prints one line `error: ...` on stderr and exits with status 2; errors during the run keep
+    their traceback.
+    """
+    import contextlib
+    import io
+
+    import tyro
+
+    args = sys.argv[1:] if args is None else list(args)
+    def parse():
+        return tyro.cli(config_cls, args=args, default=default, description=description)
+
+    if any(a in ("-h", "--help") for a in args):
+        parse()
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(buf), contextlib.redirect_stdout(buf):
+            config = parse()
+        if validate_fn is not None:
+            validate_fn(config)
+    except SystemExit as err:
+        if err.code in (0, None):
+            raise
+        message = _one_line(buf.getvalue())
+        hint = "--help lists the valid flags"
+        if "Unrecognized options" in message:
+            message = message.split(" Perhaps you meant")[0]  # tyro's suggestion, with its help text
+            close = _close_flags(args, lambda: tyro.cli(config_cls, args=["--help"], default=default))
+            if close:
+                hint = f"did you mean {' or '.join(close)}? {hint}"
+        print(f"error: {message} ({hint})", file=sys.stderr)
+        raise SystemExit(2) from None
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return main_fn(config)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 8 and sys.argv[1] == "render":
+        _render_main(*sys.argv[2:])
+    else:
+        raise SystemExit("usage: python -m experiments.common render QPOS.npy OUT CONFIG_JSON FPS W H")

@@ -1,0 +1,292 @@
+"""Table 1 of the paper: relay imitation learning (RIL) against GCBC with and without relabelling.
+
+  python -m experiments.imitation                       # paper size: 400 demos, 100 rollouts per goal
+  python -m experiments.imitation --preset tiny         # 200 steps, 23 demo slots, 2 rollouts of 60 steps
+                                                        # on one goal: a few minutes on a CPU
+
+Each method is trained by `rpl_jax.ril.make_ril` (Eq. 1; Adam, batch 128, lr 0.005) in jitted chunks
+of `lax.scan`ned steps, checkpointed under `<run-dir>/<method>/`, and evaluated with the policy means
+on the compound goals (default: the 17 evaluation goals) by `rpl_jax.rollout.evaluate`. The table
+(`<out-dir>/table1.md`, `.json`) lists, per method, the success rate in % (rollouts with all four goal
+elements done at the last step) and the step completion of 4 (mean +- std over all rollouts), beside
+the paper's numbers, with seeds, data version and the exact command. `--preset tiny|paper` picks the defaults (paper), other
+flags override them. A run directory that already holds a method's checkpoints is refused (nothing is
+deleted): choose another --run-dir.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
+from rpl_jax import goals as G
+from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
+from rpl_jax.networks import PolicyConfig
+from rpl_jax.relabel import make_relay_data
+from rpl_jax.ril import RILConfig, make_ril
+
+PAPER_TABLE1 = {
+    "ril": {"success": 21.7, "step_completion": 2.4, "step_completion_std": 1.13},
+    "gcbc_relabel": {"success": 8.8, "step_completion": 2.2, "step_completion_std": 0.95},
+    "gcbc": {"success": 7.6, "step_completion": 1.78, "step_completion_std": 1.0},
+}
+METHODS = ("ril", "gcbc_relabel", "gcbc")
+METHOD_NAMES = {"ril": "RIL (ours)", "gcbc_relabel": "GCBC relabeling", "gcbc": "GCBC no relabeling"}
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Play data and relay relabelling.
+
+    Attributes:
+      dataset: a play-data .npz (rpl_jax.play_data) or D4RL .hdf5; empty: scripted play, generated once
+        into the cache.
+      num_demos: scripted demo slots to generate (the kept demos can be fewer).
+      data_seed: seed of the scripted generator.
+      cache_dir: cache folder for generated play data and trained RIL policies.
+      w_low: W_l, low-level relabelling window (30 in the paper).
+      w_high: W_h, high-level window (260 in the paper).
+    """
+
+    dataset: str = ""
+    num_demos: int = 400
+    data_seed: int = 0
+    cache_dir: str = str(common.DEFAULT_CACHE)
+    w_low: int = 30
+    w_high: int = 260
+
+
+@dataclasses.dataclass(frozen=True)
+class ImitationConfig:
+    """Table 1 experiment.
+
+    Attributes:
+      methods: which of ril, gcbc_relabel, gcbc to train (each overrides `ril.method`).
+      steps: Adam steps per method.
+      chunk_steps: steps per jitted chunk (one host round trip: log line, progress bar).
+      eval_rollouts: rollouts per goal in the evaluation (100 in the paper's protocol).
+      goals: compound goals to evaluate, each in CLI form ("microwave,kettle,light,slider"); empty: the
+        17 evaluation goals.
+      seed: training and evaluation seed.
+      run_dir: where each method's checkpoints and metrics.jsonl go.
+      out_dir: where table1.md / table1.json go.
+      progress: show progress bars.
+      data: play data and relabelling.
+      ril: imitation hyperparameters (its `method` is set per entry of `methods`).
+      policy: network shape.
+      env: evaluation environment.
+    """
+
+    methods: tuple[str, ...] = METHODS
+    steps: int = 20_000
+    chunk_steps: int = 1_000
+    eval_rollouts: int = 100
+    goals: tuple[str, ...] = ()
+    seed: int = 0
+    run_dir: str = "runs/imitation"
+    out_dir: str = "results"
+    progress: bool = True
+    data: DataConfig = DataConfig()
+    ril: RILConfig = RILConfig()
+    policy: PolicyConfig = PolicyConfig()
+    env: KitchenConfig = KitchenConfig()
+
+
+def eval_goal_names(goals: tuple[str, ...]) -> list[tuple[str, ...]]:
+    """CLI goals -> canonical element tuples (ValueError naming the valid names on a bad one)."""
+    return [G.parse_goal(g) for g in goals] if goals else [tuple(g) for g in G.EVAL_GOALS]
+
+
+def validate(config: ImitationConfig) -> None:
+    """Every check that can fail without compiling anything."""
+    bad = [m for m in config.methods if m not in METHODS]
+    common.require(not bad, f"unknown method(s) {bad}; valid methods: {', '.join(METHODS)}")
+    common.require(len(set(config.methods)) == len(config.methods), f"methods repeat: {config.methods}")
+    common.require(bool(config.methods), f"no methods given; valid methods: {', '.join(METHODS)}")
+    common.require(config.steps >= 1, f"--steps must be >= 1, got {config.steps}")
+    common.require(config.chunk_steps >= 1, f"--chunk-steps must be >= 1, got {config.chunk_steps}")
+    common.require(config.eval_rollouts >= 1, f"--eval-rollouts must be >= 1, got {config.eval_rollouts}")
+    common.require(config.data.num_demos >= 1, f"--data.num-demos must be >= 1, got {config.data.num_demos}")
+    common.require(1 <= config.data.w_low <= config.data.w_high,
+                   f"need 1 <= w_low <= w_high, got {config.data.w_low}, {config.data.w_high}")
+    eval_goal_names(config.goals)
+    if config.data.dataset and not Path(config.data.dataset).exists():
+        raise FileNotFoundError(f"--data.dataset {config.data.dataset} does not exist")
+    for method in config.methods:
+        ckpts = Path(config.run_dir) / method / "checkpoints"
+        if any(ckpts.glob("[0-9]" * 12)):
+            raise ValueError(f"{ckpts.parent} already holds a trained {method} policy; choose another --run-dir "
+                             "(nothing was deleted)")
+
+
+def load_relay_data(data_config: DataConfig, capacity: int = 0, horizon: int | None = None, log=print):
+    """(RelayData on device, PlayData, data version string) for a DataConfig."""
+    play, source = common.load_or_generate_play_data(
+        data_config.dataset or None, data_config.num_demos, data_config.data_seed, data_config.cache_dir, log=log)
+    relay = make_relay_data(play.states, play.actions, play.lengths, w_low=data_config.w_low,
+                            w_high=data_config.w_high, capacity=capacity, horizon=horizon)
+    return relay, play, common.play_data_version(play), source
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_ril(ril_config: RILConfig, policy_config: PolicyConfig):
+    """Jitted (init, train chunk) of `make_ril`, memoised so that runs in one process share them."""
+    init, train_chunk = make_ril(ril_config, policy_config)
+    return jax.jit(init), jax.jit(train_chunk, static_argnames="num_steps", donate_argnums=0)
+
+
+def train_imitation(
+    ril_config: RILConfig,
+    policy_config: PolicyConfig,
+    relay,
+    key: jax.Array,
+    steps: int,
+    chunk_steps: int,
+    run_dir: str | Path | None = None,
+    meta: dict | None = None,
+    progress: bool = True,
+) -> tuple[Any, dict[str, float]]:
+    """Train one imitation method in jitted chunks; log metrics.jsonl and a final checkpoint in run_dir.
+
+    Returns:
+      (params: HierarchicalParams for "ril", PolicyParams for the GCBC baselines, last chunk's metrics).
+    """
+    init, chunk = _compiled_ril(ril_config, policy_config)
+    k_init, k_train = jax.random.split(key)
+    state = init(k_init, relay)
+    bar = common.Progress(steps, desc=ril_config.method, disable=not progress)
+    metrics_path = Path(run_dir) / "metrics.jsonl" if run_dir is not None else None
+    if metrics_path is not None and metrics_path.exists():
+        metrics_path.unlink()
+    done, last, t0 = 0, {}, time.time()
+    while done < steps:
+        n = min(chunk_steps, steps - done)
+        state, metrics = chunk(state, relay, jax.random.fold_in(k_train, done), num_steps=n)
+        done += n
+        last = common.scalars(metrics)
+        if metrics_path is not None:
+            common.append_metrics(metrics_path, {"step": done, "time": time.time() - t0, **last})
+        bar.update(n, last)
+    bar.close()
+    if run_dir is not None:
+        ckpt = common.Checkpointer(Path(run_dir) / "checkpoints", keep=1)
+        ckpt.save(done, state.params, common.policy_meta(state.params, method=ril_config.method, **(meta or {})))
+        ckpt.close()
+    return state.params, last
+
+
+def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goal_names: list[tuple[str, ...]],
+                    num_rollouts: int) -> dict[str, np.ndarray]:
+    """`rollout.evaluate`'s metrics (policy means, the env's episode length; `common.make_evaluator`) on the
+    host: "eval/..." arrays."""
+    goals = G.stack_goals([G.make_goal(g) for g in goal_names])
+    hierarchical = common.policy_kind(params) == "hierarchical"
+    fn = common.make_evaluator(env, num_rollouts, env.config.episode_length, hierarchical=hierarchical)
+    metrics, _ = fn(params, key, goals)
+    return {k: np.asarray(v, np.float64) for k, v in jax.device_get(metrics).items()}
+
+
+def summarize(ev: dict[str, np.ndarray]) -> dict[str, float]:
+    """`evaluate_policy` output -> the Table 1 numbers: success in %, step completion of 4 with its std
+    over all rollouts (and over the per-goal means)."""
+    return {"success": 100.0 * float(ev["eval/mean_success"]),
+            "success_ever": 100.0 * float(ev["eval/mean_success_ever"]),
+            "step_completion": float(ev["eval/mean_step_completion"]),
+            "step_completion_std": float(ev["eval/std_step_completion"]),
+            "step_completion_std_over_goals": float(np.std(ev["eval/step_completion"])),
+            "invalid": float(ev["eval/mean_invalid"])}
+
+
+def format_table(results: dict[str, dict], info: dict) -> str:
+    """Table 1 (ours beside the paper's) as Markdown."""
+    methods = list(results)
+    head = "| | " + " | ".join(METHOD_NAMES[m] for m in methods) + " |"
+    sep = "|---|" + "---|" * len(methods)
+
+    def cell(r, p, key):
+        if key == "success":
+            return f"{r['success']:.1f} (paper {p['success']})"
+        return (f"{r['step_completion']:.2f} +- {r['step_completion_std']:.2f} "
+                f"(paper {p['step_completion']} +- {p['step_completion_std']})")
+
+    rows = ["| Success rate (%) | " + " | ".join(cell(results[m], PAPER_TABLE1[m], "success") for m in methods)
+            + " |",
+            "| Average step completion (of 4) | "
+            + " | ".join(cell(results[m], PAPER_TABLE1[m], "steps") for m in methods) + " |"]
+    lines = ["# Table 1: relay imitation learning vs goal-conditioned BC", "", head, sep, *rows, "",
+             f"- goals: {info['num_goals']} compound goals, {info['eval_rollouts']} rollouts each "
+             f"(policy means), episode length {info['episode_length']}",
+             f"- steps per method: {info['steps']}; seed {info['seed']}",
+             f"- data: {info['data_version']} ({info['num_demos']} demos, from {info['data_source']})",
+             "- step completion: number of the 4 goal elements done at the episode's last step, mean +- std over "
+             "all rollouts of all goals; success: all 4 done at the last step",
+             f"- command: `{info['command']}`", ""]
+    return "\n".join(lines)
+
+
+def main(config: ImitationConfig) -> dict:
+    validate(config)
+    common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
+    goal_names = eval_goal_names(config.goals)
+    relay, play, version, source = load_relay_data(config.data)
+    env = common.kitchen_env(config.env)
+    key = jax.random.PRNGKey(config.seed)
+    results, per_goal_all = {}, {}
+    for i, method in enumerate(config.methods):
+        ril_config = dataclasses.replace(config.ril, method=method)
+        k_train, k_eval = jax.random.split(jax.random.fold_in(key, i))
+        run_dir = Path(config.run_dir) / method
+        params, last = train_imitation(ril_config, config.policy, relay, k_train, config.steps,
+                                       config.chunk_steps, run_dir,
+                                       meta={"data_version": version, "seed": config.seed}, progress=config.progress)
+        t0 = time.time()
+        per_goal = evaluate_policy(env, params, k_eval, goal_names, config.eval_rollouts)
+        results[method] = summarize(per_goal) | {"final_train_metrics": last}
+        per_goal_all[method] = {",".join(g): {k: float(v[j]) for k, v in per_goal.items() if v.ndim == 1}
+                                for j, g in enumerate(goal_names)}
+        print(f"{method}: success {results[method]['success']:.1f} %, step completion "
+              f"{results[method]['step_completion']:.2f} +- {results[method]['step_completion_std']:.2f} "
+              f"(eval {time.time() - t0:.0f}s)")
+    info = {"command": common.command_line(), "seed": config.seed, "steps": config.steps,
+            "eval_rollouts": config.eval_rollouts, "num_goals": len(goal_names),
+            "episode_length": config.env.episode_length, "data_version": version, "data_source": source,
+            "num_demos": play.num, "data_seed": config.data.data_seed, "jax_backend": jax.default_backend()}
+    out = Path(config.out_dir)
+    report = {"paper": PAPER_TABLE1, "ours": results, "per_goal": per_goal_all, "info": info,
+              "config": common.to_jsonable(config)}
+    common.write_json(out / "table1.json", report)
+    common.atomic_write_text(out / "table1.md", format_table(results, info))
+    print(f"wrote {out / 'table1.md'} and {out / 'table1.json'}")
+    return report
+
+
+PRESETS: dict[str, ImitationConfig] = {
+    "paper": ImitationConfig(),
+    "tiny": ImitationConfig(steps=200, chunk_steps=100, eval_rollouts=2, goals=(",".join(G.PAPER_GOAL_A),),
+                            data=DataConfig(num_demos=23), env=KitchenConfig(episode_length=60)),
+}
+
+
+def cli(args: list[str] | None = None):
+    """`--preset NAME` picks the defaults (paper), every other flag overrides them."""
+    args = sys.argv[1:] if args is None else list(args)
+    try:
+        preset, rest = common.split_preset(args, PRESETS, "paper")
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    description = f"Table 1 (preset {preset}; --preset {'|'.join(PRESETS)} picks the defaults)."
+    return common.run_cli(main, ImitationConfig, validate, args=rest, default=PRESETS[preset],
+                          description=description)
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,408 @@
+"""Relay policy learning for one compound goal: RIL initialisation, then relay reinforcement fine-tuning.
+
+  python -m experiments.rpl --goal=microwave,kettle,light,slider                 # tiny CPU setting, minutes
+  python -m experiments.rpl --goal=microwave,kettle,light,slider --preset paper --variant dapg
+  python -m experiments.rpl ... --resume                                         # continue a killed run
+
+Pipeline (paper Sec. 4, Algorithm 1):
+1. play data: `--data.dataset`, or scripted play generated once into the cache;
+2. RIL (Eq. 1) by `rpl_jax.ril`, cached under `<cache>/ril/<data version>-<config hash>/` and reused by
+   every later run with the same data and imitation settings (or `--ril-checkpoint PATH`);
+3. RRF (Eq. 2-3) with `--variant npg|dapg|iril`: `rrf.make_rrf`'s `train_iteration`, `iters_per_chunk`
+   iterations per jitted `lax.scan` (compiled once); between chunks the host appends metrics.jsonl rows,
+   moves the progress bar, evaluates every `eval_every` iterations and checkpoints every
+   `checkpoint_every` iterations (orbax, atomic, last `keep_checkpoints` kept);
+4. final evaluation (policy means, `eval_rollouts` rollouts), summary.json, learning_curve.png, and a
+   video of the first evaluation rollout when a MuJoCo GL backend works (skipped with a one-line message
+   otherwise); evaluations and the video share one compiled program.
+
+Compiles: the RRF chunk and the evaluation are the only MJX programs (1-3 minutes each on a CPU). They are
+memoised per configuration within a process and kept in JAX's persistent compilation cache under
+`<data.cache_dir>/jax`, so a --resume or a rerun with another seed loads them instead of recompiling.
+
+The PRNG key lives in the checkpointed driver state and evaluation draws its keys from a separate
+stream, so `--resume` after a kill reproduces the uninterrupted run exactly (same compiled chunk, same
+keys; bit-for-bit on CPU). Presets give whole settings (`tiny`, the default, and `paper`); explicit
+flags override the preset's values. Flags and goals are checked before anything is compiled, and an
+existing run directory with checkpoints is only ever continued (`--resume`), never overwritten.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import jax
+import tyro
+from flax import struct
+
+from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
+from experiments.imitation import DataConfig, load_relay_data, train_imitation
+from rpl_jax import goals as G
+from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
+from rpl_jax.networks import PolicyConfig
+from rpl_jax.npg import NPGConfig
+from rpl_jax.ril import RILConfig
+from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf
+
+# Settings that do not change a run's result; a resumed run must agree on all the others.
+_VOLATILE = ("resume", "progress", "video", "stop_after", "keep_checkpoints", "iterations", "run_dir")
+_VOLATILE_DATA = ("cache_dir",)
+
+
+@dataclasses.dataclass(frozen=True)
+class RPLConfig:
+    """RPL on one compound goal. The defaults are the `tiny` preset (a CPU smoke run).
+
+    Attributes:
+      goal: compound goal, comma-separated element names or aliases (microwave, kettle, light, slider,
+        bottom burner, top burner, hinge cabinet, ...).
+      iterations: RRF iterations in total (a resumed run may raise it).
+      iters_per_chunk: iterations per jitted lax.scan chunk (one host round trip each).
+      checkpoint_every: iterations between checkpoints (a multiple of iters_per_chunk).
+      keep_checkpoints: newest checkpoints kept.
+      eval_every: iterations between evaluations during training (a multiple of iters_per_chunk; 0: only
+        the final one).
+      eval_rollouts: rollouts of each evaluation (policy means; observation noise makes them differ).
+      evaluate: run the evaluations at all (off: training only, for tests of the loop).
+      seed: seed of RIL, fine-tuning and evaluation.
+      run_dir: output directory; empty: runs/rpl/<goal>_<variant>_seed<seed>.
+      resume: continue from the newest checkpoint in run_dir.
+      stop_after: stop after this many iterations of this invocation, as if killed (0: never; tests).
+      ril_steps: Adam steps of the RIL initialisation.
+      ril_chunk_steps: RIL steps per jitted chunk.
+      ril_checkpoint: initialise from this checkpoint (load_policy) instead of the cached RIL.
+      video: render a rollout of the final policy (needs a MuJoCo GL backend).
+      progress: show progress bars.
+      data: play data and relabelling windows.
+      ril: imitation settings (method must be "ril").
+      policy: network shape of both levels.
+      env: kitchen environment (its episode_length must cover the RRF path length).
+      rrf: fine-tuning settings; its flags have no prefix (--variant, --num-rollouts, --delta, --gamma, ...).
+    """
+
+    goal: str = ",".join(G.PAPER_GOAL_A)
+    iterations: int = 2
+    iters_per_chunk: int = 1
+    checkpoint_every: int = 1
+    keep_checkpoints: int = 3
+    eval_every: int = 0
+    eval_rollouts: int = 2
+    evaluate: bool = True
+    seed: int = 0
+    run_dir: str = ""
+    resume: bool = False
+    stop_after: int = 0
+    ril_steps: int = 200
+    ril_chunk_steps: int = 100
+    ril_checkpoint: str = ""
+    video: bool = True
+    progress: bool = True
+    data: DataConfig = DataConfig(num_demos=23)
+    ril: RILConfig = RILConfig()
+    policy: PolicyConfig = PolicyConfig()
+    env: KitchenConfig = KitchenConfig(episode_length=60)
+    rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(
+        num_rollouts=2, num_steps=60, demo_batch_size=32, iril_capacity=4)
+
+
+PRESETS: dict[str, RPLConfig] = {
+    "tiny": RPLConfig(),
+    # The paper's Appendix A settings (100 rollouts of 280 steps per iteration, H = 30, gamma 0.995,
+    # 400 demos). It does not give the number of iterations or the RIL training length: ours are guesses.
+    "paper": RPLConfig(
+        iterations=300, iters_per_chunk=5, checkpoint_every=10, eval_every=10, eval_rollouts=100,
+        ril_steps=20_000, ril_chunk_steps=1_000, data=DataConfig(num_demos=400), env=KitchenConfig(),
+        rrf=RRFConfig(npg=NPGConfig(delta=0.05))),
+}
+
+
+@struct.dataclass
+class DriverState:
+    """What a checkpoint holds for --resume: the RRF state and the training PRNG key."""
+
+    rrf: Any
+    key: jax.Array
+
+
+def goal_slug(goal: tuple[str, ...]) -> str:
+    return "-".join(e.replace(" ", "_") for e in goal)
+
+
+def run_directory(config: RPLConfig) -> Path:
+    if config.run_dir:
+        return Path(config.run_dir)
+    return Path("runs/rpl") / f"{goal_slug(G.parse_goal(config.goal))}_{config.rrf.variant}_seed{config.seed}"
+
+
+def fingerprint(config: RPLConfig) -> str:
+    """Hash of the settings a resumed run must share with the run it continues."""
+    fields = {k: v for k, v in common.to_jsonable(config).items() if k not in _VOLATILE}
+    fields["data"] = {k: v for k, v in fields["data"].items() if k not in _VOLATILE_DATA}
+    fields["goal"] = list(G.parse_goal(config.goal))
+    return common.config_hash(fields)
+
+
+def _checkpoint_meta(directory: Path) -> tuple[int, dict] | None:
+    """(step, meta) of the newest complete checkpoint in directory, read without orbax managers."""
+    try:
+        ckpt = common._resolve_checkpoint(directory)
+    except FileNotFoundError:
+        return None
+    import orbax.checkpoint as ocp
+
+    meta = ocp.Checkpointer(ocp.JsonCheckpointHandler()).restore(ckpt / "meta")
+    return int(ckpt.name), dict(meta)
+
+
+def validate(config: RPLConfig) -> None:
+    """Every check that needs no compile: flags, goal names, the run directory, a resume's compatibility."""
+    req = common.require
+    G.parse_goal(config.goal)
+    req(config.rrf.variant in VARIANTS, f"--variant must be one of {', '.join(VARIANTS)}, got {config.rrf.variant!r}")
+    req(config.ril.method == "ril", f"--ril.method must be 'ril' for RPL (got {config.ril.method!r}); "
+        "the GCBC baselines are in experiments.imitation")
+    for name in ("iterations", "iters_per_chunk", "checkpoint_every", "keep_checkpoints", "eval_rollouts",
+                 "ril_steps", "ril_chunk_steps"):
+        req(getattr(config, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(config, name)}")
+    c = config.iters_per_chunk
+    req(config.iterations % c == 0, f"--iterations ({config.iterations}) must be a multiple of "
+        f"--iters-per-chunk ({c})")
+    req(config.checkpoint_every % c == 0, f"--checkpoint-every ({config.checkpoint_every}) must be a multiple "
+        f"of --iters-per-chunk ({c})")
+    req(config.eval_every >= 0 and config.eval_every % c == 0,
+        f"--eval-every ({config.eval_every}) must be 0 or a positive multiple of --iters-per-chunk ({c})")
+    req(config.stop_after >= 0 and config.stop_after % c == 0,
+        f"--stop-after ({config.stop_after}) must be 0 or a positive multiple of --iters-per-chunk ({c})")
+    req(config.env.episode_length >= config.rrf.num_steps,
+        f"--env.episode-length ({config.env.episode_length}) must be >= --num-steps ({config.rrf.num_steps})")
+    if config.data.dataset and not Path(config.data.dataset).exists():
+        raise FileNotFoundError(f"--data.dataset {config.data.dataset} does not exist")
+    if config.ril_checkpoint:
+        ckpt = _checkpoint_meta(Path(config.ril_checkpoint))
+        if ckpt is None:
+            raise FileNotFoundError(f"--ril-checkpoint {config.ril_checkpoint}: no checkpoint there")
+        req(ckpt[1].get("kind") == "hierarchical",
+            f"--ril-checkpoint {config.ril_checkpoint} holds a {ckpt[1].get('kind')} policy; RPL needs a "
+            "hierarchical (RIL) one")
+    run_dir = run_directory(config)
+    latest = _checkpoint_meta(run_dir / "checkpoints")
+    if latest is not None and not config.resume:
+        raise ValueError(f"{run_dir} already has checkpoints (newest: iteration {latest[0]}); pass --resume to "
+                         "continue it, or choose another --run-dir (nothing was deleted)")
+    if latest is not None and config.resume:
+        old = latest[1].get("fingerprint")
+        req(old == fingerprint(config), f"--resume: {run_dir} was started with other settings (fingerprint "
+            f"{old} != {fingerprint(config)}); only {', '.join(_VOLATILE + _VOLATILE_DATA)} may change on "
+            "resume")
+        req(latest[0] <= config.iterations, f"--resume: {run_dir} is at iteration {latest[0]}, past "
+            f"--iterations {config.iterations}")
+
+
+# ------------------------------------------------------------------------------------------ pipeline
+
+
+def ril_initialisation(config: RPLConfig, relay, version: str, log=print):
+    """The RIL policy to fine-tune: --ril-checkpoint, else the cache entry for (data, settings), else train
+    it into the cache. Returns (HierarchicalParams, where it came from)."""
+    if config.ril_checkpoint:
+        params, _ = common.load_policy(config.ril_checkpoint)
+        return params, config.ril_checkpoint
+    key = common.config_hash(config.ril, config.policy, config.data.w_low, config.data.w_high, config.ril_steps,
+                             config.ril_chunk_steps, config.seed)
+    cache = Path(config.data.cache_dir) / "ril" / f"{version}-{key}"
+    if _checkpoint_meta(cache / "checkpoints") is not None:
+        params, _ = common.load_policy(cache / "checkpoints")
+        log(f"RIL initialisation from the cache: {cache}")
+        return params, str(cache)
+    t0 = time.time()
+    params, last = train_imitation(config.ril, config.policy, relay, jax.random.PRNGKey(config.seed),
+                                   config.ril_steps, config.ril_chunk_steps, run_dir=cache,
+                                   meta={"data_version": version, "seed": config.seed}, progress=config.progress)
+    log(f"RIL trained ({config.ril_steps} steps, {time.time() - t0:.0f}s; low nll "
+        f"{last.get('ril/low_nll', float('nan')):.3f}, high nll {last.get('ril/high_nll', float('nan')):.3f}) "
+        f"-> {cache}")
+    return params, str(cache)
+
+
+@functools.lru_cache(maxsize=4)
+def compiled_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int):
+    """(init, jitted chunk of `iters_per_chunk` iterations) for an env and RRFConfig, memoised so that runs in
+    one process share the traced and compiled program (the goal is part of the state, not of the program)."""
+    init, train_iteration = make_rrf(env, rrf_config)
+    return init, jax.jit(make_chunk(train_iteration, iters_per_chunk), donate_argnums=0)
+
+
+def make_chunk(train_iteration, num_iterations: int):
+    """A pure chunk of `num_iterations` RRF iterations under lax.scan: DriverState -> (DriverState,
+    metrics [C] per iteration)."""
+    def chunk(ds: DriverState):
+        def body(carry, _):
+            state, key = carry
+            key, sub = jax.random.split(key)
+            state, metrics = train_iteration(state, sub)
+            return (state, key), metrics
+
+        (state, key), metrics = jax.lax.scan(body, (ds.rrf, ds.key), None, length=num_iterations)
+        return DriverState(rrf=state, key=key), metrics
+
+    return chunk
+
+
+def make_eval(env: KitchenEnv, config: RPLConfig):
+    """Evaluation of the relay policy on the run's goal (policy means, `eval_rollouts` worlds), one compiled
+    program: (params, iteration) -> ("eval/..." scalars, observed states [T + 1, S] of the first rollout, for
+    the video). Its keys come from a stream of their own, so evaluating never changes the training."""
+    goals = G.stack_goals([G.make_goal(config.goal)])
+    eval_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
+    fn = common.make_evaluator(env, config.eval_rollouts, config.rrf.num_steps, config.rrf.high_period)
+
+    def run(params, iteration: int):
+        metrics, states = fn(params, jax.random.fold_in(eval_key, iteration), goals)
+        keep = {k: v for k, v in metrics.items() if k.startswith("eval/mean_") or k == "eval/std_step_completion"}
+        return keep, states
+
+    return run
+
+
+def _rows(metrics: dict, first_iteration: int) -> list[dict]:
+    """Chunk metrics [C] per key -> C metrics.jsonl rows (iteration = iterations done after it)."""
+    host = jax.device_get(metrics)
+    n = len(next(iter(host.values())))
+    return [{"iteration": first_iteration + i + 1, **{k: float(v[i]) for k, v in host.items()}} for i in range(n)]
+
+
+def record_video(states, out: Path, model_config: Any, log=print) -> str | None:
+    """The final policy's first evaluation rollout (observed states [T + 1, S]: qpos plus the kitchen's
+    sub-millimetre observation noise, fine for a video) as a video in `out`, or None with a one-line message
+    when no MuJoCo GL backend works here."""
+    backend, why = common.find_gl_backend()
+    if backend is None:
+        log(f"video skipped: no MuJoCo GL backend works here (tried MUJOCO_GL={', '.join(common.GL_BACKENDS)}: "
+            f"{why})")
+        return None
+    try:
+        path = common.save_video(common.first_rollout_qpos(states), out / "rollout", backend, model_config)
+    except (RuntimeError, OSError, IndexError, subprocess.SubprocessError) as err:  # must not fail a finished run
+        log(f"video skipped: {' '.join(str(err).split())[:300]}")
+        return None
+    log(f"video: {path}")
+    return str(path)
+
+
+def main(config: RPLConfig) -> dict:
+    validate(config)
+    t_start = time.time()
+    goal_names = G.parse_goal(config.goal)
+    run_dir = run_directory(config)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    log = print
+    jit_cache = common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
+    relay, play, version, source = load_relay_data(config.data, log=log)
+    ril_params, ril_source = ril_initialisation(config, relay, version, log=log)
+
+    env = common.kitchen_env(config.env)
+    init, chunk = compiled_rrf(env, config.rrf, config.iters_per_chunk)
+    k_init, k_train = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed), 1))
+    state = DriverState(rrf=init(k_init, ril_params, relay, goal=G.make_goal(goal_names)), key=k_train)
+
+    ckpt = common.Checkpointer(run_dir / "checkpoints", keep=config.keep_checkpoints)
+    metrics_path = run_dir / "metrics.jsonl"
+    start = 0
+    if config.resume and ckpt.latest_step() is not None:
+        start, state, _ = ckpt.restore_train_state(state)
+        log(f"resumed {run_dir} at iteration {start}")
+    # Rows logged after the checkpoint we restart from belong to iterations about to be redone (from scratch:
+    # all of them, the iteration-0 evaluation included).
+    if start == 0:
+        metrics_path.unlink(missing_ok=True)
+    else:
+        common.truncate_metrics(metrics_path, start, key="iteration")
+    meta = {"goal": list(goal_names), "variant": config.rrf.variant, "fingerprint": fingerprint(config),
+            "data_version": version, "ril_init": ril_source, "config": common.to_jsonable(config)}
+    common.write_json(run_dir / "config.json", {**meta, "command": common.command_line()})
+
+    evaluate = make_eval(env, config) if (config.evaluate or config.video) else None
+    if start < config.iterations:
+        log(f"fine-tuning iterations {start + 1}..{config.iterations} ({config.rrf.variant}, "
+            f"{config.rrf.num_rollouts} rollouts x {config.rrf.num_steps} steps); the first chunk compiles unless cached "
+            f"(minutes on a CPU{'; cached in ' + jit_cache if jit_cache else ''})")
+    bar = common.Progress(config.iterations, desc=f"rpl {config.rrf.variant}", initial=start,
+                          disable=not config.progress)
+    if config.evaluate and config.eval_every and start == 0:
+        common.append_metrics(metrics_path, {"iteration": 0, **common.scalars(evaluate(ril_params, 0)[0])})
+    it, stopped, last = start, False, {}
+    while it < config.iterations:
+        t0 = time.time()
+        state, metrics = chunk(state)
+        rows = _rows(metrics, it)
+        it += config.iters_per_chunk
+        rows[-1]["time_per_iteration"] = (time.time() - t0) / config.iters_per_chunk
+        if config.evaluate and config.eval_every and it % config.eval_every == 0 and it < config.iterations:
+            rows[-1].update(common.scalars(evaluate(state.rrf.params, it)[0]))
+        for row in rows:
+            common.append_metrics(metrics_path, row)
+        last = rows[-1]
+        bar.update(config.iters_per_chunk, last)
+        if it % config.checkpoint_every == 0 or it == config.iterations:
+            ckpt.save(it, state.rrf.params, common.policy_meta(state.rrf.params, **meta, iteration=it),
+                      train_state=state)
+        if config.stop_after and it - start >= config.stop_after and it < config.iterations:
+            stopped = True
+            break
+    bar.close()
+    ckpt.close()
+    if stopped:
+        log(f"stopped after iteration {it} (--stop-after {config.stop_after}); continue with --resume")
+        return {"stopped_at": it}
+
+    final, states = {}, None
+    if evaluate is not None:
+        final, states = evaluate(state.rrf.params, config.iterations)
+        final = common.scalars(final)
+    if config.evaluate:
+        rows = common.read_metrics(metrics_path)
+        if rows and rows[-1].get("iteration") == config.iterations:
+            rows[-1].update(final)
+            common.atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
+        else:
+            common.append_metrics(metrics_path, {"iteration": config.iterations, **final})
+        log(f"final evaluation ({config.eval_rollouts} rollouts): success {final['eval/mean_success']:.3f}, "
+            f"step completion {final['eval/mean_step_completion']:.2f} of {len(goal_names)}")
+    else:
+        final = {}
+    curve = common.plot_curves(
+        common.read_metrics(metrics_path),
+        ["rrf/success", "rrf/step_completion", "eval/mean_success", "eval/mean_step_completion", "npg/kl"],
+        run_dir / "learning_curve.png", x="iteration",
+        title=f"{config.rrf.variant}-RPL on {', '.join(goal_names)}")
+    video = record_video(states, run_dir, config.env.model, log=log) if config.video else None
+    summary = {**meta, "command": common.command_line(), "iterations": config.iterations, "final_eval": final,
+               "last_train_metrics": last, "learning_curve": str(run_dir / "learning_curve.png") if curve else None,
+               "video": video, "play_data": source, "num_demos": play.num, "seconds": time.time() - t_start,
+               "jax_backend": jax.default_backend()}
+    common.write_json(run_dir / "summary.json", summary)
+    log(f"wrote {run_dir}/summary.json")
+    return summary
+
+
+def cli(args: list[str] | None = None):
+    """`--preset NAME` picks the defaults, every other flag overrides them."""
+    args = sys.argv[1:] if args is None else list(args)
+    try:
+        preset, rest = common.split_preset(args, PRESETS, "tiny")
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    description = f"RPL on one compound goal (preset {preset}; --preset {'|'.join(PRESETS)} picks the defaults)."
+    return common.run_cli(main, RPLConfig, validate, args=rest, default=PRESETS[preset], description=description)
+
+
+if __name__ == "__main__":
+    cli()

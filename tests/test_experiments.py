@@ -1,0 +1,572 @@
+"""End-to-end tests of the experiment jobs (experiments.rpl, experiments.imitation) and their plumbing
+(experiments.common: checkpoints, load_policy, CLI errors, metrics, plots, videos).
+
+Cost model: on a CPU the MJX kitchen programs take ~20 s to trace and 1-3 minutes to compile, so the
+module compiles each only once (runs in one process share the memoised jitted functions, processes share
+conftest.py's persistent compilation cache). Every run uses the tiny preset's shapes (2 rollouts, H = 30)
+with 40-step episodes, on a small synthetic play-data file written here (independent of the scripted
+generator), and the module-scoped fixtures run, in this order:
+  full_run      the uninterrupted run (RIL init, 2 RRF iterations, evaluations, plot, video): compiles the RRF
+                chunk and the evaluation;
+  resumed_run   the same run stopped after 1 iteration (--stop-after), a half-written checkpoint and a torn
+                metrics line planted as a kill would leave them, then --resume (both in process: the resume
+                restores everything from disk; the slow test below does it with kill -9 and fresh processes);
+  imitation_run experiments.imitation on the same shapes: reuses the RIL and the relay-policy evaluation
+                programs, compiles the flat-policy evaluation.
+CLI error tests run in process (no compile may happen: counted with jax.monitoring) and, for the exact
+stderr and exit status, in a subprocess.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import common, imitation, rpl
+from rpl_jax import goals as G
+from rpl_jax import play_data
+from rpl_jax.networks import HierarchicalParams, PolicyConfig, PolicyParams, init_hierarchical, init_policy
+
+REPO = Path(__file__).resolve().parent.parent
+CLI_SECONDS = 20.0  # a bad flag must fail within this, compile-free
+STEPS = 40  # episode length of the MJX runs
+
+# Backend compiles in this process (a persistent-cache hit does not count).
+_COMPILES = [0]
+
+
+def _on_duration(event: str, duration: float, **kwargs) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":
+        _COMPILES[0] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
+
+
+# ------------------------------------------------------------------------------------------ helpers
+
+
+def synthetic_play_data(path: Path, num: int = 4, horizon: int = 80, seed: int = 0) -> Path:
+    """A small rpl_jax.play_data .npz: random walks around the kitchen's initial state."""
+    rng = np.random.default_rng(seed)
+    states, actions = [], []
+    for i in range(num):
+        n = horizon - 10 * (i % 2)
+        walk = np.cumsum(rng.normal(0.0, 0.01, (n, G.STATE_SIZE)), axis=0)
+        states.append((G.INIT_QPOS[None] + walk).astype(np.float32))
+        actions.append(rng.uniform(-0.5, 0.5, (n, G.ACTION_SIZE)).astype(np.float32))
+    seqs = [G.SEQUENCES[i % len(G.SEQUENCES)] for i in range(num)]
+    data = play_data.make_play_data(states, actions, seqs, generator="synthetic-test", seed=seed, horizon=horizon)
+    play_data.save_play_data(path, data)
+    return path
+
+
+def run_in_process(fn, args: list[str]) -> tuple[object, str, float]:
+    """fn(args) with stdout captured: (return value, stdout, seconds)."""
+    out = io.StringIO()
+    t0 = time.time()
+    with contextlib.redirect_stdout(out):
+        result = fn(args)
+    return result, out.getvalue(), time.time() - t0
+
+
+def run_cli_subprocess(module: str, args: list[str], timeout: float = 600) -> tuple[subprocess.CompletedProcess, float]:
+    env = dict(os.environ)
+    env.pop("JAX_LOG_COMPILES", None)
+    t0 = time.time()
+    proc = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+    return proc, time.time() - t0
+
+
+def snapshot(directory: Path) -> dict[str, tuple[int, int]]:
+    """Every file under directory -> (size, mtime_ns)."""
+    return {str(p.relative_to(directory)): (p.stat().st_size, p.stat().st_mtime_ns)
+            for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+def named_leaves(tree) -> dict[str, np.ndarray]:
+    """Leaves by path of attribute / key names, so that a dataclass pytree and its template-free orbax
+    restore (nested dicts, keys sorted) compare."""
+    def name(k):
+        for attr in ("name", "key", "idx"):
+            if hasattr(k, attr):
+                return str(getattr(k, attr))
+        return str(k)
+
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {"/".join(name(k) for k in path): np.asarray(x) for path, x in flat}
+
+
+def named_leaves_equal(a, b) -> bool:
+    na, nb = named_leaves(a), named_leaves(b)
+    return na.keys() == nb.keys() and all(np.array_equal(na[k], nb[k]) for k in na)
+
+
+def tree_leaves_equal(a, b) -> bool:
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return (jax.tree.structure(a) == jax.tree.structure(b)
+            and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb)))
+
+
+def raw_train_state(checkpoint: Path):
+    """The train_state item of a `{step:012d}/` checkpoint, restored without a template (plain arrays)."""
+    import orbax.checkpoint as ocp
+
+    return ocp.StandardCheckpointer().restore(checkpoint / "train_state")
+
+
+def metric_rows(path: Path) -> list[dict]:
+    """metrics.jsonl rows without the wall-clock entries."""
+    return [{k: v for k, v in r.items() if k != "time_per_iteration"} for r in common.read_metrics(path)]
+
+
+# ----------------------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("experiments")
+    dataset = synthetic_play_data(root / "play.npz")
+    cache = root / "cache"
+    # The tiny preset with 40-step episodes (segments of H = 30 and 10 steps); a short RIL; evaluations at
+    # every iteration (and the final one).
+    base = ["--goal=microwave,kettle,light,slider", f"--data.dataset={dataset}", f"--data.cache-dir={cache}",
+            f"--num-steps={STEPS}", f"--env.episode-length={STEPS}", "--ril-steps=20", "--ril-chunk-steps=20",
+            "--iterations=2", "--eval-every=1", "--eval-rollouts=2", "--seed=3", "--no-progress"]
+    return {"root": root, "dataset": dataset, "cache": cache, "base": base}
+
+
+@pytest.fixture(scope="module")
+def full_run(work) -> dict:
+    run_dir = work["root"] / "full"
+    summary, out, seconds = run_in_process(rpl.cli, work["base"] + [f"--run-dir={run_dir}", "--video"])
+    print(f"full run: {seconds:.0f}s")
+    return {"dir": run_dir, "summary": summary, "stdout": out, "seconds": seconds}
+
+
+@pytest.fixture(scope="module")
+def resumed_run(work, full_run) -> dict:
+    run_dir = work["root"] / "resumed"
+    args = work["base"] + [f"--run-dir={run_dir}", "--no-video"]
+    first, out1, s1 = run_in_process(rpl.cli, args + ["--stop-after=1"])
+    ckpts = run_dir / "checkpoints"
+    after_stop = {"result": first, "steps": sorted(p.name for p in ckpts.glob("[0-9]" * 12)),
+                  "rows": metric_rows(run_dir / "metrics.jsonl")}
+    # What a kill -9 during the next checkpoint and metrics line leaves behind: orbax's unfinished temporary
+    # directory (with a corrupt item) and a torn last line.
+    tmp = ckpts / "000000000002.orbax-checkpoint-tmp-1234567890"
+    (tmp / "policy").mkdir(parents=True)
+    (tmp / "policy" / "garbage").write_bytes(b"\x00" * 100)
+    (tmp / "meta").mkdir()
+    with open(run_dir / "metrics.jsonl", "a") as f:
+        f.write('{"iteration": 2, "npg/kl": 0.0')
+    planted = {"tmp": tmp, "newest_before_resume": common._resolve_checkpoint(ckpts).name}
+    second, out2, s2 = run_in_process(rpl.cli, args + ["--resume"])
+    print(f"stopped run {s1:.0f}s, resumed run {s2:.0f}s")
+    return {"dir": run_dir, "after_stop": after_stop, "planted": planted, "summary": second, "stdout": out2,
+            "seconds": (s1, s2)}
+
+
+@pytest.fixture(scope="module")
+def imitation_run(work, full_run) -> dict:
+    out_dir, run_dir = work["root"] / "results", work["root"] / "imitation"
+    args = ["--preset", "tiny", f"--data.dataset={work['dataset']}", f"--data.cache-dir={work['cache']}",
+            f"--env.episode-length={STEPS}", "--steps=20", "--chunk-steps=20", "--seed=3", "--no-progress",
+            f"--out-dir={out_dir}", f"--run-dir={run_dir}"]
+    report, out, seconds = run_in_process(imitation.cli, args)
+    print(f"imitation run: {seconds:.0f}s")
+    return {"report": report, "stdout": out, "out_dir": out_dir, "run_dir": run_dir, "args": args}
+
+
+# ------------------------------------------------------------------------------ CLI errors (no compile)
+
+_VALID_ELEMENTS = ("microwave", "kettle", "light switch", "slide cabinet")
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--goal=bogus"], ("bogus",) + _VALID_ELEMENTS),
+    (["--goal=kettle,light,kettle"], ("twice", "kettle") + _VALID_ELEMENTS),
+    (["--goal="], ("empty goal",) + _VALID_ELEMENTS),
+    (["--variant=bogus"], ("bogus", "npg", "dapg", "iril")),
+    (["--finetune=bogus"], ("low", "both")),
+    (["--preset=bogus"], ("bogus", "tiny", "paper")),
+    (["--preset"], ("--preset", "tiny", "paper")),
+    (["--no-such-flag=1"], ("--no-such-flag", "--help")),
+    (["--varient=dapg"], ("--varient", "did you mean --variant?")),
+    (["--iterations=abc"], ("--iterations", "abc")),
+    (["--iterations=3", "--iters-per-chunk=2"], ("--iterations", "multiple")),
+    (["--env.episode-length=30"], ("--env.episode-length", "--num-steps")),
+    (["--ril.method=gcbc"], ("ril", "experiments.imitation")),
+    (["--data.dataset=/nonexistent/play.npz"], ("/nonexistent/play.npz", "does not exist")),
+    (["--ril-checkpoint=/nonexistent/ckpt"], ("--ril-checkpoint", "no checkpoint")),
+])
+def test_rpl_bad_input_fails_fast_in_one_line(args, expected, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(rpl, "main", lambda config: pytest.fail(f"{args} reached main"))
+    run_dir = tmp_path / "run"
+    compiles, t0 = _COMPILES[0], time.time()
+    with pytest.raises(SystemExit) as err:
+        rpl.cli(args + [f"--run-dir={run_dir}", f"--data.cache-dir={tmp_path / 'cache'}"])
+    assert err.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    for word in expected:
+        assert word in lines[0], (word, lines[0])
+    assert _COMPILES[0] == compiles, "a compile happened before the error"
+    assert time.time() - t0 < CLI_SECONDS
+    assert not run_dir.exists() and not (tmp_path / "cache").exists()
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--methods", "ril", "bogus"], ("bogus", "ril", "gcbc_relabel", "gcbc")),
+    (["--methods", "ril", "ril"], ("repeat",)),
+    (["--goals", "kettle,bogus"], ("bogus",) + _VALID_ELEMENTS),
+    (["--preset=bogus"], ("tiny", "paper")),
+    (["--steps=0"], ("--steps",)),
+])
+def test_imitation_bad_input_fails_fast_in_one_line(args, expected, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(imitation, "main", lambda config: pytest.fail(f"{args} reached main"))
+    compiles = _COMPILES[0]
+    with pytest.raises(SystemExit) as err:
+        imitation.cli(args + [f"--run-dir={tmp_path / 'runs'}", f"--out-dir={tmp_path / 'out'}"])
+    assert err.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    for word in expected:
+        assert word in lines[0], (word, lines[0])
+    assert _COMPILES[0] == compiles
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "out").exists()
+
+
+def test_cli_error_subprocess_one_stderr_line(tmp_path):
+    """The real command line: exit status 2 and exactly one stderr line, fast (imports included)."""
+    proc, seconds = run_cli_subprocess("experiments.rpl", ["--goal=microwave,bogus", f"--run-dir={tmp_path / 'r'}"])
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "kettle" in lines[0], proc.stderr
+    assert seconds < CLI_SECONDS
+    assert not (tmp_path / "r").exists()
+
+
+def test_help_works():
+    proc, _ = run_cli_subprocess("experiments.rpl", ["--help"])
+    assert proc.returncode == 0, proc.stderr
+    for flag in ("--goal", "--variant", "--resume", "--stop-after", "--num-rollouts", "--data.dataset", "tiny|paper"):
+        assert flag in proc.stdout, flag
+
+
+# ----------------------------------------------------------------------------- checkpoints, load_policy
+
+
+def _small_policies():
+    config = PolicyConfig(hidden=(8, 4), init_log_std=-0.5)
+    hier = init_hierarchical(jax.random.PRNGKey(1), config)
+    # Non-trivial normaliser constants, so that they are checked too.
+    hier = hier.replace(low=hier.low.replace(normalizer=jax.tree.map(lambda x: x * 1.5 + 0.25, hier.low.normalizer)))
+    flat = init_policy(jax.random.PRNGKey(2), config)
+    return config, hier, flat
+
+
+def test_load_policy_rebuilds_from_checkpoint_alone(tmp_path):
+    config, hier, flat = _small_policies()
+    for name, params in (("hier", hier), ("flat", flat)):
+        ckpt = common.Checkpointer(tmp_path / name, keep=2)
+        ckpt.save(5, params, common.policy_meta(params, note=name))
+        ckpt.close()
+        for where in (tmp_path / name, tmp_path / name / f"{5:012d}"):
+            loaded, meta = common.load_policy(where)
+            assert meta["kind"] == common.policy_kind(params) and meta["note"] == name
+            assert type(loaded) is type(params)
+            assert tree_leaves_equal(loaded, params)
+    loaded, _ = common.load_policy(tmp_path / "hier")
+    assert isinstance(loaded, HierarchicalParams) and loaded.low.config == config
+    assert loaded.high.config.act_dim == config.goal_dim
+    with pytest.raises(FileNotFoundError):
+        common.load_policy(tmp_path / "nowhere")
+
+
+_KILL_CHILD = textwrap.dedent("""
+    import sys, time
+    from pathlib import Path
+    import jax
+    from experiments import common
+    from rpl_jax.networks import PolicyConfig, init_hierarchical
+    from orbax.checkpoint._src.path import async_path
+
+    directory, marker = Path(sys.argv[1]), Path(sys.argv[2])
+    config = PolicyConfig(hidden=(8, 4))
+    ckpt = common.Checkpointer(directory, keep=3)
+    ckpt.save(1, init_hierarchical(jax.random.PRNGKey(1), config), {"kind": "hierarchical",
+              "policy_config": common.to_jsonable(config)})
+
+    async def stuck_rename(*args, **kwargs):  # checkpoint 2 is fully written but never committed
+        marker.write_text("writing")
+        time.sleep(600)
+
+    async_path.rename = stuck_rename
+    ckpt.save(2, init_hierarchical(jax.random.PRNGKey(2), config), {"kind": "hierarchical",
+              "policy_config": common.to_jsonable(config)})
+""")
+
+
+def test_kill_during_checkpoint_keeps_newest_complete(tmp_path):
+    """kill -9 while orbax writes a checkpoint: the previous one stays the newest, load_policy and the
+    manager ignore the leftover temporary directory, and the next Checkpointer deletes it."""
+    directory, marker = tmp_path / "ckpts", tmp_path / "marker"
+    child = subprocess.Popen([sys.executable, "-c", _KILL_CHILD, str(directory), str(marker)], cwd=REPO,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 120
+        while not marker.exists():
+            assert child.poll() is None, child.communicate()
+            assert time.time() < deadline, "the child never reached the commit"
+            time.sleep(0.2)
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    leftovers = [p.name for p in directory.iterdir() if ".orbax-checkpoint-tmp" in p.name]
+    assert leftovers, sorted(p.name for p in directory.iterdir())
+    config = PolicyConfig(hidden=(8, 4))
+    expected = init_hierarchical(jax.random.PRNGKey(1), config)
+    loaded, meta = common.load_policy(directory)
+    assert meta["kind"] == "hierarchical" and tree_leaves_equal(loaded, expected)
+    assert common._resolve_checkpoint(directory).name == f"{1:012d}"
+    ckpt = common.Checkpointer(directory)
+    assert ckpt.latest_step() == 1 and ckpt.all_steps() == [1]
+    ckpt.save(2, expected, common.policy_meta(expected))
+    assert ckpt.all_steps() == [1, 2]
+    ckpt.close()
+    assert not [p for p in directory.iterdir() if ".orbax-checkpoint-tmp" in p.name]
+
+
+# ----------------------------------------------------------------------------------- files, video
+
+
+def test_atomic_files_and_metrics(tmp_path):
+    common.write_json(tmp_path / "a.json", {"x": np.float32(1.5), "y": jnp.arange(3), "p": tmp_path})
+    assert json.loads((tmp_path / "a.json").read_text()) == {"x": 1.5, "y": [0, 1, 2], "p": str(tmp_path)}
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o666 & ~mask
+    assert [p.name for p in tmp_path.iterdir()] == ["a.json"]  # no temporary left over
+    path = tmp_path / "m.jsonl"
+    for i in range(4):
+        common.append_metrics(path, {"iteration": i, "v": float(i)})
+    with open(path, "a") as f:
+        f.write('{"iteration": 4, "v"')  # torn by a kill
+    assert [r["iteration"] for r in common.read_metrics(path)] == [0, 1, 2, 3]
+    common.truncate_metrics(path, 2, key="iteration")
+    assert [r["iteration"] for r in common.read_metrics(path)] == [0, 1, 2]
+    assert path.read_text().endswith("\n")
+
+
+def test_video_skipped_in_one_line_without_gl(monkeypatch, tmp_path):
+    monkeypatch.setattr(common, "find_gl_backend", lambda *a, **k: (None, "egl: no display; osmesa: missing"))
+    lines = []
+    assert rpl.record_video(np.zeros((3, G.STATE_SIZE)), tmp_path, None, log=lines.append) is None
+    assert len(lines) == 1 and lines[0].startswith("video skipped") and "\n" not in lines[0]
+    assert list(tmp_path.iterdir()) == []
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("rendering with MUJOCO_GL=egl failed:\nSegmentation fault")
+
+    monkeypatch.setattr(common, "find_gl_backend", lambda *a, **k: ("egl", ""))
+    monkeypatch.setattr(common, "save_video", broken)
+    lines.clear()
+    assert rpl.record_video(np.zeros((3, G.STATE_SIZE)), tmp_path, None, log=lines.append) is None
+    assert len(lines) == 1 and lines[0].startswith("video skipped") and "\n" not in lines[0]
+
+
+def test_save_video_relative_path(tmp_path, monkeypatch):
+    """The render child runs in the repository root: a relative output path must still land in our cwd."""
+    backend, why = common.find_gl_backend()
+    if backend is None:
+        pytest.skip(f"no MuJoCo GL backend: {why}")
+    monkeypatch.chdir(tmp_path)
+    path = common.save_video(np.tile(G.INIT_QPOS, (3, 1)), Path("out") / "rollout", backend, size=(64, 48))
+    assert path.parent == tmp_path / "out" and path.stat().st_size > 0
+
+
+def test_play_data_cache_generates_once(tmp_path, monkeypatch):
+    from rpl_jax import scripted
+
+    calls = []
+    src = synthetic_play_data(tmp_path / "src.npz", num=2, horizon=20)
+
+    def fake_generate(num, seed, **kwargs):
+        calls.append((num, seed))
+        return play_data.load_play_data(src), {"kept": 2, "generated": 3}
+
+    monkeypatch.setattr(scripted, "generate_play_data", fake_generate)
+    logs = []
+    a, path_a = common.load_or_generate_play_data(None, 2, 7, tmp_path / "cache", log=logs.append)
+    b, path_b = common.load_or_generate_play_data(None, 2, 7, tmp_path / "cache", log=logs.append)
+    assert calls == [(2, 7)] and path_a == path_b and len(logs) == 1
+    assert np.array_equal(a.states, b.states) and common.play_data_version(a) == common.play_data_version(b)
+    assert [p.name for p in Path(path_a).parent.iterdir()] == [Path(path_a).name]
+
+
+# ------------------------------------------------------------------------------- the RPL main job
+
+
+def test_full_run_outputs(full_run):
+    run_dir, summary, out = full_run["dir"], full_run["summary"], full_run["stdout"]
+    rows = common.read_metrics(run_dir / "metrics.jsonl")
+    assert [r["iteration"] for r in rows] == [0, 1, 2]
+    assert "eval/mean_success" in rows[0] and "rrf/success" not in rows[0]  # the RIL policy's evaluation
+    for r in rows[1:]:
+        assert {"rrf/success", "rrf/step_completion", "npg/kl", "eval/mean_success",
+                "eval/mean_step_completion"} <= set(r)
+        assert all(np.isfinite(v) for v in r.values())
+    png = (run_dir / "learning_curve.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    on_disk = json.loads((run_dir / "summary.json").read_text())
+    assert on_disk["final_eval"] == summary["final_eval"] == {k: v for k, v in rows[-1].items()
+                                                              if k.startswith("eval/")}
+    assert on_disk["iterations"] == 2 and on_disk["goal"] == list(G.PAPER_GOAL_A) and on_disk["variant"] == "npg"
+    assert json.loads((run_dir / "config.json").read_text())["fingerprint"] == on_disk["fingerprint"]
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == [f"{1:012d}", f"{2:012d}"]
+    # The video: written, or skipped with one line saying why.
+    skipped = [line for line in out.splitlines() if line.startswith("video skipped")]
+    if summary["video"] is None:
+        assert len(skipped) == 1, out
+    else:
+        assert not skipped and Path(summary["video"]).stat().st_size > 0
+        assert Path(summary["video"]).suffix in (".mp4", ".gif")
+    # The RIL initialisation went to the cache.
+    assert any((full_run["dir"].parent / "cache" / "ril").glob("*/checkpoints/*"))
+
+
+def test_load_policy_of_a_run(full_run):
+    params, meta = common.load_policy(full_run["dir"] / "checkpoints")
+    assert meta["kind"] == "hierarchical" and isinstance(params, HierarchicalParams)
+    assert isinstance(params.low, PolicyParams) and meta["iteration"] == 2
+    assert params.low.config == PolicyConfig()
+    # The same arrays as the policy inside the full training state of the newest checkpoint.
+    raw = raw_train_state(full_run["dir"] / "checkpoints" / f"{2:012d}")
+    assert named_leaves_equal(params, raw["rrf"]["params"])
+    # And the RIL start differs from the fine-tuned low level (the run did train).
+    ril, _ = common.load_policy(Path(meta["ril_init"]) / "checkpoints")
+    assert tree_leaves_equal(ril.high, params.high)  # finetune="low"
+    assert not tree_leaves_equal(ril.low.net, params.low.net)
+
+
+def test_existing_run_is_never_overwritten(work, full_run):
+    before = snapshot(full_run["dir"])
+    proc, seconds = run_cli_subprocess("experiments.rpl", work["base"] + [f"--run-dir={full_run['dir']}"])
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--resume" in lines[0] and "already has checkpoints" in lines[0], proc.stderr
+    assert seconds < CLI_SECONDS
+    assert snapshot(full_run["dir"]) == before
+
+
+def test_resume_with_other_settings_is_refused(work, full_run, capsys):
+    before = snapshot(full_run["dir"])
+    compiles = _COMPILES[0]
+    with pytest.raises(SystemExit) as err:
+        rpl.cli(work["base"] + [f"--run-dir={full_run['dir']}", "--resume", "--delta=0.5"])
+    assert err.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "other settings" in lines[0], lines
+    assert _COMPILES[0] == compiles and snapshot(full_run["dir"]) == before
+
+
+def test_stop_then_resume_is_bit_for_bit(full_run, resumed_run):
+    after_stop, planted = resumed_run["after_stop"], resumed_run["planted"]
+    assert after_stop["result"] == {"stopped_at": 1}
+    assert after_stop["steps"] == [f"{1:012d}"]
+    assert [r["iteration"] for r in after_stop["rows"]] == [0, 1]
+    assert planted["newest_before_resume"] == f"{1:012d}"  # the planted temporary directory was ignored
+    assert "resumed" in resumed_run["stdout"] and "at iteration 1" in resumed_run["stdout"]
+    assert not planted["tmp"].exists()  # cleaned up by the resumed run's checkpoint manager
+    full, resumed = full_run["dir"] / "checkpoints", resumed_run["dir"] / "checkpoints"
+    assert sorted(p.name for p in resumed.iterdir()) == [f"{1:012d}", f"{2:012d}"]
+    # The final policy, and the whole training state (values, PRNG key, iteration), bit for bit.
+    a, meta_a = common.load_policy(full)
+    b, meta_b = common.load_policy(resumed)
+    assert meta_a["fingerprint"] == meta_b["fingerprint"]
+    assert tree_leaves_equal(a, b)
+    assert tree_leaves_equal(raw_train_state(full / f"{2:012d}"), raw_train_state(resumed / f"{2:012d}"))
+    # Every metrics row (training, evaluations, the final one); the torn line is gone.
+    assert metric_rows(resumed_run["dir"] / "metrics.jsonl") == metric_rows(full_run["dir"] / "metrics.jsonl")
+    assert len((resumed_run["dir"] / "metrics.jsonl").read_text().splitlines()) == 3
+    summary = json.loads((resumed_run["dir"] / "summary.json").read_text())
+    assert summary["final_eval"] == full_run["summary"]["final_eval"] and summary["video"] is None
+
+
+# ------------------------------------------------------------------------------------------- Table 1
+
+
+def test_imitation_table(imitation_run):
+    out_dir, report = imitation_run["out_dir"], imitation_run["report"]
+    table = (out_dir / "table1.md").read_text()
+    for name in imitation.METHOD_NAMES.values():
+        assert name in table
+    for paper in imitation.PAPER_TABLE1.values():
+        assert f"paper {paper['success']}" in table
+        assert f"paper {paper['step_completion']} +- {paper['step_completion_std']}" in table
+    on_disk = json.loads((out_dir / "table1.json").read_text())
+    assert on_disk["paper"] == imitation.PAPER_TABLE1
+    assert list(on_disk["ours"]) == list(imitation.METHODS)
+    for method in imitation.METHODS:
+        ours = on_disk["ours"][method]
+        assert 0.0 <= ours["success"] <= 100.0 and 0.0 <= ours["step_completion"] <= 4.0
+        assert on_disk["per_goal"][method].keys() == {"microwave,kettle,light switch,slide cabinet"}
+        params, meta = common.load_policy(imitation_run["run_dir"] / method / "checkpoints")
+        assert meta["method"] == method
+        assert meta["kind"] == ("hierarchical" if method == "ril" else "flat")
+    assert on_disk["info"]["eval_rollouts"] == 2 and on_disk["info"]["episode_length"] == STEPS
+    assert report["ours"].keys() == on_disk["ours"].keys()
+    # A second run into the same run directory is refused; nothing is touched.
+    before = snapshot(imitation_run["run_dir"])
+    with pytest.raises(SystemExit) as err, contextlib.redirect_stderr(io.StringIO()) as errbuf:
+        imitation.cli(imitation_run["args"])
+    assert err.value.code == 2 and "--run-dir" in errbuf.getvalue()
+    assert snapshot(imitation_run["run_dir"]) == before
+
+
+@pytest.mark.slow
+def test_kill9_then_resume_in_fresh_processes(work, full_run):
+    """`python -m experiments.rpl` killed with SIGKILL after its first checkpoint, then `--resume` in a fresh
+    process: the same final training state and metrics rows as the uninterrupted run. (The CI test above
+    covers the same code path in process; this adds real kills and process boundaries. With conftest.py's
+    persistent compilation cache the two processes load the programs full_run compiled.)"""
+    run_dir = work["root"] / "killed"
+    args = work["base"] + [f"--run-dir={run_dir}", "--no-video"]
+    env = dict(os.environ)
+    t0 = time.time()
+    child = subprocess.Popen([sys.executable, "-m", "experiments.rpl", *args], cwd=REPO, env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        while not (run_dir / "checkpoints" / f"{1:012d}").exists():
+            assert child.poll() is None, child.communicate()[1][-3000:]
+            assert time.time() - t0 < 600
+            time.sleep(0.05)
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=60)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    killed_after = time.time() - t0
+    proc, seconds = run_cli_subprocess("experiments.rpl", args + ["--resume"])
+    print(f"killed after {killed_after:.0f}s; resume in a fresh process {seconds:.0f}s")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    full, killed = full_run["dir"] / "checkpoints", run_dir / "checkpoints"
+    assert tree_leaves_equal(raw_train_state(full / f"{2:012d}"), raw_train_state(killed / f"{2:012d}"))
+    assert metric_rows(run_dir / "metrics.jsonl") == metric_rows(full_run["dir"] / "metrics.jsonl")
