@@ -41,6 +41,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+
 def _jaxlib_has_fusion_emitter_flag() -> bool:
     """jaxlib 0.11 dropped --xla_cpu_use_fusion_emitters and aborts on unknown XLA flags (the GPU image has it)."""
     from importlib.metadata import PackageNotFoundError, version
@@ -679,6 +680,30 @@ def split_preset(args: Sequence[str], presets: Mapping[str, Any], default: str) 
         rest.append(a)
         i += 1
     return preset, rest
+
+
+def run_preset_cli(main_fn, config_cls, validate_fn, presets: Mapping[str, Any], default: str, title: str,
+                   args: Sequence[str] | None = None):
+    """`--preset NAME` (one of `presets`, else `default`) picks the defaults, every other flag overrides them;
+    then `run_cli`. A bad preset is a one-line error naming the valid ones (exit status 2)."""
+    args = sys.argv[1:] if args is None else list(args)
+    try:
+        preset, rest = split_preset(args, presets, default)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    description = f"{title} (preset {preset}; --preset {'|'.join(presets)} picks the defaults)."
+    return run_cli(main_fn, config_cls, validate_fn, args=rest, default=presets[preset], description=description)
+
+
+def git_commit() -> str:
+    """Short commit of the working directory's repository, "unknown" outside one."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
+                             check=False)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
 
 
 def run_cli(main_fn, config_cls, validate_fn=None, args: list[str] | None = None, default: Any = None,

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import sys
 import textwrap
 import time
 from collections.abc import Callable
@@ -40,7 +39,7 @@ import tyro
 
 from experiments import common  # sets XLA's CPU flags; importing jax starts no backend yet
 from experiments.imitation import DataConfig, load_relay_data, train_imitation
-from experiments.rpl_all import DriverState, _git_commit, make_chunk
+from experiments.rpl_all import DriverState, make_chunk
 from rpl_jax import baselines as BL
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
@@ -481,7 +480,7 @@ def main(config: CompareConfig, env: Any = None) -> dict:
             f"({r['seconds']:.0f}s)")
     info = {"title": f"RPL vs baselines: {len(config.methods)} methods, {len(names)} goals, "
                      f"{len(config.seeds)} seeds",
-            "command": common.command_line(), "commit": _git_commit(), "seeds": list(config.seeds),
+            "command": common.command_line(), "commit": common.git_commit(), "seeds": list(config.seeds),
             "num_goals": len(names), "goals": [", ".join(g) for g in names], "iterations": config.iterations,
             "num_rollouts": config.rrf.num_rollouts, "num_steps": config.rrf.num_steps,
             "eval_rollouts": config.eval_rollouts, "imitation_steps": config.imitation_steps,
@@ -501,16 +500,8 @@ def main(config: CompareConfig, env: Any = None) -> dict:
 
 
 def cli(args: list[str] | None = None):
-    """`--preset NAME` picks the defaults (tiny), every other flag overrides them."""
-    args = sys.argv[1:] if args is None else list(args)
-    try:
-        preset, rest = common.split_preset(args, PRESETS, "tiny")
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
-    description = (f"RPL vs the fine-tuning baselines (preset {preset}; --preset {'|'.join(PRESETS)}). "
-                   f"Methods: {', '.join(METHODS)}.")
-    return common.run_cli(main, CompareConfig, validate, args=rest, default=PRESETS[preset], description=description)
+    return common.run_preset_cli(main, CompareConfig, validate, PRESETS, "tiny",
+                                 f"RPL vs the fine-tuning baselines; methods: {', '.join(METHODS)}", args)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -276,16 +275,7 @@ PRESETS: dict[str, ImitationConfig] = {
 
 
 def cli(args: list[str] | None = None):
-    """`--preset NAME` picks the defaults (paper), every other flag overrides them."""
-    args = sys.argv[1:] if args is None else list(args)
-    try:
-        preset, rest = common.split_preset(args, PRESETS, "paper")
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
-    description = f"Table 1 (preset {preset}; --preset {'|'.join(PRESETS)} picks the defaults)."
-    return common.run_cli(main, ImitationConfig, validate, args=rest, default=PRESETS[preset],
-                          description=description)
+    return common.run_preset_cli(main, ImitationConfig, validate, PRESETS, "paper", "Table 1", args)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,6 @@ import dataclasses
 import functools
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -393,15 +392,7 @@ def main(config: RPLConfig) -> dict:
 
 
 def cli(args: list[str] | None = None):
-    """`--preset NAME` picks the defaults, every other flag overrides them."""
-    args = sys.argv[1:] if args is None else list(args)
-    try:
-        preset, rest = common.split_preset(args, PRESETS, "tiny")
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
-    description = f"RPL on one compound goal (preset {preset}; --preset {'|'.join(PRESETS)} picks the defaults)."
-    return common.run_cli(main, RPLConfig, validate, args=rest, default=PRESETS[preset], description=description)
+    return common.run_preset_cli(main, RPLConfig, validate, PRESETS, "tiny", "RPL on one compound goal", args)
 
 
 if __name__ == "__main__":

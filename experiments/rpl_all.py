@@ -22,7 +22,6 @@
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -243,16 +242,6 @@ def distill_teachers(env, config: RPLAllConfig, teachers, student, goals, key, l
     return state.params, history
 
 
-def _git_commit() -> str:
-    import subprocess
-
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10)
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def format_table(rows: list[dict], info: dict) -> str:
     lines = ["# RPL on all goals: RIL -> goal-batched fine-tuning -> distillation", "",
              "| goal | RIL success | fine-tuned success | distilled success | iterations to target | "
@@ -373,7 +362,7 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
             "seconds_per_iteration": float(np.median(chunk_times[1:] or chunk_times or [float("nan")])),
             "seconds": time.time() - t_start, "device": jax.devices()[0].device_kind, "devices": mesh.size,
             "data_version": version, "data_source": source, "num_demos": play.num, "seed": config.seed,
-            "commit": _git_commit(),
+            "commit": common.git_commit(),
             "distill_history": distill_history}
     report = {"rows": rows, "info": info}
     text = format_table(rows, info)
@@ -386,23 +375,7 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
 
 
 def cli(args: list[str] | None = None):
-    args = sys.argv[1:] if args is None else list(args)
-    preset, rest, i = "tiny", [], 0
-    while i < len(args):
-        a = args[i]
-        if a == "--preset" and i + 1 < len(args):
-            preset, i = args[i + 1], i + 2
-            continue
-        if a.startswith("--preset="):
-            preset = a.split("=", 1)[1]
-        else:
-            rest.append(a)
-        i += 1
-    if preset not in PRESETS:
-        print(f"error: unknown --preset {preset!r}; valid presets: {', '.join(PRESETS)}", file=sys.stderr)
-        raise SystemExit(2)
-    return common.run_cli(main, RPLAllConfig, validate, args=rest, default=PRESETS[preset],
-                          description=f"RPL on all goals (preset {preset}; --preset {'|'.join(PRESETS)}).")
+    return common.run_preset_cli(main, RPLAllConfig, validate, PRESETS, "tiny", "RPL on all goals", args)
 
 
 if __name__ == "__main__":
