@@ -53,7 +53,7 @@ def _config(tmp: Path, **kw) -> compare.CompareConfig:
 def smoke(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("compare")
     mp = pytest.MonkeyPatch()
-    mp.setattr(compare, "_git_commit", lambda: "abc1234")  # no git in tests
+    mp.setattr(compare.common, "git_commit", lambda: "abc1234")  # no git in tests
     calls = []
     train = compare.train_imitation
     mp.setattr(compare, "train_imitation", lambda cfg, *a, **k: calls.append(cfg.method) or train(cfg, *a, **k))
