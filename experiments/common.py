@@ -442,19 +442,7 @@ def make_evaluator(env: Any, num_rollouts: int, num_steps: int, high_period: int
             ro = rollout.hierarchical_rollout(env, params, key, tiled, num_steps, high_period, deterministic=True)
         else:
             ro = rollout.flat_rollout(env, params, key, tiled, num_steps, deterministic=True)
-        per_world = {
-            "success": ro.success[-1],
-            # After a done the kitchen's metrics are those of a frozen or timed-out world: not counted.
-            "success_ever": jnp.max(ro.success * ro.valid, axis=0),
-            "step_completion": ro.step_completion[-1],
-            "invalid": ro.invalid[-1],
-        }
-        grouped = jax.tree.map(lambda x: x.reshape(k, num_rollouts), per_world)
-        metrics = {f"eval/{name}": jnp.mean(v, axis=1) for name, v in grouped.items()}
-        metrics["eval/step_completion_std"] = jnp.std(grouped["step_completion"], axis=1)
-        for name, v in per_world.items():
-            metrics[f"eval/mean_{name}"] = jnp.mean(v)
-        metrics["eval/std_step_completion"] = jnp.std(per_world["step_completion"])
+        metrics = rollout.score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, k, num_rollouts)
         return metrics, ro.states[:, 0]
 
     return jax.jit(evaluate)

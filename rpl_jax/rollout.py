@@ -269,16 +269,22 @@ def evaluate(
             raise ValueError("hierarchical=False needs the flat policy's PolicyParams")
         act = _flat_act(params, deterministic)
     out, _, _ = _scan(env, act, key, tiled, num_steps, record=False)
-    valid = _valid_mask(out["dones"])
-    # After a done the kitchen's metrics are those of a frozen or timed-out world: do not count them.
-    success_ever = jnp.max(out["success"] * valid, axis=0)
+    return score_worlds(out["success"], _valid_mask(out["dones"]), out["step_completion"], out["invalid"], k,
+                        num_rollouts)
+
+
+def score_worlds(success: jax.Array, valid: jax.Array, step_completion: jax.Array, invalid: jax.Array,
+                 num_goals: int, num_rollouts: int) -> dict[str, jax.Array]:
+    """`evaluate`'s metrics from per-step [T, K R] success, valid mask, step completion and invalid flags
+    (world i evaluates goal i // R): per goal [K] and over all worlds (scalars); see `evaluate`."""
     per_world = {
-        "success": out["success"][-1],
-        "success_ever": success_ever,
-        "step_completion": out["step_completion"][-1],
-        "invalid": out["invalid"][-1],
+        "success": success[-1],
+        # After a done the kitchen's metrics are those of a frozen or timed-out world: do not count them.
+        "success_ever": jnp.max(success * valid, axis=0),
+        "step_completion": step_completion[-1],
+        "invalid": invalid[-1],
     }
-    grouped = jax.tree.map(lambda x: x.reshape(k, num_rollouts), per_world)
+    grouped = jax.tree.map(lambda x: x.reshape(num_goals, num_rollouts), per_world)
     metrics = {f"eval/{name}": jnp.mean(v, axis=1) for name, v in grouped.items()}
     metrics["eval/step_completion_std"] = jnp.std(grouped["step_completion"], axis=1)
     for name, v in per_world.items():
