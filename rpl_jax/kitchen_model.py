@@ -19,9 +19,11 @@ Edits, and why (see ../shared/KITCHEN.md for the measurements behind them):
               self-contacts a folded arm makes in the stock model.
    Otherwise the arm links and the pedestal collide with nothing (as the gripper does not collide with static furniture by
    default: `KitchenModelConfig.gripper_vs_furniture` turns that on, at the price of more slots).
-3. MJX-supported shapes. MJX has no cylinder-box/cylinder-mesh colliders and needs zero margins on mesh pairs:
-   collision cylinders become capsules of the same radius and length, the hand's collision mesh becomes its
-   bounding box, and each finger's stack of 12 capsules becomes one pad box fitted around them.
+3. MJX-supported shapes. MJX has no cylinder-box/cylinder-mesh colliders: collision cylinders become capsules of
+   the same radius and length, the hand's collision mesh becomes its bounding box, and each finger's stack of 12
+   capsules becomes one pad box fitted around them. The kettle's base box rests on eight small corner spheres
+   instead of its own faces: MJX's box-box collider gives one (repeated) contact point for a box lying almost flat on
+   another, where C MuJoCo gives the four corners, so in MJX the resting kettle balanced on a corner and crept.
 4. Lean physics model. Static bodies are fused into their parents and purely visual geoms dropped from the physics
    model (`fuse_static`, `discard_visual`), which makes fewer kinematic tree levels and geoms for every step; the
    render model keeps all visual geoms and has the same qpos layout, so rendering uses the physics qpos directly.
@@ -31,6 +33,12 @@ Edits, and why (see ../shared/KITCHEN.md for the measurements behind them):
    included) as reliable or more (BENCHMARKS.md, "Parity").
 6. Solver options (timestep, iterations, line-search iterations, cone) are configurable; the defaults are chosen by
    the parity test against FrankaKitchen-v1 and by the GPU benchmark (BENCHMARKS.md).
+7. Zero contact margins. MJX's convex colliders (every pair with a box; sphere- and capsule-box) report a contact
+   only once the geoms penetrate, ignoring the margin, while C MuJoCo and MJX's analytic colliders make it active
+   from dist < margin (stock: 0.001 per geom, 0.002 a pair). With the stock margins the two engines therefore saw
+   different contact sets on the same model; with none they see the same. The kettle's corner spheres reach 2 mm
+   below its box, so it still rests at the stock model's height. Measured (150 zero-action steps from the reset
+   state): kettle creep in MJX 2.8 mm and a 0.17 rad yaw before edits 3 (kettle) and 7, now 0.03 mm, equal to C.
 """
 
 from __future__ import annotations
@@ -198,6 +206,39 @@ def _mesh_to_capsule(g, stock: mujoco.MjModel, i: int) -> None:
     g.size = np.array([radius, 0.0, 0.0])
 
 
+_FOOT_RADIUS = 0.005
+_STOCK_PAIR_MARGIN = 0.002  # 0.001 per geom in the stock scene; a pair's margin is the sum
+
+
+def _add_corner_spheres(body, stock: mujoco.MjModel, i: int) -> None:
+    """Eight small spheres in the corners of box geom `i` that carry its support contacts.
+
+    MJX's box-box collider returns one contact point (repeated) for a box resting almost flat on another box, where
+    C MuJoCo returns the four corners: the resting kettle then balances on one corner and creeps (2.8 mm and a 0.17
+    rad yaw in 150 steps, against < 0.01 mm in C; BENCHMARKS.md). Sphere-box and sphere-plane contacts are exact in
+    both engines, so the kettle rests on four points in either, and the top corners hold it if it tips over.
+    """
+    size, rot = stock.geom_size[i], _rotmat(stock.geom_quat[i])
+    # The spheres reach the box's faces, and beyond its bottom by the stock pair margin: with zero margins (edit 7)
+    # the kettle then rests where the stock model's margin held it, ~2 mm above the stove top.
+    inner = np.maximum(size - _FOOT_RADIUS, 0.0)
+    for k, signs in enumerate(np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).T.reshape(-1, 3)):
+        foot = body.add_geom()
+        foot.name = f"kettle_corner{k}"
+        foot.type = _G.mjGEOM_SPHERE
+        foot.size = np.array([_FOOT_RADIUS, 0.0, 0.0])
+        drop = np.array([0.0, 0.0, _STOCK_PAIR_MARGIN if signs[2] < 0 else 0.0])
+        foot.pos = stock.geom_pos[i] + rot @ (signs * inner - drop)
+        foot.contype, foot.conaffinity = SUPPORT, 0
+        foot.condim = int(stock.geom_condim[i])
+        foot.friction = stock.geom_friction[i].copy()
+        foot.solref = stock.geom_solref[i].copy()
+        foot.solimp = stock.geom_solimp[i].copy()
+        foot.margin = 0.0
+        foot.group = 3
+        foot.rgba = np.array([0.2, 0.2, 0.9, 0.0])
+
+
 def _edit_collisions(spec: mujoco.MjSpec, stock: mujoco.MjModel, config: KitchenModelConfig) -> None:
     geoms = list(spec.geoms)
     if len(geoms) != stock.ngeom:
@@ -216,11 +257,10 @@ def _edit_collisions(spec: mujoco.MjSpec, stock: mujoco.MjModel, config: Kitchen
         # Same end points: a capsule's half-length excludes its caps.
         g.size = np.array([radius, max(half - radius, 1e-3), 0.0])
 
-    doomed = []
+    doomed, kettle_boxes = [], []
     for i, g in enumerate(geoms):
         g.contype, g.conaffinity = 0, 0
-        if int(stock.geom_type[i]) == _G.mjGEOM_MESH:
-            g.margin = 0.0  # MJX requires zero margin/gap on mesh pairs; primitives keep the stock 0.001
+        g.margin = 0.0  # edit 7: MJX's convex colliders ignore margins, so none anywhere
         if not collides[i]:
             continue
         body, gtype = body_of[i], int(stock.geom_type[i])
@@ -252,12 +292,15 @@ def _edit_collisions(spec: mujoco.MjSpec, stock: mujoco.MjModel, config: Kitchen
         elif body == _KETTLE_BODY:
             if gtype == _G.mjGEOM_CYLINDER:
                 capsule_from_cylinder(g, i)  # the spout
-            rests_on_support = gtype in (int(_G.mjGEOM_BOX), int(_G.mjGEOM_CYLINDER))
-            g.contype = SUPPORT if rests_on_support else 0
+            if gtype == _G.mjGEOM_BOX:
+                kettle_boxes.append(i)  # rests on its corner spheres (below), not on box-box contacts
+            g.contype = SUPPORT if gtype == _G.mjGEOM_CYLINDER else 0
             g.conaffinity = KETTLE
         elif body in support_bodies:
             if gtype == _G.mjGEOM_CYLINDER:
                 continue  # decorative oven/counter handles
+            if gtype == _G.mjGEOM_CAPSULE and not config.gripper_vs_furniture:
+                continue  # the faucet above the sink, 1 m right of and 0.3 m above the stove: the kettle never gets there
             if (gtype == _G.mjGEOM_BOX and stock.geom_size[i][2] < _SUPPORT_MIN_HALF_HEIGHT
                     and not config.gripper_vs_furniture):
                 continue  # trim slabs and rails inside the big volumes: the volumes' tops carry the kettle
@@ -282,9 +325,11 @@ def _edit_collisions(spec: mujoco.MjSpec, stock: mujoco.MjModel, config: Kitchen
         pad.friction = np.array([1.0, 0.5, 0.0001])
         pad.solref = np.array([0.01, 1.0])
         pad.solimp = np.array([0.8, 0.9, 0.001, 0.5, 2.0])
-        pad.margin = float(stock.geom_margin[stock.body_geomadr[b]])
+        pad.margin = 0.0
         pad.group = 3
         pad.rgba = np.array([0.9, 0.2, 0.2, 0.0])
+    for i in kettle_boxes:
+        _add_corner_spheres(spec.body(_KETTLE_BODY), stock, i)
     for g in doomed:
         spec.delete(g)
     if config.max_condim is not None:
