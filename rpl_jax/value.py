@@ -105,7 +105,7 @@ def make_value(config: ValueConfig | None = None) -> ValueFns:
         fit(state, key, obs [M, O], t [M], returns [M], mask [M] | None) -> (state, metrics), with
           metrics "value/loss_before", "value/loss_after" (masked MSE over all valid samples, before
           and after the fit) and "value/rel_error_before", "value/rel_error_after" (mjrl's
-          sum(err^2) / sum(returns^2)).
+          sum(err^2) / sum(returns^2), the denominator floored at the number of valid samples).
     """
     config = ValueConfig() if config is None else config
     model = ValueMLP(hidden_sizes=tuple(config.hidden_sizes))
@@ -145,7 +145,10 @@ def make_value(config: ValueConfig | None = None) -> ValueFns:
             return jnp.sum(w * jnp.square(err)) / jnp.maximum(jnp.sum(w), 1.0)
 
         def rel_error(err):
-            return jnp.sum(mask * jnp.square(err)) / (jnp.sum(mask * jnp.square(returns)) + 1e-8)
+            # mjrl's ratio, with the returns' scale floored at 1 per sample: with sparse rewards a batch's returns
+            # are often all zero, and the plain ratio then reads 1e7 for any nonzero prediction.
+            scale = jnp.maximum(jnp.sum(mask * jnp.square(returns)), jnp.maximum(jnp.sum(mask), 1.0))
+            return jnp.sum(mask * jnp.square(err)) / scale
 
         def sgd_step(carry, idx):
             params, opt_state = carry

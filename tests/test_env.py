@@ -147,6 +147,27 @@ def test_mjx_matches_c_and_api(env, batched):
     step(state, jnp.zeros((2, 9)))
 
 
+def test_mjx_and_c_see_the_same_contacts(env):
+    """The kettle at rest: both engines report the same active contacts (edits 3 and 7 of kitchen_model)."""
+    m = env.mj_model
+    assert np.all(m.geom_margin == 0.0)  # MJX's convex colliders ignore margins: none anywhere
+    d = mujoco.MjData(m)
+    d.qpos[:], d.ctrl[:] = G.INIT_QPOS, G.INIT_QPOS[:9]
+    for _ in range(300):  # the kettle settles onto the stove
+        mujoco.mj_step(m, d)
+    c_contacts = {tuple(sorted((int(c.geom1), int(c.geom2)))): c.dist for c in d.contact[:d.ncon]}
+    kettle = m.body("kettle").id
+    assert sum(m.geom_bodyid[g] == kettle for pair in c_contacts for g in pair) == 4  # four corner spheres
+    dx = mjx.make_data(env.mjx_model).replace(qpos=jnp.asarray(d.qpos, jnp.float32), ctrl=jnp.asarray(d.ctrl))
+    con = jax.jit(mjx.forward)(env.mjx_model, dx)._impl.contact
+    active = np.asarray(con.dist) < np.asarray(con.includemargin)
+    mjx_contacts = {tuple(sorted(map(int, g))): float(x)
+                    for g, x in zip(np.asarray(con.geom)[active], np.asarray(con.dist)[active])}
+    assert mjx_contacts.keys() == c_contacts.keys()
+    for pair, dist in c_contacts.items():
+        assert abs(mjx_contacts[pair] - dist) < 1e-5, pair
+
+
 def test_nan_world_is_isolated(env, batched):
     reset, step = batched
     state = reset(jax.random.split(jax.random.PRNGKey(1), 2))

@@ -67,3 +67,13 @@ def test_fit_with_all_padding_is_a_no_op():
     obs, t, returns = _data(jax.random.PRNGKey(1), 32, 4)
     new_state, _ = jax.jit(fns.fit)(state, jax.random.PRNGKey(2), obs[:, :3], t, returns, jnp.zeros(32))
     chex.assert_trees_all_equal(new_state, state)
+
+
+def test_rel_error_with_all_zero_returns_is_the_mse():
+    """Sparse rewards often give a batch of zero returns: the relative error then falls back to the MSE."""
+    fns = value.make_value(value.ValueConfig())
+    obs, t, _ = _data(jax.random.PRNGKey(3), 128, 4)
+    state = fns.init(jax.random.PRNGKey(4), 4)
+    _, metrics = fns.fit(state, jax.random.PRNGKey(5), obs, t, jnp.zeros(128), jnp.ones(128))
+    np.testing.assert_allclose(metrics["value/rel_error_before"], metrics["value/loss_before"], rtol=1e-5)
+    assert float(metrics["value/rel_error_before"]) < 10.0
