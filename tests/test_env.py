@@ -138,9 +138,9 @@ def test_mjx_matches_c_and_api(env, batched):
     assert np.isfinite(qpos).all()
     np.testing.assert_allclose(qpos[0], qpos[1])  # vmapped worlds with equal inputs agree
     np.testing.assert_allclose(qpos[0, :9], sim.data.qpos[:9], atol=2e-3)  # float32 MJX vs float64 C MuJoCo
-    # Objects: the kettle settles onto the stove in the first steps, and MJX's box/capsule contacts put it 2.0 mm
-    # lower than C MuJoCo's after 4 steps at condim 3 (under 2 mm with the stock condims, the old tolerance).
-    np.testing.assert_allclose(qpos[0, 9:], sim.data.qpos[9:], atol=4e-3)
+    # Objects: the kettle settling onto the stove agrees to 1e-4 (it rests on corner spheres, margins zero); the
+    # largest error is the slide door, which starts 0.5 mm outside its joint limit: 1.5 mm after 4 steps, measured.
+    np.testing.assert_allclose(qpos[0, 9:], sim.data.qpos[9:], atol=2e-3)
     assert np.asarray(state.info["step"]).tolist() == [4, 4]
     assert set(state.metrics) >= {"success", "step_completion", "invalid", "element/microwave"}
     # jit-once: another call with new values does not retrace (assert_max_traces raises otherwise)
