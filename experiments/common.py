@@ -451,21 +451,51 @@ def make_evaluator(env: Any, num_rollouts: int, num_steps: int, high_period: int
 # ------------------------------------------------------------------------------------------- play data
 
 
-def play_data_cache_path(num: int, seed: int, cache_dir: str | Path = DEFAULT_CACHE) -> Path:
+PLAY_PHYSICS = ("auto", "c", "mjx")
+
+
+def resolve_play_physics(physics: str) -> str:
+    """"auto" -> "mjx" on an accelerator (closed loop in the training physics), "c" on a CPU (MJX is too slow there)."""
+    if physics not in PLAY_PHYSICS:
+        raise ValueError(f"play-data physics must be one of {list(PLAY_PHYSICS)}, got {physics!r}")
+    if physics == "auto":
+        return "c" if jax.default_backend() == "cpu" else "mjx"
+    return physics
+
+
+def play_data_cache_path(num: int, seed: int, cache_dir: str | Path = DEFAULT_CACHE, physics: str = "c") -> Path:
     from rpl_jax import scripted
 
-    return Path(cache_dir) / "play_data" / f"{scripted.GENERATOR_VERSION}-seed{seed}-num{num}.npz"
+    tag = "" if physics == "c" else f"-{physics}"
+    return Path(cache_dir) / "play_data" / f"{scripted.GENERATOR_VERSION}{tag}-seed{seed}-num{num}.npz"
+
+
+def _generate_play(num: int, seed: int, physics: str, log) -> tuple:
+    from rpl_jax import scripted
+
+    if physics == "c":
+        return scripted.generate_play_data(num, seed)
+    from rpl_jax.env_mjx import KitchenEnv
+    from rpl_jax.scripted_mjx import generate_play_data_mjx
+
+    env = KitchenEnv()
+    data, report = generate_play_data_mjx(env, num, seed, log=log)
+    # The quality gate: each demo's actions replayed open loop in KitchenEnv with fresh observation noise.
+    data, kept = scripted.mjx_gated(env, data, seed=seed + 1)
+    report["mjx_kept"] = int(kept.sum())
+    return data, report
 
 
 def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
-                               cache_dir: str | Path = DEFAULT_CACHE, log=print):
+                               cache_dir: str | Path = DEFAULT_CACHE, log=print, physics: str = "c"):
     """The play data of a run: `dataset` if given (.npz of rpl_jax.play_data, or a D4RL .hdf5), else
-    scripted play generated once into the cache (keyed by generator version, seed and num) and reused.
+    scripted play generated once into the cache (keyed by generator version, physics, seed and num) and reused.
+    `physics` ("c", "mjx" or "auto", see `resolve_play_physics`) says where generated play is made.
 
     Returns:
       (PlayData, source: the path it was read from).
     """
-    from rpl_jax import play_data, scripted
+    from rpl_jax import play_data
 
     if dataset:
         path = Path(dataset)
@@ -474,11 +504,12 @@ def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
         if path.suffix in (".hdf5", ".h5"):
             return play_data.load_d4rl_hdf5(path), str(path)
         return play_data.load_play_data(path), str(path)
-    path = play_data_cache_path(num, seed, cache_dir)
+    physics = resolve_play_physics(physics)
+    path = play_data_cache_path(num, seed, cache_dir, physics)
     if path.exists():
         return play_data.load_play_data(path), str(path)
     t0 = time.time()
-    data, report = scripted.generate_play_data(num, seed)
+    data, report = _generate_play(num, seed, physics, log)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
     os.close(fd)
@@ -488,8 +519,9 @@ def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-    log(f"generated {data.num} scripted demos ({report['kept']}/{report['generated']} kept) in "
-        f"{time.time() - t0:.1f}s -> {path}")
+    log(f"generated {data.num} scripted demos in {physics} ({report['kept']}/{report['generated']} kept"
+        + (f", {report['mjx_kept']} after the KitchenEnv replay gate" if "mjx_kept" in report else "")
+        + f") in {time.time() - t0:.1f}s -> {path}")
     return data, str(path)
 
 

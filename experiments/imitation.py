@@ -53,6 +53,10 @@ class DataConfig:
       cache_dir: cache folder for generated play data and trained RIL policies.
       w_low: W_l, low-level relabelling window (30 in the paper).
       w_high: W_h, high-level window (260 in the paper).
+      physics: where generated play is made: "mjx" runs the controller closed loop in KitchenEnv (the training
+        physics; 96 % of demos pass the KitchenEnv replay gate, ~3.5 minutes for 400 on one GPU), "c" in C MuJoCo
+        (minutes on a CPU, where MJX is too slow; ~70 % of those demos also complete in KitchenEnv), "auto" picks
+        "mjx" when JAX runs on a GPU or TPU and "c" otherwise.
     """
 
     dataset: str = ""
@@ -61,6 +65,11 @@ class DataConfig:
     cache_dir: str = str(common.DEFAULT_CACHE)
     w_low: int = 30
     w_high: int = 260
+    physics: str = "auto"
+
+    def __post_init__(self):
+        if self.physics not in common.PLAY_PHYSICS:
+            raise ValueError(f"--data.physics must be one of {list(common.PLAY_PHYSICS)}, got {self.physics!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,7 +138,8 @@ def validate(config: ImitationConfig) -> None:
 def load_relay_data(data_config: DataConfig, capacity: int = 0, horizon: int | None = None, log=print):
     """(RelayData on device, PlayData, data version string) for a DataConfig."""
     play, source = common.load_or_generate_play_data(
-        data_config.dataset or None, data_config.num_demos, data_config.data_seed, data_config.cache_dir, log=log)
+        data_config.dataset or None, data_config.num_demos, data_config.data_seed, data_config.cache_dir, log=log,
+        physics=data_config.physics)
     relay = make_relay_data(play.states, play.actions, play.lengths, w_low=data_config.w_low,
                             w_high=data_config.w_high, capacity=capacity, horizon=horizon)
     return relay, play, common.play_data_version(play), source

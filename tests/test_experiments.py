@@ -570,3 +570,36 @@ def test_kill9_then_resume_in_fresh_processes(work, full_run):
     full, killed = full_run["dir"] / "checkpoints", run_dir / "checkpoints"
     assert tree_leaves_equal(raw_train_state(full / f"{2:012d}"), raw_train_state(killed / f"{2:012d}"))
     assert metric_rows(run_dir / "metrics.jsonl") == metric_rows(full_run["dir"] / "metrics.jsonl")
+
+
+def test_play_physics_choice_and_mjx_route(tmp_path, monkeypatch):
+    """`--data.physics`: bad names fail in one line naming the choices; "auto" is C MuJoCo on a CPU; "mjx" makes
+    play closed loop in KitchenEnv and then gates it by replay, cached apart from the C-made play."""
+    from experiments.imitation import DataConfig
+    from rpl_jax import scripted, scripted_mjx
+
+    with pytest.raises(ValueError, match=r"--data.physics must be one of \['auto', 'c', 'mjx'\]"):
+        DataConfig(physics="gpu")
+    assert common.resolve_play_physics("auto") == "c"  # the tests run on CPU
+    src = play_data.load_play_data(synthetic_play_data(tmp_path / "src.npz", num=3, horizon=20))
+    calls = []
+
+    def fake_mjx(env, num, seed, log=print, **kwargs):
+        calls.append(("generate", num, seed))
+        return src, {"kept": 3, "generated": 3}
+
+    def fake_gate(env, data, seed=0):
+        calls.append(("gate", seed))
+        kept = np.array([True, False, True])
+        return play_data.PlayData(states=data.states[kept], actions=data.actions[kept], lengths=data.lengths[kept],
+                                  sequences=[q for q, k in zip(data.sequences, kept) if k],
+                                  generator=data.generator, seed=data.seed), kept
+
+    monkeypatch.setattr(scripted_mjx, "generate_play_data_mjx", fake_mjx)
+    monkeypatch.setattr(scripted, "mjx_gated", fake_gate)
+    monkeypatch.setattr("rpl_jax.env_mjx.KitchenEnv", lambda *a, **k: None)  # no model build needed here
+    logs = []
+    data, path = common.load_or_generate_play_data(None, 3, 5, tmp_path / "cache", log=logs.append, physics="mjx")
+    assert calls == [("generate", 3, 5), ("gate", 6)] and data.num == 2
+    assert "-mjx-seed5-num3" in Path(path).name and "2 after the KitchenEnv replay gate" in logs[-1]
+    assert common.play_data_cache_path(3, 5, tmp_path / "cache", "c") != Path(path)
