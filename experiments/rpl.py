@@ -42,12 +42,11 @@ import tyro
 from flax import struct
 
 from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
+from experiments.finetune_config import FineTuneConfig
 from experiments.imitation import DataConfig, load_relay_data, train_imitation
 from rpl_jax import goals as G
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
-from rpl_jax.networks import PolicyConfig
 from rpl_jax.npg import NPGConfig
-from rpl_jax.ril import RILConfig
 from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf
 
 # Settings that do not change a run's result; a resumed run must agree on all the others.
@@ -56,58 +55,27 @@ _VOLATILE_DATA = ("cache_dir",)
 
 
 @dataclasses.dataclass(frozen=True)
-class RPLConfig:
-    """RPL on one compound goal. The defaults are the `tiny` preset (a CPU smoke run).
+class RPLConfig(FineTuneConfig):
+    """RPL on one compound goal. The defaults are the `tiny` preset (a CPU smoke run); the settings shared with
+    experiments.rpl_all are in `FineTuneConfig` (iterations, checkpoints, seed, run_dir, RIL, data, policy, ...).
 
     Attributes:
       goal: compound goal, comma-separated element names or aliases (microwave, kettle, light, slider,
         bottom burner, top burner, hinge cabinet, ...).
-      iterations: RRF iterations in total (a resumed run may raise it).
-      iters_per_chunk: iterations per jitted lax.scan chunk (one host round trip each).
-      checkpoint_every: iterations between checkpoints (a multiple of iters_per_chunk).
-      keep_checkpoints: newest checkpoints kept.
       eval_every: iterations between evaluations during training (a multiple of iters_per_chunk; 0: only
         the final one).
-      eval_rollouts: rollouts of each evaluation (policy means; observation noise makes them differ).
       evaluate: run the evaluations at all (off: training only, for tests of the loop).
-      seed: seed of RIL, fine-tuning and evaluation.
-      run_dir: output directory; empty: runs/rpl/<goal>_<variant>_seed<seed>.
-      resume: continue from the newest checkpoint in run_dir.
-      stop_after: stop after this many iterations of this invocation, as if killed (0: never; tests).
-      ril_steps: Adam steps of the RIL initialisation.
-      ril_chunk_steps: RIL steps per jitted chunk.
-      ril_checkpoint: initialise from this checkpoint (load_policy) instead of the cached RIL.
       video: render a rollout of the final policy (needs a MuJoCo GL backend).
-      progress: show progress bars.
-      data: play data and relabelling windows.
-      ril: imitation settings (method must be "ril").
-      policy: network shape of both levels.
       env: kitchen environment (its episode_length must cover the RRF path length).
       rrf: fine-tuning settings; its flags have no prefix (--variant, --num-rollouts, --delta, --gamma, ...).
     """
 
     goal: str = ",".join(G.PAPER_GOAL_A)
-    iterations: int = 2
-    iters_per_chunk: int = 1
-    checkpoint_every: int = 1
-    keep_checkpoints: int = 3
     eval_every: int = 0
-    eval_rollouts: int = 2
     evaluate: bool = True
-    seed: int = 0
-    run_dir: str = ""
-    resume: bool = False
-    stop_after: int = 0
-    ril_steps: int = 200
-    ril_chunk_steps: int = 100
-    ril_checkpoint: str = ""
     video: bool = True
-    progress: bool = True
-    data: DataConfig = DataConfig(num_demos=23)
-    ril: RILConfig = RILConfig()
-    policy: PolicyConfig = PolicyConfig()
-    env: KitchenConfig = KitchenConfig(episode_length=60)
-    rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(
+    env: KitchenConfig = KitchenConfig(episode_length=60)  # noqa: RUF009 (frozen)
+    rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(  # noqa: RUF009
         num_rollouts=2, num_steps=60, demo_batch_size=32, iril_capacity=4)
 
 

@@ -33,15 +33,14 @@ import tyro
 from flax import struct
 
 from experiments import common
+from experiments.finetune_config import FineTuneConfig
 from experiments.imitation import DataConfig, load_relay_data
 from experiments.rpl import ril_initialisation
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.distill import DistillConfig, add_samples, empty_buffer, label_goals, make_distill
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
-from rpl_jax.networks import PolicyConfig
 from rpl_jax.npg import NPGConfig
-from rpl_jax.ril import RILConfig
 from rpl_jax.rollout import hierarchical_rollout
 from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf
 
@@ -49,56 +48,33 @@ _VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations
 
 
 @dataclasses.dataclass(frozen=True)
-class RPLAllConfig:
-    """RPL on many compound goals at once. Defaults are the `tiny` preset (a CPU smoke run).
+class RPLAllConfig(FineTuneConfig):
+    """RPL on many compound goals at once. Defaults are the `tiny` preset (a CPU smoke run); the settings shared
+    with experiments.rpl are in `FineTuneConfig` (iterations, checkpoints, seed, run_dir, RIL, data, policy, ...).
 
     Attributes:
       goals: compound goals (each comma-separated element names); empty: the 17 evaluation goals.
       num_goals: use only the first N of `goals` (0: all).
-      iterations: RRF iterations in total (a resumed run may raise it).
-      iters_per_chunk: iterations per jitted chunk.
-      checkpoint_every: iterations between checkpoints (a multiple of iters_per_chunk).
       keep_checkpoints: newest checkpoints kept.
       success_target: a goal counts as reached at the first iteration whose training success >= this.
-      eval_rollouts: rollouts per goal of the final evaluations (policy means).
       distill_rollouts: rollouts per goal per distillation round.
-      seed: seed of everything.
-      run_dir: output directory; empty: runs/rpl_all/<variant>_seed<seed>.
       out_dir: where all_goals.md/json are copied.
-      resume: continue from the newest checkpoint in run_dir.
-      stop_after: stop after this many iterations of this invocation, as if killed (0: never; tests).
-      ril_steps, ril_chunk_steps, ril_checkpoint: the RIL initialisation (as experiments.rpl).
-      progress: progress bars.
-      data, ril, policy, env: as experiments.rpl.
+      env: kitchen environment (its episode_length must cover the RRF path length).
       rrf: fine-tuning settings (flags without prefix: --variant, --num-rollouts, ...).
       distill: distillation settings.
     """
 
+    keep_checkpoints: int = 2
     goals: tuple[str, ...] = ()
     num_goals: int = 2
-    iterations: int = 2
-    iters_per_chunk: int = 1
-    checkpoint_every: int = 1
-    keep_checkpoints: int = 2
     success_target: float = 0.9
-    eval_rollouts: int = 2
     distill_rollouts: int = 2
-    seed: int = 0
-    run_dir: str = ""
     out_dir: str = "results"
-    resume: bool = False
-    stop_after: int = 0
-    ril_steps: int = 200
-    ril_chunk_steps: int = 100
-    ril_checkpoint: str = ""
-    progress: bool = True
-    data: DataConfig = DataConfig(num_demos=23)
-    ril: RILConfig = RILConfig()
-    policy: PolicyConfig = PolicyConfig()
-    env: KitchenConfig = KitchenConfig(episode_length=30)
-    rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(
+    env: KitchenConfig = KitchenConfig(episode_length=30)  # noqa: RUF009 (frozen)
+    rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(  # noqa: RUF009
         num_rollouts=2, num_steps=30, demo_batch_size=32, iril_capacity=4)
-    distill: DistillConfig = DistillConfig(batch_size=64, capacity=4096, dagger_rounds=1, steps_per_round=20)
+    distill: DistillConfig = DistillConfig(  # noqa: RUF009 (frozen)
+        batch_size=64, capacity=4096, dagger_rounds=1, steps_per_round=20)
 
 
 PRESETS: dict[str, RPLAllConfig] = {

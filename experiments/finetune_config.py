@@ -1,0 +1,51 @@
+"""The settings the fine-tuning drivers share (`experiments.rpl`, `experiments.rpl_all`), defined once so that a
+flag means the same thing in both. Each driver's config subclasses `FineTuneConfig` and adds its own fields."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from experiments.imitation import DataConfig
+from rpl_jax.networks import PolicyConfig
+from rpl_jax.ril import RILConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class FineTuneConfig:
+    """Shared driver settings. The defaults are the drivers' `tiny` presets (CPU smoke runs).
+
+    Attributes:
+      iterations: RRF iterations in total (a resumed run may raise it).
+      iters_per_chunk: iterations per jitted lax.scan chunk (one host round trip each).
+      checkpoint_every: iterations between checkpoints (a multiple of iters_per_chunk).
+      keep_checkpoints: newest checkpoints kept.
+      eval_rollouts: rollouts per goal of each evaluation (policy means; observation noise makes them differ).
+      seed: seed of RIL, fine-tuning and evaluation.
+      run_dir: output directory; empty: a folder under runs/ named after the run's settings.
+      resume: continue from the newest checkpoint in run_dir.
+      stop_after: stop after this many iterations of this invocation, as if killed (0: never; tests).
+      ril_steps: Adam steps of the RIL initialisation.
+      ril_chunk_steps: RIL steps per jitted chunk.
+      ril_checkpoint: initialise from this checkpoint (load_policy) instead of the cached RIL.
+      progress: show progress bars.
+      data: play data and relabelling windows.
+      ril: imitation settings (method must be "ril").
+      policy: network shape of both levels.
+    """
+
+    iterations: int = 2
+    iters_per_chunk: int = 1
+    checkpoint_every: int = 1
+    keep_checkpoints: int = 3
+    eval_rollouts: int = 2
+    seed: int = 0
+    run_dir: str = ""
+    resume: bool = False
+    stop_after: int = 0
+    ril_steps: int = 200
+    ril_chunk_steps: int = 100
+    ril_checkpoint: str = ""
+    progress: bool = True
+    data: DataConfig = DataConfig(num_demos=23)  # noqa: RUF009 (frozen)
+    ril: RILConfig = RILConfig()  # noqa: RUF009 (frozen)
+    policy: PolicyConfig = PolicyConfig()  # noqa: RUF009 (frozen)
