@@ -4,13 +4,13 @@
 #   Table 1 (experiments.imitation: RIL, GCBC-relabel, GCBC; 17 goals x 100 rollouts), and IRIL-RPL on goal (a)
 #   for RPL_ITERATIONS iterations (checkpoints and metrics.jsonl survive a timeout kill).
 # Needs the play data at $RPL_DATA (carried), or GENERATE_MJX=1 to first generate 400 demos closed loop in KitchenEnv
-# (make_play_data --physics mjx --verify-mjx; ~2-3 minutes expected, unmeasured). Start with the device header of
-# ../shared/device/prepare.sh. Writes
-# logs and results to $WORK (default $OUT/work) and packs them into $OUT/learning.tgz (at most 8 files come back).
+# (make_play_data --physics mjx --verify-mjx: 122 s, and 87 s for its replay gate, on one H100 on 2026-12-13).
+# Start with the device header of ../shared/device/prepare.sh. Writes logs and results to $WORK (default
+# $OUT/work) and packs them into $OUT/learning.tgz (at most 8 files come back).
 # Times measured here are under the other job's load: say so where they are quoted.
 set -u
 OUT=${OUT:-/tmp/out}; WORK=${WORK:-$OUT/work}; mkdir -p "$WORK"
-DATA=${RPL_DATA:-.data/play_mjx218.npz}
+DATA=${RPL_DATA:-.data/play_closed384.npz}
 export RPL_CACHE=${RPL_CACHE:-/tmp/rpl_cache} JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45  # two processes share the card
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$WORK/gpu.txt"

@@ -9,7 +9,7 @@
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 RPL_CACHE=${RPL_CACHE:-/tmp/rpl_cache} JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
-DATA=${RPL_DATA:-.data/play_mjx218.npz}
+DATA=${RPL_DATA:-.data/play_closed384.npz}
 if [ -n "${GENERATE_MJX:-}" ]; then
   export XLA_PYTHON_CLIENT_MEM_FRACTION=0.3  # up to three processes share the card
   ( timeout ${GENERATE_SECONDS:-300} python -m experiments.make_play_data --physics mjx --num ${NUM_DEMOS:-400} \
