@@ -11,7 +11,7 @@ Edits, and why (see ../shared/KITCHEN.md for the measurements behind them):
 2. Collision whitelist. The stock scene makes ~3,700 candidate geom pairs (7,445 contact slots); MJX evaluates every
    candidate pair every step with fixed-size arrays, so slots set the cost. Three contype/conaffinity bits keep
    only the contacts the seven manipulations need:
-     SUPPORT  kettle body/spout <-> floor, oven top and counter tops (the kettle rests on them);
+     SUPPORT  kettle corner spheres and spout <-> floor, oven top and counter tops (the kettle rests on them);
      INTERACT gripper <-> microwave door and handle, slide door and handle, right hinge door and handle, the bars
               of knobs 2 and 4 (bottom and top burner), the light-switch lever;
      KETTLE   gripper <-> kettle body and handle;
