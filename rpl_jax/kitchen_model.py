@@ -300,7 +300,7 @@ def _edit_collisions(spec: mujoco.MjSpec, stock: mujoco.MjModel, config: Kitchen
             if gtype == _G.mjGEOM_CYLINDER:
                 continue  # decorative oven/counter handles
             if gtype == _G.mjGEOM_CAPSULE and not config.gripper_vs_furniture:
-                continue  # the faucet above the sink, 1 m right of and 0.3 m above the stove: the kettle never gets there
+                continue  # the faucet above the sink, 1 m right of the stove: the kettle never gets there
             if (gtype == _G.mjGEOM_BOX and stock.geom_size[i][2] < _SUPPORT_MIN_HALF_HEIGHT
                     and not config.gripper_vs_furniture):
                 continue  # trim slabs and rails inside the big volumes: the volumes' tops carry the kettle
