@@ -10,6 +10,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from synthetic import write_random_walk_play
 from test_rollout import ToyKitchen
 
 from experiments import compare
@@ -17,7 +18,6 @@ from rpl_jax import baselines as BL
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.networks import init_hierarchical, init_policy
-from rpl_jax.play_data import PlayData, save_play_data
 from rpl_jax.rrf import RRFConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,14 +26,7 @@ GOALS = ("microwave,kettle", "light,slider")
 
 def _dataset(path: Path) -> Path:
     """8 synthetic 30-step demos (random walks near the initial pose) in the play-data format."""
-    rng = np.random.default_rng(0)
-    n, t = 8, 30
-    states = np.asarray(G.INIT_QPOS, np.float32) + np.cumsum(0.03 * rng.standard_normal((n, t, 30)), 1)
-    actions = rng.uniform(-1, 1, (n, t, 9)).astype(np.float32)
-    data = PlayData(states=states.astype(np.float32), actions=actions, lengths=np.full(n, t, np.int32),
-                    sequences=tuple(G.SEQUENCES[i] for i in range(n)), generator="test-synthetic", seed=0)
-    save_play_data(path, data)
-    return path
+    return write_random_walk_play(path, num=8, horizon=30, step=0.03)
 
 
 def _config(tmp: Path, **kw) -> compare.CompareConfig:

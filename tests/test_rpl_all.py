@@ -10,25 +10,17 @@ import numpy as np
 import pytest
 
 from experiments import rpl_all
-from rpl_jax import goals as G
-from rpl_jax.play_data import PlayData, save_play_data
 
 sys.path.insert(0, str(Path(__file__).parent))
+from synthetic import write_random_walk_play  # noqa: E402
 from test_rollout import ToyKitchen  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _dataset(path: Path) -> Path:
-    """12 synthetic 40-step demos (random-walk states near the initial pose) in the play-data format."""
-    rng = np.random.default_rng(0)
-    n, t = 12, 40
-    states = np.asarray(G.INIT_QPOS, np.float32) + np.cumsum(0.02 * rng.standard_normal((n, t, 30)), 1)
-    actions = rng.uniform(-1, 1, (n, t, 9)).astype(np.float32)
-    data = PlayData(states=states.astype(np.float32), actions=actions, lengths=np.full(n, t, np.int32),
-                    sequences=tuple(G.SEQUENCES[i % 23] for i in range(n)), generator="test-synthetic", seed=0)
-    save_play_data(path, data)
-    return path
+    """12 synthetic 40-step demos (random walks near the initial pose) in the play-data format."""
+    return write_random_walk_play(path, num=12, horizon=40, step=0.02)
 
 
 def _config(tmp: Path, **kw) -> rpl_all.RPLAllConfig:
