@@ -470,22 +470,6 @@ def play_data_cache_path(num: int, seed: int, cache_dir: str | Path = DEFAULT_CA
     return Path(cache_dir) / "play_data" / f"{scripted.GENERATOR_VERSION}{tag}-seed{seed}-num{num}.npz"
 
 
-def _generate_play(num: int, seed: int, physics: str, log) -> tuple:
-    from rpl_jax import scripted
-
-    if physics == "c":
-        return scripted.generate_play_data(num, seed)
-    from rpl_jax.env_mjx import KitchenEnv
-    from rpl_jax.scripted_mjx import generate_play_data_mjx
-
-    env = KitchenEnv()
-    data, report = generate_play_data_mjx(env, num, seed, log=log)
-    # The quality gate: each demo's actions replayed open loop in KitchenEnv with fresh observation noise.
-    data, kept = scripted.mjx_gated(env, data, seed=seed + 1)
-    report["mjx_kept"] = int(kept.sum())
-    return data, report
-
-
 def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
                                cache_dir: str | Path = DEFAULT_CACHE, log=print, physics: str = "c"):
     """The play data of a run: `dataset` if given (.npz of rpl_jax.play_data, or a D4RL .hdf5), else
@@ -509,7 +493,9 @@ def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
     if path.exists():
         return play_data.load_play_data(path), str(path)
     t0 = time.time()
-    data, report = _generate_play(num, seed, physics, log)
+    from experiments.make_play_data import generate  # the CLI's own pipeline: mjx play is also replay-gated
+
+    data, report = generate(num, seed, physics, verify_mjx=physics == "mjx", log=log)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
     os.close(fd)

@@ -46,6 +46,41 @@ class Config:
 PHYSICS = ("c", "mjx")
 
 
+def _kitchen_env():
+    from rpl_jax.env_mjx import KitchenEnv  # imported only when MJX is asked for
+
+    return KitchenEnv()
+
+
+def gate_in_mjx(env, data: play_data.PlayData, seed: int, report: dict) -> tuple[play_data.PlayData, dict]:
+    """Keep the demos whose actions, replayed open loop in KitchenEnv with fresh observation noise (seed + 1),
+    complete their sequence; add the gate's counts and time to `report`."""
+    t0 = time.time()
+    gated, kept = scripted.mjx_gated(env, data, seed=seed + 1)
+    report["mjx_kept"] = int(kept.sum())
+    report["mjx_kept_fraction"] = float(kept.mean())
+    report["mjx_kept_per_sequence"] = {",".join(q): int(sum(k for k, s in zip(kept, data.sequences) if s == q))
+                                       for q in sorted(set(data.sequences))}
+    report["mjx_seconds"] = time.time() - t0
+    return gated, report
+
+
+def generate(num: int, seed: int, physics: str = "c", verify_mjx: bool = False, max_tries: int = 3,
+             log=None) -> tuple[play_data.PlayData, dict]:
+    """Scripted play made in C MuJoCo ("c") or closed loop in KitchenEnv ("mjx"), then optionally gated in
+    KitchenEnv (`gate_in_mjx`). Returns (data, report); one KitchenEnv serves generation and gate."""
+    env = _kitchen_env() if physics == "mjx" or verify_mjx else None
+    if physics == "mjx":
+        from rpl_jax.scripted_mjx import generate_play_data_mjx
+
+        data, report = generate_play_data_mjx(env, num, seed, max_tries=max_tries, log=log or print)
+    else:
+        data, report = scripted.generate_play_data(num, seed, max_tries=max_tries, log=log)
+    if verify_mjx:
+        data, report = gate_in_mjx(env, data, seed, report)
+    return data, report
+
+
 def main(cfg: Config) -> dict:
     if cfg.physics not in PHYSICS:
         raise SystemExit(f"--physics must be one of {list(PHYSICS)}, got {cfg.physics!r}")
@@ -53,24 +88,10 @@ def main(cfg: Config) -> dict:
         data = play_data.load_play_data(cfg.from_data)
         report = {"from_data": cfg.from_data, "generated": data.num, "kept": data.num, "kept_fraction": 1.0,
                   "seconds": 0.0}
-    elif cfg.physics == "mjx":
-        from rpl_jax.env_mjx import KitchenEnv
-        from rpl_jax.scripted_mjx import generate_play_data_mjx
-
-        data, report = generate_play_data_mjx(KitchenEnv(), cfg.num, cfg.seed, max_tries=cfg.max_tries, log=print)
+        if cfg.verify_mjx:
+            data, report = gate_in_mjx(_kitchen_env(), data, cfg.seed, report)
     else:
-        data, report = scripted.generate_play_data(cfg.num, cfg.seed, max_tries=cfg.max_tries, log=print)
-    if cfg.verify_mjx:
-        from rpl_jax.env_mjx import KitchenEnv
-
-        t0 = time.time()
-        c_data = data
-        data, kept = scripted.mjx_gated(KitchenEnv(), c_data, seed=cfg.seed + 1)
-        report["mjx_kept"] = int(kept.sum())
-        report["mjx_kept_fraction"] = float(kept.mean())
-        report["mjx_kept_per_sequence"] = {",".join(q): int(sum(k for k, s in zip(kept, c_data.sequences) if s == q))
-                                           for q in sorted(set(c_data.sequences))}
-        report["mjx_seconds"] = time.time() - t0
+        data, report = generate(cfg.num, cfg.seed, cfg.physics, cfg.verify_mjx, cfg.max_tries, log=print)
     play_data.save_play_data(cfg.out, data)
     print(json.dumps(report, indent=1))
     line = (f"kept {report['kept']}/{report['generated']} ({100 * report['kept_fraction']:.1f} %) in the "
