@@ -30,12 +30,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import tyro
-from flax import struct
 
 from experiments import common
 from experiments.finetune_config import FineTuneConfig
 from experiments.imitation import DataConfig, load_relay_data
-from experiments.rpl import ril_initialisation
+from experiments.rpl import DriverState, make_chunk, ril_initialisation
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.distill import DistillConfig, add_samples, empty_buffer, label_goals, make_distill
@@ -87,14 +86,6 @@ PRESETS: dict[str, RPLAllConfig] = {
 }
 
 
-@struct.dataclass
-class DriverState:
-    """Checkpointed for --resume: the goal-batched RRF states [K'] and the training PRNG key."""
-
-    rrf: Any
-    key: jax.Array
-
-
 def goal_names(config: RPLAllConfig) -> list[tuple[str, ...]]:
     names = [G.parse_goal(g) for g in config.goals] if config.goals else [tuple(g) for g in G.EVAL_GOALS]
     return names[: config.num_goals] if config.num_goals else names
@@ -126,20 +117,6 @@ def validate(config: RPLAllConfig) -> None:
     common.validate_driver(config, run_directory(config), fingerprint(config), _VOLATILE,
                            ("iterations", "iters_per_chunk", "checkpoint_every", "keep_checkpoints",
                             "eval_rollouts", "distill_rollouts", "ril_steps", "ril_chunk_steps"))
-
-
-def make_chunk(iteration, num_iterations: int):
-    def chunk(ds: DriverState):
-        def body(carry, _):
-            states, key = carry
-            key, sub = jax.random.split(key)
-            states, metrics = iteration(states, sub)
-            return (states, key), metrics
-
-        (states, key), metrics = jax.lax.scan(body, (ds.rrf, ds.key), None, length=num_iterations)
-        return DriverState(rrf=states, key=key), metrics
-
-    return chunk
 
 
 def broadcast_params(params, k: int):
@@ -237,7 +214,7 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
     states = MG.init_goals(init, jax.random.fold_in(root, 1), ril_params, goals, relay)
     mesh = MG.goal_mesh(jax.local_devices())
     padded, valid = MG.pad_goals(states, mesh.size)
-    state = DriverState(rrf=padded, key=jax.random.fold_in(root, 2))
+    state = DriverState(rrf=padded, key=jax.random.fold_in(root, 2))  # experiments.rpl's, rrf holding [K'] states
 
     ckpt = common.Checkpointer(run_dir / "checkpoints", keep=config.keep_checkpoints)
     metrics_path = run_dir / "metrics.jsonl"
