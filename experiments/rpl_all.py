@@ -214,7 +214,7 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
     states = MG.init_goals(init, jax.random.fold_in(root, 1), ril_params, goals, relay)
     mesh = MG.goal_mesh(jax.local_devices())
     padded, valid = MG.pad_goals(states, mesh.size)
-    state = DriverState(rrf=padded, key=jax.random.fold_in(root, 2))  # experiments.rpl's, rrf holding [K'] states
+    state = DriverState(rrf=padded, key=jax.random.fold_in(root, 2))  # rrf: the [K'] goal-batched states
 
     ckpt = common.Checkpointer(run_dir / "checkpoints", keep=config.keep_checkpoints)
     metrics_path = run_dir / "metrics.jsonl"
