@@ -38,7 +38,7 @@ import numpy as np
 import tyro
 
 from experiments import common  # sets XLA's CPU flags; importing jax starts no backend yet
-from experiments.imitation import DataConfig, load_relay_data, train_imitation
+from experiments.imitation import DataConfig, load_relay_data, make_goals, train_imitation
 from experiments.rpl_all import DriverState, make_chunk
 from rpl_jax import baselines as BL
 from rpl_jax import goals as G
@@ -261,7 +261,8 @@ class Context:
             k = jax.random.fold_in(jax.random.PRNGKey(seed), 11)
             if method == "oracle":
                 data = BL.make_oracle_data(self.relay(w_low), c.oracle_threshold)
-                init, train_chunk = BL.make_oracle_ril(c.ril, c.policy)
+                init, train_chunk = BL.make_oracle_ril(
+                    dataclasses.replace(c.ril, decay_steps=max(c.imitation_steps, 1)), c.policy)
                 chunk = jax.jit(train_chunk, static_argnames="num_steps", donate_argnums=0)
                 k_init, k_train = jax.random.split(k)
                 state, done = jax.jit(init)(k_init, data), 0
@@ -470,7 +471,7 @@ def main(config: CompareConfig, env: Any = None) -> dict:
     names = goal_names(config)
     relay, play, version, _ = load_relay_data(config.data, log=log)
     env = KitchenEnv(config.env) if env is None else env
-    goals = G.stack_goals([G.make_goal(g) for g in names])
+    goals = make_goals(names, play, config.data.goal_state, log=log)
     ctx = Context(config, env, goals, relay, play, log=log)
     results = {}
     for name in config.methods:

@@ -38,6 +38,7 @@ PAPER_TABLE1 = {
     "gcbc": {"success": 7.6, "step_completion": 1.78, "step_completion_std": 1.0},
 }
 METHODS = ("ril", "gcbc_relabel", "gcbc")
+GOAL_STATES = ("play", "init")
 METHOD_NAMES = {"ril": "RIL (ours)", "gcbc_relabel": "GCBC relabeling", "gcbc": "GCBC no relabeling"}
 
 
@@ -53,6 +54,11 @@ class DataConfig:
       cache_dir: cache folder for generated play data and trained RIL policies.
       w_low: W_l, low-level relabelling window (30 in the paper).
       w_high: W_h, high-level window (260 in the paper).
+      goal_state: the goal state handed to the policies for a compound goal: "play" is the mean final state of
+        the play demos that did it (`goals.play_goal`; the initial-state goal for one no demo did), "init" the
+        initial state with the goal's elements at their targets (`goals.make_goal`). Success is judged on the
+        element targets either way; "play" is what relabelled training goals look like (RIL's step completion
+        0.87 -> 2.19 of 4 in a CPU measurement, `goals` module docstring).
       physics: where generated play is made: "mjx" runs the controller closed loop in KitchenEnv (the training
         physics; 96 % of demos pass the KitchenEnv replay gate, ~3.5 minutes for 400 on one GPU), "c" in C MuJoCo
         (minutes on a CPU, where MJX is too slow; ~70 % of those demos also complete in KitchenEnv), "auto" picks
@@ -66,10 +72,13 @@ class DataConfig:
     w_low: int = 30
     w_high: int = 260
     physics: str = "auto"
+    goal_state: str = "play"
 
     def __post_init__(self):
         if self.physics not in common.PLAY_PHYSICS:
             raise ValueError(f"--data.physics must be one of {list(common.PLAY_PHYSICS)}, got {self.physics!r}")
+        if self.goal_state not in GOAL_STATES:
+            raise ValueError(f"--data.goal-state must be one of {list(GOAL_STATES)}, got {self.goal_state!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,6 +154,19 @@ def load_relay_data(data_config: DataConfig, capacity: int = 0, horizon: int | N
     return relay, play, common.play_data_version(play), source
 
 
+def make_goals(goal_names: list[tuple[str, ...]], play, goal_state: str = "play", log=print) -> G.Goal:
+    """[K] stacked `Goal`s for the policies: `DataConfig.goal_state` "play" (`goals.play_goal` on the play data,
+    falling back to `goals.make_goal` for a compound goal that no demo did, with one log line) or "init"."""
+    out = []
+    for names in goal_names:
+        goal = G.play_goal(names, play.states, play.lengths, play.sequences) if goal_state == "play" else None
+        if goal is None and goal_state == "play":
+            log(f"goal {','.join(names)}: no play demo did it; its goal state is the initial state with the "
+                "elements at their targets")
+        out.append(G.make_goal(names) if goal is None else goal)
+    return G.stack_goals(out)
+
+
 @functools.lru_cache(maxsize=8)
 def _compiled_ril(ril_config: RILConfig, policy_config: PolicyConfig):
     """Jitted (init, train chunk) of `make_ril`, memoised so that runs in one process share them."""
@@ -168,6 +190,8 @@ def train_imitation(
     Returns:
       (params: HierarchicalParams for "ril", PolicyParams for the GCBC baselines, last chunk's metrics).
     """
+    if ril_config.lr_schedule != "constant":
+        ril_config = dataclasses.replace(ril_config, decay_steps=max(steps, 1))  # decay over this run
     init, chunk = _compiled_ril(ril_config, policy_config)
     k_init, k_train = jax.random.split(key)
     state = init(k_init, relay)
@@ -192,11 +216,10 @@ def train_imitation(
     return state.params, last
 
 
-def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goal_names: list[tuple[str, ...]],
+def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,
                     num_rollouts: int) -> dict[str, np.ndarray]:
-    """`rollout.evaluate`'s metrics (policy means, the env's episode length; `common.make_evaluator`) on the
-    host: "eval/..." arrays."""
-    goals = G.stack_goals([G.make_goal(g) for g in goal_names])
+    """`rollout.evaluate`'s metrics over the [K] stacked `goals` (policy means, the env's episode length;
+    `common.make_evaluator`) on the host: "eval/..." arrays."""
     hierarchical = common.policy_kind(params) == "hierarchical"
     fn = common.make_evaluator(env, num_rollouts, env.config.episode_length, hierarchical=hierarchical)
     metrics, _ = fn(params, key, goals)
@@ -247,9 +270,11 @@ def main(config: ImitationConfig) -> dict:
     common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
     goal_names = eval_goal_names(config.goals)
     relay, play, version, source = load_relay_data(config.data)
+    goals = make_goals(goal_names, play, config.data.goal_state)
     env = common.kitchen_env(config.env)
     key = jax.random.PRNGKey(config.seed)
     info = {"command": common.command_line(), "seed": config.seed, "steps": config.steps,
+            "goal_state": config.data.goal_state, "ril_lr_schedule": config.ril.lr_schedule,
             "eval_rollouts": config.eval_rollouts, "num_goals": len(goal_names),
             "episode_length": config.env.episode_length, "data_version": version, "data_source": source,
             "num_demos": play.num, "data_seed": config.data.data_seed, "jax_backend": jax.default_backend(),
@@ -265,7 +290,7 @@ def main(config: ImitationConfig) -> dict:
                                        config.chunk_steps, run_dir,
                                        meta={"data_version": version, "seed": config.seed}, progress=config.progress)
         t1 = time.time()
-        per_goal = evaluate_policy(env, params, k_eval, goal_names, config.eval_rollouts)
+        per_goal = evaluate_policy(env, params, k_eval, goals, config.eval_rollouts)
         results[method] = summarize(per_goal) | {"final_train_metrics": last, "train_seconds": t1 - t0,
                                                  "eval_seconds": time.time() - t1}
         per_goal_all[method] = {",".join(g): {k: float(v[j]) for k, v in per_goal.items() if v.ndim == 1}

@@ -43,7 +43,7 @@ from flax import struct
 
 from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
 from experiments.finetune_config import FineTuneConfig
-from experiments.imitation import DataConfig, load_relay_data, train_imitation
+from experiments.imitation import DataConfig, load_relay_data, make_goals, train_imitation
 from rpl_jax import goals as G
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.npg import NPGConfig
@@ -185,11 +185,11 @@ def make_chunk(train_iteration, num_iterations: int):
     return chunk
 
 
-def make_eval(env: KitchenEnv, config: RPLConfig):
+def make_eval(env: KitchenEnv, config: RPLConfig, goal: G.Goal):
     """Evaluation of the relay policy on the run's goal (policy means, `eval_rollouts` worlds), one compiled
     program: (params, iteration) -> ("eval/..." scalars, observed states [T + 1, S] of the first rollout, for
     the video). Its keys come from a stream of their own, so evaluating never changes the training."""
-    goals = G.stack_goals([G.make_goal(config.goal)])
+    goals = G.stack_goals([goal])
     eval_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
     fn = common.make_evaluator(env, config.eval_rollouts, config.rrf.num_steps, config.rrf.high_period)
 
@@ -240,7 +240,8 @@ def main(config: RPLConfig) -> dict:
     env = common.kitchen_env(config.env)
     init, chunk = compiled_rrf(env, config.rrf, config.iters_per_chunk)
     k_init, k_train = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed), 1))
-    state = DriverState(rrf=init(k_init, ril_params, relay, goal=G.make_goal(goal_names)), key=k_train)
+    goal = jax.tree.map(lambda x: x[0], make_goals([goal_names], play, config.data.goal_state, log=log))
+    state = DriverState(rrf=init(k_init, ril_params, relay, goal=goal), key=k_train)
 
     ckpt = common.Checkpointer(run_dir / "checkpoints", keep=config.keep_checkpoints)
     metrics_path = run_dir / "metrics.jsonl"
@@ -258,7 +259,7 @@ def main(config: RPLConfig) -> dict:
             "data_version": version, "ril_init": ril_source, "config": common.to_jsonable(config)}
     common.write_json(run_dir / "config.json", {**meta, "command": common.command_line()})
 
-    evaluate = make_eval(env, config) if (config.evaluate or config.video) else None
+    evaluate = make_eval(env, config, goal) if (config.evaluate or config.video) else None
     if start < config.iterations:
         log(f"fine-tuning iterations {start + 1}..{config.iterations} ({config.rrf.variant}, "
             f"{config.rrf.num_rollouts} rollouts x {config.rrf.num_steps} steps); the first chunk compiles unless cached "

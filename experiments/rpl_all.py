@@ -33,7 +33,7 @@ import tyro
 
 from experiments import common
 from experiments.finetune_config import FineTuneConfig
-from experiments.imitation import DataConfig, load_relay_data
+from experiments.imitation import DataConfig, load_relay_data, make_goals
 from experiments.rpl import DriverState, make_chunk, ril_initialisation
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
@@ -207,7 +207,7 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
     ril_params, ril_source = ril_initialisation(config, relay, version, log=log)
 
     env = KitchenEnv(config.env) if env is None else env
-    goals = G.stack_goals([G.make_goal(g) for g in names])
+    goals = make_goals(names, play, config.data.goal_state, log=log)
     k = len(names)
     init, train_iteration = make_rrf(env, config.rrf)
     root = jax.random.PRNGKey(config.seed)

@@ -22,7 +22,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 from flax import struct
 from mujoco import mjx
 
@@ -179,9 +178,11 @@ class KitchenEnv:
                              reward=jnp.where(ok, reward, 0.0), done=done, metrics=metrics, info=info)
 
     def _reward_and_metrics(self, qpos: jax.Array, goal: G.Goal) -> tuple[jax.Array, dict]:
-        # Completion is judged on the true qpos (as the reference's compute_reward does), not the noisy observation.
-        dist = G.element_distances(qpos, goal.state)
-        done_e = (dist < self.config.eps).astype(jnp.float32)
+        # Completion is judged on the true qpos (as the reference's compute_reward does), not the noisy observation,
+        # and against the fixed element targets, as the reference does: goal.state is only the policy's input and
+        # may be any state (goals.play_goal: a play demo's mean final state, whose elements are near, not on, them).
+        done_fixed = G.element_goal_distances(qpos) < self.config.eps
+        done_e = done_fixed.astype(jnp.float32)
         n_goal = jnp.maximum(goal.elements.sum(), 1.0)
         completed = (done_e * goal.elements).sum()
         success = (completed >= n_goal).astype(jnp.float32)
@@ -191,10 +192,9 @@ class KitchenEnv:
             reward = completed
         else:
             entry_mask = goal.elements @ jnp.asarray(G.element_index_mask())
-            reward = -jnp.sqrt((entry_mask * (qpos - goal.state) ** 2).sum())
+            reward = -jnp.sqrt((entry_mask * (qpos[:G.STATE_SIZE] - jnp.asarray(G.target_state())) ** 2).sum())
         metrics = {"success": success, "step_completion": completed}
-        # Per-element completion against the fixed element goals, whatever the compound goal is.
-        done_fixed = G.element_goal_distances(qpos) < self.config.eps
+        # Per-element completion, whatever the compound goal is.
         for k, e in enumerate(G.ELEMENTS):
             metrics[f"element/{e.replace(' ', '_')}"] = done_fixed[k].astype(jnp.float32)
         return reward.astype(jnp.float32), metrics

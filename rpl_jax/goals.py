@@ -1,10 +1,19 @@
 """Kitchen elements, compound goals and goal-name parsing (paper Section 5; ../shared/KITCHEN.md).
 
-A compound goal is an ordered tuple of four element names. The goal handed to a policy is a full 30-D state (the
-paper's goals are states): the reference initial state with the goal elements' entries set to their goal values.
-We use the initial state rather than D4RL's zeros because every non-goal entry then equals what an undisturbed
-scene shows, so a goal-conditioned policy sees goals on the same manifold as the relabelled play states; the robot
-part of the goal is arbitrary and ignored by the success test.
+A compound goal is an ordered tuple of four element names. Whether it is reached is judged, as FrankaKitchen-v1
+does, on the fixed element targets `ELEMENT_GOALS` (`element_goal_distances` < 0.3 for every goal element). The goal
+*handed to a policy* is a full 30-D state (the paper's goals are states), and two choices exist:
+
+- `make_goal(elements)`: the reference initial state with the goal elements' entries set to their target values
+  (rather than D4RL's zeros: every non-goal entry then equals what an undisturbed scene shows).
+- `play_goal(elements, states, lengths, sequences)`: the mean final state of the play demos that did that compound
+  goal. Relay-relabelled goals are always states the play data reached, robot included, and a policy trained on
+  them follows the second far better. Measured (CPU, C MuJoCo, one RIL policy trained on 400 scripted demos, the
+  17 evaluation goals x 4 rollouts): step completion 0.87 of 4 and 1.5 % success with `make_goal`'s state,
+  2.19 and 11.8 % with `play_goal`'s, 1.35 and 7.4 % with `play_goal`'s state but the goal entries overwritten by
+  the exact targets (the demos end within 0.3 of the targets, not on them: microwave -0.85 for -0.75, hinge 1.29
+  for 1.45). The drivers use `play_goal` (`--data.goal-state play`, the default) and fall back to `make_goal`
+  for a compound goal that no demo did.
 """
 
 from __future__ import annotations
@@ -80,6 +89,14 @@ def parse_element(name: str) -> str:
     return alias
 
 
+def target_state() -> np.ndarray:
+    """[S] the reference initial state with every element at its `ELEMENT_GOALS` target (the success test's values)."""
+    state = INIT_QPOS.astype(np.float32).copy()
+    for e in ELEMENTS:
+        state[list(ELEMENT_INDICES[e])] = ELEMENT_GOALS[e]
+    return state
+
+
 def parse_goal(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
     """'microwave,kettle,light,slider' (or a sequence of names) -> canonical element names, in order."""
     parts = [p for p in text.split(",")] if isinstance(text, str) else list(text)
@@ -98,7 +115,8 @@ class Goal:
     """A compound goal as arrays, so it can be vmapped over.
 
     Attributes:
-      state: [S] the goal state given to policies.
+      state: [S] the goal state given to policies (not used by the kitchen's success test, which reads the fixed
+        `ELEMENT_GOALS` of the goal's elements).
       elements: [7] float 0/1, which of ELEMENTS the goal contains (order of ELEMENTS).
     """
 
@@ -115,6 +133,38 @@ def make_goal(elements: str | tuple[str, ...] | list[str]) -> Goal:
         state[list(ELEMENT_INDICES[n])] = ELEMENT_GOALS[n]
         mask[ELEMENTS.index(n)] = 1.0
     return Goal(state=jnp.asarray(state, jnp.float32), elements=jnp.asarray(mask))
+
+
+def play_goal(elements: str | tuple[str, ...] | list[str], states: np.ndarray, lengths: np.ndarray,
+              sequences: tuple | list | None = None) -> Goal | None:
+    """A compound goal whose policy-facing state is the mean final state of the play demos that did it.
+
+    The demos used are those whose recorded sequence is the goal's, in order; without sequence labels (D4RL),
+    or when none matches, those whose final state completes exactly the goal's elements and no other (any order).
+
+    Args:
+      elements: the compound goal (names or CLI form).
+      states: [N, T, S] play states.
+      lengths: [N] valid steps per demo.
+      sequences: N tuples of element names (or () when unknown), or None.
+
+    Returns:
+      `Goal` (state: the mean final state [S]; elements as `make_goal`), or None when no demo qualifies.
+    """
+    names = parse_goal(elements)
+    lengths = np.asarray(lengths)
+    finals = np.asarray(states)[np.arange(len(lengths)), np.maximum(lengths - 1, 0)]
+    pick = np.zeros(len(lengths), bool)
+    if sequences is not None:
+        pick = np.array([tuple(s) == names for s in sequences], bool) & (lengths > 0)
+    if not pick.any():
+        done = np.asarray(element_goal_distances(jnp.asarray(finals))) < BONUS_THRESH  # [N, 7]
+        want = np.array([e in names for e in ELEMENTS])
+        pick = (done == want[None]).all(axis=1) & (lengths > 0)
+    if not pick.any():
+        return None
+    goal = make_goal(names)
+    return goal.replace(state=jnp.asarray(finals[pick].mean(axis=0), jnp.float32))
 
 
 def stack_goals(goals: list[Goal]) -> Goal:

@@ -3,7 +3,7 @@
   max_{phi, theta}  E_{(s, a, g) ~ D_l}[log pi_l(a | s, g)] + E_{(s, g_l, g_h) ~ D_h}[log pi_h(g_l | s, g_h)]
 
 with D_l, D_h the relay-relabelled sets of `rpl_jax.relabel`, sampled exactly uniformly inside the
-jitted step, Adam with batch 128 and learning rate 0.005 (Appendix A). The two levels are separate
+jitted step, Adam with batch 128 and learning rate 0.005 (Appendix A), cosine-decayed by default (`RILConfig`). The two levels are separate
 networks and Adam is per-parameter, so one optimiser over the sum is the same as two optimisers.
 
 The baselines use the same code with the flat policy only (the low-level network):
@@ -44,6 +44,7 @@ from rpl_jax.networks import (
 from rpl_jax.relabel import RelayBatch, RelayData, sample_gcbc, sample_high, sample_low, step_mask
 
 _METHODS = ("ril", "gcbc_relabel", "gcbc")
+_SCHEDULES = ("cosine", "constant")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +60,15 @@ class RILConfig:
       normalize_high_output: also map the high level's output through the state statistics, so that
         its initial subgoal is the mean state rather than the origin.
       min_scale: floor on normaliser scales (see `fit_normalizer`).
+      lr_schedule: "cosine" decays the step size from learning_rate to lr_final x learning_rate over
+        decay_steps Adam steps (then holds it); "constant" keeps learning_rate (the paper states only 0.005).
+        Measured (CPU, 400 scripted demos, low level on its demos' own subgoals from on-distribution starts):
+        60k constant steps complete the second to fourth elements in 0-55 % of trials (burners 31-36 %, slide
+        cabinet 24 %), 26k further steps decayed to 2e-4 in 40-89 % (75-77 %, 67 %); low-level action MSE
+        0.027 -> 0.017.
+      lr_final: final fraction of the cosine schedule.
+      decay_steps: length of the cosine decay; `experiments.imitation.train_imitation` sets it to the
+        run's step count.
     """
 
     method: str = "ril"
@@ -68,10 +78,23 @@ class RILConfig:
     normalize_inputs: bool = True
     normalize_high_output: bool = True
     min_scale: float = 1e-2
+    lr_schedule: str = "cosine"
+    lr_final: float = 0.01
+    decay_steps: int = 20_000
 
     def __post_init__(self):
         if self.method not in _METHODS:
             raise ValueError(f"method must be one of {_METHODS}, got {self.method!r}")
+        if self.lr_schedule not in _SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.decay_steps < 1:
+            raise ValueError(f"decay_steps must be >= 1, got {self.decay_steps}")
+
+    def learning_rate_fn(self) -> optax.Schedule | float:
+        """Adam's step size: a float (constant) or an optax schedule of the update count."""
+        if self.lr_schedule == "constant":
+            return self.learning_rate
+        return optax.cosine_decay_schedule(self.learning_rate, self.decay_steps, alpha=self.lr_final)
 
 
 @struct.dataclass
@@ -137,7 +160,7 @@ def make_ril(config: RILConfig, policy_config: PolicyConfig, sampler=None) -> RI
           lax.scan; metrics are chunk means of "ril/loss", "ril/low_nll", "ril/low_mse", "ril/low_log_std"
           and, for "ril", "ril/high_nll", "ril/high_mse", "ril/high_log_std".
     """
-    optimizer = optax.adam(config.learning_rate)
+    optimizer = optax.adam(config.learning_rate_fn())
     hierarchical = config.method == "ril"
     high_config = high_level_config(policy_config)
 

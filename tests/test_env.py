@@ -200,6 +200,53 @@ def test_rewards_and_metrics():
     assert float(m0["element/bottom_burner"]) == 0.0 and float(m1["element/kettle"]) == 1.0
 
 
+def test_success_is_judged_on_the_element_targets_not_the_goal_state():
+    # goal.state is only what the policy sees: any state (here a play-style one) gives the same judgement.
+    names = "microwave,kettle,light,slider"
+    goal = G.make_goal(names)
+    other = goal.replace(state=goal.state + 0.2 * jax.random.normal(jax.random.PRNGKey(0), (30,)))
+    qpos = jnp.asarray(G.target_state())
+    env = KitchenEnv.__new__(KitchenEnv)
+    for reward in ("sparse", "elementwise", "euclidean"):
+        env.config = KitchenConfig(reward=reward)
+        for q in (jnp.asarray(G.INIT_QPOS, jnp.float32), qpos.at[22].set(-0.5), qpos):
+            (r0, m0), (r1, m1) = env._reward_and_metrics(q, goal), env._reward_and_metrics(q, other)
+            assert float(r0) == pytest.approx(float(r1)) and float(m0["success"]) == float(m1["success"])
+    assert float(env._reward_and_metrics(qpos, other)[1]["step_completion"]) == 4.0
+
+
+def test_play_goal_is_the_mean_final_state_of_the_demos_that_did_it():
+    rng = np.random.default_rng(0)
+    n, t = 6, 12
+    states = np.tile(np.asarray(G.INIT_QPOS, np.float32), (n, t, 1)) + rng.normal(0, 0.01, (n, t, 30)).astype(
+        np.float32)
+    lengths = np.array([12, 10, 8, 12, 9, 11])
+    seq_a, seq_b = ("microwave", "kettle"), ("kettle", "microwave")
+    sequences = [seq_a, seq_b, seq_a, (), (), ()]
+    for i in range(n):  # every demo ends with the microwave and the kettle at their targets
+        states[i, lengths[i] - 1, 22] = -0.7
+        states[i, lengths[i] - 1, 23:30] = G.ELEMENT_GOALS["kettle"]
+    goal = G.play_goal("microwave,kettle", states, lengths, sequences)
+    np.testing.assert_allclose(goal.state, (states[0, 11] + states[2, 7]) / 2, rtol=1e-6)
+    np.testing.assert_array_equal(goal.elements, G.make_goal(seq_a).elements)
+    # Without sequence labels: every demo whose final state completes exactly {microwave, kettle}.
+    unlabelled = G.play_goal("kettle,microwave", states, lengths, None)
+    np.testing.assert_allclose(unlabelled.state, states[np.arange(n), lengths - 1].mean(0), rtol=1e-5)
+    assert G.play_goal("kettle", states, lengths, sequences) is None  # no demo ends with the kettle alone
+    # The drivers fall back to make_goal for it, saying so in one line.
+    from experiments.imitation import make_goals
+    from rpl_jax.play_data import PlayData
+
+    play = PlayData(states=states, actions=np.zeros((n, t, 9), np.float32), lengths=lengths.astype(np.int32),
+                    sequences=tuple(sequences), generator="test", seed=-1)
+    lines = []
+    goals = make_goals([seq_a, ("kettle",)], play, "play", log=lines.append)
+    np.testing.assert_allclose(goals.state[0], goal.state)
+    np.testing.assert_allclose(goals.state[1], G.make_goal("kettle").state)
+    assert len(lines) == 1 and "kettle" in lines[0]
+    np.testing.assert_allclose(make_goals([seq_a], play, "init").state[0], G.make_goal(seq_a).state)
+
+
 def test_goal_parsing():
     assert G.parse_goal("microwave,kettle,light,slider") == G.PAPER_GOAL_A
     assert G.parse_goal("topknob, bottomknob,switch,hinge") == (

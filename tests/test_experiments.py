@@ -213,6 +213,8 @@ _VALID_ELEMENTS = ("microwave", "kettle", "light switch", "slide cabinet")
     (["--ril.method=gcbc"], ("ril", "experiments.imitation")),
     (["--data.dataset=/nonexistent/play.npz"], ("/nonexistent/play.npz", "does not exist")),
     (["--ril-checkpoint=/nonexistent/ckpt"], ("--ril-checkpoint", "no checkpoint")),
+    (["--data.goal-state=bogus"], ("--data.goal-state", "play", "init")),
+    (["--ril.lr-schedule=bogus"], ("lr_schedule", "cosine", "constant")),
 ])
 def test_rpl_bad_input_fails_fast_in_one_line(args, expected, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(rpl, "main", lambda config: pytest.fail(f"{args} reached main"))

@@ -177,3 +177,14 @@ def test_config_validation():
     init, _ = make_ril(RILConfig(), PolicyConfig(obs_dim=29, goal_dim=29))
     with pytest.raises(AssertionError):
         init(jax.random.key(0), make_relay_data(states, actions, lengths))
+
+
+def test_learning_rate_schedule():
+    cosine = RILConfig(learning_rate=5e-3, decay_steps=1000, lr_final=0.01).learning_rate_fn()
+    np.testing.assert_allclose([float(cosine(0)), float(cosine(500)), float(cosine(1000)), float(cosine(5000))],
+                               [5e-3, 5e-3 * (0.01 + 0.99 * 0.5), 5e-5, 5e-5], rtol=1e-5)
+    assert RILConfig(lr_schedule="constant").learning_rate_fn() == 5e-3
+    with pytest.raises(ValueError, match="cosine"):
+        RILConfig(lr_schedule="linear")
+    with pytest.raises(ValueError, match="decay_steps"):
+        RILConfig(decay_steps=0)
