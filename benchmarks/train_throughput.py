@@ -30,7 +30,7 @@ from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.networks import PolicyConfig
-from rpl_jax.relabel import make_relay_data
+from rpl_jax.relabel import SEARCH_METHODS, make_relay_data
 from rpl_jax.ril import RILConfig, make_ril
 from rpl_jax.rollout import evaluate
 from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf
@@ -54,12 +54,18 @@ def synthetic_relay_data(num_demos: int, length: int, seed: int = 0, capacity: i
     return make_relay_data(states, actions, np.full(num_demos, length), capacity=capacity, horizon=horizon)
 
 
-def bench_ril(data, steps: int) -> dict:
+def bench_ril(data, steps: int) -> list[dict]:
+    """RIL steps/s with each of the samplers' searchsorted methods (`RelayData.search`; identical draws)."""
     init, train_chunk = make_ril(RILConfig(), PolicyConfig())
-    state = jax.jit(init)(jax.random.PRNGKey(0), data)
-    chunk = jax.jit(train_chunk, static_argnames="num_steps")
-    first, run, _ = _timed(lambda s, k: chunk(s, data, k, num_steps=steps), state, jax.random.PRNGKey(1))
-    return {"steps": steps, "batch_per_level": 128, "compile_s": first - run, "steps_per_s": steps / run}
+    out = []
+    for search in SEARCH_METHODS:
+        d = data.replace(search=search)
+        state = jax.jit(init)(jax.random.PRNGKey(0), d)
+        chunk = jax.jit(train_chunk, static_argnames="num_steps")
+        first, run, _ = _timed(lambda s, k, d=d: chunk(s, d, k, num_steps=steps), state, jax.random.PRNGKey(1))
+        out.append({"search": search, "steps": steps, "batch_per_level": 128, "compile_s": first - run,
+                    "steps_per_s": steps / run})
+    return out
 
 
 def bench_eval(env, params, num_goals: int, rollouts: int, steps: int) -> dict:

@@ -37,6 +37,9 @@ import numpy as np
 from flax import struct
 
 
+SEARCH_METHODS = ("scan", "scan_unrolled")
+
+
 @struct.dataclass
 class RelayData:
     """Demos (and IRIL rollouts) on device, plus the cumulative tables the samplers search.
@@ -54,6 +57,9 @@ class RelayData:
       num_demos: N (static).
       w_low: W_l (static).
       w_high: W_h (static).
+      search: `jnp.searchsorted` method of the samplers (static): "scan" (a loop of log2(C T) steps; fastest on
+        CPU) or "scan_unrolled" (the same steps unrolled, so XLA can fuse them into a few GPU kernels instead of
+        a while loop of small ones). Both give identical draws; `make_relay_data`'s "auto" picks by backend.
     """
 
     states: jax.Array
@@ -68,6 +74,7 @@ class RelayData:
     num_demos: int = struct.field(pytree_node=False)
     w_low: int = struct.field(pytree_node=False)
     w_high: int = struct.field(pytree_node=False)
+    search: str = struct.field(pytree_node=False, default="scan")
 
     @property
     def horizon(self) -> int:
@@ -129,6 +136,7 @@ def make_relay_data(
     w_high: int = 260,
     capacity: int = 0,
     horizon: int | None = None,
+    search: str = "auto",
 ) -> RelayData:
     """Put demos on device with their sampling tables and `capacity` empty rollout slots.
 
@@ -140,6 +148,8 @@ def make_relay_data(
       w_high: W_h, high-level window (260 in the paper).
       capacity: rollout slots for IRIL (0: demos only).
       horizon: pad every slot to this T' >= T, so that rollouts longer than the demos fit.
+      search: the samplers' searchsorted method (`RelayData.search`); "auto": "scan" on CPU, "scan_unrolled" on
+        an accelerator.
 
     Returns:
       `RelayData` with C = N + capacity slots of length max(T, horizon).
@@ -150,6 +160,10 @@ def make_relay_data(
     n, t = states.shape[:2]
     chex.assert_rank([states, actions, lengths], [3, 3, 1])
     chex.assert_shape([actions, lengths], [(n, t, None), (n,)])
+    if search == "auto":
+        search = "scan" if jax.default_backend() == "cpu" else "scan_unrolled"
+    if search not in SEARCH_METHODS:
+        raise ValueError(f"search must be one of {['auto', *SEARCH_METHODS]}, got {search!r}")
     if horizon is not None and horizon < t:
         raise ValueError(f"horizon {horizon} is shorter than the demos' T = {t}")
     t_pad = t if horizon is None else horizon
@@ -172,6 +186,7 @@ def make_relay_data(
         num_demos=n,
         w_low=w_low,
         w_high=w_high,
+        search=search,
     )
     return _with_tables(data)
 
@@ -221,17 +236,17 @@ def step_mask(data: RelayData) -> jax.Array:
     return (jnp.arange(data.horizon)[None, :] < data.lengths[:, None]).astype(jnp.float32)
 
 
-def _decode(cum: jax.Array, horizon: int, u: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+def _decode(cum: jax.Array, horizon: int, u: jax.Array, search: str = "scan"):
     """Tuple number u [B] -> (n, t, w) [B]; a bijection from [0, cum[-1]) onto the multiset."""
-    i = jnp.searchsorted(cum, u, side="right").astype(jnp.int32)
+    i = jnp.searchsorted(cum, u, side="right", method=search).astype(jnp.int32)
     before = jnp.where(i > 0, cum[jnp.maximum(i - 1, 0)], 0)
     return i // horizon, i % horizon, u - before + 1
 
 
-def _draw(key: jax.Array, cum: jax.Array, horizon: int, batch_size: int):
+def _draw(key: jax.Array, cum: jax.Array, horizon: int, batch_size: int, search: str = "scan"):
     # maxval >= 1 keeps randint defined for an empty table; the caller must supply at least one tuple.
     u = jax.random.randint(key, (batch_size,), 0, jnp.maximum(cum[-1], 1), dtype=jnp.int32)
-    return _decode(cum, horizon, u)
+    return _decode(cum, horizon, u, search)
 
 
 def _table(data: RelayData, window: int | None, default: int, precomputed: jax.Array) -> jax.Array:
@@ -254,7 +269,7 @@ def sample_low(key: jax.Array, data: RelayData, batch_size: int, window: int | N
       `RelayBatch` with target [B, A].
     """
     cum = _table(data, window, data.w_low, data.cum_low)
-    n, t, w = _draw(key, cum, data.horizon, batch_size)
+    n, t, w = _draw(key, cum, data.horizon, batch_size, data.search)
     return RelayBatch(
         state=data.states[n, t], target=data.actions[n, t], goal=data.states[n, t + w], n=n, t=t, w=w
     )
@@ -281,7 +296,7 @@ def sample_high(
     """
     cum = _table(data, window, data.w_high, data.cum_high)
     w_l = data.w_low if low_window is None else low_window
-    n, t, w = _draw(key, cum, data.horizon, batch_size)
+    n, t, w = _draw(key, cum, data.horizon, batch_size, data.search)
     return RelayBatch(
         state=data.states[n, t],
         target=data.states[n, t + jnp.minimum(w, w_l)],
@@ -313,9 +328,9 @@ def sample_gcbc(
     """
     if relabel:
         cum = data.cum_full if window is None else _table(data, window, data.w_low, data.cum_low)
-        n, t, w = _draw(key, cum, data.horizon, batch_size)
+        n, t, w = _draw(key, cum, data.horizon, batch_size, data.search)
     else:
-        n, t, _ = _draw(key, data.cum_pair, data.horizon, batch_size)
+        n, t, _ = _draw(key, data.cum_pair, data.horizon, batch_size, data.search)
         w = data.lengths[n] - 1 - t
     return RelayBatch(
         state=data.states[n, t], target=data.actions[n, t], goal=data.states[n, t + w], n=n, t=t, w=w

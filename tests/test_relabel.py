@@ -283,3 +283,23 @@ def test_make_relay_data_checks():
         make_relay_data(states, actions, [5, 4])
     with pytest.raises(ValueError):
         make_relay_data(states, actions, lengths, horizon=3)
+
+
+def test_search_methods_draw_identically():
+    rng = np.random.default_rng(5)
+    lengths = rng.integers(1, 40, size=7)
+    states = rng.normal(size=(7, 40, 30)).astype(np.float32)
+    actions = rng.normal(size=(7, 40, 9)).astype(np.float32)
+    draws = {}
+    for search in ("scan", "scan_unrolled"):
+        data = make_relay_data(states, actions, lengths, w_low=5, w_high=20, search=search)
+        assert data.search == search
+        key = jax.random.PRNGKey(3)
+        draws[search] = [jax.jit(fn)(key, data) for fn in (
+            lambda k, d: sample_low(k, d, 256), lambda k, d: sample_high(k, d, 256),
+            lambda k, d: sample_gcbc(k, d, 256, relabel=False))]
+    for a, b in zip(draws["scan"], draws["scan_unrolled"], strict=True):
+        chex.assert_trees_all_equal(a, b)
+    assert make_relay_data(states, actions, lengths).search == "scan"  # "auto" on CPU
+    with pytest.raises(ValueError, match="scan_unrolled"):
+        make_relay_data(states, actions, lengths, search="sort")
