@@ -6,7 +6,8 @@
 
 Each method is trained by `rpl_jax.ril.make_ril` (Eq. 1; Adam, batch 128, lr 0.005) in jitted chunks
 of `lax.scan`ned steps, checkpointed under `<run-dir>/<method>/`, and evaluated with the policy means
-on the compound goals (default: the 17 evaluation goals) by `rpl_jax.rollout.evaluate`. The table
+on the compound goals (default: the 17 evaluation goals) by `rpl_jax.rollout.evaluate` in KitchenEnv, or on a
+CPU by `rpl_jax.c_rollout.evaluate_c` in the same model stepped by C MuJoCo (`--eval-physics`). The table
 (`<out-dir>/table1.md`, `.json`) lists, per method, the success rate in % (rollouts with all four goal
 elements done at the last step) and the step completion of 4 (mean +- std over all rollouts), beside
 the paper's numbers, with seeds, data version and the exact command. `--preset tiny|paper` picks the defaults (paper), other
@@ -26,6 +27,7 @@ import jax
 import numpy as np
 
 from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
+from rpl_jax import c_rollout
 from rpl_jax import goals as G
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.networks import PolicyConfig
@@ -39,6 +41,10 @@ PAPER_TABLE1 = {
 }
 METHODS = ("ril", "gcbc_relabel", "gcbc")
 GOAL_STATES = ("play", "init")
+EVAL_PHYSICS = ("auto", "mjx", "c")
+PHYSICS_NAMES = {"mjx": "KitchenEnv (MJX)", "c": "C MuJoCo (the same MjModel, `c_rollout.evaluate_c`)"}
+GOAL_STATE_NAMES = {"play": "mean final state of the play demos of each goal (`goals.play_goal`)",
+                    "init": "initial state with the goal elements at their targets (`goals.make_goal`)"}
 METHOD_NAMES = {"ril": "RIL (ours)", "gcbc_relabel": "GCBC relabeling", "gcbc": "GCBC no relabeling"}
 
 
@@ -96,6 +102,9 @@ class ImitationConfig:
       run_dir: where each method's checkpoints and metrics.jsonl go.
       out_dir: where table1.md / table1.json go.
       progress: show progress bars.
+      eval_physics: "mjx" evaluates in KitchenEnv (`rollout.evaluate`, one jitted call), "c" in the same
+        MjModel stepped by C MuJoCo on the host (`c_rollout.evaluate_c`; minutes on a CPU, where MJX takes
+        ~1.5 s per batched step), "auto" picks "mjx" on a GPU or TPU and "c" on a CPU.
       data: play data and relabelling.
       ril: imitation hyperparameters (its `method` is set per entry of `methods`).
       policy: network shape.
@@ -111,6 +120,7 @@ class ImitationConfig:
     run_dir: str = "runs/imitation"
     out_dir: str = "results"
     progress: bool = True
+    eval_physics: str = "auto"
     data: DataConfig = DataConfig()
     ril: RILConfig = RILConfig()
     policy: PolicyConfig = PolicyConfig()
@@ -131,6 +141,8 @@ def validate(config: ImitationConfig) -> None:
     common.require(config.steps >= 1, f"--steps must be >= 1, got {config.steps}")
     common.require(config.chunk_steps >= 1, f"--chunk-steps must be >= 1, got {config.chunk_steps}")
     common.require(config.eval_rollouts >= 1, f"--eval-rollouts must be >= 1, got {config.eval_rollouts}")
+    common.require(config.eval_physics in EVAL_PHYSICS,
+                   f"--eval-physics must be one of {list(EVAL_PHYSICS)}, got {config.eval_physics!r}")
     common.require(config.data.num_demos >= 1, f"--data.num-demos must be >= 1, got {config.data.num_demos}")
     common.require(1 <= config.data.w_low <= config.data.w_high,
                    f"need 1 <= w_low <= w_high, got {config.data.w_low}, {config.data.w_high}")
@@ -216,10 +228,24 @@ def train_imitation(
     return state.params, last
 
 
+def resolve_eval_physics(physics: str) -> str:
+    """"auto" -> "mjx" on an accelerator, "c" on a CPU."""
+    if physics != "auto":
+        return physics
+    return "c" if jax.default_backend() == "cpu" else "mjx"
+
+
 def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,
-                    num_rollouts: int) -> dict[str, np.ndarray]:
-    """`rollout.evaluate`'s metrics over the [K] stacked `goals` (policy means, the env's episode length;
-    `common.make_evaluator`) on the host: "eval/..." arrays."""
+                    num_rollouts: int, physics: str = "mjx") -> dict[str, np.ndarray]:
+    """`rollout.evaluate`'s metrics over the [K] stacked `goals` (policy means, the env's episode length) on the
+    host: "eval/..." arrays. physics "mjx": KitchenEnv (`common.make_evaluator`); "c": `c_rollout.evaluate_c`
+    on env.mj_model with the env's observation noise, seeded from `key`."""
+    if physics == "c":
+        act = jax.jit(c_rollout.policy_step(params))
+        seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
+        return c_rollout.evaluate_c(act, env.mj_model, goals, num_rollouts, env.config.episode_length, seed=seed,
+                                    robot_noise_ratio=env.config.robot_noise_ratio,
+                                    object_noise_ratio=env.config.object_noise_ratio, eps=env.config.eps)
     hierarchical = common.policy_kind(params) == "hierarchical"
     fn = common.make_evaluator(env, num_rollouts, env.config.episode_length, hierarchical=hierarchical)
     metrics, _ = fn(params, key, goals)
@@ -255,7 +281,9 @@ def format_table(results: dict[str, dict], info: dict) -> str:
             + " | ".join(cell(results[m], PAPER_TABLE1[m], "steps") for m in methods) + " |"]
     lines = ["# Table 1: relay imitation learning vs goal-conditioned BC", "", head, sep, *rows, "",
              f"- goals: {info['num_goals']} compound goals, {info['eval_rollouts']} rollouts each "
-             f"(policy means), episode length {info['episode_length']}",
+             f"(policy means), episode length {info['episode_length']}; physics "
+             f"{PHYSICS_NAMES.get(info.get('eval_physics', 'mjx'))}; policy goal states: "
+             f"{GOAL_STATE_NAMES.get(info.get('goal_state', 'init'))}",
              f"- steps per method: {info['steps']}; seed {info['seed']}",
              f"- data: {info['data_version']} ({info['num_demos']} demos, from {info['data_source']})",
              "- step completion: number of the 4 goal elements done at the episode's last step, mean +- std over "
@@ -271,10 +299,12 @@ def main(config: ImitationConfig) -> dict:
     goal_names = eval_goal_names(config.goals)
     relay, play, version, source = load_relay_data(config.data)
     goals = make_goals(goal_names, play, config.data.goal_state)
+    eval_physics = resolve_eval_physics(config.eval_physics)
     env = common.kitchen_env(config.env)
     key = jax.random.PRNGKey(config.seed)
     info = {"command": common.command_line(), "seed": config.seed, "steps": config.steps,
             "goal_state": config.data.goal_state, "ril_lr_schedule": config.ril.lr_schedule,
+            "eval_physics": eval_physics,
             "eval_rollouts": config.eval_rollouts, "num_goals": len(goal_names),
             "episode_length": config.env.episode_length, "data_version": version, "data_source": source,
             "num_demos": play.num, "data_seed": config.data.data_seed, "jax_backend": jax.default_backend(),
@@ -290,7 +320,7 @@ def main(config: ImitationConfig) -> dict:
                                        config.chunk_steps, run_dir,
                                        meta={"data_version": version, "seed": config.seed}, progress=config.progress)
         t1 = time.time()
-        per_goal = evaluate_policy(env, params, k_eval, goals, config.eval_rollouts)
+        per_goal = evaluate_policy(env, params, k_eval, goals, config.eval_rollouts, eval_physics)
         results[method] = summarize(per_goal) | {"final_train_metrics": last, "train_seconds": t1 - t0,
                                                  "eval_seconds": time.time() - t1}
         per_goal_all[method] = {",".join(g): {k: float(v[j]) for k, v in per_goal.items() if v.ndim == 1}

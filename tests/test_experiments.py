@@ -186,7 +186,7 @@ def imitation_run(work, full_run) -> dict:
     out_dir, run_dir = work["root"] / "results", work["root"] / "imitation"
     args = ["--preset", "tiny", f"--data.dataset={work['dataset']}", f"--data.cache-dir={work['cache']}",
             f"--env.episode-length={STEPS}", "--steps=20", "--chunk-steps=20", "--seed=3", "--no-progress",
-            f"--out-dir={out_dir}", f"--run-dir={run_dir}"]
+            "--eval-physics=mjx", f"--out-dir={out_dir}", f"--run-dir={run_dir}"]
     report, out, seconds = run_in_process(imitation.cli, args)
     print(f"imitation run: {seconds:.0f}s")
     return {"report": report, "stdout": out, "out_dir": out_dir, "run_dir": run_dir, "args": args}
@@ -238,6 +238,7 @@ def test_rpl_bad_input_fails_fast_in_one_line(args, expected, tmp_path, capsys, 
     (["--goals", "kettle,bogus"], ("bogus",) + _VALID_ELEMENTS),
     (["--preset=bogus"], ("tiny", "paper")),
     (["--steps=0"], ("--steps",)),
+    (["--eval-physics=gpu"], ("--eval-physics", "mjx", "c")),
 ])
 def test_imitation_bad_input_fails_fast_in_one_line(args, expected, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(imitation, "main", lambda config: pytest.fail(f"{args} reached main"))
@@ -513,6 +514,17 @@ def test_stop_then_resume_is_bit_for_bit(full_run, resumed_run):
 
 
 # ------------------------------------------------------------------------------------------- Table 1
+
+
+def test_imitation_evaluated_in_c_mujoco(work, tmp_path):
+    # The CPU route: the same training, the evaluation in C MuJoCo on the host (no MJX compile).
+    args = ["--preset", "tiny", f"--data.dataset={work['dataset']}", f"--data.cache-dir={work['cache']}",
+            f"--env.episode-length={STEPS}", "--steps=20", "--chunk-steps=20", "--no-progress", "--methods", "gcbc",
+            "--eval-physics=c", f"--out-dir={tmp_path / 'out'}", f"--run-dir={tmp_path / 'runs'}"]
+    report, _, _ = run_in_process(imitation.cli, args)
+    assert report["info"]["eval_physics"] == "c" and report["info"]["goal_state"] == "play"
+    assert "C MuJoCo" in (tmp_path / "out" / "table1.md").read_text()
+    assert 0.0 <= report["ours"]["gcbc"]["step_completion"] <= 4.0
 
 
 def test_imitation_table(imitation_run):
