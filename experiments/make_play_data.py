@@ -13,8 +13,10 @@ import dataclasses
 import json
 import time
 
+import jax
 import tyro
 
+from experiments import common  # noqa: F401 (sets XLA_FLAGS before a backend starts)
 from rpl_jax import play_data, scripted
 
 
@@ -56,7 +58,7 @@ def gate_in_mjx(env, data: play_data.PlayData, seed: int, report: dict) -> tuple
     """Keep the demos whose actions, replayed open loop in KitchenEnv with fresh observation noise (seed + 1),
     complete their sequence; add the gate's counts and time to `report`."""
     t0 = time.time()
-    gated, kept = scripted.mjx_gated(env, data, seed=seed + 1)
+    gated, kept = scripted.mjx_gated(jax.jit(scripted.mjx_replay(env)), data, seed=seed + 1)
     report["mjx_kept"] = int(kept.sum())
     report["mjx_kept_fraction"] = float(kept.mean())
     report["mjx_kept_per_sequence"] = {",".join(q): int(sum(k for k, s in zip(kept, data.sequences) if s == q))
@@ -71,9 +73,10 @@ def generate(num: int, seed: int, physics: str = "c", verify_mjx: bool = False, 
     KitchenEnv (`gate_in_mjx`). Returns (data, report); one KitchenEnv serves generation and gate."""
     env = _kitchen_env() if physics == "mjx" or verify_mjx else None
     if physics == "mjx":
-        from rpl_jax.scripted_mjx import generate_play_data_mjx
+        from rpl_jax import scripted_mjx
 
-        data, report = generate_play_data_mjx(env, num, seed, max_tries=max_tries, log=log or print)
+        fns = scripted_mjx.BatchFns(*map(jax.jit, scripted_mjx.batch_fns(env)))
+        data, report = scripted_mjx.generate_play_data_mjx(env, fns, num, seed, max_tries=max_tries, log=log or print)
     else:
         data, report = scripted.generate_play_data(num, seed, max_tries=max_tries, log=log)
     if verify_mjx:

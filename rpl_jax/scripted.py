@@ -581,15 +581,36 @@ def replay_c(model: mujoco.MjModel, actions: np.ndarray, sequence: tuple[str, ..
     return completed_in_order(element_done(sim.rollout(np.asarray(actions, np.float64))), sequence)
 
 
-def verify_in_mjx(env, states: np.ndarray, actions: np.ndarray, lengths: np.ndarray, sequences, seed: int = 0):
+def mjx_replay(env):
+    """The open-loop replay that `verify_in_mjx` runs, pure for the caller to jit (`jax.jit(mjx_replay(env))`).
+
+    Returns:
+      replay(keys [N], actions [N, T, A]) -> (qpos [N, T, nq] after each step, obs [N, T, S] the observation
+      before each action), one KitchenEnv world per demo (reset from its key), vmapped over demos in a lax.scan.
+    """
+    import jax
+
+    def rollout(key, acts):
+        def body(state, a):
+            obs = state.obs["state"]
+            state = env.step(state, a)
+            return state, (state.data.qpos, obs)
+        _, out = jax.lax.scan(body, env.reset(key), acts)
+        return out
+
+    return jax.vmap(rollout)
+
+
+def verify_in_mjx(replay, states: np.ndarray, actions: np.ndarray, lengths: np.ndarray, sequences, seed: int = 0):
     """The MJX gate: replay each demo's actions in KitchenEnv, vmapped over demos in one jitted lax.scan.
 
     Args:
-      env: a KitchenEnv.
+      replay: `jax.jit(mjx_replay(env))` of a KitchenEnv.
       states: [N, T, S] recorded states (only the shape is used; replay starts from env.reset).
       actions: [N, T, A]; steps past a demo's length are replayed as zero actions and ignored.
       lengths: [N] valid steps.
       sequences: N tuples of element names.
+      seed: seeds the replays' reset keys (and so their observation noise).
     Returns:
       kept: [N] bool, the sequence completed in order within the demo's length and all four done at its end;
       mjx_states: [N, T, S] float32, the observation KitchenEnv gave before each replayed action (the states the
@@ -602,17 +623,8 @@ def verify_in_mjx(env, states: np.ndarray, actions: np.ndarray, lengths: np.ndar
     n, t = actions.shape[:2]
     if np.asarray(states).shape[:2] != (n, t):
         raise ValueError(f"states {np.asarray(states).shape} and actions {actions.shape} disagree on [N, T]")
-
-    def rollout(key, acts):
-        def body(state, a):
-            obs = state.obs["state"]
-            state = env.step(state, a)
-            return state, (state.data.qpos, obs)
-        _, out = jax.lax.scan(body, env.reset(key), acts)
-        return out
-
     keys = jax.random.split(jax.random.PRNGKey(seed), n)
-    qpos, obs = jax.jit(jax.vmap(rollout))(keys, jnp.asarray(actions))
+    qpos, obs = replay(keys, jnp.asarray(actions))
     qpos, obs = np.asarray(qpos), np.array(obs, np.float32)  # a writable copy (padding below)
     kept = np.zeros(n, bool)
     for i in range(n):
@@ -622,15 +634,16 @@ def verify_in_mjx(env, states: np.ndarray, actions: np.ndarray, lengths: np.ndar
     return kept, obs
 
 
-def mjx_gated(env, data, seed: int = 0):
-    """Keep the demos of `data` (a PlayData) that pass `verify_in_mjx`, with their states as KitchenEnv saw them.
+def mjx_gated(replay, data, seed: int = 0):
+    """Keep the demos of `data` (a PlayData) that pass `verify_in_mjx` (replay: `jax.jit(mjx_replay(env))`), with
+    their states as KitchenEnv saw them.
 
     Returns:
       (PlayData of the kept demos, generator tagged "+mjx-gate", [N] bool kept mask of the input demos).
     """
     from rpl_jax.play_data import PlayData
 
-    kept, mjx_states = verify_in_mjx(env, data.states, data.actions, data.lengths, data.sequences, seed=seed)
+    kept, mjx_states = verify_in_mjx(replay, data.states, data.actions, data.lengths, data.sequences, seed=seed)
     idx = np.flatnonzero(kept)
     if idx.size == 0:
         raise RuntimeError(f"no demo of {data.num} passed the MJX gate")

@@ -7,7 +7,8 @@ MuJoCo's on the grasps. Here every demo's controller runs in its own host thread
 looks like a `CKitchen` to the controller but whose physics is one world of a vmapped KitchenEnv:
 
 - `MJXWorld.step(action)` hands the action to the shared `LockstepBatch` and blocks;
-- once every live demo has handed one in, the batch runs one jitted `vmap(env.step)` for all worlds (the env's
+- once every live demo has handed one in, the batch runs one jitted `vmap(env.step)` for all worlds
+  (`BatchFns`, jitted by the caller) (the env's
   exact action mapping, substeps and observation noise), copies qpos/qvel/ctrl and the observations to the host;
 - each world writes its state into its own MjData and runs `mj_forward`, so the controller reads the kinematics of
   the MJX state (kinematics are the same in both engines; only the contact dynamics differ), and continues.
@@ -24,6 +25,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +37,19 @@ from rpl_jax import goals as G
 from rpl_jax import scripted
 
 
+class BatchFns(NamedTuple):
+    """The batched env functions a `LockstepBatch` calls: reset(keys [N]) -> State [N], step(State [N],
+    actions [N, A]) -> State [N]. `batch_fns(env)` gives them pure; the caller jits them."""
+
+    reset: Callable
+    step: Callable
+
+
+def batch_fns(env) -> BatchFns:
+    """vmap(env.reset), vmap(env.step), pure; jit them: `BatchFns(*map(jax.jit, batch_fns(env)))`."""
+    return BatchFns(reset=jax.vmap(env.reset), step=jax.vmap(env.step))
+
+
 class LockstepBatch:
     """`num_worlds` KitchenEnv worlds advanced together once every live world has submitted its action.
 
@@ -41,11 +57,10 @@ class LockstepBatch:
     obs [N, S] (the env's noisy observation), steps (batched env steps taken).
     """
 
-    def __init__(self, env, num_worlds: int, key: jax.Array):
-        self.env = env
+    def __init__(self, fns: BatchFns, num_worlds: int, key: jax.Array):
         self.num_worlds = num_worlds
-        self._step = jax.jit(jax.vmap(env.step))
-        self.state = jax.jit(jax.vmap(env.reset))(jax.random.split(key, num_worlds))
+        self._step = fns.step
+        self.state = fns.reset(jax.random.split(key, num_worlds))
         self.actions = np.zeros((num_worlds, G.ACTION_SIZE), np.float32)
         self.live = set(range(num_worlds))
         self.arrived: set[int] = set()
@@ -98,9 +113,9 @@ class LockstepBatch:
 class MJXWorld:
     """World i of a LockstepBatch with CKitchen's interface (model, data, reset, step) for the controller."""
 
-    def __init__(self, batch: LockstepBatch, i: int):
+    def __init__(self, batch: LockstepBatch, i: int, model: mujoco.MjModel):
         self.batch, self.i = batch, i
-        self.model = batch.env.mj_model
+        self.model = model
         self.data = mujoco.MjData(self.model)
 
     def _sync(self) -> np.ndarray:
@@ -118,20 +133,25 @@ class MJXWorld:
         return self._sync()
 
 
-def run_batch(env, jobs: list[tuple[tuple[str, ...], int]], key: jax.Array,
+def run_batch(env, fns: BatchFns, jobs: list[tuple[tuple[str, ...], int]], key: jax.Array,
               max_steps: int = scripted.MAX_STEPS) -> tuple[list, dict]:
     """Run the controller for each (sequence, seed) job, one MJX world and one host thread per job.
+
+    Args:
+      env: the KitchenEnv (its mj_model is what the controllers read kinematics from).
+      fns: its jitted `batch_fns`.
 
     Returns:
       (list of scripted.Demo (None where the controller raised), {"steps", "seconds", "step_seconds", "errors"}).
     """
-    batch = LockstepBatch(env, len(jobs), key)
+    batch = LockstepBatch(fns, len(jobs), key)
     demos: list = [None] * len(jobs)
     errors: list[str] = []
 
     def work(i: int, seq: tuple[str, ...], seed: int) -> None:
         try:
-            demos[i] = scripted.run_sequence(env.mj_model, seq, seed, max_steps=max_steps, sim=MJXWorld(batch, i))
+            world = MJXWorld(batch, i, env.mj_model)
+            demos[i] = scripted.run_sequence(env.mj_model, seq, seed, max_steps=max_steps, sim=world)
         except Exception as e:  # noqa: BLE001 (reported; one demo's failure must not hang the batch)
             errors.append(f"{seq} seed {seed}: {type(e).__name__}: {e}")
         finally:
@@ -147,9 +167,10 @@ def run_batch(env, jobs: list[tuple[tuple[str, ...], int]], key: jax.Array,
                    "errors": errors}
 
 
-def generate_play_data_mjx(env, num: int, seed: int, max_tries: int = 3, max_steps: int = scripted.MAX_STEPS,
-                           log=None):
-    """Scripted play spread over the 23 sequences, generated closed loop in KitchenEnv (MJX).
+def generate_play_data_mjx(env, fns: BatchFns, num: int, seed: int, max_tries: int = 3,
+                           max_steps: int = scripted.MAX_STEPS, log=None):
+    """Scripted play spread over the 23 sequences, generated closed loop in KitchenEnv (MJX); `fns` are env's
+    jitted `batch_fns`.
 
     Each wave runs every open slot as one batch; a slot whose demo fails (elements not completed in order within
     max_steps, in MJX) is retried in the next wave with the next seed, up to max_tries waves. Seeds follow
@@ -170,7 +191,7 @@ def generate_play_data_mjx(env, num: int, seed: int, max_tries: int = 3, max_ste
         if not open_slots:
             break
         jobs = [(slots[i], (seed * 1_000_003 + i) * max_tries + attempt) for i in open_slots]
-        demos, info = run_batch(env, jobs, jax.random.fold_in(jax.random.PRNGKey(seed), attempt), max_steps)
+        demos, info = run_batch(env, fns, jobs, jax.random.fold_in(jax.random.PRNGKey(seed), attempt), max_steps)
         generated += len(jobs)
         for i, demo in zip(open_slots, demos):
             if demo is not None and demo.success:

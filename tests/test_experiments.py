@@ -29,6 +29,7 @@ import sys
 import textwrap
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -598,11 +599,11 @@ def test_play_physics_choice_and_mjx_route(tmp_path, monkeypatch):
     src = play_data.load_play_data(synthetic_play_data(tmp_path / "src.npz", num=3, horizon=20))
     calls = []
 
-    def fake_mjx(env, num, seed, log=print, **kwargs):
+    def fake_mjx(env, fns, num, seed, log=print, **kwargs):
         calls.append(("generate", num, seed))
         return src, {"kept": 3, "generated": 3}
 
-    def fake_gate(env, data, seed=0):
+    def fake_gate(replay, data, seed=0):
         calls.append(("gate", seed))
         kept = np.array([True, False, True])
         return play_data.PlayData(states=data.states[kept], actions=data.actions[kept], lengths=data.lengths[kept],
@@ -611,7 +612,9 @@ def test_play_physics_choice_and_mjx_route(tmp_path, monkeypatch):
 
     monkeypatch.setattr(scripted_mjx, "generate_play_data_mjx", fake_mjx)
     monkeypatch.setattr(scripted, "mjx_gated", fake_gate)
-    monkeypatch.setattr("rpl_jax.env_mjx.KitchenEnv", lambda *a, **k: None)  # no model build needed here
+    # No model build needed here: the env only has to be something the drivers can wrap (vmap, jit) lazily.
+    monkeypatch.setattr("rpl_jax.env_mjx.KitchenEnv",
+                        lambda *a, **k: SimpleNamespace(reset=lambda key: key, step=lambda s, a: s))
     logs = []
     data, path = common.load_or_generate_play_data(None, 3, 5, tmp_path / "cache", log=logs.append, physics="mjx")
     assert calls == [("generate", 3, 5), ("gate", 6)] and data.num == 2

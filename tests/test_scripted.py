@@ -3,6 +3,7 @@
 import itertools
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -109,7 +110,7 @@ def test_verify_in_mjx_smoke(model):
     env = KitchenEnv()
     demo = S.run_sequence(env.mj_model, G.SEQUENCES[15], 0)
     t = 3
-    kept, states = S.verify_in_mjx(env, demo.states[None, :t], demo.actions[None, :t], np.array([t]),
+    kept, states = S.verify_in_mjx(jax.jit(S.mjx_replay(env)), demo.states[None, :t], demo.actions[None, :t], np.array([t]),
                                    [demo.sequence])
     assert kept.shape == (1,) and kept.dtype == bool and not kept[0]
     # The first observation is the reset state (reference initial qpos up to observation noise), as recorded,

@@ -16,10 +16,15 @@ def env():
     return KitchenEnv()
 
 
-def test_lockstep_batch_records_kitchenenv_trajectories(env):
+@pytest.fixture(scope="module")
+def fns(env):
+    return SM.BatchFns(*map(jax.jit, SM.batch_fns(env)))
+
+
+def test_lockstep_batch_records_kitchenenv_trajectories(env, fns):
     jobs = [(G.SEQUENCES[0], 11), (G.SEQUENCES[5], 12)]
     t = 3
-    demos, info = SM.run_batch(env, jobs, jax.random.PRNGKey(4), max_steps=t)
+    demos, info = SM.run_batch(env, fns, jobs, jax.random.PRNGKey(4), max_steps=t)
     assert info["errors"] == [] and info["steps"] == t  # both worlds stepped together, once per control step
     reset_obs = np.asarray(jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(4), 2)).obs["state"])
     for i, demo in enumerate(demos):
@@ -34,13 +39,13 @@ def test_lockstep_batch_records_kitchenenv_trajectories(env):
     c_demo = S.run_sequence(env.mj_model, *jobs[0], max_steps=1)
     np.testing.assert_allclose(demos[0].actions[0, 7:], c_demo.actions[0, 7:], atol=1e-6)
     # The recorded pairs are KitchenEnv's: replaying the actions from the same reset keys reproduces the states.
-    kept, replayed = S.verify_in_mjx(env, np.stack([d.states for d in demos]), np.stack([d.actions for d in demos]),
+    kept, replayed = S.verify_in_mjx(jax.jit(S.mjx_replay(env)), np.stack([d.states for d in demos]), np.stack([d.actions for d in demos]),
                                      np.array([t, t]), [j[0] for j in jobs], seed=4)
     np.testing.assert_allclose(replayed, np.stack([d.states for d in demos]), atol=1e-4)
     assert not kept.any()  # three steps complete nothing
 
 
-def test_a_failing_controller_does_not_hang_the_batch(env, monkeypatch):
+def test_a_failing_controller_does_not_hang_the_batch(env, fns, monkeypatch):
     calls = []
 
     def run_sequence(model, seq, seed, max_steps, sim):
@@ -53,7 +58,8 @@ def test_a_failing_controller_does_not_hang_the_batch(env, monkeypatch):
         return None
 
     monkeypatch.setattr(S, "run_sequence", run_sequence)
-    demos, info = SM.run_batch(env, [(G.SEQUENCES[0], 1), (G.SEQUENCES[1], 2)], jax.random.PRNGKey(0), max_steps=2)
+    demos, info = SM.run_batch(env, fns, [(G.SEQUENCES[0], 1), (G.SEQUENCES[1], 2)], jax.random.PRNGKey(0),
+                               max_steps=2)
     assert len(info["errors"]) == 1 and "boom" in info["errors"][0]
     assert calls == [2, 2] and info["steps"] == 2
 
@@ -62,7 +68,7 @@ def test_generate_play_data_mjx_retries_failed_slots(monkeypatch):
     """Waves: a slot that fails is retried with its next attempt seed; kept demos become PlayData in slot order."""
     waves = []
 
-    def run_batch(env, jobs, key, max_steps):
+    def run_batch(env, fns, jobs, key, max_steps):
         waves.append(jobs)
         demos = []
         for seq, seed in jobs:
@@ -73,7 +79,7 @@ def test_generate_play_data_mjx_retries_failed_slots(monkeypatch):
         return demos, {"steps": 5, "seconds": 0.1, "step_seconds": 0.05, "errors": []}
 
     monkeypatch.setattr(SM, "run_batch", run_batch)
-    data, report = SM.generate_play_data_mjx(None, num=2, seed=0, max_tries=3, max_steps=8)
+    data, report = SM.generate_play_data_mjx(None, None, num=2, seed=0, max_tries=3, max_steps=8)
     # seeds (seed * 1_000_003 + i) * max_tries + attempt, as scripted.generate_play_data draws them
     assert [[s for _, s in w] for w in waves] == [[0, 3], [4]]
     assert report["generated"] == 3 and report["kept"] == 2 and data.num == 2
