@@ -4,7 +4,8 @@ Public names are re-exported here; see README.md for the environment and trainin
 """
 
 from rpl_jax.env_mjx import REWARDS, KitchenConfig, KitchenEnv, State
-from rpl_jax.goals import (ELEMENTS, EVAL_GOALS, PAPER_GOAL_A, SEQUENCES, Goal, make_goal, parse_goal,
+from rpl_jax.c_rollout import evaluate_c, policy_step
+from rpl_jax.goals import (ELEMENTS, EVAL_GOALS, PAPER_GOAL_A, SEQUENCES, Goal, make_goal, parse_goal, play_goal,
                            stack_goals)
 from rpl_jax.kitchen_model import KitchenModelConfig, build_model
 from rpl_jax.networks import (HierarchicalParams, PolicyConfig, PolicyParams, gaussian_kl, gaussian_log_prob,
@@ -31,5 +32,5 @@ __all__ = [
     "conjugate_gradient", "dapg_lambda", "gae", "gaussian_kl", "gaussian_log_prob", "gaussian_sample",
     "hierarchical_act", "init_hierarchical", "init_policy", "make_fisher_vector_product", "make_goal",
     "make_relay_data", "make_ril", "make_value", "npg_update", "parse_goal", "policy_act", "policy_apply",
-    "sample_gcbc", "sample_high", "sample_low", "stack_goals", "whiten",
+    "sample_gcbc", "sample_high", "sample_low", "stack_goals", "whiten", "play_goal", "evaluate_c", "policy_step",
 ]
