@@ -136,8 +136,10 @@ def main():
         demos, length, ril_steps, rollouts, steps, goals, iters, eval_rollouts = 8, 40, 50, 2, 12, 2, 1, 2
     else:
         demos, length, ril_steps, rollouts, steps, goals, iters, eval_rollouts = 400, 280, 2000, 100, 280, 17, 3, 100
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    res = {"date": time.strftime("%Y-%m-%d"), "commit": commit or os.environ.get("RPL_COMMIT", "unknown"),
+    # $RPL_COMMIT first: the device's copy of the tree carries stale git metadata.
+    commit = os.environ.get("RPL_COMMIT") or subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()
+    res = {"date": time.strftime("%Y-%m-%d"), "commit": commit or "unknown",
            "device": str(jax.devices()[0].device_kind), "num_devices": jax.device_count(),
            "cpu_count": os.cpu_count()}
     print(f"device {res['device']} x{res['num_devices']}, {os.cpu_count()} CPU cores, commit {res['commit']}",
