@@ -40,7 +40,8 @@ class KitchenConfig:
     Attributes:
       model: physics (timestep, solver, collision options) of the edited kitchen.
       goal: default compound goal for `reset` (CLI form or names).
-      reward: "sparse" (all goal elements within eps), "euclidean" (-distance over the goal elements' entries),
+      reward: "sparse" (all goal elements within eps of their targets), "euclidean" (-distance of the goal
+        elements' entries to their targets),
         "elementwise" (number of goal elements within eps; Appendix B).
       eps: element completion threshold (BONUS_THRESH).
       episode_length: steps per episode (the paper's path length, 22.4 s).
@@ -70,7 +71,7 @@ class State:
 
     Attributes:
       data: mjx.Data of the physics.
-      obs: {"state": [S] noisy observed qpos, "goal": [S] goal state}.
+      obs: {"state": [S] noisy observed qpos, "goal": [S] the goal state given to policies (not used to judge)}.
       reward: [] float32.
       done: [] float32 0/1 (episode over: time limit or invalid physics).
       metrics: {"success", "step_completion", "invalid", "element/<name>"} float32 scalars.
