@@ -33,6 +33,14 @@ ActFn = Callable[[jax.Array, jax.Array, jax.Array, jax.Array], tuple[jax.Array, 
 _QVEL_LIMIT = 1e3  # as KitchenEnv: a world beyond it has diverged
 
 
+_BAD_VALUE_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADCTRL,
+                                         mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL)]
+
+
+def _bad_value_warnings(data: mujoco.MjData) -> int:
+    return sum(int(data.warning[w].number) for w in _BAD_VALUE_WARNINGS)
+
+
 def _element_goal_distances(qpos: np.ndarray) -> np.ndarray:
     """numpy `goals.element_goal_distances`: [B, S] -> [B, 7] (per step on the host, no dispatch)."""
     return np.stack([np.linalg.norm(qpos[:, list(G.ELEMENT_INDICES[e])] - np.asarray(G.ELEMENT_GOALS[e]), axis=-1)
@@ -103,11 +111,15 @@ def evaluate_c(
         for i, w in enumerate(worlds):
             if not ok[i]:
                 continue  # a diverged world stays frozen at its last good state, as in KitchenEnv
-            qpos, qvel = w.data.qpos.copy(), w.data.qvel.copy()
+            qpos, qvel, obs = w.data.qpos.copy(), w.data.qvel.copy(), states[i].copy()
+            warned = _bad_value_warnings(w.data)
             states[i] = w.step(actions[i])
-            if not (np.isfinite(w.data.qpos).all() and np.abs(w.data.qvel).max() < _QVEL_LIMIT):
+            # C MuJoCo zeroes a bad control and resets the data on a bad acceleration (with a warning) rather than
+            # propagate NaN; KitchenEnv marks such a world invalid, so the count of those warnings is checked too.
+            if (_bad_value_warnings(w.data) > warned or not np.isfinite(w.data.qpos).all()
+                    or np.abs(w.data.qvel).max() >= _QVEL_LIMIT):
                 ok[i] = False
-                w.data.qpos[:], w.data.qvel[:] = qpos, qvel
+                w.data.qpos[:], w.data.qvel[:], states[i] = qpos, qvel, obs
         qpos = np.stack([w.data.qpos[:G.STATE_SIZE] for w in worlds])
         done = _element_goal_distances(qpos) < eps  # [B, 7]
         completion[t] = (done * elements).sum(axis=1)

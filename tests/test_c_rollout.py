@@ -77,3 +77,17 @@ def test_evaluate_c_shapes_and_seeds(model):
     for name in ("success", "success_ever", "step_completion", "step_completion_std", "invalid"):
         chex.assert_shape(a[f"eval/{name}"], (2,))
     chex.assert_trees_all_equal(a, b)  # the same seed, the same result
+
+
+def test_a_diverging_world_is_frozen_and_marked_invalid(model):
+    # World 0 gets a NaN action at step 2 (C MuJoCo would zero it and go on); the other world is untouched.
+    def act(states, goals, t, subgoals):
+        a = np.zeros((states.shape[0], 9), np.float32)
+        if int(t) == 2:
+            a[0] = np.nan
+        return a, subgoals
+
+    goals = G.stack_goals([G.make_goal(SEQ)])
+    m = evaluate_c(act, model, goals, num_rollouts=2, num_steps=5)
+    np.testing.assert_allclose(m["eval/invalid"], [0.5])
+    assert m["eval/mean_invalid"] == pytest.approx(0.5)
