@@ -261,8 +261,7 @@ class Context:
             k = jax.random.fold_in(jax.random.PRNGKey(seed), 11)
             if method == "oracle":
                 data = BL.make_oracle_data(self.relay(w_low), c.oracle_threshold)
-                init, train_chunk = BL.make_oracle_ril(
-                    dataclasses.replace(c.ril, decay_steps=max(c.imitation_steps, 1)), c.policy)
+                init, train_chunk = BL.make_oracle_ril(c.ril.decaying_over(c.imitation_steps), c.policy)
                 chunk = jax.jit(train_chunk, static_argnames="num_steps", donate_argnums=0)
                 k_init, k_train = jax.random.split(k)
                 state, done = jax.jit(init)(k_init, data), 0

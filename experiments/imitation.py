@@ -202,9 +202,7 @@ def train_imitation(
     Returns:
       (params: HierarchicalParams for "ril", PolicyParams for the GCBC baselines, last chunk's metrics).
     """
-    if ril_config.lr_schedule != "constant":
-        ril_config = dataclasses.replace(ril_config, decay_steps=max(steps, 1))  # decay over this run
-    init, chunk = _compiled_ril(ril_config, policy_config)
+    init, chunk = _compiled_ril(ril_config.decaying_over(steps), policy_config)
     k_init, k_train = jax.random.split(key)
     state = init(k_init, relay)
     bar = common.Progress(steps, desc=ril_config.method, disable=not progress)
@@ -235,18 +233,24 @@ def resolve_eval_physics(physics: str) -> str:
     return "c" if jax.default_backend() == "cpu" else "mjx"
 
 
+@functools.lru_cache(maxsize=2)
+def _compiled_c_step(hierarchical: bool):
+    """Jitted `c_rollout.policy_step` of one policy kind, shared by every policy of that kind in the process."""
+    return jax.jit(c_rollout.policy_step(hierarchical))
+
+
 def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,
                     num_rollouts: int, physics: str = "mjx") -> dict[str, np.ndarray]:
     """`rollout.evaluate`'s metrics over the [K] stacked `goals` (policy means, the env's episode length) on the
     host: "eval/..." arrays. physics "mjx": KitchenEnv (`common.make_evaluator`); "c": `c_rollout.evaluate_c`
     on env.mj_model with the env's observation noise, seeded from `key`."""
+    hierarchical = common.policy_kind(params) == "hierarchical"
     if physics == "c":
-        act = jax.jit(c_rollout.policy_step(params))
         seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
-        return c_rollout.evaluate_c(act, env.mj_model, goals, num_rollouts, env.config.episode_length, seed=seed,
+        return c_rollout.evaluate_c(_compiled_c_step(hierarchical), params, env.mj_model, goals, num_rollouts,
+                                    env.config.episode_length, seed=seed,
                                     robot_noise_ratio=env.config.robot_noise_ratio,
                                     object_noise_ratio=env.config.object_noise_ratio, eps=env.config.eps)
-    hierarchical = common.policy_kind(params) == "hierarchical"
     fn = common.make_evaluator(env, num_rollouts, env.config.episode_length, hierarchical=hierarchical)
     metrics, _ = fn(params, key, goals)
     return {k: np.asarray(v, np.float64) for k, v in jax.device_get(metrics).items()}

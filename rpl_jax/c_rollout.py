@@ -10,8 +10,8 @@ the same keys. The physics is C MuJoCo's, not MJX's: the two engines agree to ~1
 agree statistically, not world by world.
 
 Usage:
-  act = jax.jit(policy_step(params, high_period=30))
-  metrics = evaluate_c(act, env.mj_model, goals, num_rollouts=10)
+  act = jax.jit(policy_step(hierarchical=True, high_period=30))
+  metrics = evaluate_c(act, params, env.mj_model, goals, num_rollouts=10)
 """
 
 from __future__ import annotations
@@ -24,13 +24,13 @@ import mujoco
 import numpy as np
 
 from rpl_jax import goals as G
+from rpl_jax.env_mjx import QVEL_LIMIT
 from rpl_jax.kitchen_c import CKitchen
 from rpl_jax.networks import HierarchicalParams, PolicyParams, policy_apply
 from rpl_jax.rollout import score_worlds
 
-# act(states [B, S], goals [B, G], t [], subgoals [B, G]) -> (actions [B, A], subgoals [B, G])
-ActFn = Callable[[jax.Array, jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
-_QVEL_LIMIT = 1e3  # as KitchenEnv: a world beyond it has diverged
+# act(params, states [B, S], goals [B, G], t [], subgoals [B, G]) -> (actions [B, A], subgoals [B, G])
+ActFn = Callable[..., tuple[jax.Array, jax.Array]]
 
 
 _BAD_VALUE_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADCTRL,
@@ -41,35 +41,32 @@ def _bad_value_warnings(data: mujoco.MjData) -> int:
     return sum(int(data.warning[w].number) for w in _BAD_VALUE_WARNINGS)
 
 
-def _element_goal_distances(qpos: np.ndarray) -> np.ndarray:
-    """numpy `goals.element_goal_distances`: [B, S] -> [B, 7] (per step on the host, no dispatch)."""
-    return np.stack([np.linalg.norm(qpos[:, list(G.ELEMENT_INDICES[e])] - np.asarray(G.ELEMENT_GOALS[e]), axis=-1)
-                     for e in G.ELEMENTS], axis=-1)
-
-
-def policy_step(params: HierarchicalParams | PolicyParams, high_period: int = 30) -> ActFn:
+def policy_step(hierarchical: bool = True, high_period: int = 30) -> ActFn:
     """The policy means on a batch, as `rollout.evaluate` acts: a hierarchical policy proposes a subgoal at
-    t % high_period == 0 and holds it in between; a flat policy's subgoal is the goal. Pure; jit it.
+    t % high_period == 0 and holds it in between; a flat policy's subgoal is the goal. Pure; jit it once and call
+    it with any policy of that kind (the parameters are an argument, not compiled in).
 
     Returns:
-      act(states [B, S], goals [B, G], t [] int32, subgoals [B, G]) -> (actions [B, A], subgoals [B, G]).
+      act(params, states [B, S], goals [B, G], t [] int32, subgoals [B, G]) -> (actions [B, A], subgoals [B, G]);
+      ValueError when params are not `HierarchicalParams` (hierarchical) or `PolicyParams` (flat).
     """
     apply = jax.vmap(lambda p, s, g: policy_apply(p, s, g)[0], in_axes=(None, 0, 0))
-    if isinstance(params, HierarchicalParams):
-        def act(states, goals, t, subgoals):
-            subgoals = jnp.where(t % high_period == 0, apply(params.high, states, goals), subgoals)
-            return apply(params.low, states, subgoals), subgoals
-    elif isinstance(params, PolicyParams):
-        def act(states, goals, t, subgoals):
-            del t, subgoals
+    kind = HierarchicalParams if hierarchical else PolicyParams
+
+    def act(params, states, goals, t, subgoals):
+        if not isinstance(params, kind):
+            raise ValueError(f"hierarchical={hierarchical} needs {kind.__name__}, got {type(params).__name__}")
+        if not hierarchical:
             return apply(params, states, goals), goals
-    else:
-        raise ValueError(f"params must be HierarchicalParams or PolicyParams, got {type(params).__name__}")
+        subgoals = jnp.where(t % high_period == 0, apply(params.high, states, goals), subgoals)
+        return apply(params.low, states, subgoals), subgoals
+
     return act
 
 
 def evaluate_c(
     act: ActFn,
+    params: HierarchicalParams | PolicyParams,
     model: mujoco.MjModel,
     goals: G.Goal,
     num_rollouts: int,
@@ -83,6 +80,7 @@ def evaluate_c(
 
     Args:
       act: `policy_step(...)`, jitted by the caller.
+      params: the policy `act` is called with.
       model: the kitchen MjModel (`KitchenEnv.mj_model`).
       goals: `Goal` with a leading [K] axis (world i evaluates goal i // R).
       num_rollouts: R per goal.
@@ -106,7 +104,7 @@ def evaluate_c(
     success, valid, completion = (np.zeros((num_steps, b), np.float32) for _ in range(3))
     invalid = np.zeros((num_steps, b), np.float32)
     for t in range(num_steps):
-        actions, subgoals = act(states, goal_states, np.int32(t), subgoals)
+        actions, subgoals = act(params, states, goal_states, np.int32(t), subgoals)
         actions, subgoals = np.asarray(actions), np.asarray(subgoals)
         for i, w in enumerate(worlds):
             if not ok[i]:
@@ -117,15 +115,14 @@ def evaluate_c(
             # C MuJoCo zeroes a bad control and resets the data on a bad acceleration (with a warning) rather than
             # propagate NaN; KitchenEnv marks such a world invalid, so the count of those warnings is checked too.
             if (_bad_value_warnings(w.data) > warned or not np.isfinite(w.data.qpos).all()
-                    or np.abs(w.data.qvel).max() >= _QVEL_LIMIT):
+                    or np.abs(w.data.qvel).max() >= QVEL_LIMIT):
                 ok[i] = False
                 w.data.qpos[:], w.data.qvel[:], states[i] = qpos, qvel, obs
         qpos = np.stack([w.data.qpos[:G.STATE_SIZE] for w in worlds])
-        done = _element_goal_distances(qpos) < eps  # [B, 7]
+        done = np.asarray(G.element_goal_distances(jnp.asarray(qpos))) < eps  # [B, 7]
         completion[t] = (done * elements).sum(axis=1)
         success[t] = completion[t] >= np.maximum(elements.sum(axis=1), 1.0)
         invalid[t] = ~ok
         valid[t] = 1.0 if t == 0 else 1.0 - invalid[t - 1]  # steps up to and including the first done
     metrics = score_worlds(success, valid, completion, invalid, k, num_rollouts)
     return {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}
-

@@ -30,7 +30,7 @@ from rpl_jax import kitchen_model
 
 REWARDS = ("sparse", "euclidean", "elementwise")
 CONTROL_DT = 0.08
-_QVEL_LIMIT = 1e3  # rad/s or m/s; nothing in the kitchen moves near this unless the solver has diverged
+QVEL_LIMIT = 1e3  # rad/s or m/s; nothing in the kitchen moves near this unless the solver has diverged
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,7 +162,7 @@ class KitchenEnv:
         ctrl = self.control(state.info["last_robot_qpos"], action.astype(jnp.float32))
         new_data = self.physics(state.data, ctrl)
         ok = jnp.isfinite(new_data.qpos).all() & jnp.isfinite(new_data.qvel).all()
-        ok = ok & (jnp.abs(new_data.qvel).max() < _QVEL_LIMIT)
+        ok = ok & (jnp.abs(new_data.qvel).max() < QVEL_LIMIT)
         # A diverged world keeps its last good data so that later steps (and batch statistics) stay finite.
         data = jax.tree_util.tree_map(lambda new, old: jnp.where(ok, new, old), new_data, state.data)
         rng, k_obs = jax.random.split(state.info["rng"])

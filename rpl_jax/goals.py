@@ -91,10 +91,7 @@ def parse_element(name: str) -> str:
 
 def target_state() -> np.ndarray:
     """[S] the reference initial state with every element at its `ELEMENT_GOALS` target (the success test's values)."""
-    state = INIT_QPOS.astype(np.float32).copy()
-    for e in ELEMENTS:
-        state[list(ELEMENT_INDICES[e])] = ELEMENT_GOALS[e]
-    return state
+    return np.asarray(make_goal(ELEMENTS).state)
 
 
 def parse_goal(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:

@@ -67,8 +67,7 @@ class RILConfig:
         cabinet 24 %), 26k further steps decayed to 2e-4 in 40-89 % (75-77 %, 67 %); low-level action MSE
         0.027 -> 0.017.
       lr_final: final fraction of the cosine schedule.
-      decay_steps: length of the cosine decay; `experiments.imitation.train_imitation` sets it to the
-        run's step count.
+      decay_steps: length of the cosine decay; drivers set it to the run's step count (`decaying_over`).
     """
 
     method: str = "ril"
@@ -89,6 +88,12 @@ class RILConfig:
             raise ValueError(f"lr_schedule must be one of {_SCHEDULES}, got {self.lr_schedule!r}")
         if self.decay_steps < 1:
             raise ValueError(f"decay_steps must be >= 1, got {self.decay_steps}")
+
+    def decaying_over(self, steps: int) -> RILConfig:
+        """This config with its schedule spanning a run of `steps` Adam steps (unchanged if constant)."""
+        if self.lr_schedule == "constant":
+            return self
+        return dataclasses.replace(self, decay_steps=max(steps, 1))
 
     def learning_rate_fn(self) -> optax.Schedule | float:
         """Adam's step size: a float (constant) or an optax schedule of the update count."""

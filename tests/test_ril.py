@@ -184,6 +184,8 @@ def test_learning_rate_schedule():
     np.testing.assert_allclose([float(cosine(0)), float(cosine(500)), float(cosine(1000)), float(cosine(5000))],
                                [5e-3, 5e-3 * (0.01 + 0.99 * 0.5), 5e-5, 5e-5], rtol=1e-5)
     assert RILConfig(lr_schedule="constant").learning_rate_fn() == 5e-3
+    assert RILConfig().decaying_over(300).decay_steps == 300
+    assert RILConfig(lr_schedule="constant").decaying_over(300) == RILConfig(lr_schedule="constant")
     with pytest.raises(ValueError, match="cosine"):
         RILConfig(lr_schedule="linear")
     with pytest.raises(ValueError, match="decay_steps"):
