@@ -4,6 +4,7 @@
   python -m experiments.compare --methods rpl_npg hiro nearest --goals microwave,kettle,light,slider --seeds 0 1
   python -m experiments.compare --preset paper                   # Fig. 5: every baseline, 17 goals, 2 seeds (GPU)
   python -m experiments.compare --preset ablations               # Fig. 6: W_l in {15, 30, 60, 120}, rewards
+  python -m experiments.compare --merge results/compare_a.json results/compare_b.json --tag fig5   # one report
 
 Every method gets the same env, play data, goals, seeds, fine-tuning budget (`--iterations` x `--num-rollouts`
 rollouts of `--num-steps` steps per goal, the RRF flags being the shared settings) and evaluation: the policy means
@@ -19,13 +20,16 @@ rpl_w60, rpl_w120 (W_l of imitation and the high-level period of fine-tuning) an
 rpl_sparse, rpl_euclidean, rpl_elementwise.
 
 Writes `<out-dir>/compare_<tag>.md` (summary table), `.png` (success and step completion vs iteration: mean and
-+- one std over goals x seeds) and `.json` (every curve), each with the command and the commit.
++- one std over goals x seeds) and `.json` (every curve), each with the command and the commit, after every
+method (a run killed part-way keeps the methods it finished). Methods run in separate processes or on separate
+machines (same goals, seeds, budget, evaluation and data) are combined into one report by `--merge`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import textwrap
 import time
 from collections.abc import Callable
@@ -51,7 +55,10 @@ from rpl_jax.ril import RILConfig
 from rpl_jax.rollout import flat_rollout, hierarchical_rollout
 from rpl_jax.rrf import LOW_REWARDS, RRFConfig, make_rrf
 
-_VOLATILE = ("progress", "out_dir", "tag")
+_VOLATILE = ("progress", "out_dir", "tag", "merge")
+# What runs must share to be merged into one table: the same comparison, apart from the methods.
+_MERGE_KEYS = ("seeds", "goals", "iterations", "num_rollouts", "num_steps", "eval_rollouts", "imitation_steps",
+               "data_version")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,6 +126,8 @@ class CompareConfig:
       hiro_period: HIRO's high-level period (10).
       hiro_low_reward: HIRO's low-level reward ("euclidean" is HIRO's -||s + g - s'||).
       flat_reward: the flat baselines' compound-goal reward (`baselines.GOAL_REWARDS`).
+      merge: instead of running anything, combine the methods of these compare_*.json files (runs of the same
+        goals, seeds, budget and evaluation, e.g. one method per process or machine) into one table and figure.
       tag: output name compare_<tag>.*; empty: a hash of the settings.
       out_dir: where the outputs go.
       progress: progress bars.
@@ -143,6 +152,7 @@ class CompareConfig:
     hiro_period: int = 10
     hiro_low_reward: str = "euclidean"
     flat_reward: str = "progress"
+    merge: tuple[str, ...] = ()
     tag: str = ""
     out_dir: str = "results"
     progress: bool = True
@@ -173,6 +183,11 @@ def goal_names(config: CompareConfig) -> list[tuple[str, ...]]:
 def validate(config: CompareConfig) -> None:
     """Every check that needs no compile (ValueError / FileNotFoundError, one line)."""
     req = common.require
+    if config.merge:
+        for path in config.merge:
+            if not Path(path).is_file():
+                raise FileNotFoundError(f"--merge {path}: no such file")
+        return
     valid = ", ".join(METHODS)
     bad = [m for m in config.methods if m not in METHODS]
     req(not bad, f"unknown method(s) {', '.join(bad)}; valid methods: {valid}")
@@ -464,6 +479,8 @@ def plot(results: dict[str, dict], info: dict, path: Path) -> None:
 def main(config: CompareConfig, env: Any = None) -> dict:
     """Runs the comparison; `env` replaces KitchenEnv(config.env) (any env of the same protocol; tests)."""
     validate(config)
+    if config.merge:
+        return merge(config)
     t_start = time.time()
     log = print
     common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
@@ -478,25 +495,75 @@ def main(config: CompareConfig, env: Any = None) -> dict:
         r = results[name]
         log(f"{name}: success {100 * r['success_mean'][0]:.1f} % -> {100 * r['success_mean'][-1]:.1f} % "
             f"({r['seconds']:.0f}s)")
-    info = {"title": f"RPL vs baselines: {len(config.methods)} methods, {len(names)} goals, "
+        write_report(config, results, _info(config, names, version, play.num, t_start))
+    info = _info(config, names, version, play.num, t_start)
+    paths, text = write_report(config, results, info)
+    log(text)
+    log(f"wrote {paths['md']}, {paths['png']} and {paths['json']}")
+    return {"results": results, "info": info, "paths": paths}
+
+
+def _info(config: CompareConfig, names, version: str, num_demos: int, t_start: float) -> dict:
+    return {"title": f"RPL vs baselines: {len(config.methods)} methods, {len(names)} goals, "
                      f"{len(config.seeds)} seeds",
             "command": common.command_line(), "commit": common.git_commit(), "seeds": list(config.seeds),
             "num_goals": len(names), "goals": [", ".join(g) for g in names], "iterations": config.iterations,
             "num_rollouts": config.rrf.num_rollouts, "num_steps": config.rrf.num_steps,
             "eval_rollouts": config.eval_rollouts, "imitation_steps": config.imitation_steps,
-            "data_version": version, "num_demos": play.num, "device": jax.devices()[0].device_kind,
+            "data_version": version, "num_demos": num_demos, "device": jax.devices()[0].device_kind,
             "seconds": time.time() - t_start}
+
+
+def write_report(config: CompareConfig, results: dict[str, dict], info: dict,
+                 sources: list[dict] | None = None) -> tuple[dict, str]:
+    """Writes <out-dir>/<stem>.md, .png and .json for the methods in `results` (called after every method, so a
+    run killed part-way keeps the methods it finished). Returns (paths, Markdown table)."""
     out = Path(config.out_dir)
     stem = output_stem(config)
     paths = {"md": out / f"{stem}.md", "png": out / f"{stem}.png", "json": out / f"{stem}.json"}
     text = format_table(results, info)
+    if sources:
+        text += "".join(f"- merged from `{s['file']}`: commit {s['commit']}, device {s['device']}, "
+                        f"command `{s['command']}`\n" for s in sources)
     common.atomic_write_text(paths["md"], text)
     plot(results, info, paths["png"])
-    common.write_json(paths["json"], {"info": info, "config": common.to_jsonable(config),
-                                      "methods": {k: {"label": METHODS[k].label, **v} for k, v in results.items()}})
+    body = {"info": info, "config": common.to_jsonable(config),
+            "methods": {k: {"label": METHODS[k].label, **v} for k, v in results.items()}}
+    if sources:
+        body["sources"] = sources
+    common.write_json(paths["json"], body)
+    return {k: str(v) for k, v in paths.items()}, text
+
+
+def merge(config: CompareConfig, log=print) -> dict:
+    """Combines the methods of several compare_*.json files of the same comparison into one report."""
+    results, sources, ref = {}, [], None
+    for path in config.merge:
+        saved = json.loads(Path(path).read_text())
+        info = saved["info"]
+        if ref is None:
+            ref = info
+        for k in _MERGE_KEYS:
+            if info.get(k) != ref.get(k):
+                raise ValueError(f"--merge: {path} differs from {config.merge[0]} in {k} "
+                                 f"({info.get(k)!r} vs {ref.get(k)!r}); only runs of the same comparison merge")
+        for name, r in saved["methods"].items():
+            if name in results:
+                raise ValueError(f"--merge: method {name} is in more than one file ({path})")
+            if name not in METHODS:
+                raise ValueError(f"--merge: {path} has unknown method {name!r}; valid methods: {', '.join(METHODS)}")
+            results[name] = {k: (v if k in ("points", "info", "seconds", "label") else np.asarray(v, np.float64))
+                             for k, v in r.items() if k != "label"}
+        sources.append({"file": str(path), "commit": info["commit"], "device": info["device"],
+                        "command": info["command"]})
+    merged = {**ref, "title": f"RPL vs baselines: {len(results)} methods, {ref['num_goals']} goals, "
+                              f"{len(ref['seeds'])} seeds",
+              "command": common.command_line(), "commit": ", ".join(dict.fromkeys(s["commit"] for s in sources)),
+              "device": ", ".join(dict.fromkeys(s["device"] for s in sources))}
+    paths, text = write_report(config, results, merged, sources=sources)
     log(text)
     log(f"wrote {paths['md']}, {paths['png']} and {paths['json']}")
-    return {"results": results, "info": info, "paths": {k: str(v) for k, v in paths.items()}}
+    return {"results": results, "info": merged, "paths": paths}
 
 
 def cli(args: list[str] | None = None):

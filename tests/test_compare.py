@@ -161,3 +161,36 @@ def test_cli_errors_are_one_line_exit_2(args, needle, tmp_path):
     err = [ln for ln in proc.stderr.strip().splitlines() if "warp" not in ln.lower()]
     assert len(err) == 1 and err[0].startswith("error:") and needle in err[0], proc.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_merge_combines_runs_of_one_comparison_and_refuses_others(smoke, tmp_path):
+    tmp, report, _ = smoke
+    saved = json.loads(Path(report["paths"]["json"]).read_text())
+    # Split the smoke run into two files as two processes would have written them, then merge them back.
+    parts = []
+    for i, names in enumerate((("rpl_npg",), ("pretrain_low", "nearest"))):
+        part = {**saved, "info": {**saved["info"], "commit": f"c{i}"},
+                "methods": {k: saved["methods"][k] for k in names}}
+        parts.append(tmp_path / f"part{i}.json")
+        parts[-1].write_text(json.dumps(part))
+    out = compare.main(dataclasses.replace(compare.PRESETS["tiny"], merge=tuple(map(str, parts)), tag="merged",
+                                           out_dir=str(tmp_path / "m")))
+    merged = json.loads((tmp_path / "m" / "compare_merged.json").read_text())
+    assert list(merged["methods"]) == ["rpl_npg", "pretrain_low", "nearest"]
+    for name, r in merged["methods"].items():
+        np.testing.assert_array_equal(r["success"], saved["methods"][name]["success"])
+    assert merged["info"]["commit"] == "c0, c1" and len(merged["sources"]) == 2
+    text = (tmp_path / "m" / "compare_merged.md").read_text()
+    assert "(`pretrain_low`)" in text and "merged from `" in text and "2 goals x 2 seeds" in text
+    assert out["paths"]["png"].endswith("compare_merged.png")
+
+    # A run with other seeds is another comparison; a method in two files is ambiguous; a missing file is named.
+    other = {**saved, "info": {**saved["info"], "seeds": [5]}}
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    for files, needle in (((parts[0], tmp_path / "other.json"), "differs from"),
+                          ((parts[0], parts[0]), "method rpl_npg is in more than one file"),
+                          ((parts[0], tmp_path / "missing.json"), "no such file")):
+        with pytest.raises((ValueError, FileNotFoundError), match=needle):
+            compare.main(dataclasses.replace(compare.PRESETS["tiny"], merge=tuple(map(str, files)),
+                                             out_dir=str(tmp_path / "x")))
+    assert not (tmp_path / "x").exists()
