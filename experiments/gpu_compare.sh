@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# One device call of experiments.compare at the paper's per-iteration size (100 rollouts x 280 steps per goal), one
+# process per method side by side (each writes compare_<method>.json when its seeds are done), then --merge into one
+# table and figure:
+#   CMP_METHODS="rpl_iril gcbc_npg dapg_gcbc hiro nearest" CMP_ITERATIONS=4 CMP_EVAL_EVERY=2 \
+#     RPL_DATA=.data/play_closed384.npz bash experiments/gpu_compare.sh
+# Start with the device header of ../shared/device/prepare.sh (carry .whl, .assets and the data file). Times are
+# under the other processes' load. Comes back in $OUT: compare_<tag>.{md,png,json} and compare_runs.tgz (logs).
+set -u
+OUT=${OUT:-/tmp/out}; WORK=${WORK:-$OUT/work}; mkdir -p "$WORK"
+DATA=${RPL_DATA:-.data/play_closed384.npz}
+METHODS=${CMP_METHODS:-rpl_iril gcbc_npg dapg_gcbc hiro nearest}
+GOALS=${CMP_GOALS:-"microwave,kettle,light switch,slide cabinet|microwave,kettle,bottom burner,slide cabinet|kettle,top burner,light switch,slide cabinet"}
+IFS='|' read -r -a goals <<< "$GOALS"
+export RPL_CACHE=${RPL_CACHE:-/tmp/rpl_cache} JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
+export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-0.15}
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$WORK/gpu.txt"
+for m in $METHODS; do
+  ( timeout ${CMP_SECONDS:-470} python -m experiments.compare --preset paper --methods "$m" --goals "${goals[@]}" \
+    --seeds ${CMP_SEEDS:-0 1} --iterations ${CMP_ITERATIONS:-4} --eval-every ${CMP_EVAL_EVERY:-2} \
+    --eval-rollouts ${CMP_EVAL_ROLLOUTS:-40} --data.dataset "$DATA" --no-progress --tag "$m" --out-dir "$WORK" \
+    2>&1 | grep -v -i warp | tail -40 > "$WORK/compare_$m.log" ) &
+done
+wait
+ls "$WORK"/compare_*.json > /dev/null 2>&1 && python -m experiments.compare --merge "$WORK"/compare_*.json \
+  --tag "${CMP_TAG:-gpu}" --out-dir "$OUT" 2>&1 | grep -v -i warp | tail -30
+tar czf "$OUT/compare_runs.tgz" -C "$WORK" .
+for m in $METHODS; do echo "== $m"; tail -4 "$WORK/compare_$m.log"; done
