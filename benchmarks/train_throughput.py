@@ -142,29 +142,13 @@ def main():
     res = {"date": time.strftime("%Y-%m-%d"), "commit": commit or "unknown",
            "device": str(jax.devices()[0].device_kind), "num_devices": jax.device_count(),
            "cpu_count": os.cpu_count()}
+
+    def save():  # after every section: a call cut short keeps what it measured
+        with open(args.out, "w") as f:
+            json.dump(res, f, indent=1)
+
     print(f"device {res['device']} x{res['num_devices']}, {os.cpu_count()} CPU cores, commit {res['commit']}",
           flush=True)
-    env = KitchenEnv(KitchenConfig(episode_length=steps))
-    data = synthetic_relay_data(demos, length)
-    init_ril, _ = make_ril(RILConfig(), PolicyConfig())
-    params = jax.jit(init_ril)(jax.random.PRNGKey(0), data).params
-    if "ril" not in skip:
-        res["ril"] = bench_ril(data, ril_steps)
-        print("RIL", res["ril"], flush=True)
-    if "eval" not in skip:
-        res["eval"] = bench_eval(env, params, goals, eval_rollouts, steps)
-        print("eval", res["eval"], flush=True)
-    if "rrf" not in skip:
-        res["rrf"] = []
-        for v in variants:
-            cfg = RRFConfig(variant=v, num_rollouts=rollouts, num_steps=steps, iril_capacity=10 * rollouts)
-            # IRIL's init rebuilds the relay data with iril_capacity rollout slots.
-            res["rrf"].append(bench_rrf(env, params, data, cfg, iters))
-            print("RRF", res["rrf"][-1], flush=True)
-    if "multigoal" not in skip:
-        cfg = RRFConfig(variant="dapg", num_rollouts=rollouts, num_steps=steps)
-        res["multigoal"] = bench_multigoal(env, params, data, cfg, goals, max(1, iters - 1))
-        print("17-goal", res["multigoal"], flush=True)
     if "c" not in skip:
         n = os.cpu_count() or 1
         per_proc = max(1, rollouts * steps // n)
@@ -172,8 +156,33 @@ def main():
         c["seconds_for_one_iteration_of_env_steps"] = rollouts * steps / c["steps_per_s"]
         res["c_reference"] = c
         print("C MuJoCo FrankaKitchen-v1 physics", c, flush=True)
-    with open(args.out, "w") as f:
-        json.dump(res, f, indent=1)
+        save()
+    env = KitchenEnv(KitchenConfig(episode_length=steps))
+    data = synthetic_relay_data(demos, length)
+    init_ril, _ = make_ril(RILConfig(), PolicyConfig())
+    params = jax.jit(init_ril)(jax.random.PRNGKey(0), data).params
+    if "ril" not in skip:
+        res["ril"] = bench_ril(data, ril_steps)
+        print("RIL", res["ril"], flush=True)
+        save()
+    if "eval" not in skip:
+        res["eval"] = bench_eval(env, params, goals, eval_rollouts, steps)
+        print("eval", res["eval"], flush=True)
+        save()
+    if "rrf" not in skip:
+        res["rrf"] = []
+        for v in variants:
+            cfg = RRFConfig(variant=v, num_rollouts=rollouts, num_steps=steps, iril_capacity=10 * rollouts)
+            # IRIL's init rebuilds the relay data with iril_capacity rollout slots.
+            res["rrf"].append(bench_rrf(env, params, data, cfg, iters))
+            print("RRF", res["rrf"][-1], flush=True)
+            save()
+    if "multigoal" not in skip:
+        cfg = RRFConfig(variant="dapg", num_rollouts=rollouts, num_steps=steps)
+        res["multigoal"] = bench_multigoal(env, params, data, cfg, goals, max(1, iters - 1))
+        print("17-goal", res["multigoal"], flush=True)
+        save()
+    save()
 
 
 if __name__ == "__main__":
