@@ -32,8 +32,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import os
+import shutil
 import subprocess
 import time
+import uuid
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -152,13 +155,34 @@ def ril_initialisation(config: RPLConfig, relay, version: str, log=print):
         log(f"RIL initialisation from the cache: {cache}")
         return params, str(cache)
     t0 = time.time()
+    # Train into a folder of this process's own and move it into place when done: runs started together (the
+    # variants side by side on one card) all miss the cache, and orbax writers sharing one folder collide.
+    staging = cache.parent / f".{cache.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
     params, last = train_imitation(config.ril, config.policy, relay, jax.random.PRNGKey(config.seed),
-                                   config.ril_steps, config.ril_chunk_steps, run_dir=cache,
+                                   config.ril_steps, config.ril_chunk_steps, run_dir=staging,
                                    meta={"data_version": version, "seed": config.seed}, progress=config.progress)
     log(f"RIL trained ({config.ril_steps} steps, {time.time() - t0:.0f}s; low nll "
         f"{last.get('ril/low_nll', float('nan')):.3f}, high nll {last.get('ril/high_nll', float('nan')):.3f}) "
         f"-> {cache}")
+    if not _publish(staging, cache):
+        log(f"another run cached the same RIL first; kept {cache}, this run fine-tunes its own (same data, "
+            "settings and seed)")
     return params, str(cache)
+
+
+def _publish(staging: Path, cache: Path) -> bool:
+    """Move a finished cache entry into place (rename: atomic, never half there). False if another process's
+    complete entry is already there (ours is dropped); a stale incomplete one is replaced."""
+    for _ in range(2):
+        try:
+            os.rename(staging, cache)
+            return True
+        except OSError:
+            if common.checkpoint_meta(cache / "checkpoints") is not None:
+                shutil.rmtree(staging, ignore_errors=True)
+                return False
+            shutil.rmtree(cache, ignore_errors=True)  # left by a killed run: no complete checkpoint inside
+    raise OSError(f"could not move the RIL cache entry {staging} to {cache}")
 
 
 @functools.lru_cache(maxsize=4)
