@@ -299,7 +299,11 @@ def _uncommitted(tree: Any) -> Any:
 
 
 def _abstract(tree: Any) -> Any:
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype) if not _is_key(x) else x, tree)
+    """Shape-only restore target on this process's default device: a checkpoint written on another machine
+    (a GPU run, read on a laptop) records that machine's devices, which orbax cannot place arrays on."""
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    return jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=device) if not _is_key(x) else x, tree)
 
 
 def policy_kind(params: Any) -> str:
@@ -398,7 +402,7 @@ def load_policy(path: str | Path) -> tuple[Any, dict]:
     ocp = _ocp()
     ckpt = _resolve_checkpoint(path)
     meta = ocp.Checkpointer(ocp.JsonCheckpointHandler()).restore(ckpt / "meta")
-    template = policy_template(meta)
+    template = _abstract(policy_template(meta))
     params = ocp.StandardCheckpointer().restore(ckpt / "policy", template)
     return _uncommitted(params), dict(meta)
 

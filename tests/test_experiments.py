@@ -304,6 +304,30 @@ def test_load_policy_rebuilds_from_checkpoint_alone(tmp_path):
         common.load_policy(tmp_path / "nowhere")
 
 
+
+def test_checkpoint_from_another_machine_loads_here(tmp_path):
+    # A GPU run's checkpoint records its devices (cuda:0); read on a CPU-only machine it must still load, both
+    # the policy (load_policy) and the training state (--resume). Found with a checkpoint from an H200.
+    import re
+
+    _, hier, _ = _small_policies()
+    state = {"params": hier, "key": jax.random.PRNGKey(3), "step": jnp.arange(4)}
+    ckpt = common.Checkpointer(tmp_path / "run", keep=2)
+    ckpt.save(7, hier, common.policy_meta(hier), train_state=state)
+    ckpt.close()
+    files = list((tmp_path / "run").rglob("_sharding"))
+    assert files
+    for f in files:  # what the GPU machine wrote
+        f.write_text(re.sub(r'device_str\\": \\"[^\\"]*\\"', r'device_str\\": \\"cuda:0\\"', f.read_text()))
+    assert all("cuda:0" in f.read_text() for f in files)
+    loaded, _ = common.load_policy(tmp_path / "run")
+    assert tree_leaves_equal(loaded, hier)
+    step, restored, _ = common.Checkpointer(tmp_path / "run").restore_train_state(state)
+    assert step == 7 and tree_leaves_equal(restored["params"], hier)
+    np.testing.assert_array_equal(jax.random.key_data(restored["key"]) if jnp.issubdtype(
+        restored["key"].dtype, jax.dtypes.prng_key) else restored["key"], state["key"])
+    np.testing.assert_array_equal(restored["step"], np.arange(4))
+
 _KILL_CHILD = textwrap.dedent("""
     import sys, time
     from pathlib import Path
