@@ -314,7 +314,9 @@ def npg_update(
 
     Returns:
       new_params: pytree like params.
-      metrics: "npg/kl" (mean KL(old || new) after the step, on-policy), "npg/alpha",
+      metrics: "npg/kl" (mean KL(old || new) after the step, on-policy), "npg/kl_mean" (its part from the
+        means' move: the KL between the old and new means at the new spread), "npg/log_std" (mean log-std of the
+        new policy on the batch, output units), "npg/alpha",
         "npg/surr_improvement" (importance-weighted surrogate after minus before),
         "npg/grad_norm" (||g||), "npg/cg_residual" (||g - F x|| / ||g|| from CG's recursion),
         "npg/cg_iters", and with demos "npg/dapg_lambda" and "npg/demo_log_prob".
@@ -380,6 +382,9 @@ def npg_update(
 
     new_mean, new_log_std = apply_fn(new_params, obs)
     kl = _masked_mean(_gaussian_kl(old_mean, old_log_std, new_mean, new_log_std), mask)
+    # The share of the KL that moved the means (the rest changed the spread): a deterministic evaluation (policy
+    # means) sees only this part of the step.
+    kl_mean = _masked_mean(_gaussian_kl(old_mean, new_log_std, new_mean, new_log_std), mask)
     ratio = jnp.exp(_gaussian_log_prob(new_mean, new_log_std, actions) - old_logp)
     surr_after = _masked_mean(ratio * adv, mask)
     surr_before = _masked_mean(adv, mask)
@@ -388,6 +393,8 @@ def npg_update(
     metrics.update(
         {
             "npg/kl": kl,
+            "npg/kl_mean": kl_mean,
+            "npg/log_std": _masked_mean(jnp.broadcast_to(new_log_std, new_mean.shape).mean(-1), mask),
             "npg/alpha": alpha,
             "npg/surr_improvement": surr_after - surr_before,
             "npg/grad_norm": g_norm,

@@ -215,6 +215,11 @@ def test_kl_after_step_close_to_half_delta(delta):
     assert float(metrics["npg/surr_improvement"]) > 0
     assert float(metrics["npg/grad_norm"]) > 0
     assert 0 <= float(metrics["npg/cg_residual"]) < 1
+    # KL = (the means' part at the new spread) + (a spread part >= 0), so the means' part is within [0, KL].
+    assert 0 < float(metrics["npg/kl_mean"]) <= kl + 1e-7
+    new_mean, new_log_std = apply_fn(new_params, batch["obs"])
+    np.testing.assert_allclose(metrics["npg/log_std"], np.mean(np.broadcast_to(new_log_std, new_mean.shape)),
+                               rtol=1e-5)
     chex.assert_trees_all_equal_shapes_and_dtypes(new_params, params)
     for v in metrics.values():
         assert v.dtype == jnp.float32
