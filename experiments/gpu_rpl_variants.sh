@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # One device call of RPL fine-tuning at the paper's size on one goal, the variants side by side in separate
-# processes (each is latency-bound at 100 worlds, so they share one card; times are under each other's load):
+# processes, or with SERIAL=1 one after the other for RPL_SECONDS / (number of variants) each. Side by side the
+# compiles (~1.5 min each) overlap, but the card is shared badly: on one H200 (2026-12-13) two processes took
+# 18.3 s per iteration each against 7.5 s for one alone, so SERIAL=1 wins once a variant's slice passes ~4 min.
 #   RPL_VARIANTS="iril npg dapg" RPL_DATA=.data/play_closed384.npz RPL_SECONDS=480 bash experiments/gpu_rpl_variants.sh
 # Start with the device header of ../shared/device/prepare.sh (carry .whl, .assets and the data file). A run killed
 # by its timeout keeps its metrics.jsonl and its checkpoints (every 10 iterations); what comes back ($OUT, at most 8
@@ -11,16 +13,22 @@ OUT=${OUT:-/tmp/out}; WORK=${WORK:-$OUT/work}; mkdir -p "$WORK"
 DATA=${RPL_DATA:-.data/play_closed384.npz}
 VARIANTS=${RPL_VARIANTS:-iril npg dapg}
 export RPL_CACHE=${RPL_CACHE:-/tmp/rpl_cache} JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
-export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-0.3}
+[ -z "${SERIAL:-}" ] && export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-0.3}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$WORK/gpu.txt"
+n=$(echo $VARIANTS | wc -w)
+seconds=${RPL_SECONDS:-480}
+[ -n "${SERIAL:-}" ] && seconds=$(( seconds / n ))
 for v in $VARIANTS; do
   resume=""
   if [ -f ".data/${v}_ckpt.tgz" ]; then  # a checkpoint carried from an earlier call: continue that run
     mkdir -p "/tmp/runs/rpl_$v" && tar xzf ".data/${v}_ckpt.tgz" -C "/tmp/runs/rpl_$v" && resume="--resume"
   fi
-  ( timeout ${RPL_SECONDS:-480} python -m experiments.rpl --preset paper --variant "$v" --data.dataset "$DATA" \
-    --iterations ${RPL_ITERATIONS:-500} --no-video --no-progress $resume ${RPL_EXTRA:-} --run-dir "/tmp/runs/rpl_$v" \
-    2>&1 | grep -v -i warp | tail -60 > "$WORK/rpl_$v.log" ) &
+  run() {
+    timeout $seconds python -m experiments.rpl --preset paper --variant "$v" --data.dataset "$DATA" \
+      --iterations ${RPL_ITERATIONS:-500} --no-video --no-progress $resume ${RPL_EXTRA:-} --run-dir "/tmp/runs/rpl_$v" \
+      2>&1 | grep -v -i warp | tail -60 > "$WORK/rpl_$v.log"
+  }
+  if [ -z "${SERIAL:-}" ]; then run & else run; fi
 done
 wait
 for v in $VARIANTS; do
