@@ -50,7 +50,7 @@ from experiments.imitation import DataConfig, load_relay_data, make_goals, train
 from rpl_jax import goals as G
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.npg import NPGConfig
-from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf
+from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf, restored_state, stored_state
 
 # Settings that do not change a run's result; a resumed run must agree on all the others.
 _VOLATILE = ("resume", "progress", "video", "stop_after", "keep_checkpoints", "iterations", "run_dir")
@@ -225,6 +225,20 @@ def make_eval(env: KitchenEnv, config: RPLConfig, goal: G.Goal):
     return run
 
 
+def restore_driver(ckpt: common.Checkpointer, state: DriverState, rrf_config: RRFConfig) -> tuple[int, DriverState]:
+    """(iteration, state) of the newest checkpoint, shaped like `state` (init's), whose constant parts it keeps
+    (`rrf.stored_state`). Checkpoints written before those parts were left out restore whole."""
+    slim = state.replace(rrf=stored_state(state.rrf, rrf_config))
+    try:
+        start, got, _ = ckpt.restore_train_state(slim)
+    except (ValueError, KeyError, TypeError):
+        if slim.rrf.relay_data is state.rrf.relay_data:
+            raise
+        start, got, _ = ckpt.restore_train_state(state)
+        return start, got
+    return start, got.replace(rrf=restored_state(got.rrf, state.rrf, rrf_config))
+
+
 def _rows(metrics: dict, first_iteration: int) -> list[dict]:
     """Chunk metrics [C] per key -> C metrics.jsonl rows (iteration = iterations done after it)."""
     host = jax.device_get(metrics)
@@ -271,7 +285,7 @@ def main(config: RPLConfig) -> dict:
     metrics_path = run_dir / "metrics.jsonl"
     start = 0
     if config.resume and ckpt.latest_step() is not None:
-        start, state, _ = ckpt.restore_train_state(state)
+        start, state = restore_driver(ckpt, state, config.rrf)
         log(f"resumed {run_dir} at iteration {start}")
     # Rows logged after the checkpoint we restart from belong to iterations about to be redone (from scratch:
     # all of them, the iteration-0 evaluation included).
@@ -307,7 +321,7 @@ def main(config: RPLConfig) -> dict:
         bar.update(config.iters_per_chunk, last)
         if it % config.checkpoint_every == 0 or it == config.iterations:
             ckpt.save(it, state.rrf.params, common.policy_meta(state.rrf.params, **meta, iteration=it),
-                      train_state=state)
+                      train_state=state.replace(rrf=stored_state(state.rrf, config.rrf)))
         if config.stop_after and it - start >= config.stop_after and it < config.iterations:
             stopped = True
             break

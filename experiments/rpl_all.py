@@ -34,14 +34,14 @@ import tyro
 from experiments import common
 from experiments.finetune_config import FineTuneConfig
 from experiments.imitation import DataConfig, load_relay_data, make_goals
-from experiments.rpl import DriverState, make_chunk, ril_initialisation
+from experiments.rpl import DriverState, make_chunk, restore_driver, ril_initialisation
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.distill import DistillConfig, add_samples, empty_buffer, label_goals, make_distill
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.npg import NPGConfig
 from rpl_jax.rollout import hierarchical_rollout
-from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf
+from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf, stored_state
 
 _VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir")
 
@@ -220,7 +220,7 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
     metrics_path = run_dir / "metrics.jsonl"
     start = 0
     if config.resume and ckpt.latest_step() is not None:
-        start, state, _ = ckpt.restore_train_state(state)
+        start, state = restore_driver(ckpt, state, config.rrf)
         log(f"resumed {run_dir} at iteration {start}")
     common.truncate_metrics(metrics_path, start, key="iteration")
     state = state.replace(rrf=MG.shard_goals(state.rrf, mesh)[0])
@@ -248,7 +248,8 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
         bar.update(config.iters_per_chunk, {"success": float(np.mean(row["rrf/success"])),
                                             "step_completion": float(np.mean(row["rrf/step_completion"]))})
         if it % config.checkpoint_every == 0 or it == config.iterations:
-            ckpt.save(it, ril_params, {**meta, "iteration": it}, train_state=jax.device_get(state))
+            ckpt.save(it, ril_params, {**meta, "iteration": it},
+                      train_state=jax.device_get(state.replace(rrf=stored_state(state.rrf, config.rrf))))
         if config.stop_after and it - start >= config.stop_after and it < config.iterations:
             bar.close()
             ckpt.close()

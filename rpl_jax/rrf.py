@@ -156,6 +156,18 @@ class RRFState:
     iteration: jax.Array
 
 
+def stored_state(state: RRFState, config: RRFConfig) -> RRFState:
+    """What a checkpoint needs of `state`: all of it but DAPG's relay data. That is the demos, which no iteration
+    writes and `init` rebuilds identically from the same play data (17 MB for 400 demos, K times that for K goals);
+    IRIL's relay data holds the rollouts appended so far and stays. Goal-batched states [K, ...] work too."""
+    return state.replace(relay_data=None) if config.variant == "dapg" else state
+
+
+def restored_state(stored: RRFState, fresh: RRFState, config: RRFConfig) -> RRFState:
+    """Inverse of `stored_state`: `stored` with the parts it left out taken from `fresh` (init's state)."""
+    return stored.replace(relay_data=fresh.relay_data) if config.variant == "dapg" else stored
+
+
 class RRFFunctions(NamedTuple):
     """Pure functions returned by `make_rrf`."""
 

@@ -9,6 +9,7 @@ output map (the policy's `Normalizer`) is out_shift = the goal state, out_scale 
 the goal itself (std ~1e-3), and the low level faces a plain goal-reaching problem with the euclidean reward.
 """
 
+import dataclasses
 import re
 
 import chex
@@ -34,7 +35,8 @@ CONFIG = RRFConfig(
 )
 LEARN_ITERS = 40
 
-NPG_KEYS = {"npg/kl", "npg/alpha", "npg/surr_improvement", "npg/grad_norm", "npg/cg_residual", "npg/cg_iters"}
+NPG_KEYS = {"npg/kl", "npg/kl_mean", "npg/log_std", "npg/alpha", "npg/surr_improvement", "npg/grad_norm",
+            "npg/cg_residual", "npg/cg_iters"}
 VALUE_KEYS = {"value/loss_before", "value/loss_after", "value/rel_error_before", "value/rel_error_after"}
 BASE_KEYS = {"rrf/success", "rrf/success_ever", "rrf/step_completion", "rrf/low_reward", "rrf/low_return",
              "rrf/env_return", "rrf/invalid", "rrf/episodes_done_early", "rrf/iteration"}
@@ -389,3 +391,40 @@ def test_bad_sizes_and_missing_goal(env):
     # NPG-RPL drops relay data it is given (its iteration must not depend on it).
     data = make_relay_data(*toy_demos())
     assert init(jax.random.PRNGKey(0), oracle_params(0), data, GOAL_B).relay_data is None
+
+
+def test_checkpointed_state_leaves_out_dapg_demos_and_restores_whole(env, tmp_path):
+    # DAPG's relay data is the demos (never written to: checked above), so checkpoints leave it out and a resume
+    # takes it from init; IRIL's holds the rollouts appended so far and is kept; NPG has none.
+    from experiments import common
+    from experiments.rpl import DriverState, restore_driver
+    from rpl_jax.rrf import restored_state, stored_state
+
+    data = make_relay_data(*toy_demos(), w_low=10, w_high=30)
+    params = init_hierarchical(jax.random.PRNGKey(0), POLICY)
+    for variant in ("npg", "dapg", "iril"):
+        config = dataclasses.replace(CONFIG, variant=variant, iril_capacity=B, demo_batch_size=8)
+        init, train_iteration = make_rrf(env, config, GOAL_A)
+        fresh = init(jax.random.PRNGKey(1), params, data)
+        trained, _ = jax.jit(train_iteration)(fresh, jax.random.PRNGKey(2))
+        slim = stored_state(trained, config)
+        assert (slim.relay_data is None) == (variant in ("npg", "dapg"))
+        back = restored_state(slim, fresh, config)
+        chex.assert_trees_all_equal(back, trained)
+
+        state = DriverState(rrf=trained, key=jax.random.PRNGKey(5))
+        template = DriverState(rrf=fresh, key=jax.random.PRNGKey(0))
+        new = common.Checkpointer(tmp_path / variant / "new")
+        new.save(1, trained.params, common.policy_meta(trained.params),
+                 train_state=state.replace(rrf=stored_state(trained, config)))
+        old = common.Checkpointer(tmp_path / variant / "old")  # written before the demos were left out
+        old.save(1, trained.params, common.policy_meta(trained.params), train_state=state)
+        for ckpt in (new, old):
+            step, got = restore_driver(ckpt, template, config)
+            assert step == 1
+            chex.assert_trees_all_equal(got.rrf, trained)
+            np.testing.assert_array_equal(jax.random.key_data(got.key), jax.random.key_data(state.key))
+            ckpt.close()
+    sizes = {k: sum(f.stat().st_size for f in (tmp_path / "dapg" / k).rglob("*") if f.is_file())
+             for k in ("new", "old")}
+    assert sizes["new"] < sizes["old"] - data.states.nbytes // 2, sizes
