@@ -95,6 +95,9 @@ class RRFConfig:
       w_low: W_l of the DAPG/IRIL low samples and the high level's subgoal offset; None uses the
         RelayData's own.
       w_high: W_h of the high-level samples; None uses the RelayData's own.
+      finetune_log_std: set the log-std parameter of the fine-tuned level(s) to this at `init` (floored at the
+        policy's min_log_std); None keeps the imitation policy's. NPG moves the means far more than the
+        log-std, so this sets the exploration noise of the whole run (BENCHMARKS.md, 2026-12-13).
     """
 
     variant: str = "npg"
@@ -113,6 +116,7 @@ class RRFConfig:
     iril_capacity: int = 1000
     w_low: int | None = None
     w_high: int | None = None
+    finetune_log_std: float | None = None
 
     def __post_init__(self):
         _check_choice("variant", self.variant, VARIANTS)
@@ -216,6 +220,18 @@ def _prefix(metrics: dict[str, jax.Array], old: str, new: str) -> dict[str, jax.
     return {new + k[len(old):] if k.startswith(old) else k: v for k, v in metrics.items()}
 
 
+def _with_log_std(params: HierarchicalParams, log_std: float, both: bool) -> HierarchicalParams:
+    """`params` with the log-std parameter of the low level (and the high level if `both`) set to `log_std`."""
+    def set_level(p: PolicyParams) -> PolicyParams:
+        net = dict(p.net)
+        net["log_std"] = jnp.full_like(net["log_std"], log_std)
+        # Keep the container type (FrozenDict or dict): lax.scan carries need the treedef unchanged.
+        return clamp_log_std(p.replace(net=net if isinstance(p.net, dict) else type(p.net)(net)))
+
+    params = params.replace(low=set_level(params.low))
+    return params.replace(high=set_level(params.high)) if both else params
+
+
 def _with_capacity(data: RelayData, capacity: int, horizon: int) -> RelayData:
     """The demos of `data` in a RelayData with `capacity` empty rollout slots of at least `horizon` steps."""
     if data.capacity == capacity and data.horizon >= horizon:
@@ -271,6 +287,8 @@ def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> RRFFuncti
             relay_data = _with_capacity(relay_data, config.iril_capacity, t_len + 1)
         elif config.variant == "npg":
             relay_data = None
+        if config.finetune_log_std is not None:
+            ril_params = _with_log_std(ril_params, config.finetune_log_std, both)
         k_low, k_high = jax.random.split(key)
         low_in = ril_params.low.config.obs_dim + ril_params.low.config.goal_dim
         high_in = ril_params.high.config.obs_dim + ril_params.high.config.goal_dim

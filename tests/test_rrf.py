@@ -428,3 +428,25 @@ def test_checkpointed_state_leaves_out_dapg_demos_and_restores_whole(env, tmp_pa
     sizes = {k: sum(f.stat().st_size for f in (tmp_path / "dapg" / k).rglob("*") if f.is_file())
              for k in ("new", "old")}
     assert sizes["new"] < sizes["old"] - data.states.nbytes // 2, sizes
+
+
+@pytest.mark.parametrize("finetune", ["low", "both"])
+def test_finetune_log_std_sets_the_exploration_noise_of_the_finetuned_levels(env, finetune):
+    data = make_relay_data(*toy_demos(), w_low=10, w_high=30)
+    params = init_hierarchical(jax.random.PRNGKey(0), POLICY)  # log-std -1 on both levels
+    config = dataclasses.replace(CONFIG, finetune=finetune, finetune_log_std=-2.5,
+                                 high_value=ValueConfig(hidden_sizes=(16,)))
+    init, train_iteration = make_rrf(env, config, GOAL_A)
+    state = init(jax.random.PRNGKey(1), params, data)
+    np.testing.assert_array_equal(state.params.low.net["log_std"], np.full(9, -2.5, np.float32))
+    want_high = -2.5 if finetune == "both" else -1.0
+    np.testing.assert_array_equal(state.params.high.net["log_std"], np.full(S, want_high, np.float32))
+    assert jax.tree.structure(state.params) == jax.tree.structure(params)  # same treedef: scans carry it
+    # Below the policy's floor it is floored, as every update does; None keeps the imitation policy's.
+    floored = dataclasses.replace(config, finetune_log_std=-10.0)
+    low = make_rrf(env, floored, GOAL_A).init(jax.random.PRNGKey(1), params)
+    np.testing.assert_array_equal(low.params.low.net["log_std"], np.full(9, POLICY.min_log_std, np.float32))
+    kept = make_rrf(env, CONFIG, GOAL_A).init(jax.random.PRNGKey(1), params)
+    chex.assert_trees_all_equal(kept.params, params)
+    new, _ = jax.jit(train_iteration)(state, jax.random.PRNGKey(2))
+    assert np.all(np.abs(np.asarray(new.params.low.net["log_std"]) + 2.5) < 0.5)
