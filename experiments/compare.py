@@ -42,16 +42,16 @@ import numpy as np
 import tyro
 
 from experiments import common  # sets XLA's CPU flags; importing jax starts no backend yet
+from experiments.finetune_config import ExperimentConfig
 from experiments.imitation import DataConfig, load_relay_data, make_goals, train_imitation
 from experiments.rpl_all import DriverState, make_chunk
 from rpl_jax import baselines as BL
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
-from rpl_jax.networks import PolicyConfig, init_hierarchical
+from rpl_jax.networks import init_hierarchical
 from rpl_jax.npg import NPGConfig
 from rpl_jax.relabel import make_relay_data
-from rpl_jax.ril import RILConfig
 from rpl_jax.rollout import flat_rollout, hierarchical_rollout
 from rpl_jax.rrf import LOW_REWARDS, RRFConfig, make_rrf
 
@@ -109,8 +109,9 @@ ABLATIONS = tuple(f"rpl_w{w}" for w in WINDOWS) + tuple(f"rpl_{r}" for r in LOW_
 
 
 @dataclasses.dataclass(frozen=True)
-class CompareConfig:
-    """A comparison run. Defaults are the `tiny` preset (a CPU smoke run on the MJX kitchen).
+class CompareConfig(ExperimentConfig):
+    """A comparison run. Defaults are the `tiny` preset (a CPU smoke run on the MJX kitchen). The settings shared
+    with the other drivers (iterations, eval_rollouts, progress, data, ril, policy) are `ExperimentConfig`'s.
 
     Attributes:
       methods: names from METHODS.
@@ -143,9 +144,7 @@ class CompareConfig:
     goals: tuple[str, ...] = ()
     num_goals: int = 1
     seeds: tuple[int, ...] = (0,)
-    iterations: int = 2
     eval_every: int = 1
-    eval_rollouts: int = 2
     imitation_steps: int = 200
     imitation_chunk_steps: int = 100
     oracle_threshold: float = 0.3
@@ -155,10 +154,6 @@ class CompareConfig:
     merge: tuple[str, ...] = ()
     tag: str = ""
     out_dir: str = "results"
-    progress: bool = True
-    data: DataConfig = DataConfig(num_demos=23)  # noqa: RUF009 (frozen)
-    ril: RILConfig = RILConfig()  # noqa: RUF009 (frozen)
-    policy: PolicyConfig = PolicyConfig()  # noqa: RUF009 (frozen)
     env: KitchenConfig = KitchenConfig(episode_length=30)  # noqa: RUF009 (frozen)
     rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(  # noqa: RUF009
         num_rollouts=2, num_steps=30, demo_batch_size=32, iril_capacity=4)

@@ -1,5 +1,7 @@
-"""The settings the fine-tuning drivers share (`experiments.rpl`, `experiments.rpl_all`), defined once so that a
-flag means the same thing in both. Each driver's config subclasses `FineTuneConfig` and adds its own fields."""
+"""The settings the learning drivers share, defined once so that a flag means the same thing in each:
+`ExperimentConfig` (every driver that trains from play data and evaluates: `experiments.rpl`, `experiments.rpl_all`,
+`experiments.compare`) and `FineTuneConfig` (the fine-tuning drivers with checkpoints: `experiments.rpl`,
+`experiments.rpl_all`). Each driver's config subclasses one and adds its own fields."""
 
 from __future__ import annotations
 
@@ -11,15 +13,35 @@ from rpl_jax.ril import RILConfig
 
 
 @dataclasses.dataclass(frozen=True)
-class FineTuneConfig:
-    """Shared driver settings. The defaults are the drivers' `tiny` presets (CPU smoke runs).
+class ExperimentConfig:
+    """What every learning driver shares. The defaults are the drivers' `tiny` presets (CPU smoke runs).
+
+    Attributes:
+      iterations: fine-tuning iterations in total (per goal).
+      eval_rollouts: rollouts per goal of each evaluation (policy means; observation noise makes them differ).
+      progress: show progress bars.
+      data: play data and relabelling windows.
+      ril: imitation settings.
+      policy: network shape of every policy (both levels; flat policies are the low-level network).
+    """
+
+    iterations: int = 2
+    eval_rollouts: int = 2
+    progress: bool = True
+    data: DataConfig = DataConfig(num_demos=23)  # noqa: RUF009 (frozen)
+    ril: RILConfig = RILConfig()  # noqa: RUF009 (frozen)
+    policy: PolicyConfig = PolicyConfig()  # noqa: RUF009 (frozen)
+
+
+@dataclasses.dataclass(frozen=True)
+class FineTuneConfig(ExperimentConfig):
+    """The fine-tuning drivers' settings beyond `ExperimentConfig` (checkpoints, resume, the RIL initialisation).
 
     Attributes:
       iterations: RRF iterations in total (a resumed run may raise it).
       iters_per_chunk: iterations per jitted lax.scan chunk (one host round trip each).
       checkpoint_every: iterations between checkpoints (a multiple of iters_per_chunk).
       keep_checkpoints: newest checkpoints kept.
-      eval_rollouts: rollouts per goal of each evaluation (policy means; observation noise makes them differ).
       seed: seed of RIL, fine-tuning and evaluation.
       run_dir: output directory; empty: a folder under runs/ named after the run's settings.
       resume: continue from the newest checkpoint in run_dir.
@@ -27,17 +49,12 @@ class FineTuneConfig:
       ril_steps: Adam steps of the RIL initialisation.
       ril_chunk_steps: RIL steps per jitted chunk.
       ril_checkpoint: initialise from this checkpoint (load_policy) instead of the cached RIL.
-      progress: show progress bars.
-      data: play data and relabelling windows.
       ril: imitation settings (method must be "ril").
-      policy: network shape of both levels.
     """
 
-    iterations: int = 2
     iters_per_chunk: int = 1
     checkpoint_every: int = 1
     keep_checkpoints: int = 3
-    eval_rollouts: int = 2
     seed: int = 0
     run_dir: str = ""
     resume: bool = False
@@ -45,7 +62,3 @@ class FineTuneConfig:
     ril_steps: int = 200
     ril_chunk_steps: int = 100
     ril_checkpoint: str = ""
-    progress: bool = True
-    data: DataConfig = DataConfig(num_demos=23)  # noqa: RUF009 (frozen)
-    ril: RILConfig = RILConfig()  # noqa: RUF009 (frozen)
-    policy: PolicyConfig = PolicyConfig()  # noqa: RUF009 (frozen)

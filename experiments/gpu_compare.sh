@@ -8,7 +8,8 @@
 # Start with the device header of ../shared/device/prepare.sh (carry .whl, .assets and the data file). Times are
 # under the other processes' load. Comes back in $OUT: compare_<tag>.{md,png,json} and compare_runs.tgz (logs).
 set -u
-OUT=${OUT:-/tmp/out}; WORK=${WORK:-$OUT/work}; mkdir -p "$WORK"
+# WORK is not under $OUT, of which at most 8 files come back; the default one is emptied (a warm machine keeps /tmp).
+OUT=${OUT:-/tmp/out}; [ -z "${WORK:-}" ] && rm -rf /tmp/rpl_work; WORK=${WORK:-/tmp/rpl_work}; mkdir -p "$WORK" "$OUT"
 DATA=${RPL_DATA:-.data/play_closed384.npz}
 METHODS=${CMP_METHODS:-rpl_iril gcbc_npg dapg_gcbc hiro nearest}
 GOALS=${CMP_GOALS:-"microwave,kettle,light switch,slide cabinet|microwave,kettle,bottom burner,slide cabinet|kettle,top burner,light switch,slide cabinet"}

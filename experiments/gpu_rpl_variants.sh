@@ -9,7 +9,8 @@
 # files): <variant>_metrics.jsonl, the logs and run configs in rpl_runs.tgz, and the newest checkpoint of each
 # variant whose checkpoint is small enough (npg, dapg) in <variant>_ckpt.tgz, for a --resume in a later call.
 set -u
-OUT=${OUT:-/tmp/out}; WORK=${WORK:-$OUT/work}; mkdir -p "$WORK"
+# WORK is not under $OUT, of which at most 8 files come back; the default one is emptied (a warm machine keeps /tmp).
+OUT=${OUT:-/tmp/out}; [ -z "${WORK:-}" ] && rm -rf /tmp/rpl_work; WORK=${WORK:-/tmp/rpl_work}; mkdir -p "$WORK" "$OUT"
 DATA=${RPL_DATA:-.data/play_closed384.npz}
 VARIANTS=${RPL_VARIANTS:-iril npg dapg}
 export RPL_CACHE=${RPL_CACHE:-/tmp/rpl_cache} JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
