@@ -117,6 +117,11 @@ def _cumulative(counts: jax.Array) -> jax.Array:
     return jnp.cumsum(counts.reshape(-1), dtype=jnp.int32)
 
 
+def relay_tables(data: RelayData) -> RelayData:
+    """`data` with its sampling tables (cum_*) recomputed from the lengths: [C] (vmap for a leading axis)."""
+    return _with_tables(data)
+
+
 def _with_tables(data: RelayData) -> RelayData:
     t = data.horizon
     lengths = data.lengths

@@ -43,7 +43,7 @@ from flax import struct
 from rpl_jax.goals import ELEMENT_INDICES, ELEMENTS, Goal
 from rpl_jax.networks import HierarchicalParams, PolicyParams, clamp_log_std, policy_apply
 from rpl_jax.npg import NPGConfig, gae, npg_update
-from rpl_jax.relabel import RelayData, append_rollouts, make_relay_data, sample_high, sample_low
+from rpl_jax.relabel import RelayData, append_rollouts, make_relay_data, relay_tables, sample_high, sample_low
 from rpl_jax.rollout import Rollout, hierarchical_rollout
 from rpl_jax.value import ValueConfig, ValueState, make_value
 
@@ -161,15 +161,35 @@ class RRFState:
 
 
 def stored_state(state: RRFState, config: RRFConfig) -> RRFState:
-    """What a checkpoint needs of `state`: all of it but DAPG's relay data. That is the demos, which no iteration
-    writes and `init` rebuilds identically from the same play data (17 MB for 400 demos, K times that for K goals);
-    IRIL's relay data holds the rollouts appended so far and stays. Goal-batched states [K, ...] work too."""
-    return state.replace(relay_data=None) if config.variant == "dapg" else state
+    """What a checkpoint needs of `state`: everything but what `init` rebuilds identically from the same play
+    data (a resumed run's fingerprint includes the data version). That is DAPG's relay data (the demos, never
+    written to: 17 MB for 400 demos, K times that for K goals) and, of IRIL's, the demos and the sampling tables
+    (recomputed exactly from the lengths); IRIL keeps its rollout slots and ring counters. Goal-batched states
+    [K, ...] work too."""
+    if config.variant == "dapg":
+        return state.replace(relay_data=None)
+    if config.variant == "iril":
+        d, n = state.relay_data, state.relay_data.num_demos
+        return state.replace(relay_data=d.replace(
+            states=d.states[..., n:, :, :], actions=d.actions[..., n:, :, :], lengths=d.lengths[..., n:],
+            cum_low=None, cum_high=None, cum_full=None, cum_pair=None))
+    return state
 
 
 def restored_state(stored: RRFState, fresh: RRFState, config: RRFConfig) -> RRFState:
     """Inverse of `stored_state`: `stored` with the parts it left out taken from `fresh` (init's state)."""
-    return stored.replace(relay_data=fresh.relay_data) if config.variant == "dapg" else stored
+    if config.variant == "dapg":
+        return stored.replace(relay_data=fresh.relay_data)
+    if config.variant == "iril":
+        f, d, n = fresh.relay_data, stored.relay_data, fresh.relay_data.num_demos
+        full = f.replace(
+            states=jnp.concatenate([f.states[..., :n, :, :], d.states], axis=-3),
+            actions=jnp.concatenate([f.actions[..., :n, :, :], d.actions], axis=-3),
+            lengths=jnp.concatenate([f.lengths[..., :n], d.lengths], axis=-1),
+            next_slot=d.next_slot, num_rollouts=d.num_rollouts)
+        tables = jax.vmap(relay_tables) if full.lengths.ndim == 2 else relay_tables
+        return stored.replace(relay_data=tables(full))
+    return stored
 
 
 class RRFFunctions(NamedTuple):

@@ -395,7 +395,7 @@ def test_bad_sizes_and_missing_goal(env):
 
 def test_checkpointed_state_leaves_out_dapg_demos_and_restores_whole(env, tmp_path):
     # DAPG's relay data is the demos (never written to: checked above), so checkpoints leave it out and a resume
-    # takes it from init; IRIL's holds the rollouts appended so far and is kept; NPG has none.
+    # takes it from init; of IRIL's, the rollouts appended so far are kept, the demos and tables rebuilt.
     from experiments import common
     from experiments.rpl import DriverState, restore_driver
     from rpl_jax.rrf import restored_state, stored_state
@@ -425,9 +425,21 @@ def test_checkpointed_state_leaves_out_dapg_demos_and_restores_whole(env, tmp_pa
             chex.assert_trees_all_equal(got.rrf, trained)
             np.testing.assert_array_equal(jax.random.key_data(got.key), jax.random.key_data(state.key))
             ckpt.close()
-    sizes = {k: sum(f.stat().st_size for f in (tmp_path / "dapg" / k).rglob("*") if f.is_file())
-             for k in ("new", "old")}
-    assert sizes["new"] < sizes["old"] - data.states.nbytes // 2, sizes
+        if variant == "iril":  # the demos and the sampling tables are left out, the rollout slots kept
+            assert slim.relay_data.states.shape[0] == config.iril_capacity and slim.relay_data.cum_low is None
+
+    def size(variant, kind):
+        return sum(f.stat().st_size for f in (tmp_path / variant / kind).rglob("*") if f.is_file())
+
+    assert size("dapg", "new") < size("dapg", "old")  # (the toy demos are small and compress well)
+    assert size("iril", "new") < size("iril", "old")
+
+    # Goal-batched IRIL states [K, ...] (rpl_all) go through the same pair.
+    config = dataclasses.replace(CONFIG, variant="iril", iril_capacity=B, demo_batch_size=8)
+    init, train_iteration = make_rrf(env, config, GOAL_A)
+    fresh = jax.tree.map(lambda *x: jnp.stack(x), *[init(jax.random.PRNGKey(i), params, data) for i in range(2)])
+    trained, _ = jax.jit(jax.vmap(train_iteration))(fresh, jax.random.split(jax.random.PRNGKey(3), 2))
+    chex.assert_trees_all_equal(restored_state(stored_state(trained, config), fresh, config), trained)
 
 
 @pytest.mark.parametrize("finetune", ["low", "both"])
