@@ -357,6 +357,18 @@ class Checkpointer:
         self._mgr.save(int(step), args=ocp.args.Composite(**items), force=True)
         self._mgr.wait_until_finished()
 
+    def stored_paths(self, step: int | None = None) -> list[str] | None:
+        """Key paths of the arrays (not the None leaves) of the training state in checkpoint `step` (default:
+        latest), as orbax lists them ("('rrf', 'relay_data', 'states')", ...); None if there is none or orbax's
+        tree metadata is unreadable."""
+        step = self.latest_step() if step is None else step
+        path = self.directory / f"{step:012d}" / "train_state" / "_METADATA" if step is not None else None
+        try:
+            tree = json.loads(path.read_text())["tree_metadata"]
+            return [k for k, v in tree.items() if v.get("value_metadata", {}).get("value_type") != "None"]
+        except (AttributeError, OSError, KeyError, ValueError):
+            return None
+
     def latest_step(self) -> int | None:
         return self._mgr.latest_step()
 

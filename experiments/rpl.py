@@ -229,14 +229,18 @@ def restore_driver(ckpt: common.Checkpointer, state: DriverState, rrf_config: RR
     """(iteration, state) of the newest checkpoint, shaped like `state` (init's), whose constant parts it keeps
     (`rrf.stored_state`). Checkpoints written before those parts were left out restore whole."""
     slim = state.replace(rrf=stored_state(state.rrf, rrf_config))
-    try:
-        start, got, _ = ckpt.restore_train_state(slim)
-    except (ValueError, KeyError, TypeError):
-        if slim.rrf.relay_data is state.rrf.relay_data:
-            raise
+    if slim.rrf.relay_data is not state.rrf.relay_data and _stores_whole_relay_data(ckpt):
         start, got, _ = ckpt.restore_train_state(state)
         return start, got
+    start, got, _ = ckpt.restore_train_state(slim)
     return start, got.replace(rrf=restored_state(got.rrf, state.rrf, rrf_config))
+
+
+def _stores_whole_relay_data(ckpt: common.Checkpointer) -> bool:
+    """Whether the newest checkpoint holds the relay data's sampling tables, i.e. was written before
+    `rrf.stored_state` left out the demos and tables (or all of DAPG's relay data)."""
+    paths = ckpt.stored_paths() or []
+    return any("'relay_data', 'cum_low'" in p for p in paths)
 
 
 def _rows(metrics: dict, first_iteration: int) -> list[dict]:
