@@ -1,25 +1,18 @@
 #!/usr/bin/env bash
 # One device call of experiments.compare at the paper's per-iteration size (100 rollouts x 280 steps per goal), one
-# process per method side by side (SERIAL=1: one after the other, CMP_SECONDS / (number of methods) each; two
-# processes on one card ran 2.4x slower each than one alone, BENCHMARKS.md 2026-12-13), each writing
+# process per method side by side (SERIAL=1: one after the other, CMP_SECONDS / (number of methods) each; see
+# experiments/device_common.sh), each writing
 # compare_<method>.json when its seeds are done, then --merge into one table and figure:
 #   CMP_METHODS="rpl_iril gcbc_npg dapg_gcbc hiro nearest" CMP_ITERATIONS=4 CMP_EVAL_EVERY=2 \
 #     RPL_DATA=.data/play_closed384.npz bash experiments/gpu_compare.sh
 # Start with the device header of ../shared/device/prepare.sh (carry .whl, .assets and the data file). Times are
 # under the other processes' load. Comes back in $OUT: compare_<tag>.{md,png,json} and compare_runs.tgz (logs).
 set -u
-# WORK is not under $OUT, of which at most 8 files come back; the default one is emptied (a warm machine keeps /tmp).
-OUT=${OUT:-/tmp/out}; [ -z "${WORK:-}" ] && rm -rf /tmp/rpl_work; WORK=${WORK:-/tmp/rpl_work}; mkdir -p "$WORK" "$OUT"
-DATA=${RPL_DATA:-.data/play_closed384.npz}
+source "$(dirname "$0")/device_common.sh"
 METHODS=${CMP_METHODS:-rpl_iril gcbc_npg dapg_gcbc hiro nearest}
 GOALS=${CMP_GOALS:-"microwave,kettle,light switch,slide cabinet|microwave,kettle,bottom burner,slide cabinet|kettle,top burner,light switch,slide cabinet"}
 IFS='|' read -r -a goals <<< "$GOALS"
-export RPL_CACHE=${RPL_CACHE:-/tmp/rpl_cache} JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
-[ -z "${SERIAL:-}" ] && export XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRACTION:-0.15}
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$WORK/gpu.txt"
-n=$(echo $METHODS | wc -w)
-seconds=${CMP_SECONDS:-470}
-[ -n "${SERIAL:-}" ] && seconds=$(( seconds / n ))
+device_setup "$(echo $METHODS | wc -w)" "${CMP_SECONDS:-470}" 0.15
 for m in $METHODS; do
   run() {
     timeout $seconds python -m experiments.compare --preset paper --methods "$m" --goals "${goals[@]}" \
@@ -27,7 +20,7 @@ for m in $METHODS; do
       --eval-rollouts ${CMP_EVAL_ROLLOUTS:-40} --data.dataset "$DATA" --no-progress --tag "$m" --out-dir "$WORK" \
       2>&1 | grep -v -i warp | tail -40 > "$WORK/compare_$m.log"
   }
-  if [ -z "${SERIAL:-}" ]; then run & else run; fi
+  launch run
 done
 wait
 ls "$WORK"/compare_*.json > /dev/null 2>&1 && python -m experiments.compare --merge "$WORK"/compare_*.json \
