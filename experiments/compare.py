@@ -490,9 +490,8 @@ def main(config: CompareConfig, env: Any = None) -> dict:
         r = results[name]
         log(f"{name}: success {100 * r['success_mean'][0]:.1f} % -> {100 * r['success_mean'][-1]:.1f} % "
             f"({r['seconds']:.0f}s)")
-        write_report(config, results, _info(config, names, version, play.num, t_start))
-    info = _info(config, names, version, play.num, t_start)
-    paths, text = write_report(config, results, info)
+        info = _info(config, names, version, play.num, t_start)
+        paths, text = write_report(config, results, info)  # after every method: a killed run keeps what it finished
     log(text)
     log(f"wrote {paths['md']}, {paths['png']} and {paths['json']}")
     return {"results": results, "info": info, "paths": paths}

@@ -119,10 +119,6 @@ def _cumulative(counts: jax.Array) -> jax.Array:
 
 def relay_tables(data: RelayData) -> RelayData:
     """`data` with its sampling tables (cum_*) recomputed from the lengths: [C] (vmap for a leading axis)."""
-    return _with_tables(data)
-
-
-def _with_tables(data: RelayData) -> RelayData:
     t = data.horizon
     lengths = data.lengths
     return data.replace(
@@ -193,7 +189,7 @@ def make_relay_data(
         w_high=w_high,
         search=search,
     )
-    return _with_tables(data)
+    return relay_tables(data)
 
 
 def append_rollouts(data: RelayData, states: jax.Array, actions: jax.Array, lengths: jax.Array) -> RelayData:
@@ -233,7 +229,7 @@ def append_rollouts(data: RelayData, states: jax.Array, actions: jax.Array, leng
         next_slot=(data.next_slot + b) % data.capacity,
         num_rollouts=jnp.minimum(data.num_rollouts + b, data.capacity),
     )
-    return _with_tables(data)
+    return relay_tables(data)
 
 
 def step_mask(data: RelayData) -> jax.Array:
