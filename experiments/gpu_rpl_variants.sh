@@ -3,6 +3,8 @@
 # processes, or with SERIAL=1 one after the other for RPL_SECONDS / (number of variants) each (which is better when:
 # experiments/device_common.sh).
 #   RPL_VARIANTS="iril npg dapg" RPL_DATA=.data/play_closed384.npz RPL_SECONDS=480 bash experiments/gpu_rpl_variants.sh
+# An entry LABEL=VARIANT runs VARIANT under the name LABEL with the flags of RPL_EXTRA_LABEL added to RPL_EXTRA's:
+#   RPL_VARIANTS="lowstd=iril npg" RPL_EXTRA="--eval-every 5" RPL_EXTRA_lowstd="--finetune-log-std -3" SERIAL=1 ...
 # Start with the device header of ../shared/device/prepare.sh (carry .whl, .assets and the data file). A run killed
 # by its timeout keeps its metrics.jsonl and its checkpoints (every 10 iterations); what comes back ($OUT, at most 8
 # files): <variant>_metrics.jsonl, the logs and run configs in rpl_runs.tgz, and the newest checkpoint of each
@@ -11,20 +13,23 @@ set -u
 source "$(dirname "$0")/device_common.sh"
 VARIANTS=${RPL_VARIANTS:-iril npg dapg}
 device_setup "$(echo $VARIANTS | wc -w)" "${RPL_SECONDS:-480}" 0.3
-for v in $VARIANTS; do
+labels=""
+for entry in $VARIANTS; do
+  v=${entry##*=}; label=${entry%%=*}; extra_var="RPL_EXTRA_$label"; extra="${RPL_EXTRA:-} ${!extra_var:-}"
+  labels="$labels $label"
   resume=""
-  if [ -f ".data/${v}_ckpt.tgz" ]; then  # a checkpoint carried from an earlier call: continue that run
-    mkdir -p "/tmp/runs/rpl_$v" && tar xzf ".data/${v}_ckpt.tgz" -C "/tmp/runs/rpl_$v" && resume="--resume"
+  if [ -f ".data/${label}_ckpt.tgz" ]; then  # a checkpoint carried from an earlier call: continue that run
+    mkdir -p "/tmp/runs/rpl_$label" && tar xzf ".data/${label}_ckpt.tgz" -C "/tmp/runs/rpl_$label" && resume="--resume"
   fi
   run() {
     timeout $seconds python -m experiments.rpl --preset paper --variant "$v" --data.dataset "$DATA" \
-      --iterations ${RPL_ITERATIONS:-500} --no-video --no-progress $resume ${RPL_EXTRA:-} --run-dir "/tmp/runs/rpl_$v" \
-      2>&1 | grep -v -i warp | tail -60 > "$WORK/rpl_$v.log"
+      --iterations ${RPL_ITERATIONS:-500} --no-video --no-progress $resume $extra --run-dir "/tmp/runs/rpl_$label" \
+      2>&1 | grep -v -i warp | tail -60 > "$WORK/rpl_$label.log"
   }
   launch run
 done
 wait
-for v in $VARIANTS; do
+for v in $labels; do
   cp "/tmp/runs/rpl_$v/metrics.jsonl" "$OUT/${v}_metrics.jsonl" 2>/dev/null
   cp "/tmp/runs/rpl_$v/config.json" "$WORK/rpl_${v}_config.json" 2>/dev/null
   last=$(ls -d /tmp/runs/rpl_$v/checkpoints/*/ 2>/dev/null | sort -V | tail -1)
@@ -36,4 +41,4 @@ for v in $VARIANTS; do
   fi
 done
 tar czf "$OUT/rpl_runs.tgz" -C "$WORK" .
-for v in $VARIANTS; do echo "== $v"; tail -8 "$WORK/rpl_$v.log"; done
+for v in $labels; do echo "== $v"; tail -8 "$WORK/rpl_$v.log"; done
