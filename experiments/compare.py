@@ -57,7 +57,8 @@ from rpl_jax.rrf import LOW_REWARDS, RRFConfig, make_rrf
 
 _VOLATILE = ("progress", "out_dir", "tag", "merge")
 # What runs must share to be merged into one table: the same comparison, apart from the methods.
-_MERGE_KEYS = ("seeds", "goals", "iterations", "num_rollouts", "num_steps", "eval_rollouts", "imitation_steps",
+_MERGE_KEYS = ("seeds", "batch_seeds", "goals", "iterations", "num_rollouts", "num_steps", "eval_rollouts",
+               "imitation_steps",
                "data_version")
 
 
@@ -118,6 +119,8 @@ class CompareConfig(ExperimentConfig):
       goals: compound goals (comma-separated element names each); empty: the 17 evaluation goals.
       num_goals: use the first N of them (0: all).
       seeds: seeds; each trains every method's imitation and fine-tuning anew.
+      batch_seeds: fine-tune all seeds' (seed, goal) problems as one goal-batched program (faster on an
+        accelerator; a seed's random stream then depends on the seeds beside it) instead of one seed after another.
       iterations: fine-tuning iterations per goal (a multiple of eval_every).
       eval_every: iterations between evaluations (one jitted chunk each).
       eval_rollouts: evaluation worlds per goal (policy means).
@@ -144,6 +147,7 @@ class CompareConfig(ExperimentConfig):
     goals: tuple[str, ...] = ()
     num_goals: int = 1
     seeds: tuple[int, ...] = (0,)
+    batch_seeds: bool = True
     eval_every: int = 1
     imitation_steps: int = 200
     imitation_chunk_steps: int = 100
@@ -363,43 +367,64 @@ def make_goal_eval(rollout: Callable, num_rollouts: int) -> Callable:
     return jax.jit(lambda p, g, k: jax.vmap(one)(p, g, jax.random.split(k, g.state.shape[0])))
 
 
-def run_method(name: str, ctx: Context, seed: int) -> dict:
-    """Fine-tune (or just evaluate) one method on every goal for one seed: its curves, [K, P] / [K, I]."""
+def _concat(trees: list) -> Any:
+    """Trees with a leading [K] axis each -> one tree [len(trees) K] (seed-major)."""
+    return trees[0] if len(trees) == 1 else jax.tree.map(lambda *x: jnp.concatenate(x), *trees)
+
+
+def run_method(name: str, ctx: Context, seeds: tuple[int, ...]) -> list[dict]:
+    """Fine-tune (or just evaluate) one method on every goal for `seeds` together: one curves dict per seed,
+    [K, P] / [K, I].
+
+    All (seed, goal) problems are one goal-batched program of S K members (`--batch-seeds`, the default with more
+    than one seed): an accelerator runs S K x B worlds in little more time than K x B. Each seed keeps its own
+    imitation initialisation and baselines; the iteration and evaluation keys come from the first seed's stream
+    and the member index, so a seed's numbers depend on which seeds run beside it (not on the method: every
+    method uses the same keys). With `--no-batch-seeds` each seed runs alone from its own stream, as one
+    `--seeds` entry of a separate run would.
+    """
     c = ctx.config
     t0 = time.time()
-    runner = build_runner(name, ctx, seed)
-    # A method's programs depend on its settings only (the seed is in the states and keys), so every seed after
-    # the first reuses the first one's jitted chunk and evaluation: no retrace, no recompile.
+    runners = [build_runner(name, ctx, seed) for seed in seeds]
+    runner, k = runners[0], ctx.goals.state.shape[0]
+    goals = _concat([ctx.goals] * len(seeds))
+    states = None if runner.states is None else _concat([r.states for r in runners])
+    policy = runner.policy if runner.states is not None else (lambda _: _concat([r.policy(None) for r in runners]))
+    # A method's programs depend on its settings and batch size only (the seeds are in the states and keys), so a
+    # later call with as many members reuses the jitted chunk and evaluation: no retrace, no recompile.
     if name not in ctx.programs:
         chunk = None
         if runner.iteration is not None:
             chunk = jax.jit(make_chunk(MG.make_goal_batched(runner.iteration), c.eval_every), donate_argnums=0)
         ctx.programs[name] = (chunk, make_goal_eval(runner.rollout, c.eval_rollouts))
     chunk, evaluate = ctx.programs[name]
-    eval_root = jax.random.fold_in(jax.random.PRNGKey(seed), 0x5EED)  # the same keys for every method
+    eval_root = jax.random.fold_in(jax.random.PRNGKey(seeds[0]), 0x5EED)  # the same keys for every method
 
     def eval_at(point: int, states) -> dict:
-        host = jax.device_get(evaluate(runner.policy(states), ctx.goals, jax.random.fold_in(eval_root, point)))
+        host = jax.device_get(evaluate(policy(states), goals, jax.random.fold_in(eval_root, point)))
         return {k.split("/")[1]: np.asarray(v, np.float64) for k, v in host.items()}
 
     points = list(range(0, c.iterations + 1, c.eval_every))
-    evals = [eval_at(0, runner.states)]
+    evals = [eval_at(0, states)]
     train = []
     if chunk is not None:
-        ds = DriverState(rrf=runner.states, key=jax.random.fold_in(jax.random.PRNGKey(seed), 2))
-        bar = common.Progress(c.iterations, desc=f"{name} seed {seed}", disable=not c.progress)
+        ds = DriverState(rrf=states, key=jax.random.fold_in(jax.random.PRNGKey(seeds[0]), 2))
+        label = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))}"
+        bar = common.Progress(c.iterations, desc=f"{name} {label}", disable=not c.progress)
         for point in points[1:]:
             ds, metrics = chunk(ds)
-            train.append(np.asarray(jax.device_get(metrics[runner.train_success]), np.float64))  # [C, K]
+            train.append(np.asarray(jax.device_get(metrics[runner.train_success]), np.float64))  # [C, S K]
             evals.append(eval_at(point, ds.rrf))
             bar.update(c.eval_every, {"eval/success": float(evals[-1]["success"].mean())})
         bar.close()
     else:
         evals += [eval_at(p, None) for p in points[1:]]
-    curves = {k: np.stack([e[k] for e in evals], axis=1) for k in evals[0]}  # [K, P]
+    curves = {key: np.stack([e[key] for e in evals], axis=1) for key in evals[0]}  # [S K, P]
     curves["train_success"] = (np.concatenate(train, axis=0).T if train
-                               else np.full((len(ctx.goals.state), 0), np.nan))  # [K, I]
-    return {"points": points, "curves": curves, "seconds": time.time() - t0, "info": runner.info}
+                               else np.full((len(goals.state), 0), np.nan))  # [S K, I]
+    seconds = (time.time() - t0) / len(seeds)
+    return [{"points": points, "curves": {key: v[i * k:(i + 1) * k] for key, v in curves.items()},
+             "seconds": seconds, "info": r.info} for i, r in enumerate(runners)]
 
 
 # --------------------------------------------------------------------------------------------- reports
@@ -486,7 +511,8 @@ def main(config: CompareConfig, env: Any = None) -> dict:
     ctx = Context(config, env, goals, relay, play, log=log)
     results = {}
     for name in config.methods:
-        results[name] = aggregate([run_method(name, ctx, seed) for seed in config.seeds])
+        groups = [config.seeds] if config.batch_seeds else [(seed,) for seed in config.seeds]
+        results[name] = aggregate([r for seeds in groups for r in run_method(name, ctx, seeds)])
         r = results[name]
         log(f"{name}: success {100 * r['success_mean'][0]:.1f} % -> {100 * r['success_mean'][-1]:.1f} % "
             f"({r['seconds']:.0f}s)")
@@ -501,6 +527,7 @@ def _info(config: CompareConfig, names, version: str, num_demos: int, t_start: f
     return {"title": f"RPL vs baselines: {len(config.methods)} methods, {len(names)} goals, "
                      f"{len(config.seeds)} seeds",
             "command": common.command_line(), "commit": common.git_commit(), "seeds": list(config.seeds),
+            "batch_seeds": config.batch_seeds and len(config.seeds) > 1,
             "num_goals": len(names), "goals": [", ".join(g) for g in names], "iterations": config.iterations,
             "num_rollouts": config.rrf.num_rollouts, "num_steps": config.rrf.num_steps,
             "eval_rollouts": config.eval_rollouts, "imitation_steps": config.imitation_steps,

@@ -89,6 +89,25 @@ def test_smoke_run_shares_the_imitation_between_methods(smoke):
     assert set(report["results"]) == {"rpl_npg", "pretrain_low", "nearest"}
 
 
+def test_unbatched_seeds_run_alone_and_batched_seeds_keep_their_own_initialisation(tmp_path):
+    # --no-batch-seeds: seed 1 of a (0, 1) run is the run of seed 1 alone (its own stream, bit for bit on CPU).
+    kw = {"methods": ("rpl_npg",), "iterations": 1, "tag": ""}
+    pair = compare.main(_config(tmp_path, seeds=(0, 1), batch_seeds=False, **kw), env=ToyKitchen())["results"]
+    alone = compare.main(_config(tmp_path, seeds=(1,), batch_seeds=False, **kw), env=ToyKitchen())["results"]
+    for k in ("success", "step_completion", "train_success"):
+        np.testing.assert_array_equal(pair["rpl_npg"][k][2:], alone["rpl_npg"][k])
+    # Batched (the default): one program of seeds x goals members, each seed's members from its own RIL policy.
+    built = []
+    build = compare.build_runner
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(compare, "build_runner", lambda name, ctx, seed: built.append(build(name, ctx, seed)) or built[-1])
+        both = compare.main(_config(tmp_path, seeds=(0, 1), **kw), env=ToyKitchen())
+    assert both["info"]["batch_seeds"] and len(built) == 2
+    assert np.asarray(both["results"]["rpl_npg"]["success"]).shape == (4, 2)
+    w0, w1 = (jax.tree.leaves(r.states.params.low)[0] for r in built)
+    assert w0.shape[0] == 2 and not np.allclose(w0, w1)  # [K] goals per seed, different initialisations
+
+
 def _fake_imitation(ctx):
     """Context.imitation without training (the runners only need the policies' shapes)."""
     c = ctx.config
