@@ -245,18 +245,25 @@ def plot_curves(rows: Sequence[Mapping[str, Any]], keys: Sequence[str], path: st
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    try:
+        atomic_savefig(fig, path)
+    finally:
+        plt.close(fig)
+    return keys
+
+
+def atomic_savefig(fig: Any, path: str | Path, dpi: int = 100) -> None:
+    """Saves a matplotlib figure as PNG through a temporary file renamed into place (no half-written PNG)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
     os.close(fd)
     try:
-        fig.savefig(tmp, dpi=100)
+        fig.savefig(tmp, dpi=dpi)
         os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)
     finally:
-        plt.close(fig)
         Path(tmp).unlink(missing_ok=True)
-    return keys
 
 
 # ------------------------------------------------------------------------------------------ checkpoints

@@ -477,11 +477,14 @@ def plot(results: dict[str, dict], info: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), squeeze=False)
-    for ax, (key, ylabel) in zip(axes[0], (("success", "success rate"), ("step_completion", "step completion"))):
+    panels = (("success", "success rate", 1.0), ("step_completion", "step completion", np.inf))
+    for ax, (key, ylabel, top) in zip(axes[0], panels):
         for name, r in results.items():
             x, mean, std = np.asarray(r["points"]), r[f"{key}_mean"], r[f"{key}_std"]
             (line,) = ax.plot(x, mean, marker="o" if len(x) < 30 else None, label=name)
-            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+            # The spread band stays within what the metric can take (a rate in [0, 1], a count >= 0).
+            ax.fill_between(x, np.clip(mean - std, 0.0, top), np.clip(mean + std, 0.0, top), color=line.get_color(),
+                            alpha=0.2)
         ax.set_xlabel("iteration")
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
@@ -536,9 +539,11 @@ def _info(config: CompareConfig, names, version: str, num_demos: int, t_start: f
 
 
 def write_report(config: CompareConfig, results: dict[str, dict], info: dict,
-                 sources: list[dict] | None = None) -> tuple[dict, str]:
+                 sources: list[dict] | None = None, run_config: dict | None = None) -> tuple[dict, str]:
     """Writes <out-dir>/<stem>.md, .png and .json for the methods in `results` (called after every method, so a
-    run killed part-way keeps the methods it finished). Returns (paths, Markdown table)."""
+    run killed part-way keeps the methods it finished). The JSON's "config" is `run_config` if given (a merge:
+    the settings of the runs merged, not of the merging command), else `config`. Returns (paths, Markdown
+    table)."""
     out = Path(config.out_dir)
     stem = output_stem(config)
     paths = {"md": out / f"{stem}.md", "png": out / f"{stem}.png", "json": out / f"{stem}.json"}
@@ -548,7 +553,7 @@ def write_report(config: CompareConfig, results: dict[str, dict], info: dict,
                         f"command `{s['command']}`\n" for s in sources)
     common.atomic_write_text(paths["md"], text)
     plot(results, info, paths["png"])
-    body = {"info": info, "config": common.to_jsonable(config),
+    body = {"info": info, "config": run_config if run_config is not None else common.to_jsonable(config),
             "methods": {k: {"label": METHODS[k].label, **v} for k, v in results.items()}}
     if sources:
         body["sources"] = sources
@@ -558,12 +563,12 @@ def write_report(config: CompareConfig, results: dict[str, dict], info: dict,
 
 def merge(config: CompareConfig, log=print) -> dict:
     """Combines the methods of several compare_*.json files of the same comparison into one report."""
-    results, sources, ref = {}, [], None
+    results, sources, ref, run_config = {}, [], None, None
     for path in config.merge:
         saved = json.loads(Path(path).read_text())
         info = saved["info"]
         if ref is None:
-            ref = info
+            ref, run_config = info, {**saved["config"], "methods": []}
         for k in _MERGE_KEYS:
             if info.get(k) != ref.get(k):
                 raise ValueError(f"--merge: {path} differs from {config.merge[0]} in {k} "
@@ -577,11 +582,12 @@ def merge(config: CompareConfig, log=print) -> dict:
                              for k, v in r.items() if k != "label"}
         sources.append({"file": str(path), "commit": info["commit"], "device": info["device"],
                         "command": info["command"]})
+        run_config["methods"] += list(saved["methods"])
     merged = {**ref, "title": f"RPL vs baselines: {len(results)} methods, {ref['num_goals']} goals, "
                               f"{len(ref['seeds'])} seeds",
               "command": common.command_line(), "commit": ", ".join(dict.fromkeys(s["commit"] for s in sources)),
               "device": ", ".join(dict.fromkeys(s["device"] for s in sources))}
-    paths, text = write_report(config, results, merged, sources=sources)
+    paths, text = write_report(config, results, merged, sources=sources, run_config=run_config)
     log(text)
     log(f"wrote {paths['md']}, {paths['png']} and {paths['json']}")
     return {"results": results, "info": merged, "paths": paths}

@@ -199,6 +199,9 @@ def test_merge_combines_runs_of_one_comparison_and_refuses_others(smoke, tmp_pat
     for name, r in merged["methods"].items():
         np.testing.assert_array_equal(r["success"], saved["methods"][name]["success"])
     assert merged["info"]["commit"] == "c0, c1" and len(merged["sources"]) == 2
+    # The merged file keeps the runs' settings (not the merging command's) and names every method merged.
+    assert merged["config"]["goals"] == list(GOALS) and merged["config"]["seeds"] == [0, 1]
+    assert merged["config"]["methods"] == ["rpl_npg", "pretrain_low", "nearest"]
     text = (tmp_path / "m" / "compare_merged.md").read_text()
     assert "(`pretrain_low`)" in text and "merged from `" in text and "2 goals x 2 seeds" in text
     assert out["paths"]["png"].endswith("compare_merged.png")

@@ -1,0 +1,48 @@
+"""experiments.plot_runs: several runs' metrics.jsonl overlaid in one PNG; one-line errors for bad input."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from experiments import plot_runs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(path: Path, rows: list[dict]) -> Path:
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return path
+
+
+def test_overlays_runs_and_leaves_out_keys_no_run_logged(tmp_path):
+    a = _run(tmp_path / "a.jsonl", [{"iteration": 0, "eval/mean_success": 0.1},
+                                    {"iteration": 1, "rrf/low_reward": 0.03}, {"iteration": 2, "rrf/low_reward": 0.05}])
+    b = _run(tmp_path / "b.jsonl", [{"iteration": 0, "eval/mean_success": 0.2}])
+    runs = plot_runs.read_runs((f"{a}:first", str(b)))
+    assert [label for label, _ in runs] == ["first", "b"] and len(runs[0][1]) == 3
+    out = tmp_path / "figs" / "c.png"
+    keys = plot_runs.main(plot_runs.PlotConfig(runs=(f"{a}:first", str(b)), out=str(out)))
+    assert keys == ["eval/mean_success", "rrf/low_reward"]  # step completion: in no run
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not list(out.parent.glob(".*"))
+
+
+@pytest.mark.parametrize("args, needle", [
+    ([], "no runs given"),
+    (["missing.jsonl"], "missing.jsonl: no such metrics file"),
+    (["EMPTY"], "no metrics rows"),
+    (["A", "--keys", "nope"], "none of the keys nope is in any run"),
+])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, args, needle):
+    (tmp_path / "empty.jsonl").write_text("")
+    _run(tmp_path / "a.jsonl", [{"iteration": 0, "eval/mean_success": 0.1}])
+    subs = {"EMPTY": str(tmp_path / "empty.jsonl"), "A": str(tmp_path / "a.jsonl")}
+    out = tmp_path / "out.png"
+    proc = subprocess.run([sys.executable, "-m", "experiments.plot_runs", *[subs.get(a, a) for a in args],
+                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("error")]
+    assert len(lines) == 1 and needle in lines[0], proc.stderr
+    assert not out.exists()
