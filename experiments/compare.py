@@ -17,7 +17,8 @@ Methods (`METHODS`): the RPL variants (rpl_npg, rpl_dapg, rpl_iril); flat fine-t
 dapg_bc, dapg_gcbc); oracle-segmentation hierarchical imitation + RRF (oracle); on-policy HIRO from scratch
 (hiro); pre-train-low-level (pretrain_low); nearest neighbour (nearest); the window ablation rpl_w15, rpl_w30,
 rpl_w60, rpl_w120 (W_l of imitation and the high-level period of fine-tuning) and the reward ablation
-rpl_sparse, rpl_euclidean, rpl_elementwise.
+rpl_sparse, rpl_euclidean, rpl_elementwise (Appendix B) and rpl_sparse_end (the sparse reward paid only at each
+segment's last step, `RRFConfig.low_reward_timing`; not in the paper).
 
 Writes `<out-dir>/compare_<tag>.md` (summary table), `.png` (success and step completion vs iteration: mean and
 +- one std over goals x seeds) and `.json` (every curve), each with the command and the commit, after every
@@ -72,6 +73,7 @@ class Method:
       imitation: the `ril` method of the initialisation ("ril", "gcbc", "gcbc_relabel"; "" none).
       variant: RRF / flat variant.
       low_reward: RRF low-level reward (None: the shared --low-reward).
+      low_reward_timing: when it is paid (None: the shared --low-reward-timing).
       window: W_l of imitation and H of fine-tuning (None: --data.w-low and --high-period).
       relabel: flat DAPG demo tuples relabelled (GCBC) or with the demo's final state (BC).
       relative_goals, finetune: `baselines.HRLConfig` fields.
@@ -82,6 +84,7 @@ class Method:
     imitation: str = "ril"
     variant: str = "npg"
     low_reward: str | None = None
+    low_reward_timing: str | None = None
     window: int | None = None
     relabel: bool = True
     relative_goals: bool = False
@@ -103,10 +106,12 @@ METHODS: dict[str, Method] = {
     "nearest": Method("nearest", "nearest neighbour (open loop)", imitation=""),
     **{f"rpl_w{w}": Method("rpl", f"NPG-RPL, W_l = {w}", window=w) for w in WINDOWS},
     **{f"rpl_{r}": Method("rpl", f"NPG-RPL, {r} reward", low_reward=r) for r in LOW_REWARDS},
+    "rpl_sparse_end": Method("rpl", "NPG-RPL, sparse reward at segment ends", low_reward="sparse",
+                             low_reward_timing="segment_end"),
 }
 FIG5 = ("rpl_npg", "rpl_dapg", "rpl_iril", "bc_npg", "gcbc_npg", "dapg_bc", "dapg_gcbc", "oracle", "hiro",
         "pretrain_low", "nearest")
-ABLATIONS = tuple(f"rpl_w{w}" for w in WINDOWS) + tuple(f"rpl_{r}" for r in LOW_REWARDS)
+ABLATIONS = tuple(f"rpl_w{w}" for w in WINDOWS) + tuple(f"rpl_{r}" for r in LOW_REWARDS) + ("rpl_sparse_end",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -310,6 +315,7 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
     if m.kind in ("rpl", "oracle"):
         h = m.window or c.rrf.high_period
         low_reward = m.low_reward or c.rrf.low_reward
+        timing = m.low_reward_timing or c.rrf.low_reward_timing
         if m.kind == "oracle":
             params, odata = ctx.imitation("oracle", seed)
             h = BL.oracle_period(odata, t_len)
@@ -317,7 +323,7 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
         else:
             params, relay = ctx.imitation("ril", seed, m.window), ctx.relay(m.window)
         rrf_config = dataclasses.replace(c.rrf, variant=m.variant, finetune="low", low_reward=low_reward,
-                                         high_period=h, w_low=None, w_high=None)
+                                         low_reward_timing=timing, high_period=h, w_low=None, w_high=None)
         init, iteration = make_rrf(env, rrf_config)
         states = _stack_inits(init, key, ctx.goals, params, relay if rrf_config.uses_demos else None)
         return Runner(states, iteration, lambda s: s.params, hierarchical(h), "rrf/success",

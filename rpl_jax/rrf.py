@@ -50,6 +50,7 @@ from rpl_jax.value import ValueConfig, ValueState, make_value
 VARIANTS = ("npg", "dapg", "iril")
 FINETUNE = ("low", "both")
 LOW_REWARDS = ("sparse", "euclidean", "elementwise")
+LOW_REWARD_TIMINGS = ("step", "segment_end")
 HIGH_REWARDS = ("progress", "env")
 
 
@@ -78,6 +79,11 @@ class RRFConfig:
       low_reward: "sparse" 1(||s - g||_2 < eps) on the commanded subgoal g (the paper's), "euclidean"
         -||s - g||_2, "elementwise" sum over the 7 scene elements of 1(||s[idx] - g[idx]|| < eps), robot
         excluded (Appendix B).
+      low_reward_timing: "step" pays `low_reward` at every step of a segment (the paper's reading); "segment_end"
+        only at the segment's last step, i.e. for where the low level is when the high level commands the next
+        subgoal. On the play data, per-step sparse reward pays a low level that parks the arm at the subgoal's
+        arm pose without touching anything twice what the demos' own behaviour earns; paid at the segment's end
+        it ranks the demos first (`benchmarks/reward_alignment.py`, BENCHMARKS.md).
       high_reward: "progress" the per-step increase of the env's step completion of the compound goal
         (sums to final minus initial completion), or "env" the env's own reward. The paper does not
         specify r_h.
@@ -103,6 +109,7 @@ class RRFConfig:
     variant: str = "npg"
     finetune: str = "low"
     low_reward: str = "sparse"
+    low_reward_timing: str = "step"
     high_reward: str = "progress"
     eps: float = 0.3
     num_rollouts: int = 100
@@ -122,6 +129,7 @@ class RRFConfig:
         _check_choice("variant", self.variant, VARIANTS)
         _check_choice("finetune", self.finetune, FINETUNE)
         _check_choice("low_reward", self.low_reward, LOW_REWARDS)
+        _check_choice("low_reward_timing", self.low_reward_timing, LOW_REWARD_TIMINGS)
         _check_choice("high_reward", self.high_reward, HIGH_REWARDS)
         _check_sizes(self, ("num_rollouts", "num_steps", "high_period", "demo_batch_size"))
         if self.variant == "iril" and self.iril_capacity < self.num_rollouts:
@@ -228,6 +236,26 @@ def low_reward(kind: str, eps: float, next_state: jax.Array, subgoal: jax.Array)
     raise ValueError(f"low_reward must be one of {list(LOW_REWARDS)}, got {kind!r}")
 
 
+def segment_rewards(kind: str, timing: str, eps: float, next_states: jax.Array, subgoals: jax.Array, ok: jax.Array,
+                    seg_last: jax.Array) -> jax.Array:
+    """The low level's reward per step of a rollout, [T, B]: `low_reward` on (s_{t+1}, commanded subgoal) where the
+    step counts (`ok`: valid and not diverged), and with timing "segment_end" only at segment ends (`seg_last` [T]).
+
+    Args:
+      kind, timing: `RRFConfig.low_reward`, `RRFConfig.low_reward_timing`.
+      eps: threshold.
+      next_states, subgoals: [T, B, S].
+      ok: [T, B] 1 where the step counts.
+      seg_last: [T] 1 at each segment's last step (`_segment_layout`).
+    """
+    rewards = low_reward(kind, eps, next_states, subgoals) * ok
+    if timing == "segment_end":
+        return rewards * seg_last[:, None]
+    if timing == "step":
+        return rewards
+    raise ValueError(f"low_reward_timing must be one of {list(LOW_REWARD_TIMINGS)}, got {timing!r}")
+
+
 def _segment_layout(num_steps: int, high_period: int) -> tuple[jax.Array, jax.Array]:
     """Per step t: (1 at a segment's last step [T], steps left in the segment incl. t [T])."""
     t = jnp.arange(num_steps)
@@ -331,7 +359,8 @@ def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> RRFFuncti
     def update_low(state: RRFState, ro: Rollout, data: RelayData | None, key: jax.Array):
         k_demo, k_value = jax.random.split(key)
         ok = ro.valid * (1.0 - ro.invalid)  # a diverged step's "next state" is the frozen old one
-        rewards = low_reward(config.low_reward, config.eps, ro.states[1:], ro.subgoals) * ok
+        rewards = segment_rewards(config.low_reward, config.low_reward_timing, config.eps, ro.states[1:],
+                                  ro.subgoals, ok, seg_last)
         obs = jnp.concatenate([ro.states[:-1], ro.subgoals], axis=-1)  # [T, B, S + G]
         to_go = jnp.broadcast_to(seg_to_go[:, None], (t_len, b))
         values = value_low_fns.predict(state.value_low.params, obs, to_go)

@@ -24,7 +24,7 @@ from rpl_jax import goals as G
 from rpl_jax.networks import PolicyConfig, init_hierarchical
 from rpl_jax.npg import NPGConfig, gae
 from rpl_jax.relabel import make_relay_data
-from rpl_jax.rrf import RRFConfig, RRFState, _segment_layout, low_reward, make_rrf
+from rpl_jax.rrf import RRFConfig, RRFState, _segment_layout, low_reward, make_rrf, segment_rewards
 from rpl_jax.value import ValueConfig
 
 POLICY = PolicyConfig(hidden=(32, 32), init_log_std=-1.0)
@@ -298,6 +298,36 @@ def test_iril_buffer_grows_by_num_rollouts_up_to_capacity(env):
 
 # ----------------------------------------------------------------------------------------------
 # Pure helpers and config checks (no compile of an iteration)
+
+
+def test_segment_rewards_step_and_segment_end():
+    # T = 6 steps in segments of 3, B = 2 worlds: world 0 is at its subgoal at every step, world 1 never is.
+    t_len, b = 6, 2
+    seg_last, _ = _segment_layout(t_len, 3)
+    next_states = np.zeros((t_len, b, S), np.float32)
+    subgoals = np.zeros((t_len, b, S), np.float32)
+    subgoals[:, 1, 0] = 1.0
+    ok = np.ones((t_len, b), np.float32)
+    ok[4, 0] = 0.0  # a step after a done (or a diverged one) earns nothing
+    every = segment_rewards("sparse", "step", 0.3, next_states, subgoals, ok, seg_last)
+    np.testing.assert_array_equal(every[:, 0], [1, 1, 1, 1, 0, 1])
+    end = segment_rewards("sparse", "segment_end", 0.3, next_states, subgoals, ok, seg_last)
+    np.testing.assert_array_equal(end[:, 0], [0, 0, 1, 0, 0, 1])  # only where the high level commands anew
+    np.testing.assert_array_equal(np.asarray(end)[:, 1], 0.0)
+    with pytest.raises(ValueError, match=r"low_reward_timing must be one of \['step', 'segment_end'\]"):
+        segment_rewards("sparse", "end", 0.3, next_states, subgoals, ok, seg_last)
+    with pytest.raises(ValueError, match="low_reward_timing must be one of"):
+        RRFConfig(low_reward_timing="end")
+
+
+def test_segment_end_reward_pays_at_most_once_per_segment(env):
+    config = dataclasses.replace(CONFIG, low_reward="sparse", low_reward_timing="segment_end", eps=10.0)
+    init, train_iteration = make_rrf(env, config, GOAL_A)
+    state = init(jax.random.PRNGKey(0), oracle_params(0))
+    _, metrics = jax.jit(train_iteration)(state, jax.random.PRNGKey(1))
+    # eps 10 puts every state within reach: per step the reward would be H per segment, at the end exactly 1.
+    np.testing.assert_allclose(metrics["rrf/low_return"], 1.0, rtol=1e-6)
+    np.testing.assert_allclose(metrics["rrf/low_reward"], 1.0 / H, rtol=1e-5)
 
 
 def test_low_reward_hand_computed():
