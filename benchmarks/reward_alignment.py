@@ -24,6 +24,7 @@ from rpl_jax.goals import BONUS_THRESH
 from rpl_jax.rrf import LOW_REWARDS, low_reward
 
 ARM = 9  # qpos[0:9]: 7 arm joints and 2 fingers; the rest are the scene elements
+STILL = 0.02  # element change in a window below which nothing is being manipulated
 
 
 def windows(states: np.ndarray, lengths: np.ndarray, w: int, stride: int) -> tuple[np.ndarray, np.ndarray]:
@@ -62,18 +63,21 @@ def main():
     starts, demo = windows(d["states"], d["lengths"], args.window, args.stride)
     subgoals = demo[:, -1]
     hover = hover_paths(starts, subgoals, args.window, args.reach)
-    moved = np.linalg.norm(subgoals[:, ARM:] - starts[:, ARM:], axis=-1) >= args.eps
+    change = np.linalg.norm(subgoals[:, ARM:] - starts[:, ARM:], axis=-1)
+    classes = {"still": change < STILL, "small": (change >= STILL) & (change < args.eps), "moved": change >= args.eps}
     print(f"{len(starts)} windows of {args.window} steps from {len(d['lengths'])} demos; the scene elements move "
-          f">= eps in {100 * moved.mean():.0f} % of them; hover reaches the arm pose in {args.reach} steps")
-    print("| reward | demo: per-step sum | hover: per-step sum | hover > demo (windows) | "
-          "demo: last step | hover: last step | where elements move: demo / hover per-step sum |")
-    print("|---|---|---|---|---|---|---|")
+          f"< {STILL} in {100 * classes['still'].mean():.0f} % of them (transit), {STILL}-{args.eps} in "
+          f"{100 * classes['small'].mean():.0f} % (manipulation under way, within eps of the subgoal without it), "
+          f">= eps in {100 * classes['moved'].mean():.0f} %; hover reaches the arm pose in {args.reach} steps")
+    print("| reward | demo: per-step sum | hover: per-step sum | hover > demo (windows) | demo: last step | "
+          "hover: last step | demo / hover per-step sum: still | small | moved |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for kind in LOW_REWARDS:
         d_sum, d_last = window_returns(kind, args.eps, demo, subgoals)
         h_sum, h_last = window_returns(kind, args.eps, hover, subgoals)
+        by_class = " | ".join(f"{d_sum[m].mean():.2f} / {h_sum[m].mean():.2f}" for m in classes.values())
         print(f"| {kind} | {d_sum.mean():.2f} | {h_sum.mean():.2f} | {100 * (h_sum > d_sum).mean():.0f} % | "
-              f"{d_last.mean():.2f} | {h_last.mean():.2f} | {d_sum[moved].mean():.2f} / {h_sum[moved].mean():.2f} |")
-
+              f"{d_last.mean():.2f} | {h_last.mean():.2f} | {by_class} |")
 
 if __name__ == "__main__":
     main()
