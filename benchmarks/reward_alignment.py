@@ -1,6 +1,6 @@
 """Does the low level's subgoal reward prefer imitating the demos to hovering? A CPU analysis on play data.
 
-    python -m benchmarks.reward_alignment --data .data/play_closed384.npz
+    python -m benchmarks.reward_alignment --data .data/play_closed384.npz [--policy RUN/checkpoints:LABEL ...]
 
 For every window of W steps in the play demos (start t, subgoal g = s_{t+W}, as the relay high level
 commands a state ~W steps ahead), the per-step low-level reward (`rrf.low_reward`, summed over the window as RRF
@@ -11,12 +11,17 @@ sums it) is computed for two behaviours:
 If hover earns more than demo, fine-tuning on that reward pays the low level to stop manipulating: the decline of
 task success under a rising low-level reward seen on the GPU (BENCHMARKS.md). The same numbers for a reward paid
 only at the window's last step show whether that variant would rank the two the other way.
+
+With `--policy` checkpoints (`experiments.common.load_policy`), it also reports how hard each low level's mean
+action drives the arm toward the subgoal's arm pose (the action's component along s_arm -> g_arm, states 0, 10
+and 20 steps into each window), beside the demos' own actions: a low level that learns to hover pushes harder.
 """
 
 from __future__ import annotations
 
 import argparse
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -51,6 +56,28 @@ def window_returns(kind: str, eps: float, paths: np.ndarray, subgoals: np.ndarra
     return r.sum(axis=1), r[:, -1]
 
 
+def arm_pull(states: np.ndarray, subgoals: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """[N]: each action's arm component along the unit direction from the state's arm pose to the subgoal's."""
+    direction = subgoals[:, :ARM] - states[:, :ARM]
+    unit = direction / np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-6)
+    return (actions[:, :ARM] * unit).sum(axis=1)
+
+
+def pull_pairs(states: np.ndarray, actions: np.ndarray, lengths: np.ndarray, w: int, stride: int, still: float,
+               eps: float, offsets=(0, 10, 20)) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(states [N, S], subgoals [N, S], demo actions [N, A], window class [N]: 0 transit, 1 under way, 2 moved) at
+    `offsets` steps into every window."""
+    out = ([], [], [], [])
+    for s, a, n in zip(states, actions, lengths):
+        for t in range(0, int(n) - w, stride):
+            change = np.linalg.norm(s[t + w, ARM:] - s[t, ARM:])
+            cls = 0 if change < still else (1 if change < eps else 2)
+            for k in offsets:
+                for lst, x in zip(out, (s[t + k], s[t + w], a[t + k], cls)):
+                    lst.append(x)
+    return tuple(np.asarray(x) for x in out)
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default=".data/play_closed384.npz")
@@ -58,6 +85,7 @@ def main():
     p.add_argument("--reach", type=int, default=10)
     p.add_argument("--stride", type=int, default=10)
     p.add_argument("--eps", type=float, default=BONUS_THRESH)
+    p.add_argument("--policy", action="append", default=[], help="PATH[:LABEL] of a hierarchical checkpoint")
     args = p.parse_args()
     d = np.load(args.data)
     starts, demo = windows(d["states"], d["lengths"], args.window, args.stride)
@@ -78,6 +106,23 @@ def main():
         by_class = " | ".join(f"{d_sum[m].mean():.2f} / {h_sum[m].mean():.2f}" for m in classes.values())
         print(f"| {kind} | {d_sum.mean():.2f} | {h_sum.mean():.2f} | {100 * (h_sum > d_sum).mean():.0f} % | "
               f"{d_last.mean():.2f} | {h_last.mean():.2f} | {by_class} |")
+    if args.policy:
+        from experiments.common import load_policy
+        from rpl_jax.networks import policy_apply
+
+        st, gs, acts, cls = pull_pairs(d["states"], d["actions"], d["lengths"], args.window, args.stride, STILL,
+                                       args.eps)
+        print(f"\n{len(st)} (state, subgoal) pairs; arm pull toward the subgoal's arm pose (mean action "
+              "component), by window class:")
+        print("| actions | transit | under way | moved |\n|---|---|---|---|")
+        pulls = {"demos": arm_pull(st, gs, acts)}
+        for spec in args.policy:
+            path, _, label = spec.partition(":")
+            params, _ = load_policy(path)
+            mean, _ = jax.jit(lambda s, g, p=params: policy_apply(p.low, s, g))(jnp.asarray(st), jnp.asarray(gs))
+            pulls[label or path] = arm_pull(st, gs, np.asarray(mean))
+        for name, pull in pulls.items():
+            print(f"| {name} | " + " | ".join(f"{pull[cls == j].mean():.3f}" for j in range(3)) + " |")
 
 if __name__ == "__main__":
     main()

@@ -39,3 +39,14 @@ def test_per_step_sparse_reward_pays_hovering_more_than_the_demo_where_nothing_m
     # Paid at the window's end, both reach the subgoal there; where the cabinet moves, only the demo does.
     np.testing.assert_array_equal(d_last, 1.0)
     np.testing.assert_array_equal(h_last, [1, 1, 1, 0, 0, 0])
+
+
+def test_arm_pull_and_pull_pairs():
+    states, lengths = _demos()
+    actions = np.zeros((2, 41, 9), np.float32)
+    actions[:, :, 0] = 0.5  # toward the subgoal along joint 0
+    actions[:, :, 1] = 3.0  # sideways: no pull
+    st, gs, acts, cls = RA.pull_pairs(states, actions, lengths, w=30, stride=5, still=0.02, eps=0.3)
+    assert st.shape == (18, 30) and gs.shape == (18, 30) and acts.shape == (18, 9)  # 6 windows x 3 offsets
+    np.testing.assert_array_equal(cls, [0] * 9 + [2] * 9)  # demo 0: arm only; demo 1: the cabinet moves 1.65
+    np.testing.assert_allclose(RA.arm_pull(st, gs, acts), 0.5, rtol=1e-6)
