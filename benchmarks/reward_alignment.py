@@ -32,14 +32,16 @@ ARM = 9  # qpos[0:9]: 7 arm joints and 2 fingers; the rest are the scene element
 STILL = 0.02  # element change in a window below which nothing is being manipulated
 
 
+def window_starts(lengths: np.ndarray, w: int, stride: int) -> list[tuple[int, int]]:
+    """(demo, t) of every window of w steps (t every `stride` steps) that fits inside its demo."""
+    return [(i, t) for i, n in enumerate(lengths) for t in range(0, int(n) - w, stride)]
+
+
 def windows(states: np.ndarray, lengths: np.ndarray, w: int, stride: int) -> tuple[np.ndarray, np.ndarray]:
     """(starts s_t [N, S], demo states s_{t+1..t+w} [N, w, S]) of every window inside a demo."""
-    starts, paths = [], []
-    for s, n in zip(states, lengths):
-        for t in range(0, int(n) - w, stride):
-            starts.append(s[t])
-            paths.append(s[t + 1: t + w + 1])
-    return np.asarray(starts), np.asarray(paths)
+    idx = window_starts(lengths, w, stride)
+    return (np.asarray([states[i, t] for i, t in idx]),
+            np.asarray([states[i, t + 1: t + w + 1] for i, t in idx]))
 
 
 def hover_paths(starts: np.ndarray, subgoals: np.ndarray, w: int, reach: int) -> np.ndarray:
@@ -67,15 +69,11 @@ def pull_pairs(states: np.ndarray, actions: np.ndarray, lengths: np.ndarray, w: 
                eps: float, offsets=(0, 10, 20)) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(states [N, S], subgoals [N, S], demo actions [N, A], window class [N]: 0 transit, 1 under way, 2 moved) at
     `offsets` steps into every window."""
-    out = ([], [], [], [])
-    for s, a, n in zip(states, actions, lengths):
-        for t in range(0, int(n) - w, stride):
-            change = np.linalg.norm(s[t + w, ARM:] - s[t, ARM:])
-            cls = 0 if change < still else (1 if change < eps else 2)
-            for k in offsets:
-                for lst, x in zip(out, (s[t + k], s[t + w], a[t + k], cls)):
-                    lst.append(x)
-    return tuple(np.asarray(x) for x in out)
+    pairs = [(i, t, k) for i, t in window_starts(lengths, w, stride) for k in offsets]
+    change = np.asarray([np.linalg.norm(states[i, t + w, ARM:] - states[i, t, ARM:]) for i, t, _ in pairs])
+    cls = np.where(change < still, 0, np.where(change < eps, 1, 2))
+    return (np.asarray([states[i, t + k] for i, t, k in pairs]), np.asarray([states[i, t + w] for i, t, _ in pairs]),
+            np.asarray([actions[i, t + k] for i, t, k in pairs]), cls)
 
 
 def main():

@@ -227,21 +227,33 @@ class Progress:
 def plot_curves(rows: Sequence[Mapping[str, Any]], keys: Sequence[str], path: str | Path,
                 x: str = "step", title: str = "") -> list[str]:
     """Learning curves of `keys` (one panel each) against `x` as a PNG; returns the keys plotted."""
+    return plot_runs_curves([("", rows)], keys, path, x=x, title=title)
+
+
+def plot_runs_curves(runs: Sequence[tuple[str, Sequence[Mapping[str, Any]]]], keys: Sequence[str],
+                     path: str | Path, x: str = "step", title: str = "") -> list[str]:
+    """Curves of `keys` (one panel each, a line per (label, rows) run, a legend when the runs are labelled)
+    against `x` as a PNG; a key no run logged gets no panel. Returns the keys plotted ([] writes nothing)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = [k for k in keys if any(k in r for r in rows)]
+    keys = [k for k in keys if any(k in r for _, rows in runs for r in rows)]
     if not keys:
         return []
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.2), squeeze=False)
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
     for ax, k in zip(axes[0], keys):
-        pts = [(r[x], r[k]) for r in rows if k in r and x in r]
-        ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o" if len(pts) < 30 else None)
+        for label, rows in runs:
+            pts = [(r[x], r[k]) for r in rows if k in r and x in r]
+            if pts:
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o" if len(pts) < 30 else None,
+                        label=label or None)
         ax.set_xlabel(x)
         ax.set_title(k)
         ax.grid(alpha=0.3)
+    if any(label for label, _ in runs):
+        axes[0][0].legend(fontsize=8)
     if title:
         fig.suptitle(title)
     fig.tight_layout()

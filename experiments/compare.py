@@ -59,8 +59,7 @@ from rpl_jax.rrf import LOW_REWARDS, RRFConfig, make_rrf
 _VOLATILE = ("progress", "out_dir", "tag", "merge")
 # What runs must share to be merged into one table: the same comparison, apart from the methods.
 _MERGE_KEYS = ("seeds", "batch_seeds", "goals", "iterations", "num_rollouts", "num_steps", "eval_rollouts",
-               "imitation_steps",
-               "data_version")
+               "imitation_steps", "data_version")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -395,7 +394,11 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...]) -> list[dict]:
     runner, k = runners[0], ctx.goals.state.shape[0]
     goals = _concat([ctx.goals] * len(seeds))
     states = None if runner.states is None else _concat([r.states for r in runners])
-    policy = runner.policy if runner.states is not None else (lambda _: _concat([r.policy(None) for r in runners]))
+    if runner.states is None:  # nothing trained (nearest neighbour): the seeds' fixed policies, stacked once
+        fixed = _concat([r.policy(None) for r in runners])
+        policy = lambda _: fixed  # noqa: E731
+    else:
+        policy = runner.policy
     # A method's programs depend on its settings and batch size only (the seeds are in the states and keys), so a
     # later call with as many members reuses the jitted chunk and evaluation: no retrace, no recompile.
     if name not in ctx.programs:

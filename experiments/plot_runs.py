@@ -53,32 +53,10 @@ def read_runs(specs: tuple[str, ...]) -> list[tuple[str, list[dict]]]:
 
 def plot_runs(runs: list[tuple[str, list[dict]]], keys: tuple[str, ...], path: str | Path, title: str = "") -> list[str]:
     """One panel per key that some run logged, a line per run against "iteration"; returns the keys plotted."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    keys = [k for k in keys if any(k in r for _, rows in runs for r in rows)]
-    if not keys:
+    plotted = common.plot_runs_curves(runs, keys, path, x="iteration", title=title)
+    if not plotted:
         raise ValueError(f"none of the keys {', '.join(keys) or '(none)'} is in any run")
-    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False)
-    for ax, k in zip(axes[0], keys):
-        for label, rows in runs:
-            pts = [(r["iteration"], r[k]) for r in rows if k in r and "iteration" in r]
-            if pts:
-                ax.plot(*zip(*pts), marker="o" if len(pts) < 15 else None, label=label)
-        ax.set_xlabel("iteration")
-        ax.set_title(k)
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    try:
-        common.atomic_savefig(fig, path)
-    finally:
-        plt.close(fig)
-    return keys
+    return plotted
 
 
 def validate(config: PlotConfig) -> None:
