@@ -125,12 +125,16 @@ def main():
     p.add_argument("--small", action="store_true", help="CPU smoke sizes")
     p.add_argument("--variants", default="npg,dapg,iril")
     p.add_argument("--skip", default="", help="comma list of ril,eval,rrf,multigoal,c to skip")
+    p.add_argument("--multigoal-iterations", type=int, default=0,
+                   help="iterations per timed call of the 17-goal program (0: the size's default)")
     p.add_argument("--out", default="train_throughput.json")
     args = p.parse_args()
     variants = [v for v in args.variants.split(",") if v]
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
         raise SystemExit(f"unknown variant(s) {bad}; valid: {list(VARIANTS)}")
+    if args.multigoal_iterations < 0:
+        raise SystemExit(f"--multigoal-iterations must be >= 0, got {args.multigoal_iterations}")
     skip = set(args.skip.split(","))
     if args.small:
         demos, length, ril_steps, rollouts, steps, goals, iters, eval_rollouts = 8, 40, 50, 2, 12, 2, 1, 2
@@ -179,7 +183,8 @@ def main():
             save()
     if "multigoal" not in skip:
         cfg = RRFConfig(variant="dapg", num_rollouts=rollouts, num_steps=steps)
-        res["multigoal"] = bench_multigoal(env, params, data, cfg, goals, max(1, iters - 1))
+        n_iter = args.multigoal_iterations or max(1, iters - 1)
+        res["multigoal"] = bench_multigoal(env, params, data, cfg, goals, n_iter)
         print("17-goal", res["multigoal"], flush=True)
         save()
     save()
