@@ -91,7 +91,7 @@ def _chunk(train_iteration, n: int):
 
 def bench_rrf(env, params, data, config: RRFConfig, iterations: int) -> dict:
     goal = G.make_goal(G.PAPER_GOAL_A)
-    init, train_iteration = make_rrf(env, config, goal)
+    init, train_iteration, _ = make_rrf(env, config, goal)
     state = init(jax.random.PRNGKey(3), params, data)
     first, run, _ = _timed(_chunk(train_iteration, iterations), state, jax.random.PRNGKey(4))
     return {"variant": config.variant, "rollouts": config.num_rollouts, "steps": config.num_steps,
@@ -100,7 +100,7 @@ def bench_rrf(env, params, data, config: RRFConfig, iterations: int) -> dict:
 
 
 def bench_multigoal(env, params, data, config: RRFConfig, num_goals: int, iterations: int) -> dict:
-    init, train_iteration = make_rrf(env, config)
+    init, train_iteration, _ = make_rrf(env, config)
     goals = G.stack_goals([G.make_goal(g) for g in G.EVAL_GOALS[:num_goals]])
     states = MG.init_goals(init, jax.random.PRNGKey(5), params, goals, data)
     mesh = MG.goal_mesh()

@@ -2,7 +2,7 @@
 
     python -m examples.custom_goal --goal=kettle,light --iterations=2
 
-`make_rrf(env, config, goal)` returns pure `init` and `train_iteration(state, key) -> (state, metrics)`;
+`make_rrf(env, config, goal)` returns pure `init`, `train_iteration(state, key) -> (state, metrics)` and `update`;
 nothing is jitted for you, so the loop is yours: here `lax.scan` over iterations, then `evaluate`, all in
 one `jax.jit`. The sizes are tiny (2 rollouts x 30 steps, a random relay policy) so that it runs anywhere;
 the paper's are 100 x 280 from a RIL-trained policy (`experiments/rpl.py`). `env` defaults to the MJX
@@ -29,7 +29,7 @@ def main(env=None, iterations: int = 2, goal: str = "microwave,kettle,light swit
     target = make_goal(goal)  # Goal(state [30], elements [7])
     config = RRFConfig(variant="npg", finetune="low", low_reward="euclidean", num_rollouts=num_rollouts,
                        num_steps=num_steps, high_period=30, npg=NPGConfig(delta=0.05))
-    init, train_iteration = make_rrf(env, config, target)
+    init, train_iteration, _ = make_rrf(env, config, target)
     k_policy, k_init, k_train, k_eval = jax.random.split(jax.random.PRNGKey(seed), 4)
     params = init_hierarchical(k_policy, PolicyConfig())  # or the HierarchicalParams of a RIL run
     state = init(k_init, params)  # dapg / iril: init(k_init, params, relay_data)

@@ -323,7 +323,7 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
             params, relay = ctx.imitation("ril", seed, m.window), ctx.relay(m.window)
         rrf_config = dataclasses.replace(c.rrf, variant=m.variant, finetune="low", low_reward=low_reward,
                                          low_reward_timing=timing, high_period=h, w_low=None, w_high=None)
-        init, iteration = make_rrf(env, rrf_config)
+        init, iteration, _ = make_rrf(env, rrf_config)
         states = _stack_inits(init, key, ctx.goals, params, relay if rrf_config.uses_demos else None)
         return Runner(states, iteration, lambda s: s.params, hierarchical(h), "rrf/success",
                       {"high_period": h})

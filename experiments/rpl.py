@@ -189,7 +189,7 @@ def _publish(staging: Path, cache: Path) -> bool:
 def compiled_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int):
     """(init, jitted chunk of `iters_per_chunk` iterations) for an env and RRFConfig, memoised so that runs in
     one process share the traced and compiled program (the goal is part of the state, not of the program)."""
-    init, train_iteration = make_rrf(env, rrf_config)
+    init, train_iteration, _ = make_rrf(env, rrf_config)
     return init, jax.jit(make_chunk(train_iteration, iters_per_chunk), donate_argnums=0)
 
 

@@ -209,7 +209,7 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
     env = KitchenEnv(config.env) if env is None else env
     goals = make_goals(names, play, config.data.goal_state, log=log)
     k = len(names)
-    init, train_iteration = make_rrf(env, config.rrf)
+    init, train_iteration, _ = make_rrf(env, config.rrf)
     root = jax.random.PRNGKey(config.seed)
     states = MG.init_goals(init, jax.random.fold_in(root, 1), ril_params, goals, relay)
     mesh = MG.goal_mesh(jax.local_devices())

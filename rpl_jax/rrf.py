@@ -205,6 +205,7 @@ class RRFFunctions(NamedTuple):
 
     init: Any
     train_iteration: Any
+    update: Any
 
 
 def _apply(params: PolicyParams, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -310,6 +311,9 @@ def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> RRFFuncti
           "rrf/low_return" (mean per segment), "rrf/env_return", "rrf/invalid", "rrf/iteration",
           "npg/*" and "value/*" of the low level, "npg_high/*", "value_high/*", "rrf/high_return" with
           finetune="both", "rrf/buffer_rollouts" for IRIL.
+        update(state, rollout, key) -> (state, metrics): steps 2-4 of the module docstring on a `Rollout` of
+          B x T steps made elsewhere (train_iteration is the MJX rollout followed by update; the C MuJoCo
+          rollout of `c_rollout.hierarchical_rollout_c` feeds it on a CPU).
     """
     default_goal = goal
     b, t_len, h = config.num_rollouts, config.num_steps, config.high_period
@@ -432,11 +436,8 @@ def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> RRFFuncti
         }
         return clamp_log_std(high), value_state, metrics
 
-    def train_iteration(state: RRFState, key: jax.Array) -> tuple[RRFState, dict[str, jax.Array]]:
-        k_roll, k_low, k_high = jax.random.split(key, 3)
-        goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), state.goal)
-        ro = hierarchical_rollout(env, state.params, k_roll, goals, t_len, h, deterministic=False)
-
+    def update(state: RRFState, ro: Rollout, key: jax.Array) -> tuple[RRFState, dict[str, jax.Array]]:
+        k_low, k_high = jax.random.split(key)
         data = state.relay_data
         metrics: dict[str, jax.Array] = {}
         if config.variant == "iril":
@@ -474,4 +475,10 @@ def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> RRFFuncti
         )
         return new_state, metrics
 
-    return RRFFunctions(init=init, train_iteration=train_iteration)
+    def train_iteration(state: RRFState, key: jax.Array) -> tuple[RRFState, dict[str, jax.Array]]:
+        k_roll, k_update = jax.random.split(key)
+        goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), state.goal)
+        ro = hierarchical_rollout(env, state.params, k_roll, goals, t_len, h, deterministic=False)
+        return update(state, ro, k_update)
+
+    return RRFFunctions(init=init, train_iteration=train_iteration, update=update)

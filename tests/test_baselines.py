@@ -380,7 +380,7 @@ def test_pretrain_low_high_update_is_rrfs(env, ptl_run):
     config = RRFConfig(finetune="both", low_reward="euclidean", high_reward="progress", num_rollouts=B,
                        num_steps=T, high_period=10, npg=NPGConfig(delta=0.0), npg_high=PTL.npg,
                        high_value=PTL.high_value, low_value=ValueConfig(hidden_sizes=(8,)))
-    init, train_iteration = make_rrf(env, config, GOAL_A)
+    init, train_iteration, _ = make_rrf(env, config, GOAL_A)
     rrf_state = init(jax.random.PRNGKey(1), state0.params)
     ours_init, ours_iteration = BL.make_hrl(env, dataclasses.replace(PTL, high_reward="progress"), GOAL_A)
     ours = ours_init(jax.random.PRNGKey(1), state0.params)

@@ -37,7 +37,7 @@ def _close(a, b, old, tol=1e-2):
 
 def _setup():
     env = ToyKitchen()
-    init, train_iteration = make_rrf(env, CONFIG)
+    init, train_iteration, _ = make_rrf(env, CONFIG)
     params = init_hierarchical(jax.random.PRNGKey(0), PolicyConfig(hidden=(16, 16)))
     states = MG.init_goals(init, jax.random.PRNGKey(1), params, stack_goals(GOALS))
     return init, train_iteration, params, states

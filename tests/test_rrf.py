@@ -235,7 +235,7 @@ def test_dapg_finetune_both_updates_both_levels(env):
         demo_batch_size=16, npg=NPGConfig(delta=0.05, dapg_lambda0=0.1, dapg_lambda1=0.9),
         low_value=ValueConfig(hidden_sizes=(16,)), high_value=ValueConfig(hidden_sizes=(16,)),
     )
-    init, train_iteration = make_rrf(env, config, GOAL_A)
+    init, train_iteration, _ = make_rrf(env, config, GOAL_A)
     params = init_hierarchical(jax.random.PRNGKey(0), POLICY)
     with pytest.raises(ValueError, match="needs relay_data"):
         init(jax.random.PRNGKey(1), params)
@@ -266,7 +266,7 @@ def test_iril_buffer_grows_by_num_rollouts_up_to_capacity(env):
     config = RRFConfig(variant="iril", low_reward="elementwise", num_rollouts=b, num_steps=t_len,
                        high_period=H, demo_batch_size=16, iril_capacity=capacity,
                        low_value=ValueConfig(hidden_sizes=(16,)))
-    init, train_iteration = make_rrf(env, config, GOAL_A)
+    init, train_iteration, _ = make_rrf(env, config, GOAL_A)
     params = init_hierarchical(jax.random.PRNGKey(0), POLICY)
     with pytest.raises(ValueError, match="needs relay_data"):
         init(jax.random.PRNGKey(1), params)
@@ -322,7 +322,7 @@ def test_segment_rewards_step_and_segment_end():
 
 def test_segment_end_reward_pays_at_most_once_per_segment(env):
     config = dataclasses.replace(CONFIG, low_reward="sparse", low_reward_timing="segment_end", eps=10.0)
-    init, train_iteration = make_rrf(env, config, GOAL_A)
+    init, train_iteration, _ = make_rrf(env, config, GOAL_A)
     state = init(jax.random.PRNGKey(0), oracle_params(0))
     _, metrics = jax.jit(train_iteration)(state, jax.random.PRNGKey(1))
     # eps 10 puts every state within reach: per step the reward would be H per segment, at the end exactly 1.
@@ -413,7 +413,7 @@ def test_bad_sizes_and_missing_goal(env):
         RRFConfig(variant="iril", iril_capacity=50)
     RRFConfig(variant="npg", iril_capacity=50)  # only IRIL uses the buffer
     assert RRFConfig(num_steps=280, high_period=30).num_decisions == 10
-    init, _ = make_rrf(env, CONFIG)
+    init, *_ = make_rrf(env, CONFIG)
     with pytest.raises(ValueError, match="no goal"):
         init(jax.random.PRNGKey(0), oracle_params(0))
     state = init(jax.random.PRNGKey(0), oracle_params(0), goal=GOAL_B)
@@ -434,7 +434,7 @@ def test_checkpointed_state_leaves_out_dapg_demos_and_restores_whole(env, tmp_pa
     params = init_hierarchical(jax.random.PRNGKey(0), POLICY)
     for variant in ("npg", "dapg", "iril"):
         config = dataclasses.replace(CONFIG, variant=variant, iril_capacity=B, demo_batch_size=8)
-        init, train_iteration = make_rrf(env, config, GOAL_A)
+        init, train_iteration, _ = make_rrf(env, config, GOAL_A)
         fresh = init(jax.random.PRNGKey(1), params, data)
         trained, _ = jax.jit(train_iteration)(fresh, jax.random.PRNGKey(2))
         slim = stored_state(trained, config)
@@ -466,7 +466,7 @@ def test_checkpointed_state_leaves_out_dapg_demos_and_restores_whole(env, tmp_pa
 
     # Goal-batched IRIL states [K, ...] (rpl_all) go through the same pair.
     config = dataclasses.replace(CONFIG, variant="iril", iril_capacity=B, demo_batch_size=8)
-    init, train_iteration = make_rrf(env, config, GOAL_A)
+    init, train_iteration, _ = make_rrf(env, config, GOAL_A)
     fresh = jax.tree.map(lambda *x: jnp.stack(x), *[init(jax.random.PRNGKey(i), params, data) for i in range(2)])
     trained, _ = jax.jit(jax.vmap(train_iteration))(fresh, jax.random.split(jax.random.PRNGKey(3), 2))
     chex.assert_trees_all_equal(restored_state(stored_state(trained, config), fresh, config), trained)
@@ -478,7 +478,7 @@ def test_finetune_log_std_sets_the_exploration_noise_of_the_finetuned_levels(env
     params = init_hierarchical(jax.random.PRNGKey(0), POLICY)  # log-std -1 on both levels
     config = dataclasses.replace(CONFIG, finetune=finetune, finetune_log_std=-2.5,
                                  high_value=ValueConfig(hidden_sizes=(16,)))
-    init, train_iteration = make_rrf(env, config, GOAL_A)
+    init, train_iteration, _ = make_rrf(env, config, GOAL_A)
     state = init(jax.random.PRNGKey(1), params, data)
     np.testing.assert_array_equal(state.params.low.net["log_std"], np.full(9, -2.5, np.float32))
     want_high = -2.5 if finetune == "both" else -1.0
