@@ -41,19 +41,23 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import jax
+import jax.numpy as jnp
 import tyro
 from flax import struct
 
 from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
 from experiments.finetune_config import FineTuneConfig
 from experiments.imitation import DataConfig, load_relay_data, make_goals, train_imitation
+from rpl_jax import c_rollout
 from rpl_jax import goals as G
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.npg import NPGConfig
 from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf, restored_state, stored_state
 
 # Settings that do not change a run's result; a resumed run must agree on all the others.
-_VOLATILE = ("resume", "progress", "video", "stop_after", "keep_checkpoints", "iterations", "run_dir")
+_VOLATILE = ("resume", "progress", "video", "stop_after", "keep_checkpoints", "iterations", "run_dir",
+             "physics_threads")
+PHYSICS = ("mjx", "c")
 _VOLATILE_DATA = ("cache_dir",)
 
 
@@ -69,6 +73,10 @@ class RPLConfig(FineTuneConfig):
         the final one).
       evaluate: run the evaluations at all (off: training only, for tests of the loop).
       video: render a rollout of the final policy (needs a MuJoCo GL backend).
+      physics: "mjx": rollouts and evaluations in KitchenEnv, the whole iteration one jitted program (the GPU
+        path); "c": the same MjModel stepped by C MuJoCo on this machine's CPU cores (`c_rollout`), the
+        update jitted (the CPU path: about as fast per iteration on 2 cores as MJX on one H100).
+      physics_threads: threads stepping the C MuJoCo worlds (0: one per core; results do not depend on it).
       env: kitchen environment (its episode_length must cover the RRF path length).
       rrf: fine-tuning settings; its flags have no prefix (--variant, --num-rollouts, --delta, --gamma, ...).
     """
@@ -77,6 +85,8 @@ class RPLConfig(FineTuneConfig):
     eval_every: int = 0
     evaluate: bool = True
     video: bool = True
+    physics: str = "mjx"
+    physics_threads: int = 0
     env: KitchenConfig = KitchenConfig(episode_length=60)  # noqa: RUF009 (frozen)
     rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(  # noqa: RUF009
         num_rollouts=2, num_steps=60, demo_batch_size=32, iril_capacity=4)
@@ -124,6 +134,8 @@ def validate(config: RPLConfig) -> None:
     req = common.require
     G.parse_goal(config.goal)
     req(config.rrf.variant in VARIANTS, f"--variant must be one of {', '.join(VARIANTS)}, got {config.rrf.variant!r}")
+    req(config.physics in PHYSICS, f"--physics must be one of {', '.join(PHYSICS)}, got {config.physics!r}")
+    req(config.physics_threads >= 0, f"--physics-threads must be >= 0, got {config.physics_threads}")
     req(config.ril.method == "ril", f"--ril.method must be 'ril' for RPL (got {config.ril.method!r}); "
         "the GCBC baselines are in experiments.imitation")
     if config.ril_checkpoint:
@@ -193,6 +205,32 @@ def compiled_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int):
     return init, jax.jit(make_chunk(train_iteration, iters_per_chunk), donate_argnums=0)
 
 
+@functools.lru_cache(maxsize=4)
+def host_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int, num_threads: int = 0):
+    """(init, chunk) as `compiled_rrf`'s, with each iteration's rollout stepped by C MuJoCo on the host
+    (`c_rollout.hierarchical_rollout_c`) and its update (`make_rrf(...).update`) jitted. The keys are split as
+    `make_chunk` and `train_iteration` split them, so only the physics engine differs from the MJX chunk."""
+    init, _, update = make_rrf(env, rrf_config)
+    update = jax.jit(update)
+    b, t_len, h = rrf_config.num_rollouts, rrf_config.num_steps, rrf_config.high_period
+    sample = jax.jit(c_rollout.sample_step(h))
+    worlds = c_rollout.CWorlds(env.mj_model, b, env.config.robot_noise_ratio, env.config.object_noise_ratio,
+                               num_threads)
+
+    def chunk(ds: DriverState):
+        state, key, metrics = ds.rrf, ds.key, []
+        for _ in range(iters_per_chunk):
+            key, sub = jax.random.split(key)
+            k_roll, k_update = jax.random.split(sub)
+            goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), state.goal)
+            ro = c_rollout.hierarchical_rollout_c(env, worlds, sample, state.params, k_roll, goals, t_len, h)
+            state, m = update(state, ro, k_update)
+            metrics.append(m)
+        return DriverState(rrf=state, key=key), jax.tree.map(lambda *x: jnp.stack(x), *metrics)
+
+    return init, chunk
+
+
 def make_chunk(train_iteration, num_iterations: int):
     """A pure chunk of `num_iterations` RRF iterations under lax.scan: DriverState -> (DriverState,
     metrics [C] per iteration)."""
@@ -221,6 +259,25 @@ def make_eval(env: KitchenEnv, config: RPLConfig, goal: G.Goal):
         metrics, states = fn(params, jax.random.fold_in(eval_key, iteration), goals)
         keep = {k: v for k, v in metrics.items() if k.startswith("eval/mean_") or k == "eval/std_step_completion"}
         return keep, states
+
+    return run
+
+
+def make_eval_c(env: KitchenEnv, config: RPLConfig, goal: G.Goal):
+    """`make_eval` with the evaluation rollouts stepped by C MuJoCo (`c_rollout.evaluate_c`, policy means), its
+    noise seeds drawn from the same separate stream."""
+    goals = G.stack_goals([goal])
+    eval_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
+    act = jax.jit(c_rollout.policy_step(True, config.rrf.high_period))
+
+    def run(params, iteration: int):
+        seed = int(jax.random.randint(jax.random.fold_in(eval_key, iteration), (), 0, 2**31 - 1))
+        metrics, states = c_rollout.evaluate_c(
+            act, params, env.mj_model, goals, config.eval_rollouts, config.rrf.num_steps, seed=seed,
+            robot_noise_ratio=env.config.robot_noise_ratio, object_noise_ratio=env.config.object_noise_ratio,
+            eps=env.config.eps, num_threads=config.physics_threads, first_states=True)
+        keep = {k: v for k, v in metrics.items() if k.startswith("eval/mean_") or k == "eval/std_step_completion"}
+        return keep, states  # [T + 1, S], as make_eval returns them (for the video)
 
     return run
 
@@ -280,7 +337,10 @@ def main(config: RPLConfig) -> dict:
     ril_params, ril_source = ril_initialisation(config, relay, version, log=log)
 
     env = common.kitchen_env(config.env)
-    init, chunk = compiled_rrf(env, config.rrf, config.iters_per_chunk)
+    if config.physics == "c":
+        init, chunk = host_rrf(env, config.rrf, config.iters_per_chunk, config.physics_threads)
+    else:
+        init, chunk = compiled_rrf(env, config.rrf, config.iters_per_chunk)
     k_init, k_train = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed), 1))
     goal = jax.tree.map(lambda x: x[0], make_goals([goal_names], play, config.data.goal_state, log=log))
     state = DriverState(rrf=init(k_init, ril_params, relay, goal=goal), key=k_train)
@@ -301,7 +361,9 @@ def main(config: RPLConfig) -> dict:
             "data_version": version, "ril_init": ril_source, "config": common.to_jsonable(config)}
     common.write_json(run_dir / "config.json", {**meta, "command": common.command_line()})
 
-    evaluate = make_eval(env, config, goal) if (config.evaluate or config.video) else None
+    evaluate = None
+    if config.evaluate or config.video:
+        evaluate = (make_eval_c if config.physics == "c" else make_eval)(env, config, goal)
     if start < config.iterations:
         log(f"fine-tuning iterations {start + 1}..{config.iterations} ({config.rrf.variant}, "
             f"{config.rrf.num_rollouts} rollouts x {config.rrf.num_steps} steps); the first chunk compiles unless cached "

@@ -9,14 +9,25 @@ the same keys. The physics is C MuJoCo's, not MJX's: the two engines agree to ~1
 (tests/test_env.py), but a closed-loop policy can amplify small differences, so the two evaluations of one policy
 agree statistically, not world by world.
 
+The same host stepping makes training rollouts: `hierarchical_rollout_c` returns the `rollout.Rollout` that
+`rollout.hierarchical_rollout` makes in MJX (sampled actions, log-probabilities, subgoals, rewards and metrics
+scored by `KitchenEnv.reward_and_metrics`, the same key use), for `rrf.make_rrf(...).update`: relay fine-tuning
+with C MuJoCo physics on a CPU (`experiments.rpl --physics c`). `CWorlds` steps the B worlds on a thread pool
+(`mj_step` releases the GIL), one slice of worlds per thread, so the result does not depend on the thread count.
+
 Usage:
   act = jax.jit(policy_step(hierarchical=True, high_period=30))
   metrics = evaluate_c(act, params, env.mj_model, goals, num_rollouts=10)
+  worlds, sample = CWorlds(env.mj_model, 100), jax.jit(sample_step(high_period=30))
+  ro = hierarchical_rollout_c(env, worlds, sample, params, key, goals, 280, 30)   # goals: Goal [100]
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
+from typing import Any
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +38,7 @@ from rpl_jax import goals as G
 from rpl_jax.env_mjx import QVEL_LIMIT
 from rpl_jax.kitchen_c import CKitchen
 from rpl_jax.networks import HierarchicalParams, PolicyParams, policy_apply
-from rpl_jax.rollout import score_worlds
+from rpl_jax.rollout import Rollout, _hierarchical_act, _valid_mask, score_worlds
 
 # act(params, states [B, S], goals [B, G], t [], subgoals [B, G]) -> (actions [B, A], subgoals [B, G])
 ActFn = Callable[..., tuple[jax.Array, jax.Array]]
@@ -64,6 +75,173 @@ def policy_step(hierarchical: bool = True, high_period: int = 30) -> ActFn:
     return act
 
 
+class CWorlds:
+    """B C MuJoCo kitchens (`kitchen_c.CKitchen`: the env's control law and observation noise) stepped together.
+
+    Args:
+      model: the kitchen MjModel (`KitchenEnv.mj_model`).
+      num_worlds: B.
+      robot_noise_ratio, object_noise_ratio: observation noise (the env's defaults).
+      num_threads: threads stepping the worlds (0: one per CPU core); each steps a fixed slice of worlds.
+    """
+
+    def __init__(self, model: mujoco.MjModel, num_worlds: int, robot_noise_ratio: float = 0.01,
+                 object_noise_ratio: float = 0.0005, num_threads: int = 0):
+        if num_worlds < 1:
+            raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
+        self.worlds = [CKitchen(model, robot_noise_ratio, object_noise_ratio) for _ in range(num_worlds)]
+        n = max(1, min(num_threads or os.cpu_count() or 1, num_worlds))
+        self._slices = np.array_split(np.arange(num_worlds), n)
+        self._pool = ThreadPoolExecutor(n) if n > 1 else None
+        self.ok = np.ones(num_worlds, bool)
+        self.states = np.zeros((num_worlds, G.STATE_SIZE), np.float32)
+
+    def __len__(self) -> int:
+        return len(self.worlds)
+
+    def reset(self, seeds: np.ndarray) -> np.ndarray:
+        """Every world to the reference initial state, world i's noise generator seeded with seeds[i].
+        Returns the observed states [B, S]."""
+        for w, seed in zip(self.worlds, seeds, strict=True):
+            w.rng = np.random.default_rng(int(seed))
+            w.reset()
+        self.ok[:] = True
+        self.states = np.stack([w.observe() for w in self.worlds]).astype(np.float32)
+        return self.states.copy()
+
+    def _step_slice(self, idx: np.ndarray, actions: np.ndarray) -> None:
+        for i in idx:
+            if not self.ok[i]:
+                continue  # a diverged world stays frozen at its last good state, as in KitchenEnv
+            w = self.worlds[i]
+            qpos, qvel, obs = w.data.qpos.copy(), w.data.qvel.copy(), self.states[i].copy()
+            warned = _bad_value_warnings(w.data)
+            self.states[i] = w.step(actions[i])
+            # C MuJoCo zeroes a bad control and resets the data on a bad acceleration (with a warning) rather than
+            # propagate NaN; KitchenEnv marks such a world invalid, so the count of those warnings is checked too.
+            if (_bad_value_warnings(w.data) > warned or not np.isfinite(w.data.qpos).all()
+                    or np.abs(w.data.qvel).max() >= QVEL_LIMIT):
+                self.ok[i] = False
+                w.data.qpos[:], w.data.qvel[:], self.states[i] = qpos, qvel, obs
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """actions [B, A] -> (observed states [B, S], true qpos [B, S], ok [B] bool: physics still valid)."""
+        actions = np.asarray(actions, np.float64)
+        if self._pool is None:
+            self._step_slice(self._slices[0], actions)
+        else:
+            list(self._pool.map(lambda idx: self._step_slice(idx, actions), self._slices))
+        qpos = np.stack([w.data.qpos[:G.STATE_SIZE] for w in self.worlds])
+        return self.states.copy(), qpos, self.ok.copy()
+
+
+def sample_step(high_period: int = 30) -> Callable[..., tuple[jax.Array, ...]]:
+    """One sampling step of the relay policy on a batch, with `rollout.hierarchical_rollout`'s key use (one
+    step key split over the B worlds, then high/low as `networks.hierarchical_act`). Pure; jit it once.
+
+    Returns:
+      sample(params, key, states [B, S], goals [B, G], t [] int32, subgoals [B, G]) ->
+        (actions [B, A], subgoals [B, G], log_probs [B], high_log_probs [B]).
+    """
+    def sample(params, key, states, goals, t, subgoals):
+        act = jax.vmap(_hierarchical_act(params, high_period, False), in_axes=(0, 0, 0, None, 0))
+        return act(jax.random.split(key, states.shape[0]), states, goals, t, subgoals)
+
+    return sample
+
+
+def _scorer(env: Any):
+    """Jitted [T, B] scoring of true qpos with env.reward_and_metrics, memoised per env."""
+    fn = _SCORERS.get(env)
+    if fn is None:
+        def score(qpos, goal_states, elements):
+            goal = G.Goal(state=goal_states, elements=elements)
+            per_world = jax.vmap(env.reward_and_metrics)
+            r, m = jax.vmap(lambda q: per_world(q, goal))(qpos)
+            return r, m["success"], m["step_completion"]
+
+        fn = _SCORERS[env] = jax.jit(score)
+    return fn
+
+
+_SCORERS: dict[Any, Any] = {}
+
+
+def hierarchical_rollout_c(
+    env: Any,
+    worlds: CWorlds,
+    sample: Callable[..., tuple[jax.Array, ...]],
+    params: HierarchicalParams,
+    key: jax.Array,
+    goal: G.Goal,
+    num_steps: int = 280,
+    high_period: int = 30,
+) -> Rollout:
+    """`rollout.hierarchical_rollout` (sampled actions) with the worlds stepped by C MuJoCo.
+
+    Keys as the MJX rollout uses them: (reset, steps) = split(key); the reset key seeds each world's
+    observation noise, step t's key drives both levels' samples. Done after the env's episode_length steps or
+    when a world's physics diverges (it then stays frozen, marked invalid), as in KitchenEnv.
+
+    Args:
+      env: the `KitchenEnv` whose mj_model the worlds step and whose reward_and_metrics scores them (eps,
+        reward kind, episode_length).
+      worlds: `CWorlds` of B worlds.
+      sample: `sample_step(high_period)`, jitted by the caller.
+      params: `HierarchicalParams`.
+      key: PRNG key.
+      goal: `Goal` with a leading [B] axis.
+      num_steps: T.
+      high_period: H, as `sample` was built with (it only fills `Rollout.high_steps`).
+
+    Returns:
+      `Rollout` of T steps and B worlds (jax arrays).
+    """
+    b = len(worlds)
+    goal_states = jnp.asarray(goal.state, jnp.float32)
+    if goal_states.shape[0] != b:
+        raise ValueError(f"goal has {goal_states.shape[0]} worlds, worlds has {b}")
+    k_reset, k_steps = jax.random.split(key)
+    seeds = np.asarray(jax.random.randint(k_reset, (b,), 0, np.iinfo(np.int32).max))
+    states = np.empty((num_steps + 1, b, G.STATE_SIZE), np.float32)
+    qpos = np.empty((num_steps + 1, b, G.STATE_SIZE), np.float32)
+    ok = np.empty((num_steps, b), bool)
+    out: dict[str, list] = {"actions": [], "subgoals": [], "log_probs": [], "high_log_probs": []}
+    states[0] = worlds.reset(seeds)
+    qpos[0] = np.stack([w.data.qpos[:G.STATE_SIZE] for w in worlds.worlds])
+    subgoal = jnp.zeros_like(goal_states)  # ignored at t = 0 (a high step)
+    for t, k in enumerate(jax.random.split(k_steps, num_steps)):
+        action, subgoal, logp, high_logp = sample(params, k, jnp.asarray(states[t]), goal_states, jnp.int32(t),
+                                                  subgoal)
+        for name, v in zip(out, (action, subgoal, logp, high_logp), strict=True):
+            out[name].append(v)
+        states[t + 1], qpos[t + 1], ok[t] = worlds.step(np.asarray(action))
+    reward, success, completion = _scorer(env)(jnp.asarray(qpos), goal_states, jnp.asarray(goal.elements))
+    invalid = jnp.asarray(~ok, jnp.float32)  # cumulative: a world never recovers
+    truncation = (jnp.arange(1, num_steps + 1) >= env.config.episode_length).astype(jnp.float32)[:, None]
+    dones = jnp.maximum(truncation, invalid)
+    # A world that diverged at step t scores its frozen state from then on, as KitchenEnv's metrics do; the
+    # env's reward of the diverging step itself is 0.
+    first_bad = invalid * (1.0 - jnp.concatenate([jnp.zeros((1, b)), invalid[:-1]], axis=0))
+    stack = lambda name: jnp.stack(out[name])  # noqa: E731
+    return Rollout(
+        states=jnp.asarray(states),
+        goals=goal_states,
+        actions=stack("actions"),
+        subgoals=stack("subgoals"),
+        high_steps=(jnp.arange(num_steps) % high_period == 0).astype(jnp.float32),
+        rewards=reward[1:] * (1.0 - first_bad),
+        dones=dones,
+        valid=_valid_mask(dones),
+        success=success[1:],
+        step_completion=completion[1:],
+        invalid=invalid,
+        initial_completion=completion[0],
+        log_probs=stack("log_probs"),
+        high_log_probs=stack("high_log_probs"),
+    )
+
+
 def evaluate_c(
     act: ActFn,
     params: HierarchicalParams | PolicyParams,
@@ -75,7 +253,9 @@ def evaluate_c(
     robot_noise_ratio: float = 0.01,
     object_noise_ratio: float = 0.0005,
     eps: float = G.BONUS_THRESH,
-) -> dict[str, np.ndarray]:
+    num_threads: int = 0,
+    first_states: bool = False,
+) -> dict[str, np.ndarray] | tuple[dict[str, np.ndarray], np.ndarray]:
     """K goals x R rollouts of `act` in C MuJoCo, scored as `rollout.evaluate` scores them.
 
     Args:
@@ -88,41 +268,33 @@ def evaluate_c(
       seed: seeds world i's observation noise with (seed, i).
       robot_noise_ratio, object_noise_ratio: observation noise (the env's defaults).
       eps: element completion threshold.
+      num_threads: threads stepping the worlds (`CWorlds`; 0: one per core); the result does not depend on it.
+      first_states: also return world 0's observed states [T + 1, S] (for a video).
 
     Returns:
       `rollout.evaluate`'s keys as numpy: per goal [K] "eval/success", "eval/success_ever",
-      "eval/step_completion", "eval/step_completion_std", "eval/invalid", and the scalars "eval/mean_...".
+      "eval/step_completion", "eval/step_completion_std", "eval/invalid", and the scalars "eval/mean_...";
+      with first_states, (those metrics, states [T + 1, S]).
     """
     goal_states = np.repeat(np.asarray(goals.state, np.float32), num_rollouts, axis=0)  # [B, S]
     elements = np.repeat(np.asarray(goals.elements, np.float32), num_rollouts, axis=0)  # [B, 7]
     k, b = goals.state.shape[0], goal_states.shape[0]
-    worlds = [CKitchen(model, robot_noise_ratio, object_noise_ratio, seed=int(np.random.SeedSequence(
-        [seed, i]).generate_state(1)[0])) for i in range(b)]
-    states = np.stack([w.observe() for w in worlds]).astype(np.float32)
+    worlds = CWorlds(model, b, robot_noise_ratio, object_noise_ratio, num_threads)
+    states = worlds.reset([np.random.SeedSequence([seed, i]).generate_state(1)[0] for i in range(b)])
     subgoals = np.zeros_like(goal_states)
-    ok = np.ones(b, bool)
     success, valid, completion = (np.zeros((num_steps, b), np.float32) for _ in range(3))
     invalid = np.zeros((num_steps, b), np.float32)
+    first = [states[0]]
     for t in range(num_steps):
         actions, subgoals = act(params, states, goal_states, np.int32(t), subgoals)
         actions, subgoals = np.asarray(actions), np.asarray(subgoals)
-        for i, w in enumerate(worlds):
-            if not ok[i]:
-                continue  # a diverged world stays frozen at its last good state, as in KitchenEnv
-            qpos, qvel, obs = w.data.qpos.copy(), w.data.qvel.copy(), states[i].copy()
-            warned = _bad_value_warnings(w.data)
-            states[i] = w.step(actions[i])
-            # C MuJoCo zeroes a bad control and resets the data on a bad acceleration (with a warning) rather than
-            # propagate NaN; KitchenEnv marks such a world invalid, so the count of those warnings is checked too.
-            if (_bad_value_warnings(w.data) > warned or not np.isfinite(w.data.qpos).all()
-                    or np.abs(w.data.qvel).max() >= QVEL_LIMIT):
-                ok[i] = False
-                w.data.qpos[:], w.data.qvel[:], states[i] = qpos, qvel, obs
-        qpos = np.stack([w.data.qpos[:G.STATE_SIZE] for w in worlds])
+        states, qpos, ok = worlds.step(actions)
+        first.append(states[0])
         done = np.asarray(G.element_goal_distances(jnp.asarray(qpos))) < eps  # [B, 7]
         completion[t] = (done * elements).sum(axis=1)
         success[t] = completion[t] >= np.maximum(elements.sum(axis=1), 1.0)
         invalid[t] = ~ok
         valid[t] = 1.0 if t == 0 else 1.0 - invalid[t - 1]  # steps up to and including the first done
     metrics = score_worlds(success, valid, completion, invalid, k, num_rollouts)
-    return {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}
+    metrics = {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}
+    return (metrics, np.stack(first)) if first_states else metrics

@@ -134,7 +134,7 @@ class KitchenEnv:
         data = mjx.forward(self.mjx_model, data)
         rng, k_obs = jax.random.split(rng)
         obs_state, robot = self._observe(k_obs, data.qpos)
-        reward, metrics = self._reward_and_metrics(data.qpos, goal)
+        reward, metrics = self.reward_and_metrics(data.qpos, goal)
         metrics["invalid"] = jnp.zeros((), jnp.float32)
         info = {
             "rng": rng,
@@ -168,7 +168,7 @@ class KitchenEnv:
         rng, k_obs = jax.random.split(state.info["rng"])
         obs_state, robot = self._observe(k_obs, data.qpos)
         goal = G.Goal(state=state.obs["goal"], elements=state.info["goal_elements"])
-        reward, metrics = self._reward_and_metrics(data.qpos, goal)
+        reward, metrics = self.reward_and_metrics(data.qpos, goal)
         invalid = jnp.maximum(state.metrics["invalid"], 1.0 - ok.astype(jnp.float32))
         metrics["invalid"] = invalid
         step = state.info["step"] + 1
@@ -178,7 +178,9 @@ class KitchenEnv:
         return state.replace(data=data, obs={"state": obs_state, "goal": state.obs["goal"]},
                              reward=jnp.where(ok, reward, 0.0), done=done, metrics=metrics, info=info)
 
-    def _reward_and_metrics(self, qpos: jax.Array, goal: G.Goal) -> tuple[jax.Array, dict]:
+    def reward_and_metrics(self, qpos: jax.Array, goal: G.Goal) -> tuple[jax.Array, dict]:
+        """Reward and metrics ("success", "step_completion", "element/...") of true qpos [nq] for one goal
+        (also scores rollouts stepped by C MuJoCo: `c_rollout`)."""
         # Completion is judged on the true qpos (as the reference's compute_reward does), not the noisy observation,
         # and against the fixed element targets, as the reference does: goal.state is only the policy's input and
         # may be any state (goals.play_goal: a play demo's mean final state, whose elements are near, not on, them).

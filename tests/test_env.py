@@ -190,11 +190,11 @@ def test_rewards_and_metrics():
     for reward, expect in [("sparse", (0.0, 0.0, 1.0)), ("elementwise", (0.0, 1.0, 4.0))]:
         env = KitchenEnv.__new__(KitchenEnv)
         env.config = KitchenConfig(reward=reward)
-        got = [float(env._reward_and_metrics(q, goal)[0]) for q in (qpos, partial, done_qpos)]
+        got = [float(env.reward_and_metrics(q, goal)[0]) for q in (qpos, partial, done_qpos)]
         assert got == list(expect), (reward, got)
     env.config = KitchenConfig(reward="euclidean")
-    r0, m0 = env._reward_and_metrics(qpos, goal)
-    r1, m1 = env._reward_and_metrics(done_qpos, goal)
+    r0, m0 = env.reward_and_metrics(qpos, goal)
+    r1, m1 = env.reward_and_metrics(done_qpos, goal)
     assert float(r0) < float(r1) == pytest.approx(0.0, abs=1e-6)
     assert float(m1["step_completion"]) == 4.0 and float(m1["success"]) == 1.0
     assert float(m0["element/bottom_burner"]) == 0.0 and float(m1["element/kettle"]) == 1.0
@@ -210,9 +210,9 @@ def test_success_is_judged_on_the_element_targets_not_the_goal_state():
     for reward in ("sparse", "elementwise", "euclidean"):
         env.config = KitchenConfig(reward=reward)
         for q in (jnp.asarray(G.INIT_QPOS, jnp.float32), qpos.at[22].set(-0.5), qpos):
-            (r0, m0), (r1, m1) = env._reward_and_metrics(q, goal), env._reward_and_metrics(q, other)
+            (r0, m0), (r1, m1) = env.reward_and_metrics(q, goal), env.reward_and_metrics(q, other)
             assert float(r0) == pytest.approx(float(r1)) and float(m0["success"]) == float(m1["success"])
-    assert float(env._reward_and_metrics(qpos, other)[1]["step_completion"]) == 4.0
+    assert float(env.reward_and_metrics(qpos, other)[1]["step_completion"]) == 4.0
 
 
 def test_play_goal_is_the_mean_final_state_of_the_demos_that_did_it():
