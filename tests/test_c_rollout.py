@@ -1,4 +1,5 @@
-"""Tests of the C MuJoCo evaluation: its judgement on a scripted demo, its policy step, its scores' shapes."""
+"""Tests of the C MuJoCo evaluation (its judgement on a scripted demo, its policy step, its scores' shapes) and of
+the C MuJoCo training rollout (`hierarchical_rollout_c`: the Rollout that RRF's update takes)."""
 
 import chex
 import jax
@@ -8,9 +9,11 @@ import pytest
 
 from rpl_jax import goals as G
 from rpl_jax import scripted as S
-from rpl_jax.c_rollout import evaluate_c, policy_step
+from rpl_jax.c_rollout import CWorlds, evaluate_c, hierarchical_rollout_c, policy_step, sample_step
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
-from rpl_jax.networks import PolicyConfig, hierarchical_act, init_hierarchical, init_policy
+from rpl_jax.networks import PolicyConfig, gaussian_log_prob, hierarchical_act, init_hierarchical, init_policy, \
+    policy_apply
+from rpl_jax.rrf import RRFConfig, make_rrf
 
 SEQ = G.SEQUENCES[15]  # top burner, bottom burner, light switch, slide cabinet
 
@@ -97,3 +100,84 @@ def test_a_diverging_world_is_frozen_and_marked_invalid(model):
     m = evaluate_c(act, None, model, goals, num_rollouts=2, num_steps=5)
     np.testing.assert_allclose(m["eval/invalid"], [0.5])
     assert m["eval/mean_invalid"] == pytest.approx(0.5)
+
+
+def _c_rollout(env, params, key, num_worlds=3, num_steps=7, high_period=3, num_threads=2):
+    worlds = CWorlds(env.mj_model, num_worlds, num_threads=num_threads)
+    goals = G.stack_goals([G.make_goal(G.PAPER_GOAL_A)] * num_worlds)
+    sample = jax.jit(sample_step(high_period))
+    return hierarchical_rollout_c(env, worlds, sample, params, key, goals, num_steps, high_period)
+
+
+def test_c_training_rollout_is_a_consistent_rollout():
+    env = KitchenEnv(KitchenConfig(episode_length=7))
+    params = init_hierarchical(jax.random.PRNGKey(4), PolicyConfig(hidden=(16, 16)))
+    ro = _c_rollout(env, params, jax.random.PRNGKey(5))
+    t, b = 7, 3
+    chex.assert_shape([ro.states], (t + 1, b, 30))
+    chex.assert_shape([ro.actions], (t, b, 9))
+    chex.assert_shape([ro.subgoals], (t, b, 30))
+    chex.assert_shape([ro.rewards, ro.dones, ro.valid, ro.success, ro.step_completion, ro.invalid, ro.log_probs,
+                       ro.high_log_probs], (t, b))
+    np.testing.assert_array_equal(ro.high_steps, [1, 0, 0, 1, 0, 0, 1])
+    # The subgoal is held between high steps; the log-probabilities are those of the recorded samples.
+    np.testing.assert_array_equal(ro.subgoals[1], ro.subgoals[0])
+    assert not np.allclose(ro.subgoals[3], ro.subgoals[0])
+    low = jax.vmap(jax.vmap(lambda s, g, a: gaussian_log_prob(*policy_apply(params.low, s, g), a)))
+    np.testing.assert_allclose(ro.log_probs, low(ro.states[:-1], ro.subgoals, ro.actions), rtol=1e-4, atol=1e-4)
+    high = jax.vmap(jax.vmap(lambda s, g, x: gaussian_log_prob(*policy_apply(params.high, s, g), x),
+                             in_axes=(0, 0, 0)))
+    goal_b = jnp.broadcast_to(ro.goals, (t, b, 30))
+    expected_high = high(ro.states[:-1], goal_b, ro.subgoals) * ro.high_steps[:, None]
+    np.testing.assert_allclose(ro.high_log_probs, expected_high, rtol=1e-4, atol=1e-4)
+    # The robot moved (states are observations of real physics), nothing diverged, done at the episode's end.
+    assert np.abs(np.asarray(ro.states[-1, :, :9] - ro.states[0, :, :9])).max() > 1e-3
+    np.testing.assert_array_equal(ro.invalid, 0.0)
+    np.testing.assert_array_equal(ro.dones[:-1], 0.0)
+    np.testing.assert_array_equal(ro.dones[-1], 1.0)
+    np.testing.assert_array_equal(ro.valid, 1.0)
+    np.testing.assert_array_equal(ro.initial_completion, 0.0)  # the reference start has no element done
+    np.testing.assert_array_equal(ro.rewards, ro.success)  # the env's sparse reward
+    # Same key: the same rollout, whatever the thread count; another key: other samples.
+    again = _c_rollout(env, params, jax.random.PRNGKey(5), num_threads=1)
+    chex.assert_trees_all_equal(ro, again)
+    other = _c_rollout(env, params, jax.random.PRNGKey(6))
+    assert not np.allclose(other.actions, ro.actions)
+
+
+def test_rrf_update_trains_on_a_c_rollout():
+    env = KitchenEnv(KitchenConfig(episode_length=6))
+    params = init_hierarchical(jax.random.PRNGKey(4), PolicyConfig(hidden=(16, 16)))
+    config = RRFConfig(variant="npg", num_rollouts=3, num_steps=6, high_period=3, low_reward="euclidean")
+    init, _, update = make_rrf(env, config, G.make_goal(G.PAPER_GOAL_A))
+    state = init(jax.random.PRNGKey(0), params)
+    ro = _c_rollout(env, params, jax.random.PRNGKey(7), num_steps=6)
+    new, metrics = jax.jit(update)(state, ro, jax.random.PRNGKey(8))
+    assert int(new.iteration) == 1 and float(metrics["npg/kl"]) > 0.0
+    assert np.isfinite(float(metrics["rrf/low_return"])) and float(metrics["rrf/low_return"]) < 0.0
+    moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), new.params.low, state.params.low)
+    assert max(jax.tree.leaves(moved)) > 0.0
+    chex.assert_trees_all_equal(new.params.high, state.params.high)  # finetune="low"
+
+
+def test_c_training_rollout_marks_a_diverging_world(monkeypatch):
+    env = KitchenEnv(KitchenConfig(episode_length=5))
+    params = init_hierarchical(jax.random.PRNGKey(4), PolicyConfig(hidden=(16, 16)))
+    worlds = CWorlds(env.mj_model, 2, num_threads=1)
+    step = worlds.step
+    calls = []
+
+    def bad_step(actions):  # world 1's third action is NaN
+        actions = np.array(actions)
+        if len(calls) == 2:
+            actions[1] = np.nan
+        calls.append(1)
+        return step(actions)
+
+    monkeypatch.setattr(worlds, "step", bad_step)
+    goals = G.stack_goals([G.make_goal(G.PAPER_GOAL_A)] * 2)
+    ro = hierarchical_rollout_c(env, worlds, jax.jit(sample_step(3)), params, jax.random.PRNGKey(0), goals, 5, 3)
+    np.testing.assert_array_equal(ro.invalid[:, 1], [0, 0, 1, 1, 1])
+    np.testing.assert_array_equal(ro.invalid[:, 0], 0)
+    np.testing.assert_array_equal(ro.valid[:, 1], [1, 1, 1, 0, 0])  # up to and including the first done
+    np.testing.assert_array_equal(ro.states[3:, 1], np.broadcast_to(ro.states[2, 1], (3, 30)))  # frozen
