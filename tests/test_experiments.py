@@ -218,6 +218,8 @@ _VALID_ELEMENTS = ("microwave", "kettle", "light switch", "slide cabinet")
     (["--ril-checkpoint=/nonexistent/ckpt"], ("--ril-checkpoint", "no checkpoint")),
     (["--data.goal-state=bogus"], ("--data.goal-state", "play", "init")),
     (["--ril.lr-schedule=bogus"], ("lr_schedule", "cosine", "constant")),
+    (["--physics=gpu"], ("--physics", "mjx", "c")),
+    (["--physics-threads=-1"], ("--physics-threads", ">= 0")),
 ])
 def test_rpl_bad_input_fails_fast_in_one_line(args, expected, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(rpl, "main", lambda config: pytest.fail(f"{args} reached main"))
@@ -538,6 +540,32 @@ def test_stop_then_resume_is_bit_for_bit(full_run, resumed_run):
     assert len((resumed_run["dir"] / "metrics.jsonl").read_text().splitlines()) == 3
     summary = json.loads((resumed_run["dir"] / "summary.json").read_text())
     assert summary["final_eval"] == full_run["summary"]["final_eval"] and summary["video"] is None
+
+
+def test_c_physics_run_stops_and_resumes_bit_for_bit(work):
+    # The CPU route of experiments.rpl: rollouts and evaluations in C MuJoCo, the update jitted. A run stopped
+    # after one iteration (on one thread) and resumed (on all cores) ends where the uninterrupted run ends.
+    base = work["base"] + ["--physics=c", "--no-video"]
+    full_dir, part_dir = work["root"] / "c_full", work["root"] / "c_part"
+    full, _, seconds = run_in_process(rpl.cli, base + [f"--run-dir={full_dir}"])
+    print(f"C-physics run: {seconds:.0f}s")
+    stopped, _, _ = run_in_process(rpl.cli, base + [f"--run-dir={part_dir}", "--stop-after=1", "--physics-threads=1"])
+    assert stopped == {"stopped_at": 1}
+    resumed, out, _ = run_in_process(rpl.cli, base + [f"--run-dir={part_dir}", "--resume"])
+    assert "at iteration 1" in out
+    assert full["config"]["physics"] == "c" and full["final_eval"] == resumed["final_eval"]
+    assert tree_leaves_equal(common.load_policy(full_dir / "checkpoints")[0],
+                             common.load_policy(part_dir / "checkpoints")[0])
+    step = f"{2:012d}"
+    assert tree_leaves_equal(raw_train_state(full_dir / "checkpoints" / step),
+                             raw_train_state(part_dir / "checkpoints" / step))
+    rows = metric_rows(full_dir / "metrics.jsonl")
+    assert rows == metric_rows(part_dir / "metrics.jsonl")
+    assert [r["iteration"] for r in rows] == [0, 1, 2] and rows[1]["npg/kl"] > 0.0
+    assert "eval/mean_success" in rows[0] and "eval/mean_success" in rows[2]
+    # The fine-tuned policy moved away from the RIL initialisation.
+    ril = common.load_policy(Path(full["ril_init"]) / "checkpoints")[0]
+    assert not tree_leaves_equal(ril.low, common.load_policy(full_dir / "checkpoints")[0].low)
 
 
 # ------------------------------------------------------------------------------------------- Table 1
