@@ -16,6 +16,12 @@ Pipeline (paper Sec. 4, Algorithm 1):
    video of the first evaluation rollout when a MuJoCo GL backend works (skipped with a one-line message
    otherwise); evaluations and the video share one compiled program.
 
+`--physics c` (the CPU path): every iteration's rollouts and every evaluation step the same MjModel in C MuJoCo on
+the host's cores (`c_rollout`), the policy samples through one jitted step and `make_rrf(...).update` is jitted:
+no MJX program is compiled, and a paper-size iteration takes ~15 s on 2 cores. Keys are used as in the MJX path,
+and checkpoints, --resume (bit-for-bit) and the outputs are the same; the physics engine differs (float64 C
+MuJoCo), so the two paths' numbers agree statistically, not bit for bit.
+
 Compiles: the RRF chunk and the evaluation are the only MJX programs (1-3 minutes each on a CPU). They are
 memoised per configuration within a process and kept in JAX's persistent compilation cache under
 `<data.cache_dir>/jax`, so a --resume or a rerun with another seed loads them instead of recompiling.

@@ -25,7 +25,8 @@ T-step episode is terminal for both levels (a fixed-horizon task; the values see
 Rewards are computed on observed states (what the policy sees; the kitchen's observation noise is < 1e-3
 on the robot), the env's own reward is used only by high_reward="env".
 
-`make_rrf(env, config, goal)` returns pure `init` and `train_iteration`; nothing is jitted here. The goal is
+`make_rrf(env, config, goal)` returns pure `init`, `train_iteration` and `update` (steps 2-4 on a given `Rollout`,
+e.g. one stepped by C MuJoCo on a CPU: `c_rollout.hierarchical_rollout_c`); nothing is jitted here. The goal is
 part of `RRFState`, so `jax.vmap(train_iteration)` over stacked states trains K goals at once.
 """
 
