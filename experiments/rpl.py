@@ -16,7 +16,8 @@ Pipeline (paper Sec. 4, Algorithm 1):
    video of the first evaluation rollout when a MuJoCo GL backend works (skipped with a one-line message
    otherwise); evaluations and the video share one compiled program.
 
-`--physics c` (the CPU path): every iteration's rollouts and every evaluation step the same MjModel in C MuJoCo on
+`--physics c` (the CPU path; `auto`, the default, picks it when JAX runs on a CPU and MJX on a GPU or TPU): every
+iteration's rollouts and every evaluation step the same MjModel in C MuJoCo on
 the host's cores (`c_rollout`), the policy samples through one jitted step and `make_rrf(...).update` is jitted:
 no MJX program is compiled, and a paper-size iteration takes ~15 s on 2 cores. Keys are used as in the MJX path,
 and checkpoints, --resume (bit-for-bit) and the outputs are the same; the physics engine differs (float64 C
@@ -53,7 +54,7 @@ from flax import struct
 
 from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
 from experiments.finetune_config import FineTuneConfig
-from experiments.imitation import DataConfig, load_relay_data, make_goals, train_imitation
+from experiments.imitation import DataConfig, load_relay_data, make_goals, resolve_eval_physics, train_imitation
 from rpl_jax import c_rollout
 from rpl_jax import goals as G
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
@@ -63,7 +64,7 @@ from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf, restored_state, stored_st
 # Settings that do not change a run's result; a resumed run must agree on all the others.
 _VOLATILE = ("resume", "progress", "video", "stop_after", "keep_checkpoints", "iterations", "run_dir",
              "physics_threads")
-PHYSICS = ("mjx", "c")
+PHYSICS = ("auto", "mjx", "c")
 _VOLATILE_DATA = ("cache_dir",)
 
 
@@ -81,7 +82,8 @@ class RPLConfig(FineTuneConfig):
       video: render a rollout of the final policy (needs a MuJoCo GL backend).
       physics: "mjx": rollouts and evaluations in KitchenEnv, the whole iteration one jitted program (the GPU
         path); "c": the same MjModel stepped by C MuJoCo on this machine's CPU cores (`c_rollout`), the
-        update jitted (the CPU path: about as fast per iteration on 2 cores as MJX on one H100).
+        update jitted (the CPU path: half an H100's MJX speed on 2 cores); "auto": "mjx" when JAX runs on a
+        GPU or TPU, "c" on a CPU (the run's fingerprint and summary hold the resolved choice).
       physics_threads: threads stepping the C MuJoCo worlds (0: one per core; results do not depend on it).
       env: kitchen environment (its episode_length must cover the RRF path length).
       rrf: fine-tuning settings; its flags have no prefix (--variant, --num-rollouts, --delta, --gamma, ...).
@@ -91,7 +93,7 @@ class RPLConfig(FineTuneConfig):
     eval_every: int = 0
     evaluate: bool = True
     video: bool = True
-    physics: str = "mjx"
+    physics: str = "auto"
     physics_threads: int = 0
     env: KitchenConfig = KitchenConfig(episode_length=60)  # noqa: RUF009 (frozen)
     rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(  # noqa: RUF009
@@ -132,7 +134,17 @@ def fingerprint(config: RPLConfig) -> str:
     fields = {k: v for k, v in common.to_jsonable(config).items() if k not in _VOLATILE}
     fields["data"] = {k: v for k, v in fields["data"].items() if k not in _VOLATILE_DATA}
     fields["goal"] = list(G.parse_goal(config.goal))
+    # The resolved engine ("auto" must not let a resume on another backend switch engines); left out for MJX, so
+    # that runs from before --physics existed keep their fingerprint.
+    fields["physics"] = physics_of(config)
+    if fields["physics"] == "mjx":
+        del fields["physics"]
     return common.config_hash(fields)
+
+
+def physics_of(config: RPLConfig) -> str:
+    """The engine a run uses: --physics, with "auto" resolved for this process's JAX backend."""
+    return resolve_eval_physics(config.physics)
 
 
 def validate(config: RPLConfig) -> None:
@@ -343,7 +355,8 @@ def main(config: RPLConfig) -> dict:
     ril_params, ril_source = ril_initialisation(config, relay, version, log=log)
 
     env = common.kitchen_env(config.env)
-    if config.physics == "c":
+    physics = physics_of(config)
+    if physics == "c":
         init, chunk = host_rrf(env, config.rrf, config.iters_per_chunk, config.physics_threads)
     else:
         init, chunk = compiled_rrf(env, config.rrf, config.iters_per_chunk)
@@ -363,13 +376,14 @@ def main(config: RPLConfig) -> dict:
         metrics_path.unlink(missing_ok=True)
     else:
         common.truncate_metrics(metrics_path, start, key="iteration")
-    meta = {"goal": list(goal_names), "variant": config.rrf.variant, "fingerprint": fingerprint(config),
+    meta = {"goal": list(goal_names), "variant": config.rrf.variant, "physics": physics,
+            "fingerprint": fingerprint(config),
             "data_version": version, "ril_init": ril_source, "config": common.to_jsonable(config)}
     common.write_json(run_dir / "config.json", {**meta, "command": common.command_line()})
 
     evaluate = None
     if config.evaluate or config.video:
-        evaluate = (make_eval_c if config.physics == "c" else make_eval)(env, config, goal)
+        evaluate = (make_eval_c if physics == "c" else make_eval)(env, config, goal)
     if start < config.iterations:
         log(f"fine-tuning iterations {start + 1}..{config.iterations} ({config.rrf.variant}, "
             f"{config.rrf.num_rollouts} rollouts x {config.rrf.num_steps} steps); the first chunk compiles unless cached "

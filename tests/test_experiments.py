@@ -149,7 +149,7 @@ def work(tmp_path_factory) -> dict:
     # every iteration (and the final one).
     base = ["--goal=microwave,kettle,light,slider", f"--data.dataset={dataset}", f"--data.cache-dir={cache}",
             f"--num-steps={STEPS}", f"--env.episode-length={STEPS}", "--ril-steps=20", "--ril-chunk-steps=20",
-            "--iterations=2", "--eval-every=1", "--eval-rollouts=2", "--seed=3", "--no-progress"]
+            "--iterations=2", "--eval-every=1", "--eval-rollouts=2", "--seed=3", "--no-progress", "--physics=mjx"]
     return {"root": root, "dataset": dataset, "cache": cache, "base": base}
 
 
@@ -218,7 +218,7 @@ _VALID_ELEMENTS = ("microwave", "kettle", "light switch", "slide cabinet")
     (["--ril-checkpoint=/nonexistent/ckpt"], ("--ril-checkpoint", "no checkpoint")),
     (["--data.goal-state=bogus"], ("--data.goal-state", "play", "init")),
     (["--ril.lr-schedule=bogus"], ("lr_schedule", "cosine", "constant")),
-    (["--physics=gpu"], ("--physics", "mjx", "c")),
+    (["--physics=gpu"], ("--physics", "auto", "mjx", "c")),
     (["--physics-threads=-1"], ("--physics-threads", ">= 0")),
 ])
 def test_rpl_bad_input_fails_fast_in_one_line(args, expected, tmp_path, capsys, monkeypatch):
@@ -544,16 +544,18 @@ def test_stop_then_resume_is_bit_for_bit(full_run, resumed_run):
 
 def test_c_physics_run_stops_and_resumes_bit_for_bit(work):
     # The CPU route of experiments.rpl: rollouts and evaluations in C MuJoCo, the update jitted. A run stopped
-    # after one iteration (on one thread) and resumed (on all cores) ends where the uninterrupted run ends.
-    base = work["base"] + ["--physics=c", "--no-video"]
+    # after one iteration (--physics c, one thread) and resumed (the default --physics auto, which is "c" on a CPU,
+    # all cores) ends where the uninterrupted run (auto) ends.
+    base = [a for a in work["base"] if a != "--physics=mjx"] + ["--no-video"]
     full_dir, part_dir = work["root"] / "c_full", work["root"] / "c_part"
     full, _, seconds = run_in_process(rpl.cli, base + [f"--run-dir={full_dir}"])
     print(f"C-physics run: {seconds:.0f}s")
-    stopped, _, _ = run_in_process(rpl.cli, base + [f"--run-dir={part_dir}", "--stop-after=1", "--physics-threads=1"])
+    stopped, _, _ = run_in_process(rpl.cli, base + [f"--run-dir={part_dir}", "--stop-after=1", "--physics-threads=1",
+                                                    "--physics=c"])
     assert stopped == {"stopped_at": 1}
     resumed, out, _ = run_in_process(rpl.cli, base + [f"--run-dir={part_dir}", "--resume"])
     assert "at iteration 1" in out
-    assert full["config"]["physics"] == "c" and full["final_eval"] == resumed["final_eval"]
+    assert full["physics"] == "c" and full["final_eval"] == resumed["final_eval"]
     assert tree_leaves_equal(common.load_policy(full_dir / "checkpoints")[0],
                              common.load_policy(part_dir / "checkpoints")[0])
     step = f"{2:012d}"
