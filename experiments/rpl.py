@@ -17,9 +17,9 @@ Pipeline (paper Sec. 4, Algorithm 1):
    otherwise); evaluations and the video share one compiled program.
 
 `--physics c` (the CPU path; `auto`, the default, picks it when JAX runs on a CPU and MJX on a GPU or TPU): every
-iteration's rollouts and every evaluation step the same MjModel in C MuJoCo on
-the host's cores (`c_rollout`), the policy samples through one jitted step and `make_rrf(...).update` is jitted:
-no MJX program is compiled, and a paper-size iteration takes ~15 s on 2 cores. Keys are used as in the MJX path,
+iteration's rollouts and every evaluation step the same MjModel in C MuJoCo on the host's cores (`c_rollout`), the
+policy samples through one jitted step and `make_rrf(...).update` is jitted: no MJX program is compiled, and a
+paper-size iteration takes ~15 s on 2 cores. Keys are used as in the MJX path,
 and checkpoints, --resume (bit-for-bit) and the outputs are the same; the physics engine differs (float64 C
 MuJoCo), so the two paths' numbers agree statistically, not bit for bit.
 
