@@ -385,9 +385,11 @@ def main(config: RPLConfig) -> dict:
     if config.evaluate or config.video:
         evaluate = (make_eval_c if physics == "c" else make_eval)(env, config, goal)
     if start < config.iterations:
+        where = ("C MuJoCo rollouts on the host, the update compiles in the first chunk" if physics == "c" else
+                 f"MJX; the first chunk compiles unless cached (minutes on a CPU"
+                 f"{'; cached in ' + jit_cache if jit_cache else ''})")
         log(f"fine-tuning iterations {start + 1}..{config.iterations} ({config.rrf.variant}, "
-            f"{config.rrf.num_rollouts} rollouts x {config.rrf.num_steps} steps); the first chunk compiles unless cached "
-            f"(minutes on a CPU{'; cached in ' + jit_cache if jit_cache else ''})")
+            f"{config.rrf.num_rollouts} rollouts x {config.rrf.num_steps} steps; {where})")
     bar = common.Progress(config.iterations, desc=f"rpl {config.rrf.variant}", initial=start,
                           disable=not config.progress)
     if config.evaluate and config.eval_every and start == 0:
