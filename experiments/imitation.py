@@ -250,7 +250,8 @@ def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,
         return c_rollout.evaluate_c(_compiled_c_step(hierarchical), params, env.mj_model, goals, num_rollouts,
                                     env.config.episode_length, seed=seed,
                                     robot_noise_ratio=env.config.robot_noise_ratio,
-                                    object_noise_ratio=env.config.object_noise_ratio, eps=env.config.eps)
+                                    object_noise_ratio=env.config.object_noise_ratio, eps=env.config.eps,
+                                    reset_noise=env.config.reset_noise)
     fn = common.make_evaluator(env, num_rollouts, env.config.episode_length, hierarchical=hierarchical)
     metrics, _ = fn(params, key, goals)
     return {k: np.asarray(v, np.float64) for k, v in jax.device_get(metrics).items()}

@@ -233,7 +233,7 @@ def host_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int, num_t
     b, t_len, h = rrf_config.num_rollouts, rrf_config.num_steps, rrf_config.high_period
     sample = jax.jit(c_rollout.sample_step(h))
     worlds = c_rollout.CWorlds(env.mj_model, b, env.config.robot_noise_ratio, env.config.object_noise_ratio,
-                               num_threads)
+                               num_threads, env.config.reset_noise)
 
     def chunk(ds: DriverState):
         state, key, metrics = ds.rrf, ds.key, []
@@ -293,7 +293,8 @@ def make_eval_c(env: KitchenEnv, config: RPLConfig, goal: G.Goal):
         metrics, states = c_rollout.evaluate_c(
             act, params, env.mj_model, goals, config.eval_rollouts, config.rrf.num_steps, seed=seed,
             robot_noise_ratio=env.config.robot_noise_ratio, object_noise_ratio=env.config.object_noise_ratio,
-            eps=env.config.eps, num_threads=config.physics_threads, first_states=True)
+            eps=env.config.eps, num_threads=config.physics_threads, first_states=True,
+            reset_noise=env.config.reset_noise)
         keep = {k: v for k, v in metrics.items() if k.startswith("eval/mean_") or k == "eval/std_step_completion"}
         return keep, states  # [T + 1, S], as make_eval returns them (for the video)
 

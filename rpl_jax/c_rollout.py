@@ -83,12 +83,15 @@ class CWorlds:
       num_worlds: B.
       robot_noise_ratio, object_noise_ratio: observation noise (the env's defaults).
       num_threads: threads stepping the worlds (0: one per CPU core); each steps a fixed slice of worlds.
+      reset_noise: uniform noise amplitude (rad) on the 7 arm joints' initial qpos (`KitchenConfig.reset_noise`),
+        drawn from each world's own generator at `reset`.
     """
 
     def __init__(self, model: mujoco.MjModel, num_worlds: int, robot_noise_ratio: float = 0.01,
-                 object_noise_ratio: float = 0.0005, num_threads: int = 0):
+                 object_noise_ratio: float = 0.0005, num_threads: int = 0, reset_noise: float = 0.0):
         if num_worlds < 1:
             raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
+        self.reset_noise = reset_noise
         self.worlds = [CKitchen(model, robot_noise_ratio, object_noise_ratio) for _ in range(num_worlds)]
         n = max(1, min(num_threads or os.cpu_count() or 1, num_worlds))
         self._slices = np.array_split(np.arange(num_worlds), n)
@@ -104,7 +107,11 @@ class CWorlds:
         Returns the observed states [B, S]."""
         for w, seed in zip(self.worlds, seeds, strict=True):
             w.rng = np.random.default_rng(int(seed))
-            w.reset()
+            qpos = None
+            if self.reset_noise > 0:  # as KitchenEnv.reset; the default start draws nothing
+                qpos = np.array(G.INIT_QPOS, np.float64)
+                qpos[:7] += self.reset_noise * w.rng.uniform(-1.0, 1.0, 7)
+            w.reset(qpos)
         self.ok[:] = True
         self.states = np.stack([w.observe() for w in self.worlds]).astype(np.float32)
         return self.states.copy()
@@ -255,6 +262,7 @@ def evaluate_c(
     eps: float = G.BONUS_THRESH,
     num_threads: int = 0,
     first_states: bool = False,
+    reset_noise: float = 0.0,
 ) -> dict[str, np.ndarray] | tuple[dict[str, np.ndarray], np.ndarray]:
     """K goals x R rollouts of `act` in C MuJoCo, scored as `rollout.evaluate` scores them.
 
@@ -270,6 +278,7 @@ def evaluate_c(
       eps: element completion threshold.
       num_threads: threads stepping the worlds (`CWorlds`; 0: one per core); the result does not depend on it.
       first_states: also return world 0's observed states [T + 1, S] (for a video).
+      reset_noise: arm noise at reset (`KitchenConfig.reset_noise`; 0: the fixed start).
 
     Returns:
       `rollout.evaluate`'s keys as numpy: per goal [K] "eval/success", "eval/success_ever",
@@ -279,7 +288,7 @@ def evaluate_c(
     goal_states = np.repeat(np.asarray(goals.state, np.float32), num_rollouts, axis=0)  # [B, S]
     elements = np.repeat(np.asarray(goals.elements, np.float32), num_rollouts, axis=0)  # [B, 7]
     k, b = goals.state.shape[0], goal_states.shape[0]
-    worlds = CWorlds(model, b, robot_noise_ratio, object_noise_ratio, num_threads)
+    worlds = CWorlds(model, b, robot_noise_ratio, object_noise_ratio, num_threads, reset_noise)
     states = worlds.reset([np.random.SeedSequence([seed, i]).generate_state(1)[0] for i in range(b)])
     subgoals = np.zeros_like(goal_states)
     success, valid, completion = (np.zeros((num_steps, b), np.float32) for _ in range(3))

@@ -47,6 +47,10 @@ class KitchenConfig:
       episode_length: steps per episode (the paper's path length, 22.4 s).
       robot_noise_ratio: reference default 0.01 (x 0.1 rad amplitude); 0 for noiseless.
       object_noise_ratio: reference default 0.0005 on object qpos observations.
+      reset_noise: amplitude (rad) of uniform noise on the 7 arm joints' initial qpos (0, the default: the
+        reference's fixed start; FrankaKitchen-v1 has no reset noise). A perturbed start tells a policy that
+        closes the loop from one that replays (open-loop replay of a play demo is all but certain to succeed
+        from the fixed start: BENCHMARKS.md).
     """
 
     model: kitchen_model.KitchenModelConfig = kitchen_model.KitchenModelConfig()
@@ -56,12 +60,15 @@ class KitchenConfig:
     episode_length: int = 280
     robot_noise_ratio: float = 0.01
     object_noise_ratio: float = 0.0005
+    reset_noise: float = 0.0
 
     def __post_init__(self):
         if self.reward not in REWARDS:
             raise ValueError(f"reward must be one of {list(REWARDS)}, got {self.reward!r}")
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+        if not self.reset_noise >= 0:
+            raise ValueError(f"reset_noise must be >= 0, got {self.reset_noise}")
         G.parse_goal(self.goal)
 
 
@@ -127,10 +134,16 @@ class KitchenEnv:
         return jnp.concatenate([robot, objects]), robot
 
     def reset(self, rng: jax.Array, goal: G.Goal | None = None) -> State:
-        """Reference initial state (qvel 0, no reset noise). `goal` defaults to the config's compound goal."""
+        """Reference initial state (qvel 0), the arm perturbed by `reset_noise` if set. `goal` defaults to the
+        config's compound goal."""
         goal = self.default_goal if goal is None else goal
         data = mjx.make_data(self.mjx_model)
-        data = data.replace(qpos=self._init_qpos, qvel=jnp.zeros_like(data.qvel), ctrl=self._init_qpos[:9])
+        qpos = self._init_qpos
+        if self.config.reset_noise > 0:  # static: the default start draws nothing, so its key stream is unchanged
+            rng, k_reset = jax.random.split(rng)
+            qpos = qpos.at[:7].add(self.config.reset_noise * jax.random.uniform(k_reset, (7,), minval=-1.0,
+                                                                              maxval=1.0))
+        data = data.replace(qpos=qpos, qvel=jnp.zeros_like(data.qvel), ctrl=qpos[:9])
         data = mjx.forward(self.mjx_model, data)
         rng, k_obs = jax.random.split(rng)
         obs_state, robot = self._observe(k_obs, data.qpos)

@@ -262,3 +262,30 @@ def test_goal_parsing():
     assert goal.state.shape == (30,) and float(goal.elements.sum()) == 1.0
     np.testing.assert_allclose(goal.state[23:30], G.ELEMENT_GOALS["kettle"], atol=1e-6)
     assert len(G.SEQUENCES) == 23 and len(G.EVAL_GOALS) == 17 and len(set(G.SEQUENCES)) == 23
+
+
+def test_reset_noise_perturbs_the_arm_only():
+    with pytest.raises(ValueError, match="reset_noise"):
+        KitchenConfig(reset_noise=-0.1)
+    env = KitchenEnv(KitchenConfig(reset_noise=0.1, robot_noise_ratio=0.0, object_noise_ratio=0.0))
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 3))
+    qpos, init = np.asarray(states.data.qpos), np.asarray(G.INIT_QPOS, np.float32)
+    arm = qpos[:, :7] - init[:7]
+    assert np.abs(arm).max() <= 0.1 + 1e-6 and np.abs(arm).min(axis=1).max() > 0.0
+    assert not np.allclose(arm[0], arm[1])  # each key its own start
+    # The rest as at the fixed start (the kettle's quaternion, normalised by the forward pass, alike in every world).
+    np.testing.assert_allclose(qpos[:, 7:26], np.broadcast_to(init[7:26], (3, 19)), atol=1e-6)
+    np.testing.assert_allclose(qpos[:, 26:], np.broadcast_to(qpos[0, 26:], (3, 4)), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(states.data.ctrl), qpos[:, :9], atol=1e-6)  # the target starts there
+    np.testing.assert_allclose(np.asarray(states.obs["state"]), qpos, atol=1e-6)
+    # C MuJoCo worlds draw the same kind of start from their own generators, reproducibly.
+    from rpl_jax.c_rollout import CWorlds
+
+    worlds = CWorlds(env.mj_model, 2, 0.0, 0.0, num_threads=1, reset_noise=0.1)
+    a = worlds.reset([1, 2])
+    b = CWorlds(env.mj_model, 2, 0.0, 0.0, num_threads=1, reset_noise=0.1).reset([1, 2])
+    np.testing.assert_array_equal(a, b)
+    assert 0.0 < np.abs(a[:, :7] - init[:7]).max() <= 0.1 + 1e-6
+    fixed = CWorlds(env.mj_model, 1, 0.0, 0.0, num_threads=1).reset([1])
+    np.testing.assert_allclose(a[:, 7:], np.broadcast_to(fixed[0, 7:], (2, 23)), atol=1e-6)
+    np.testing.assert_allclose(fixed[0, :26], init[:26], atol=1e-6)
