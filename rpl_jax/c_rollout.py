@@ -24,6 +24,7 @@ Usage:
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable
 from typing import Any
@@ -157,21 +158,16 @@ def sample_step(high_period: int = 30) -> Callable[..., tuple[jax.Array, ...]]:
     return sample
 
 
+@functools.lru_cache(maxsize=8)
 def _scorer(env: Any):
-    """Jitted [T, B] scoring of true qpos with env.reward_and_metrics, memoised per env."""
-    fn = _SCORERS.get(env)
-    if fn is None:
-        def score(qpos, goal_states, elements):
-            goal = G.Goal(state=goal_states, elements=elements)
-            per_world = jax.vmap(env.reward_and_metrics)
-            r, m = jax.vmap(lambda q: per_world(q, goal))(qpos)
-            return r, m["success"], m["step_completion"]
+    """Jitted [T, B] scoring of true qpos with env.reward_and_metrics, one program per env."""
+    def score(qpos, goal_states, elements):
+        goal = G.Goal(state=goal_states, elements=elements)
+        per_world = jax.vmap(env.reward_and_metrics)
+        r, m = jax.vmap(lambda q: per_world(q, goal))(qpos)
+        return r, m["success"], m["step_completion"]
 
-        fn = _SCORERS[env] = jax.jit(score)
-    return fn
-
-
-_SCORERS: dict[Any, Any] = {}
+    return jax.jit(score)
 
 
 def hierarchical_rollout_c(
@@ -230,12 +226,12 @@ def hierarchical_rollout_c(
     # A world that diverged at step t scores its frozen state from then on, as KitchenEnv's metrics do; the
     # env's reward of the diverging step itself is 0.
     first_bad = invalid * (1.0 - jnp.concatenate([jnp.zeros((1, b)), invalid[:-1]], axis=0))
-    stack = lambda name: jnp.stack(out[name])  # noqa: E731
+    stacked = {name: jnp.stack(v) for name, v in out.items()}
     return Rollout(
         states=jnp.asarray(states),
         goals=goal_states,
-        actions=stack("actions"),
-        subgoals=stack("subgoals"),
+        actions=stacked["actions"],
+        subgoals=stacked["subgoals"],
         high_steps=(jnp.arange(num_steps) % high_period == 0).astype(jnp.float32),
         rewards=reward[1:] * (1.0 - first_bad),
         dones=dones,
@@ -244,8 +240,8 @@ def hierarchical_rollout_c(
         step_completion=completion[1:],
         invalid=invalid,
         initial_completion=completion[0],
-        log_probs=stack("log_probs"),
-        high_log_probs=stack("high_log_probs"),
+        log_probs=stacked["log_probs"],
+        high_log_probs=stacked["high_log_probs"],
     )
 
 
