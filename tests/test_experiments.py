@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import common, imitation, rpl
+from experiments import common, evaluate, imitation, rpl
 from rpl_jax import goals as G
 from rpl_jax import play_data
 from rpl_jax.networks import HierarchicalParams, PolicyConfig, PolicyParams, init_hierarchical, init_policy
@@ -582,6 +582,63 @@ def test_imitation_evaluated_in_c_mujoco(work, tmp_path):
     assert report["info"]["eval_physics"] == "c" and report["info"]["goal_state"] == "play"
     assert "C MuJoCo" in (tmp_path / "out" / "table1.md").read_text()
     assert 0.0 <= report["ours"]["gcbc"]["step_completion"] <= 4.0
+
+
+def test_evaluate_checkpoint_in_c_mujoco(full_run, tmp_path):
+    """experiments.evaluate from the RPL run's checkpoint alone (goal, data and env from its meta), in C MuJoCo:
+    two start-noise levels x two seeds, repeatable, and each (level, seed) is `imitation.evaluate_policy` with
+    that seed's key."""
+    out = tmp_path / "ev.json"
+    args = [str(full_run["dir"] / "checkpoints"), "--physics=c", "--eval-rollouts=2", "--seeds=2",
+            f"--num-steps={STEPS}", "--reset-noise", "0", "0.1", "--seed=5"]
+    result, stdout, _ = run_in_process(evaluate.cli, args + [f"--out={out}"])
+    assert json.loads(out.read_text())["rows"] == result["rows"] and "reset noise 0.1 rad" in stdout
+    assert result["goal"] == list(G.PAPER_GOAL_A) and result["iteration"] == 2 and result["physics"] == "c"
+    assert [r["reset_noise"] for r in result["rows"]] == [0.0, 0.1]
+    assert [[s["seed"] for s in r["per_seed"]] for r in result["rows"]] == [[5, 6], [5, 6]]
+
+    def numbers(res):
+        return [(s["success"], s["step_completion"]) for r in res["rows"] for s in r["per_seed"]]
+
+    again, _, _ = run_in_process(evaluate.cli, args)
+    assert numbers(again) == numbers(result)
+    params, meta = common.load_policy(full_run["dir"] / "checkpoints")
+    play = play_data.load_play_data(meta["config"]["data"]["dataset"])
+    goals = imitation.make_goals([G.PAPER_GOAL_A], play, "play")
+    for row in result["rows"]:
+        env = common.kitchen_env(dataclasses.replace(evaluate.run_env_config(meta), episode_length=STEPS,
+                                                     reset_noise=row["reset_noise"]))
+        for s, got in enumerate(row["per_seed"]):
+            ev = imitation.evaluate_policy(env, params, jax.random.fold_in(jax.random.PRNGKey(5), s), goals, 2, "c")
+            assert got["success"] == 100.0 * float(ev["eval/mean_success"])
+            assert got["step_completion"] == float(ev["eval/mean_step_completion"])
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--physics=gpu"], ("--physics", "auto", "mjx", "c")),
+    (["--reset-noise", "-0.1"], ("--reset-noise", ">= 0")),
+    (["--seeds=0"], ("--seeds", ">= 1")),
+    (["--goal=kettle,bogus"], ("bogus", "kettle")),
+    (["--out=."], ("--out", "folder")),
+])
+def test_evaluate_bad_input_fails_fast_in_one_line(full_run, args, expected, capsys, monkeypatch):
+    monkeypatch.setattr(evaluate, "main", lambda config: pytest.fail(f"{args} reached main"))
+    compiles = _COMPILES[0]
+    with pytest.raises(SystemExit) as err:
+        evaluate.cli([str(full_run["dir"] / "checkpoints")] + args)
+    assert err.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    for word in expected:
+        assert word in lines[0], (word, lines[0])
+    assert _COMPILES[0] == compiles
+
+
+def test_evaluate_missing_checkpoint_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit) as err:
+        evaluate.cli([str(tmp_path / "nothing")])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert err.value.code == 2 and len(lines) == 1 and "neither a checkpoint" in lines[0], lines
 
 
 def test_imitation_table(imitation_run):

@@ -1,0 +1,146 @@
+"""Evaluate a saved policy on its compound goal: several evaluation seeds and start-noise levels, in MJX or in
+C MuJoCo, from a checkpoint alone.
+
+    python -m experiments.evaluate runs/rpl/microwave-kettle-light_switch-slide_cabinet_iril_seed0/checkpoints \
+        --seeds 3 --reset-noise 0 0.1 --physics c --out results/eval.json
+
+The checkpoint (a run's checkpoint folder, or one `{step:012d}/` checkpoint) holds the policy and, for runs of
+experiments.rpl / compare / rpl_all, the goal and the data settings that make the goal state; --goal and
+--dataset override them. Each (noise level, seed) pair is `eval_rollouts` worlds with the policy means, scored
+as the training runs' evaluations (`experiments.imitation.evaluate_policy`). Use it to check that a policy
+trained in one engine works in the other (`--physics`), and how it copes with starts away from the fixed one
+(`--reset-noise`: uniform noise of that many radians on the arm joints at reset).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import tyro
+
+from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
+from experiments.imitation import DataConfig, evaluate_policy, make_goals, resolve_eval_physics
+from rpl_jax import goals as G
+from rpl_jax.env_mjx import KitchenConfig
+from rpl_jax.kitchen_model import KitchenModelConfig
+
+PHYSICS = ("auto", "mjx", "c")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateConfig:
+    """Attributes:
+      checkpoint: a run's checkpoint folder (its newest checkpoint is used) or one checkpoint.
+      goal: compound goal (comma-separated element names); empty: the one stored with the checkpoint.
+      dataset: play data for the goal state (`DataConfig.goal_state`); empty: the checkpoint's run's.
+      physics: "mjx" (KitchenEnv), "c" (C MuJoCo on the host's cores), "auto" (mjx on a GPU/TPU, c on a CPU).
+      eval_rollouts: worlds per (noise level, seed).
+      seeds: evaluation seeds per noise level (observation noise, and the start noise when there is some).
+      seed: the first evaluation seed.
+      reset_noise: arm-joint noise levels at reset, radians (0: the fixed start of FrankaKitchen-v1).
+      num_steps: control steps per episode (280: the paper's).
+      out: write the results as JSON here (nothing written if empty).
+    """
+
+    checkpoint: Annotated[str, tyro.conf.Positional]
+    goal: str = ""
+    dataset: str = ""
+    physics: str = "auto"
+    eval_rollouts: int = 100
+    seeds: int = 3
+    seed: int = 0
+    reset_noise: tuple[float, ...] = (0.0,)
+    num_steps: int = 280
+    out: str = ""
+
+
+def validate(config: EvaluateConfig) -> None:
+    req = common.require
+    req(config.physics in PHYSICS, f"--physics must be one of {', '.join(PHYSICS)}, got {config.physics!r}")
+    req(config.eval_rollouts >= 1, f"--eval-rollouts must be >= 1, got {config.eval_rollouts}")
+    req(config.seeds >= 1, f"--seeds must be >= 1, got {config.seeds}")
+    req(config.num_steps >= 1, f"--num-steps must be >= 1, got {config.num_steps}")
+    req(bool(config.reset_noise) and all(r >= 0 for r in config.reset_noise),
+        f"--reset-noise needs one or more levels >= 0, got {list(config.reset_noise)}")
+    if common.checkpoint_meta(config.checkpoint) is None:
+        raise FileNotFoundError(f"{config.checkpoint}: neither a checkpoint nor a folder of checkpoints")
+    _, meta = common.checkpoint_meta(config.checkpoint)
+    req(bool(config.goal or meta.get("goal")),
+        f"{config.checkpoint} stores no goal (an imitation checkpoint?): pass --goal")
+    G.parse_goal(config.goal or ",".join(meta["goal"]))
+    if config.out:
+        req(not Path(config.out).is_dir(), f"--out {config.out} is a folder; give a .json file path")
+
+
+def _fields(cls, stored: dict) -> dict:
+    """The entries of a stored dataclass (JSON) that `cls` still has: older runs' configs lack newer fields."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    return {k: v for k, v in stored.items() if k in names}
+
+
+def run_env_config(meta: dict) -> KitchenConfig:
+    """The KitchenConfig the checkpoint's run trained in (the defaults where it stores none)."""
+    stored = dict(meta.get("config", {}).get("env", {}))
+    model = KitchenModelConfig(**_fields(KitchenModelConfig, stored.pop("model", {})))
+    return KitchenConfig(model=model, **_fields(KitchenConfig, stored))
+
+
+def main(config: EvaluateConfig) -> dict[str, Any]:
+    validate(config)
+    import jax
+    import numpy as np
+
+    params, meta = common.load_policy(config.checkpoint)
+    stored = meta.get("config", {})
+    data = DataConfig(**_fields(DataConfig, stored.get("data", {})))
+    if config.dataset:
+        data = dataclasses.replace(data, dataset=config.dataset)
+    goal_names = G.parse_goal(config.goal or ",".join(meta["goal"]))
+    play, source = common.load_or_generate_play_data(data.dataset or None, data.num_demos, data.data_seed,
+                                                     data.cache_dir, physics=data.physics)
+    goals = make_goals([goal_names], play, data.goal_state)
+    physics = resolve_eval_physics(config.physics)
+    base_env = run_env_config(meta)
+    print(f"{config.checkpoint} (iteration {meta.get('iteration', '?')}, trained with "
+          f"{meta.get('physics', 'mjx')} physics) on {', '.join(goal_names)}: {physics} physics, "
+          f"{config.eval_rollouts} rollouts x {config.seeds} seeds")
+    rows = []
+    for noise in config.reset_noise:
+        env = common.kitchen_env(dataclasses.replace(base_env, episode_length=config.num_steps,
+                                                     reset_noise=float(noise)))
+        per_seed = []
+        for s in range(config.seeds):
+            t0 = time.time()
+            ev = evaluate_policy(env, params, jax.random.fold_in(jax.random.PRNGKey(config.seed), s), goals,
+                                 config.eval_rollouts, physics)
+            per_seed.append({"seed": config.seed + s, "success": 100.0 * float(ev["eval/mean_success"]),
+                             "step_completion": float(ev["eval/mean_step_completion"]),
+                             "seconds": time.time() - t0})
+        succ = np.array([r["success"] for r in per_seed])
+        comp = np.array([r["step_completion"] for r in per_seed])
+        row = {"reset_noise": float(noise), "success_mean": float(succ.mean()), "success_std": float(succ.std()),
+               "step_completion_mean": float(comp.mean()), "per_seed": per_seed}
+        rows.append(row)
+        print(f"  reset noise {noise:g} rad: success {row['success_mean']:.1f} +- {row['success_std']:.1f} % "
+              f"(seeds: {', '.join(f'{v:.0f}' for v in succ)}), step completion {comp.mean():.2f} of "
+              f"{len(goal_names)}", flush=True)
+    result = {"checkpoint": str(config.checkpoint), "iteration": meta.get("iteration"),
+              "trained_physics": meta.get("physics", "mjx"), "physics": physics, "goal": list(goal_names),
+              "play_data": source, "eval_rollouts": config.eval_rollouts, "num_steps": config.num_steps,
+              "rows": rows, "command": common.command_line(), "jax_backend": jax.default_backend()}
+    if config.out:
+        common.write_json(Path(config.out), result)
+        print(f"wrote {config.out}")
+    return result
+
+
+def cli(args: list[str] | None = None):
+    return common.run_cli(main, EvaluateConfig, validate, args=args,
+                          description="Evaluate a saved policy on its compound goal.")
+
+
+if __name__ == "__main__":
+    cli()
