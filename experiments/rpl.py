@@ -265,18 +265,26 @@ def make_chunk(train_iteration, num_iterations: int):
     return chunk
 
 
+def _eval_key(config: RPLConfig, iteration: int) -> jax.Array:
+    """The key of the evaluation at `iteration`: a stream of its own, so evaluating never changes the training."""
+    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED), iteration)
+
+
+def _logged(metrics: dict) -> dict:
+    """The scalar evaluation metrics a run logs (the per-goal [K] arrays have K = 1 here)."""
+    return {k: v for k, v in metrics.items() if k.startswith("eval/mean_") or k == "eval/std_step_completion"}
+
+
 def make_eval(env: KitchenEnv, config: RPLConfig, goal: G.Goal):
     """Evaluation of the relay policy on the run's goal (policy means, `eval_rollouts` worlds), one compiled
     program: (params, iteration) -> ("eval/..." scalars, observed states [T + 1, S] of the first rollout, for
-    the video). Its keys come from a stream of their own, so evaluating never changes the training."""
+    the video)."""
     goals = G.stack_goals([goal])
-    eval_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
     fn = common.make_evaluator(env, config.eval_rollouts, config.rrf.num_steps, config.rrf.high_period)
 
     def run(params, iteration: int):
-        metrics, states = fn(params, jax.random.fold_in(eval_key, iteration), goals)
-        keep = {k: v for k, v in metrics.items() if k.startswith("eval/mean_") or k == "eval/std_step_completion"}
-        return keep, states
+        metrics, states = fn(params, _eval_key(config, iteration), goals)
+        return _logged(metrics), states
 
     return run
 
@@ -285,18 +293,16 @@ def make_eval_c(env: KitchenEnv, config: RPLConfig, goal: G.Goal):
     """`make_eval` with the evaluation rollouts stepped by C MuJoCo (`c_rollout.evaluate_c`, policy means), its
     noise seeds drawn from the same separate stream."""
     goals = G.stack_goals([goal])
-    eval_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED)
     act = jax.jit(c_rollout.policy_step(True, config.rrf.high_period))
 
     def run(params, iteration: int):
-        seed = int(jax.random.randint(jax.random.fold_in(eval_key, iteration), (), 0, 2**31 - 1))
+        seed = int(jax.random.randint(_eval_key(config, iteration), (), 0, 2**31 - 1))
         metrics, states = c_rollout.evaluate_c(
             act, params, env.mj_model, goals, config.eval_rollouts, config.rrf.num_steps, seed=seed,
             robot_noise_ratio=env.config.robot_noise_ratio, object_noise_ratio=env.config.object_noise_ratio,
             eps=env.config.eps, num_threads=config.physics_threads, first_states=True,
             reset_noise=env.config.reset_noise)
-        keep = {k: v for k, v in metrics.items() if k.startswith("eval/mean_") or k == "eval/std_step_completion"}
-        return keep, states  # [T + 1, S], as make_eval returns them (for the video)
+        return _logged(metrics), states  # [T + 1, S], as make_eval returns them (for the video)
 
     return run
 

@@ -103,6 +103,20 @@ class CWorlds:
     def __len__(self) -> int:
         return len(self.worlds)
 
+    def close(self) -> None:
+        """Shuts the stepping threads down (also on leaving a `with CWorlds(...) as worlds:` block); the worlds
+        still step afterwards, on the calling thread."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+            self._slices = [np.arange(len(self.worlds))]
+
+    def __enter__(self) -> CWorlds:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def reset(self, seeds: np.ndarray) -> np.ndarray:
         """Every world to the reference initial state, world i's noise generator seeded with seeds[i].
         Returns the observed states [B, S]."""
@@ -284,22 +298,22 @@ def evaluate_c(
     goal_states = np.repeat(np.asarray(goals.state, np.float32), num_rollouts, axis=0)  # [B, S]
     elements = np.repeat(np.asarray(goals.elements, np.float32), num_rollouts, axis=0)  # [B, 7]
     k, b = goals.state.shape[0], goal_states.shape[0]
-    worlds = CWorlds(model, b, robot_noise_ratio, object_noise_ratio, num_threads, reset_noise)
-    states = worlds.reset([np.random.SeedSequence([seed, i]).generate_state(1)[0] for i in range(b)])
-    subgoals = np.zeros_like(goal_states)
     success, valid, completion = (np.zeros((num_steps, b), np.float32) for _ in range(3))
     invalid = np.zeros((num_steps, b), np.float32)
-    first = [states[0]]
-    for t in range(num_steps):
-        actions, subgoals = act(params, states, goal_states, np.int32(t), subgoals)
-        actions, subgoals = np.asarray(actions), np.asarray(subgoals)
-        states, qpos, ok = worlds.step(actions)
-        first.append(states[0])
-        done = np.asarray(G.element_goal_distances(jnp.asarray(qpos))) < eps  # [B, 7]
-        completion[t] = (done * elements).sum(axis=1)
-        success[t] = completion[t] >= np.maximum(elements.sum(axis=1), 1.0)
-        invalid[t] = ~ok
-        valid[t] = 1.0 if t == 0 else 1.0 - invalid[t - 1]  # steps up to and including the first done
+    with CWorlds(model, b, robot_noise_ratio, object_noise_ratio, num_threads, reset_noise) as worlds:
+        states = worlds.reset([np.random.SeedSequence([seed, i]).generate_state(1)[0] for i in range(b)])
+        subgoals = np.zeros_like(goal_states)
+        first = [states[0]]
+        for t in range(num_steps):
+            actions, subgoals = act(params, states, goal_states, np.int32(t), subgoals)
+            actions, subgoals = np.asarray(actions), np.asarray(subgoals)
+            states, qpos, ok = worlds.step(actions)
+            first.append(states[0])
+            done = np.asarray(G.element_goal_distances(jnp.asarray(qpos))) < eps  # [B, 7]
+            completion[t] = (done * elements).sum(axis=1)
+            success[t] = completion[t] >= np.maximum(elements.sum(axis=1), 1.0)
+            invalid[t] = ~ok
+            valid[t] = 1.0 if t == 0 else 1.0 - invalid[t - 1]  # steps up to and including the first done
     metrics = score_worlds(success, valid, completion, invalid, k, num_rollouts)
     metrics = {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}
     return (metrics, np.stack(first)) if first_states else metrics

@@ -109,6 +109,21 @@ def _c_rollout(env, params, key, num_worlds=3, num_steps=7, high_period=3, num_t
     return hierarchical_rollout_c(env, worlds, sample, params, key, goals, num_steps, high_period)
 
 
+def test_worlds_close_stops_the_threads_and_keeps_stepping():
+    env = KitchenEnv(KitchenConfig(episode_length=3))
+    actions = np.random.default_rng(0).uniform(-1, 1, (2, 4, G.ACTION_SIZE))
+    with CWorlds(env.mj_model, 4, num_threads=2) as closed:
+        closed.reset([1, 2, 3, 4])
+        closed.step(actions[0])
+    assert closed._pool is None
+    open_ = CWorlds(env.mj_model, 4, num_threads=2)
+    open_.reset([1, 2, 3, 4])
+    open_.step(actions[0])
+    for a, b in zip(closed.step(actions[1]), open_.step(actions[1]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    open_.close()
+
+
 def test_c_training_rollout_is_a_consistent_rollout():
     env = KitchenEnv(KitchenConfig(episode_length=7))
     params = init_hierarchical(jax.random.PRNGKey(4), PolicyConfig(hidden=(16, 16)))
