@@ -133,6 +133,28 @@ def config_hash(*objs: Any, length: int = 12) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:length]
 
 
+# Config fields added after runs with --resume existed, with the value that reproduces the older behaviour. A
+# fingerprint leaves such a field out while it has that value, so an older run keeps its fingerprint and resumes.
+ADDED_FIELDS: dict[str, Any] = {"env.reset_noise": 0.0}
+
+
+def without_added_defaults(fields: dict) -> dict:
+    """`fields` (a config as JSON) without the `ADDED_FIELDS` entries that hold their old-behaviour value."""
+    out = dict(fields)
+    for dotted, old in ADDED_FIELDS.items():
+        head, _, name = dotted.rpartition(".")
+        parent = out
+        for part in head.split(".") if head else []:
+            if not isinstance(parent.get(part), dict):
+                parent = None
+                break
+            parent[part] = dict(parent[part])  # copy on the way down: the caller's dict stays as it was
+            parent = parent[part]
+        if parent is not None and name in parent and parent[name] == old:
+            del parent[name]
+    return out
+
+
 def command_line() -> str:
     """The command that started this process, as one could retype it."""
     import shlex

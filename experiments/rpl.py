@@ -131,7 +131,8 @@ def run_directory(config: RPLConfig) -> Path:
 
 def fingerprint(config: RPLConfig) -> str:
     """Hash of the settings a resumed run must share with the run it continues."""
-    fields = {k: v for k, v in common.to_jsonable(config).items() if k not in _VOLATILE}
+    fields = {k: v for k, v in common.without_added_defaults(common.to_jsonable(config)).items()
+              if k not in _VOLATILE}
     fields["data"] = {k: v for k, v in fields["data"].items() if k not in _VOLATILE_DATA}
     fields["goal"] = list(G.parse_goal(config.goal))
     # The resolved engine ("auto" must not let a resume on another backend switch engines); left out for MJX, so

@@ -96,7 +96,8 @@ def run_directory(config: RPLAllConfig) -> Path:
 
 
 def fingerprint(config: RPLAllConfig) -> str:
-    fields = {k: v for k, v in common.to_jsonable(config).items() if k not in _VOLATILE}
+    fields = {k: v for k, v in common.without_added_defaults(common.to_jsonable(config)).items()
+              if k not in _VOLATILE}
     fields["goals"] = [list(g) for g in goal_names(config)]
     return common.config_hash(fields)
 

@@ -259,6 +259,19 @@ def test_imitation_bad_input_fails_fast_in_one_line(args, expected, tmp_path, ca
     assert not (tmp_path / "runs").exists() and not (tmp_path / "out").exists()
 
 
+def test_fingerprint_leaves_out_fields_added_at_their_old_value():
+    # A run made before --env.reset-noise existed must still --resume: the field is left out of the fingerprint
+    # while it is 0 (the old fixed start), and counts once it is not.
+    base = rpl.PRESETS["tiny"]
+    fields = common.to_jsonable(base)
+    slim = common.without_added_defaults(fields)
+    assert "reset_noise" in fields["env"] and "reset_noise" not in slim["env"]
+    assert {k: v for k, v in slim["env"].items()} == {k: v for k, v in fields["env"].items() if k != "reset_noise"}
+    noisy = dataclasses.replace(base, env=dataclasses.replace(base.env, reset_noise=0.1))
+    assert "reset_noise" in common.without_added_defaults(common.to_jsonable(noisy))["env"]
+    assert rpl.fingerprint(noisy) != rpl.fingerprint(base)
+
+
 def test_cli_error_subprocess_one_stderr_line(tmp_path):
     """The real command line: exit status 2 and exactly one stderr line, fast (imports included)."""
     proc, seconds = run_cli_subprocess("experiments.rpl", ["--goal=microwave,bogus", f"--run-dir={tmp_path / 'r'}"])
