@@ -4,6 +4,10 @@ C MuJoCo, from a checkpoint alone.
     python -m experiments.evaluate runs/rpl/microwave-kettle-light_switch-slide_cabinet_iril_seed0/checkpoints \
         --seeds 3 --reset-noise 0 0.1 --physics c --out results/eval.json
 
+`nearest` in place of a checkpoint evaluates the nearest-neighbour baseline on --goal instead (open-loop replay
+of the play demo whose end state is nearest the goal, `baselines.nearest_neighbour_actions`), with the same
+seeds and noise: the reference a fine-tuned policy from perturbed starts is measured against.
+
 The checkpoint (a run's checkpoint folder, or one `{step:012d}/` checkpoint) holds the policy and, for runs of
 experiments.rpl / compare / rpl_all, the goal and the data settings that make the goal state; --goal and
 --dataset override them. Each (noise level, seed) pair is `eval_rollouts` worlds with the policy means, scored
@@ -15,27 +19,38 @@ trained in one engine works in the other (`--physics`), and how it copes with st
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from pathlib import Path
 from typing import Annotated, Any
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import tyro
 
 from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
 from experiments.imitation import DataConfig, evaluate_policy, make_goals, resolve_eval_physics
+from rpl_jax import baselines as BL
+from rpl_jax import c_rollout
 from rpl_jax import goals as G
+from rpl_jax.relabel import make_relay_data
+from rpl_jax.rollout import score_worlds
 from rpl_jax.env_mjx import KitchenConfig
 from rpl_jax.kitchen_model import KitchenModelConfig
 
 PHYSICS = ("auto", "mjx", "c")
+NEAREST = "nearest"
 
 
 @dataclasses.dataclass(frozen=True)
 class EvaluateConfig:
     """Attributes:
-      checkpoint: a run's checkpoint folder (its newest checkpoint is used) or one checkpoint.
+      checkpoint: a run's checkpoint folder (its newest checkpoint is used), one checkpoint, or "nearest" (the
+        nearest-neighbour baseline on --goal).
       goal: compound goal (comma-separated element names); empty: the one stored with the checkpoint.
-      dataset: play data for the goal state (`DataConfig.goal_state`); empty: the checkpoint's run's.
+      dataset: play data for the goal state (`DataConfig.goal_state`) and nearest neighbour's demos; empty: the
+        checkpoint's run's (for nearest: scripted play, generated once into the cache).
       physics: "mjx" (KitchenEnv), "c" (C MuJoCo on the host's cores), "auto" (mjx on a GPU/TPU, c on a CPU).
       eval_rollouts: worlds per (noise level, seed).
       seeds: evaluation seeds per noise level (observation noise, and the start noise when there is some).
@@ -65,12 +80,19 @@ def validate(config: EvaluateConfig) -> None:
     req(config.num_steps >= 1, f"--num-steps must be >= 1, got {config.num_steps}")
     req(bool(config.reset_noise) and all(r >= 0 for r in config.reset_noise),
         f"--reset-noise needs one or more levels >= 0, got {list(config.reset_noise)}")
-    if common.checkpoint_meta(config.checkpoint) is None:
-        raise FileNotFoundError(f"{config.checkpoint}: neither a checkpoint nor a folder of checkpoints")
-    _, meta = common.checkpoint_meta(config.checkpoint)
-    req(bool(config.goal or meta.get("goal")),
-        f"{config.checkpoint} stores no goal (an imitation checkpoint?): pass --goal")
-    G.parse_goal(config.goal or ",".join(meta["goal"]))
+    if config.checkpoint == NEAREST:
+        req(bool(config.goal), "nearest neighbour needs --goal (comma-separated element names)")
+        G.parse_goal(config.goal)
+        if config.dataset and not Path(config.dataset).exists():
+            raise FileNotFoundError(f"--dataset {config.dataset} does not exist")
+    else:
+        if common.checkpoint_meta(config.checkpoint) is None:
+            raise FileNotFoundError(f"{config.checkpoint}: neither a checkpoint nor a folder of checkpoints "
+                                    f"(nor '{NEAREST}')")
+        _, meta = common.checkpoint_meta(config.checkpoint)
+        req(bool(config.goal or meta.get("goal")),
+            f"{config.checkpoint} stores no goal (an imitation checkpoint?): pass --goal")
+        G.parse_goal(config.goal or ",".join(meta["goal"]))
     if config.out:
         req(not Path(config.out).is_dir(), f"--out {config.out} is a folder; give a .json file path")
 
@@ -88,12 +110,37 @@ def run_env_config(meta: dict) -> KitchenConfig:
     return KitchenConfig(model=model, **_fields(KitchenConfig, stored))
 
 
+@functools.lru_cache(maxsize=4)
+def _replay_evaluator(env, num_rollouts: int, num_steps: int):
+    """Jitted (actions [T', A], key, goals [1]) -> `rollout.evaluate`'s metrics of open-loop replay in MJX."""
+    def run(actions, key, goals):
+        tiled = jax.tree.map(lambda x: jnp.repeat(x, num_rollouts, axis=0), goals)
+        ro = BL.replay_rollout(env, actions, key, tiled, num_steps)
+        return score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, 1, num_rollouts)
+
+    return jax.jit(run)
+
+
+def evaluate_nearest(env, actions, key, goals: G.Goal, num_rollouts: int, physics: str) -> dict[str, np.ndarray]:
+    """`imitation.evaluate_policy` for open-loop replay of `actions` [T', A] (one goal; the same key use)."""
+    if physics == "c":
+        seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
+        return c_rollout.evaluate_c(c_rollout.replay_act, np.asarray(actions), env.mj_model, goals, num_rollouts,
+                                    env.config.episode_length, seed=seed,
+                                    robot_noise_ratio=env.config.robot_noise_ratio,
+                                    object_noise_ratio=env.config.object_noise_ratio, eps=env.config.eps,
+                                    reset_noise=env.config.reset_noise)
+    metrics = _replay_evaluator(env, num_rollouts, env.config.episode_length)(actions, key, goals)
+    return {k: np.asarray(v, np.float64) for k, v in jax.device_get(metrics).items()}
+
+
 def main(config: EvaluateConfig) -> dict[str, Any]:
     validate(config)
-    import jax
-    import numpy as np
-
-    params, meta = common.load_policy(config.checkpoint)
+    nearest = config.checkpoint == NEAREST
+    if nearest:
+        params, meta = None, {"goal": list(G.parse_goal(config.goal)), "physics": "-", "iteration": None}
+    else:
+        params, meta = common.load_policy(config.checkpoint)
     stored = meta.get("config", {})
     data = DataConfig(**_fields(DataConfig, stored.get("data", {})))
     if config.dataset:
@@ -102,11 +149,18 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
     play, source = common.load_or_generate_play_data(data.dataset or None, data.num_demos, data.data_seed,
                                                      data.cache_dir, physics=data.physics)
     goals = make_goals([goal_names], play, data.goal_state)
+    if nearest:
+        relay = make_relay_data(play.states, play.actions, play.lengths, w_low=data.w_low, w_high=data.w_high)
+        params, demo = BL.nearest_neighbour_actions(relay, jax.tree.map(lambda x: x[0], goals))
+        meta["demo"] = int(demo)
     physics = resolve_eval_physics(config.physics)
     base_env = run_env_config(meta)
-    print(f"{config.checkpoint} (iteration {meta.get('iteration', '?')}, trained with "
-          f"{meta.get('physics', 'mjx')} physics) on {', '.join(goal_names)}: {physics} physics, "
-          f"{config.eval_rollouts} rollouts x {config.seeds} seeds")
+    what = (f"nearest neighbour (demo {meta['demo']} replayed open loop)" if nearest else
+            f"{config.checkpoint} (iteration {meta.get('iteration', '?')}, trained with "
+            f"{meta.get('physics', 'mjx')} physics)")
+    print(f"{what} on {', '.join(goal_names)}: {physics} physics, {config.eval_rollouts} rollouts x "
+          f"{config.seeds} seeds")
+    evaluate = evaluate_nearest if nearest else evaluate_policy
     rows = []
     for noise in config.reset_noise:
         env = common.kitchen_env(dataclasses.replace(base_env, episode_length=config.num_steps,
@@ -114,7 +168,7 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
         per_seed = []
         for s in range(config.seeds):
             t0 = time.time()
-            ev = evaluate_policy(env, params, jax.random.fold_in(jax.random.PRNGKey(config.seed), s), goals,
+            ev = evaluate(env, params, jax.random.fold_in(jax.random.PRNGKey(config.seed), s), goals,
                                  config.eval_rollouts, physics)
             per_seed.append({"seed": config.seed + s, "success": 100.0 * float(ev["eval/mean_success"]),
                              "step_completion": float(ev["eval/mean_step_completion"]),
@@ -127,7 +181,7 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
         print(f"  reset noise {noise:g} rad: success {row['success_mean']:.1f} +- {row['success_std']:.1f} % "
               f"(seeds: {', '.join(f'{v:.0f}' for v in succ)}), step completion {comp.mean():.2f} of "
               f"{len(goal_names)}", flush=True)
-    result = {"checkpoint": str(config.checkpoint), "iteration": meta.get("iteration"),
+    result = {"checkpoint": str(config.checkpoint), "iteration": meta.get("iteration"), "demo": meta.get("demo"),
               "trained_physics": meta.get("physics", "mjx"), "physics": physics, "goal": list(goal_names),
               "play_data": source, "eval_rollouts": config.eval_rollouts, "num_steps": config.num_steps,
               "rows": rows, "command": common.command_line(), "jax_backend": jax.default_backend()}

@@ -76,6 +76,15 @@ def policy_step(hierarchical: bool = True, high_period: int = 30) -> ActFn:
     return act
 
 
+def replay_act(actions: np.ndarray, states: np.ndarray, goals: np.ndarray, t, subgoals: np.ndarray):
+    """Open-loop replay in `evaluate_c`'s act protocol, the parameters being one action sequence [T', A] (zeros
+    from T' on): every world gets actions[t]. C MuJoCo's counterpart of `baselines.replay_rollout` (the
+    nearest-neighbour baseline); numpy, no jit needed."""
+    actions = np.asarray(actions)
+    a = actions[int(t)] if int(t) < len(actions) else np.zeros(actions.shape[1:], actions.dtype)
+    return np.broadcast_to(a, (states.shape[0],) + a.shape), subgoals
+
+
 class CWorlds:
     """B C MuJoCo kitchens (`kitchen_c.CKitchen`: the env's control law and observation noise) stepped together.
 

@@ -39,6 +39,8 @@ import numpy as np
 import pytest
 
 from experiments import common, evaluate, imitation, rpl
+from rpl_jax import baselines as BL
+from rpl_jax import c_rollout
 from rpl_jax import goals as G
 from rpl_jax import play_data
 from rpl_jax.networks import HierarchicalParams, PolicyConfig, PolicyParams, init_hierarchical, init_policy
@@ -627,6 +629,38 @@ def test_evaluate_checkpoint_in_c_mujoco(full_run, tmp_path):
             assert got["step_completion"] == float(ev["eval/mean_step_completion"])
 
 
+def test_evaluate_nearest_neighbour_in_c_mujoco(work):
+    """`nearest` replays the demo whose end state is nearest the goal, open loop: in C MuJoCo the same numbers
+    as stepping that demo's actions by hand in as many worlds (same seed, same noise), and repeatable."""
+    args = ["nearest", "--goal=microwave,kettle,light,slider", f"--dataset={work['dataset']}", "--physics=c",
+            "--eval-rollouts=2", "--seeds=1", f"--num-steps={STEPS}", "--reset-noise", "0.05"]
+    result, stdout, _ = run_in_process(evaluate.cli, args)
+    assert "nearest neighbour (demo" in stdout and result["iteration"] is None
+    play = play_data.load_play_data(work["dataset"])
+    relay = imitation.make_relay_data(play.states, play.actions, play.lengths, w_low=30, w_high=260)
+    goals = imitation.make_goals([G.PAPER_GOAL_A], play, "play")
+    actions, demo = BL.nearest_neighbour_actions(relay, jax.tree.map(lambda x: x[0], goals))
+    assert result["demo"] == int(demo)
+    env = common.kitchen_env(dataclasses.replace(evaluate.run_env_config({}), episode_length=STEPS, reset_noise=0.05))
+    seed = int(jax.random.randint(jax.random.fold_in(jax.random.PRNGKey(0), 0), (), 0, 2**31 - 1))
+    ev = c_rollout.evaluate_c(c_rollout.replay_act, np.asarray(actions), env.mj_model, goals, 2, STEPS, seed=seed,
+                              reset_noise=0.05)
+    got = result["rows"][0]["per_seed"][0]
+    assert got["success"] == 100.0 * float(ev["eval/mean_success"])
+    assert got["step_completion"] == float(ev["eval/mean_step_completion"])
+    again, _, _ = run_in_process(evaluate.cli, args)
+    assert again["rows"][0]["per_seed"][0]["step_completion"] == got["step_completion"]
+
+
+def test_replay_act_steps_through_the_actions_then_zeros():
+    actions = np.arange(6, dtype=np.float32).reshape(3, 2)
+    states, subgoals = np.zeros((4, 30)), np.ones((4, 30))
+    a, sg = c_rollout.replay_act(actions, states, None, 1, subgoals)
+    np.testing.assert_array_equal(a, np.broadcast_to([2.0, 3.0], (4, 2)))
+    assert sg is subgoals
+    np.testing.assert_array_equal(c_rollout.replay_act(actions, states, None, 3, subgoals)[0], np.zeros((4, 2)))
+
+
 @pytest.mark.parametrize("args, expected", [
     (["--physics=gpu"], ("--physics", "auto", "mjx", "c")),
     (["--reset-noise", "-0.1"], ("--reset-noise", ">= 0")),
@@ -645,6 +679,13 @@ def test_evaluate_bad_input_fails_fast_in_one_line(full_run, args, expected, cap
     for word in expected:
         assert word in lines[0], (word, lines[0])
     assert _COMPILES[0] == compiles
+
+
+def test_evaluate_nearest_needs_a_goal_one_line(capsys):
+    with pytest.raises(SystemExit) as err:
+        evaluate.cli(["nearest"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert err.value.code == 2 and len(lines) == 1 and "--goal" in lines[0], lines
 
 
 def test_evaluate_missing_checkpoint_one_line(tmp_path, capsys):
