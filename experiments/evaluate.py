@@ -184,7 +184,8 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
     result = {"checkpoint": str(config.checkpoint), "iteration": meta.get("iteration"), "demo": meta.get("demo"),
               "trained_physics": meta.get("physics", "mjx"), "physics": physics, "goal": list(goal_names),
               "play_data": source, "eval_rollouts": config.eval_rollouts, "num_steps": config.num_steps,
-              "rows": rows, "command": common.command_line(), "jax_backend": jax.default_backend()}
+              "rows": rows, "command": common.command_line(), "commit": common.git_commit(),
+              "jax_backend": jax.default_backend(), "date": time.strftime("%Y-%m-%d")}
     if config.out:
         common.write_json(Path(config.out), result)
         print(f"wrote {config.out}")
