@@ -57,6 +57,7 @@ class EvaluateConfig:
       seed: the first evaluation seed.
       reset_noise: arm-joint noise levels at reset, radians (0: the fixed start of FrankaKitchen-v1).
       num_steps: control steps per episode (280: the paper's).
+      high_period: a relay policy's H, steps per subgoal; 0: the checkpoint's run's (30 where it stores none).
       out: write the results as JSON here (nothing written if empty).
     """
 
@@ -69,6 +70,7 @@ class EvaluateConfig:
     seed: int = 0
     reset_noise: tuple[float, ...] = (0.0,)
     num_steps: int = 280
+    high_period: int = 0
     out: str = ""
 
 
@@ -78,6 +80,7 @@ def validate(config: EvaluateConfig) -> None:
     req(config.eval_rollouts >= 1, f"--eval-rollouts must be >= 1, got {config.eval_rollouts}")
     req(config.seeds >= 1, f"--seeds must be >= 1, got {config.seeds}")
     req(config.num_steps >= 1, f"--num-steps must be >= 1, got {config.num_steps}")
+    req(config.high_period >= 0, f"--high-period must be >= 0 (0: the checkpoint's), got {config.high_period}")
     req(bool(config.reset_noise) and all(r >= 0 for r in config.reset_noise),
         f"--reset-noise needs one or more levels >= 0, got {list(config.reset_noise)}")
     if config.checkpoint == NEAREST:
@@ -160,7 +163,8 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
             f"{meta.get('physics', 'mjx')} physics)")
     print(f"{what} on {', '.join(goal_names)}: {physics} physics, {config.eval_rollouts} rollouts x "
           f"{config.seeds} seeds")
-    evaluate = evaluate_nearest if nearest else evaluate_policy
+    high_period = config.high_period or int(stored.get("rrf", {}).get("high_period", 30))
+    evaluate = evaluate_nearest if nearest else functools.partial(evaluate_policy, high_period=high_period)
     rows = []
     for noise in config.reset_noise:
         env = common.kitchen_env(dataclasses.replace(base_env, episode_length=config.num_steps,
@@ -169,7 +173,7 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
         for s in range(config.seeds):
             t0 = time.time()
             ev = evaluate(env, params, jax.random.fold_in(jax.random.PRNGKey(config.seed), s), goals,
-                                 config.eval_rollouts, physics)
+                          config.eval_rollouts, physics)
             per_seed.append({"seed": config.seed + s, "success": 100.0 * float(ev["eval/mean_success"]),
                              "step_completion": float(ev["eval/mean_step_completion"]),
                              "seconds": time.time() - t0})
@@ -184,6 +188,7 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
     result = {"checkpoint": str(config.checkpoint), "iteration": meta.get("iteration"), "demo": meta.get("demo"),
               "trained_physics": meta.get("physics", "mjx"), "physics": physics, "goal": list(goal_names),
               "play_data": source, "eval_rollouts": config.eval_rollouts, "num_steps": config.num_steps,
+              "high_period": None if nearest else high_period,
               "rows": rows, "command": common.command_line(), "commit": common.git_commit(),
               "jax_backend": jax.default_backend(), "date": time.strftime("%Y-%m-%d")}
     if config.out:

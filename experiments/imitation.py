@@ -233,26 +233,27 @@ def resolve_eval_physics(physics: str) -> str:
     return "c" if jax.default_backend() == "cpu" else "mjx"
 
 
-@functools.lru_cache(maxsize=2)
-def _compiled_c_step(hierarchical: bool):
+@functools.lru_cache(maxsize=4)
+def _compiled_c_step(hierarchical: bool, high_period: int = 30):
     """Jitted `c_rollout.policy_step` of one policy kind, shared by every policy of that kind in the process."""
-    return jax.jit(c_rollout.policy_step(hierarchical))
+    return jax.jit(c_rollout.policy_step(hierarchical, high_period))
 
 
 def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,
-                    num_rollouts: int, physics: str = "mjx") -> dict[str, np.ndarray]:
+                    num_rollouts: int, physics: str = "mjx", high_period: int = 30) -> dict[str, np.ndarray]:
     """`rollout.evaluate`'s metrics over the [K] stacked `goals` (policy means, the env's episode length) on the
     host: "eval/..." arrays. physics "mjx": KitchenEnv (`common.make_evaluator`); "c": `c_rollout.evaluate_c`
-    on env.mj_model with the env's observation noise, seeded from `key`."""
+    on env.mj_model with the env's observation noise, seeded from `key`. high_period: a relay policy's H."""
     hierarchical = common.policy_kind(params) == "hierarchical"
     if physics == "c":
         seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
-        return c_rollout.evaluate_c(_compiled_c_step(hierarchical), params, env.mj_model, goals, num_rollouts,
+        return c_rollout.evaluate_c(_compiled_c_step(hierarchical, high_period), params, env.mj_model, goals,
+                                    num_rollouts,
                                     env.config.episode_length, seed=seed,
                                     robot_noise_ratio=env.config.robot_noise_ratio,
                                     object_noise_ratio=env.config.object_noise_ratio, eps=env.config.eps,
                                     reset_noise=env.config.reset_noise)
-    fn = common.make_evaluator(env, num_rollouts, env.config.episode_length, hierarchical=hierarchical)
+    fn = common.make_evaluator(env, num_rollouts, env.config.episode_length, high_period, hierarchical)
     metrics, _ = fn(params, key, goals)
     return {k: np.asarray(v, np.float64) for k, v in jax.device_get(metrics).items()}
 

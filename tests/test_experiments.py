@@ -611,6 +611,7 @@ def test_evaluate_checkpoint_in_c_mujoco(full_run, tmp_path):
     result, stdout, _ = run_in_process(evaluate.cli, args + [f"--out={out}"])
     assert json.loads(out.read_text())["rows"] == result["rows"] and "reset noise 0.1 rad" in stdout
     assert result["goal"] == list(G.PAPER_GOAL_A) and result["iteration"] == 2 and result["physics"] == "c"
+    assert result["high_period"] == 30  # the run's (rrf.high_period in the checkpoint's config)
     assert [r["reset_noise"] for r in result["rows"]] == [0.0, 0.1]
     assert [[s["seed"] for s in r["per_seed"]] for r in result["rows"]] == [[5, 6], [5, 6]]
 
@@ -629,6 +630,13 @@ def test_evaluate_checkpoint_in_c_mujoco(full_run, tmp_path):
             ev = imitation.evaluate_policy(env, params, jax.random.fold_in(jax.random.PRNGKey(5), s), goals, 2, "c")
             assert got["success"] == 100.0 * float(ev["eval/mean_success"])
             assert got["step_completion"] == float(ev["eval/mean_step_completion"])
+    # --high-period overrides the run's H (as a W_l-ablation checkpoint stores its own).
+    h10, _, _ = run_in_process(evaluate.cli, args[:4] + ["--seeds=1", f"--num-steps={STEPS}", "--seed=5",
+                                                         "--high-period=10"])
+    env = common.kitchen_env(dataclasses.replace(evaluate.run_env_config(meta), episode_length=STEPS))
+    ev = imitation.evaluate_policy(env, params, jax.random.fold_in(jax.random.PRNGKey(5), 0), goals, 2, "c", 10)
+    assert h10["high_period"] == 10
+    assert h10["rows"][0]["per_seed"][0]["step_completion"] == float(ev["eval/mean_step_completion"])
 
 
 def test_evaluate_nearest_neighbour_in_c_mujoco(work):
@@ -667,6 +675,7 @@ def test_replay_act_steps_through_the_actions_then_zeros():
     (["--physics=gpu"], ("--physics", "auto", "mjx", "c")),
     (["--reset-noise", "-0.1"], ("--reset-noise", ">= 0")),
     (["--seeds=0"], ("--seeds", ">= 1")),
+    (["--high-period=-1"], ("--high-period", ">= 0")),
     (["--goal=kettle,bogus"], ("bogus", "kettle")),
     (["--out=."], ("--out", "folder")),
 ])
