@@ -105,6 +105,8 @@ class ImitationConfig:
       eval_physics: "mjx" evaluates in KitchenEnv (`rollout.evaluate`, one jitted call), "c" in the same
         MjModel stepped by C MuJoCo on the host (`c_rollout.evaluate_c`; minutes on a CPU, where MJX takes
         ~1.5 s per batched step), "auto" picks "mjx" on a GPU or TPU and "c" on a CPU.
+      high_period: the relay policies' high-level period H in evaluation; 0: W_l (`--data.w-low`), the
+        paper's H = W_l = 30 (the window ablation of Fig. 6 trains and evaluates RIL at each W_l).
       data: play data and relabelling.
       ril: imitation hyperparameters (its `method` is set per entry of `methods`).
       policy: network shape.
@@ -121,6 +123,7 @@ class ImitationConfig:
     out_dir: str = "results"
     progress: bool = True
     eval_physics: str = "auto"
+    high_period: int = 0
     data: DataConfig = DataConfig()
     ril: RILConfig = RILConfig()
     policy: PolicyConfig = PolicyConfig()
@@ -130,6 +133,11 @@ class ImitationConfig:
 def eval_goal_names(goals: tuple[str, ...]) -> list[tuple[str, ...]]:
     """CLI goals -> canonical element tuples (ValueError naming the valid names on a bad one)."""
     return [G.parse_goal(g) for g in goals] if goals else [tuple(g) for g in G.EVAL_GOALS]
+
+
+def high_period(config: ImitationConfig) -> int:
+    """The relay policies' evaluation period: --high-period, or W_l when it is 0."""
+    return config.high_period or config.data.w_low
 
 
 def validate(config: ImitationConfig) -> None:
@@ -143,6 +151,7 @@ def validate(config: ImitationConfig) -> None:
     common.require(config.eval_rollouts >= 1, f"--eval-rollouts must be >= 1, got {config.eval_rollouts}")
     common.require(config.eval_physics in EVAL_PHYSICS,
                    f"--eval-physics must be one of {list(EVAL_PHYSICS)}, got {config.eval_physics!r}")
+    common.require(config.high_period >= 0, f"--high-period must be >= 0 (0: W_l), got {config.high_period}")
     common.require(config.data.num_demos >= 1, f"--data.num-demos must be >= 1, got {config.data.num_demos}")
     common.require(1 <= config.data.w_low <= config.data.w_high,
                    f"need 1 <= w_low <= w_high, got {config.data.w_low}, {config.data.w_high}")
@@ -290,7 +299,8 @@ def format_table(results: dict[str, dict], info: dict) -> str:
              f"(policy means), episode length {info['episode_length']}; physics "
              f"{PHYSICS_NAMES.get(info.get('eval_physics', 'mjx'))}; policy goal states: "
              f"{GOAL_STATE_NAMES.get(info.get('goal_state', 'init'))}",
-             f"- steps per method: {info['steps']}; seed {info['seed']}",
+             f"- steps per method: {info['steps']}; seed {info['seed']}; W_l {info.get('w_low', 30)}, relay "
+             f"policies' high-level period {info.get('high_period', 30)}",
              f"- data: {info['data_version']} ({info['num_demos']} demos, from {info['data_source']})",
              "- step completion: number of the 4 goal elements done at the episode's last step, mean +- std over "
              "all rollouts of all goals; success: all 4 done at the last step",
@@ -310,7 +320,7 @@ def main(config: ImitationConfig) -> dict:
     key = jax.random.PRNGKey(config.seed)
     info = {"command": common.command_line(), "seed": config.seed, "steps": config.steps,
             "goal_state": config.data.goal_state, "ril_lr_schedule": config.ril.lr_schedule,
-            "eval_physics": eval_physics,
+            "eval_physics": eval_physics, "high_period": high_period(config), "w_low": config.data.w_low,
             "eval_rollouts": config.eval_rollouts, "num_goals": len(goal_names),
             "episode_length": config.env.episode_length, "data_version": version, "data_source": source,
             "num_demos": play.num, "data_seed": config.data.data_seed, "jax_backend": jax.default_backend(),
@@ -326,7 +336,8 @@ def main(config: ImitationConfig) -> dict:
                                        config.chunk_steps, run_dir,
                                        meta={"data_version": version, "seed": config.seed}, progress=config.progress)
         t1 = time.time()
-        per_goal = evaluate_policy(env, params, k_eval, goals, config.eval_rollouts, eval_physics)
+        per_goal = evaluate_policy(env, params, k_eval, goals, config.eval_rollouts, eval_physics,
+                                   high_period(config))
         results[method] = summarize(per_goal) | {"final_train_metrics": last, "train_seconds": t1 - t0,
                                                  "eval_seconds": time.time() - t1}
         per_goal_all[method] = {",".join(g): {k: float(v[j]) for k, v in per_goal.items() if v.ndim == 1}

@@ -252,6 +252,7 @@ def test_rpl_bad_input_fails_fast_in_one_line(args, expected, tmp_path, capsys, 
     (["--preset=bogus"], ("tiny", "paper")),
     (["--steps=0"], ("--steps",)),
     (["--eval-physics=gpu"], ("--eval-physics", "mjx", "c")),
+    (["--high-period=-1"], ("--high-period", "W_l")),
 ])
 def test_imitation_bad_input_fails_fast_in_one_line(args, expected, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(imitation, "main", lambda config: pytest.fail(f"{args} reached main"))
@@ -599,6 +600,26 @@ def test_imitation_evaluated_in_c_mujoco(work, tmp_path):
     assert report["info"]["eval_physics"] == "c" and report["info"]["goal_state"] == "play"
     assert "C MuJoCo" in (tmp_path / "out" / "table1.md").read_text()
     assert 0.0 <= report["ours"]["gcbc"]["step_completion"] <= 4.0
+
+
+def test_imitation_window_sets_the_relay_high_period(work, tmp_path, monkeypatch):
+    # The W_l ablation: RIL relabelled with W_l = 15 is evaluated with H = W_l unless --high-period says otherwise.
+    periods = []
+    evaluate_policy = imitation.evaluate_policy
+
+    def spy(*args):
+        periods.append(args[-1])
+        return evaluate_policy(*args)
+
+    monkeypatch.setattr(imitation, "evaluate_policy", spy)
+    base = ["--preset", "tiny", f"--data.dataset={work['dataset']}", f"--data.cache-dir={work['cache']}",
+            f"--env.episode-length={STEPS}", "--steps=5", "--chunk-steps=5", "--no-progress", "--methods", "ril",
+            "--eval-physics=c", "--data.w-low=15", "--eval-rollouts=1"]
+    for extra, expected in (([], 15), (["--high-period=20"], 20)):
+        out = tmp_path / str(expected)
+        report, _, _ = run_in_process(imitation.cli, base + extra + [f"--out-dir={out}", f"--run-dir={out / 'r'}"])
+        assert periods[-1] == expected and report["info"]["high_period"] == expected
+        assert f"W_l 15, relay policies' high-level period {expected}" in (out / "table1.md").read_text()
 
 
 def test_evaluate_checkpoint_in_c_mujoco(full_run, tmp_path):
