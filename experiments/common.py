@@ -127,6 +127,25 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
+def from_jsonable(cls: type, stored: Mapping[str, Any]) -> Any:
+    """A frozen config dataclass rebuilt from its `to_jsonable` form (a run's stored config): nested configs
+    rebuilt in turn, lists back to tuples where the field's default is one; fields `cls` no longer has are
+    dropped and fields the stored form lacks (added after it was written) keep their defaults."""
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in stored:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        value = stored[f.name]
+        if dataclasses.is_dataclass(default) and isinstance(value, Mapping):
+            value = from_jsonable(type(default), value)
+        elif isinstance(default, tuple) and isinstance(value, list):
+            value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        kwargs[f.name] = value
+    return cls(**kwargs)
+
+
 def config_hash(*objs: Any, length: int = 12) -> str:
     """A short stable hash of configs (dataclasses or JSON-able values), for cache keys."""
     text = json.dumps([to_jsonable(o) for o in objs], sort_keys=True)
@@ -366,9 +385,7 @@ def policy_template(meta: Mapping[str, Any]) -> Any:
     kind = meta.get("kind")
     if kind not in _POLICY_KINDS:
         raise ValueError(f"checkpoint meta has kind {kind!r}; expected one of {list(_POLICY_KINDS)}")
-    fields = dict(meta["policy_config"])
-    fields["hidden"] = tuple(fields["hidden"])
-    config = PolicyConfig(**fields)
+    config = from_jsonable(PolicyConfig, meta["policy_config"])
     init = init_hierarchical if kind == "hierarchical" else init_policy
     return jax.eval_shape(lambda: init(jax.random.PRNGKey(0), config))
 

@@ -30,14 +30,13 @@ import numpy as np
 import tyro
 
 from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
-from experiments.imitation import DataConfig, evaluate_policy, make_goals, resolve_eval_physics
+from experiments.imitation import DataConfig, evaluate_act_c, evaluate_policy, make_goals, resolve_eval_physics
 from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
 from rpl_jax import goals as G
 from rpl_jax.relabel import make_relay_data
 from rpl_jax.rollout import score_worlds
 from rpl_jax.env_mjx import KitchenConfig
-from rpl_jax.kitchen_model import KitchenModelConfig
 
 PHYSICS = ("auto", "mjx", "c")
 NEAREST = "nearest"
@@ -100,17 +99,9 @@ def validate(config: EvaluateConfig) -> None:
         req(not Path(config.out).is_dir(), f"--out {config.out} is a folder; give a .json file path")
 
 
-def _fields(cls, stored: dict) -> dict:
-    """The entries of a stored dataclass (JSON) that `cls` still has: older runs' configs lack newer fields."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    return {k: v for k, v in stored.items() if k in names}
-
-
 def run_env_config(meta: dict) -> KitchenConfig:
     """The KitchenConfig the checkpoint's run trained in (the defaults where it stores none)."""
-    stored = dict(meta.get("config", {}).get("env", {}))
-    model = KitchenModelConfig(**_fields(KitchenModelConfig, stored.pop("model", {})))
-    return KitchenConfig(model=model, **_fields(KitchenConfig, stored))
+    return common.from_jsonable(KitchenConfig, meta.get("config", {}).get("env", {}))
 
 
 @functools.lru_cache(maxsize=4)
@@ -127,12 +118,7 @@ def _replay_evaluator(env, num_rollouts: int, num_steps: int):
 def evaluate_nearest(env, actions, key, goals: G.Goal, num_rollouts: int, physics: str) -> dict[str, np.ndarray]:
     """`imitation.evaluate_policy` for open-loop replay of `actions` [T', A] (one goal; the same key use)."""
     if physics == "c":
-        seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
-        return c_rollout.evaluate_c(c_rollout.replay_act, np.asarray(actions), env.mj_model, goals, num_rollouts,
-                                    env.config.episode_length, seed=seed,
-                                    robot_noise_ratio=env.config.robot_noise_ratio,
-                                    object_noise_ratio=env.config.object_noise_ratio, eps=env.config.eps,
-                                    reset_noise=env.config.reset_noise)
+        return evaluate_act_c(env, c_rollout.replay_act, np.asarray(actions), key, goals, num_rollouts)
     metrics = _replay_evaluator(env, num_rollouts, env.config.episode_length)(actions, key, goals)
     return {k: np.asarray(v, np.float64) for k, v in jax.device_get(metrics).items()}
 
@@ -145,7 +131,7 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
     else:
         params, meta = common.load_policy(config.checkpoint)
     stored = meta.get("config", {})
-    data = DataConfig(**_fields(DataConfig, stored.get("data", {})))
+    data = common.from_jsonable(DataConfig, stored.get("data", {}))
     if config.dataset:
         data = dataclasses.replace(data, dataset=config.dataset)
     goal_names = G.parse_goal(config.goal or ",".join(meta["goal"]))

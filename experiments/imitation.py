@@ -248,6 +248,17 @@ def _compiled_c_step(hierarchical: bool, high_period: int = 30):
     return jax.jit(c_rollout.policy_step(hierarchical, high_period))
 
 
+def evaluate_act_c(env: KitchenEnv, act, policy: Any, key: jax.Array, goals: G.Goal,
+                   num_rollouts: int) -> dict[str, np.ndarray]:
+    """`c_rollout.evaluate_c` of `act` (a policy step or `c_rollout.replay_act`) in env.mj_model with the env's
+    episode length, noise and start perturbation, seeded from `key` as every C evaluation of the drivers is."""
+    seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
+    return c_rollout.evaluate_c(act, policy, env.mj_model, goals, num_rollouts, env.config.episode_length, seed=seed,
+                                robot_noise_ratio=env.config.robot_noise_ratio,
+                                object_noise_ratio=env.config.object_noise_ratio, eps=env.config.eps,
+                                reset_noise=env.config.reset_noise)
+
+
 def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,
                     num_rollouts: int, physics: str = "mjx", high_period: int = 30) -> dict[str, np.ndarray]:
     """`rollout.evaluate`'s metrics over the [K] stacked `goals` (policy means, the env's episode length) on the
@@ -255,13 +266,7 @@ def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,
     on env.mj_model with the env's observation noise, seeded from `key`. high_period: a relay policy's H."""
     hierarchical = common.policy_kind(params) == "hierarchical"
     if physics == "c":
-        seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
-        return c_rollout.evaluate_c(_compiled_c_step(hierarchical, high_period), params, env.mj_model, goals,
-                                    num_rollouts,
-                                    env.config.episode_length, seed=seed,
-                                    robot_noise_ratio=env.config.robot_noise_ratio,
-                                    object_noise_ratio=env.config.object_noise_ratio, eps=env.config.eps,
-                                    reset_noise=env.config.reset_noise)
+        return evaluate_act_c(env, _compiled_c_step(hierarchical, high_period), params, key, goals, num_rollouts)
     fn = common.make_evaluator(env, num_rollouts, env.config.episode_length, high_period, hierarchical)
     metrics, _ = fn(params, key, goals)
     return {k: np.asarray(v, np.float64) for k, v in jax.device_get(metrics).items()}

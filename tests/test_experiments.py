@@ -264,6 +264,20 @@ def test_imitation_bad_input_fails_fast_in_one_line(args, expected, tmp_path, ca
     assert not (tmp_path / "runs").exists() and not (tmp_path / "out").exists()
 
 
+def test_stored_configs_rebuild_from_json():
+    # A run's config.json / checkpoint meta back to the dataclasses: equal after a JSON round trip (tuples, nested
+    # configs), newer fields at their defaults when an old file lacks them, fields since removed dropped.
+    for config in (rpl.PRESETS["paper"], rpl.PRESETS["tiny"].env, PolicyConfig(hidden=(64, 32)),
+                   imitation.DataConfig(dataset="x.npz", w_low=15)):
+        stored = json.loads(json.dumps(common.to_jsonable(config)))
+        assert common.from_jsonable(type(config), stored) == config
+    old = common.to_jsonable(rpl.PRESETS["paper"].env)
+    del old["reset_noise"]
+    old["model"]["removed_field"] = 1
+    rebuilt = common.from_jsonable(type(rpl.PRESETS["paper"].env), old)
+    assert rebuilt == rpl.PRESETS["paper"].env and rebuilt.reset_noise == 0.0
+
+
 def test_fingerprint_leaves_out_fields_added_at_their_old_value():
     # A run made before --env.reset-noise existed must still --resume: the field is left out of the fingerprint
     # while it is 0 (the old fixed start), and counts once it is not.
