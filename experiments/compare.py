@@ -44,9 +44,10 @@ import tyro
 
 from experiments import common  # sets XLA's CPU flags; importing jax starts no backend yet
 from experiments.finetune_config import ExperimentConfig
-from experiments.imitation import DataConfig, load_relay_data, make_goals, train_imitation
+from experiments.imitation import DataConfig, evaluate_act_c, load_relay_data, make_goals, train_imitation
 from experiments.rpl_all import DriverState, make_chunk
 from rpl_jax import baselines as BL
+from rpl_jax import c_rollout
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
@@ -59,7 +60,11 @@ from rpl_jax.rrf import LOW_REWARDS, RRFConfig, make_rrf
 _VOLATILE = ("progress", "out_dir", "tag", "merge")
 # What runs must share to be merged into one table: the same comparison, apart from the methods.
 _MERGE_KEYS = ("seeds", "batch_seeds", "goals", "iterations", "num_rollouts", "num_steps", "eval_rollouts",
-               "imitation_steps", "data_version")
+               "imitation_steps", "data_version", "physics")
+_MERGE_DEFAULTS = {"physics": "mjx"}
+PHYSICS = ("mjx", "c")
+# The method kinds whose fine-tuning has a C MuJoCo path (an `update` that takes a rollout made elsewhere).
+C_KINDS = ("rpl", "oracle", "nearest")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,6 +139,11 @@ class CompareConfig(ExperimentConfig):
       hiro_period: HIRO's high-level period (10).
       hiro_low_reward: HIRO's low-level reward ("euclidean" is HIRO's -||s + g - s'||).
       flat_reward: the flat baselines' compound-goal reward (`baselines.GOAL_REWARDS`).
+      physics: "mjx": every rollout in KitchenEnv, each chunk one jitted program (the GPU path); "c": the
+        rollouts and evaluations of the hierarchical methods (rpl_*, oracle) and nearest neighbour stepped by C
+        MuJoCo on this machine's cores (`c_rollout`; their updates jitted), one (seed, goal) problem after
+        another, as `experiments.rpl --physics c` does (the CPU path; the flat and HRL baselines need "mjx").
+      physics_threads: threads stepping the C MuJoCo worlds (0: one per core; results do not depend on it).
       merge: instead of running anything, combine the methods of these compare_*.json files (runs of the same
         goals, seeds, budget and evaluation, e.g. one method per process or machine) into one table and figure.
       tag: output name compare_<tag>.*; empty: a hash of the settings.
@@ -159,6 +169,8 @@ class CompareConfig(ExperimentConfig):
     hiro_period: int = 10
     hiro_low_reward: str = "euclidean"
     flat_reward: str = "progress"
+    physics: str = "mjx"
+    physics_threads: int = 0
     merge: tuple[str, ...] = ()
     tag: str = ""
     out_dir: str = "results"
@@ -196,6 +208,12 @@ def validate(config: CompareConfig) -> None:
     req(not bad, f"unknown method(s) {', '.join(bad)}; valid methods: {valid}")
     req(bool(config.methods), f"no methods given; valid methods: {valid}")
     req(len(set(config.methods)) == len(config.methods), f"methods repeat: {', '.join(config.methods)}")
+    req(config.physics in PHYSICS, f"--physics must be one of {', '.join(PHYSICS)}, got {config.physics!r}")
+    req(config.physics_threads >= 0, f"--physics-threads must be >= 0, got {config.physics_threads}")
+    if config.physics == "c":
+        no_c = [m for m in config.methods if METHODS[m].kind not in C_KINDS]
+        req(not no_c, f"--physics c runs the hierarchical methods and nearest neighbour only, not "
+            f"{', '.join(no_c)}; valid: {', '.join(m for m in METHODS if METHODS[m].kind in C_KINDS)}")
     req(bool(config.seeds) and len(set(config.seeds)) == len(config.seeds),
         f"--seeds must be distinct and not empty, got {config.seeds}")
     req(config.num_goals >= 0, f"--num-goals must be >= 0, got {config.num_goals}")
@@ -244,6 +262,9 @@ class Runner:
       rollout: (policy of one goal, key, goal [R]) -> deterministic `Rollout`.
       train_success: the metric of the training rollouts' success.
       info: what to report about the run (e.g. the oracle period).
+      update: (state, rollout, key) -> (state, metrics), `iteration` after its rollout (the C MuJoCo path).
+      act: `c_rollout`'s act function of the deterministic rollout (C MuJoCo evaluation), or None.
+      high_period: the hierarchical rollouts' H (C MuJoCo sampling).
     """
 
     states: Any
@@ -252,6 +273,9 @@ class Runner:
     rollout: Callable
     train_success: str = ""
     info: dict = dataclasses.field(default_factory=dict)
+    update: Callable | None = None
+    act: Callable | None = None
+    high_period: int = 0
 
 
 class Context:
@@ -323,10 +347,10 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
             params, relay = ctx.imitation("ril", seed, m.window), ctx.relay(m.window)
         rrf_config = dataclasses.replace(c.rrf, variant=m.variant, finetune="low", low_reward=low_reward,
                                          low_reward_timing=timing, high_period=h, w_low=None, w_high=None)
-        init, iteration, _ = make_rrf(env, rrf_config)
+        init, iteration, update = make_rrf(env, rrf_config)
         states = _stack_inits(init, key, ctx.goals, params, relay if rrf_config.uses_demos else None)
         return Runner(states, iteration, lambda s: s.params, hierarchical(h), "rrf/success",
-                      {"high_period": h})
+                      {"high_period": h}, update, c_rollout.policy_step(True, h), h)
     if m.kind == "flat":
         params = ctx.imitation(m.imitation, seed)
         flat_config = BL.FlatConfig(variant=m.variant, relabel=m.relabel, reward=c.flat_reward, eps=c.rrf.eps,
@@ -358,7 +382,7 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
         actions, index = jax.jit(jax.vmap(lambda g: BL.nearest_neighbour_actions(relay, g)))(ctx.goals)
         return Runner(None, None, lambda s: actions,
                       lambda a, k, g: BL.replay_rollout(env, a, k, g, t_len), "",
-                      {"demos": [int(i) for i in np.asarray(index)]})
+                      {"demos": [int(i) for i in np.asarray(index)]}, act=c_rollout.replay_act)
     raise ValueError(f"unknown method kind {m.kind!r}")
 
 
@@ -370,6 +394,56 @@ def make_goal_eval(rollout: Callable, num_rollouts: int) -> Callable:
         return {k: out[k] for k in ("eval/success", "eval/success_ever", "eval/step_completion")}
 
     return jax.jit(lambda p, g, k: jax.vmap(one)(p, g, jax.random.split(k, g.state.shape[0])))
+
+
+def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
+    """`make_goal_eval` in C MuJoCo: (policies [K], goals [K], key) -> the same metrics [K] as numpy, member k
+    evaluated by `imitation.evaluate_act_c` with the k-th of split(key, K) (so the seeds differ from MJX's)."""
+    act = jax.jit(act) if act is not c_rollout.replay_act else act
+
+    def evaluate(policies, goals, key):
+        k = goals.state.shape[0]
+        rows = [evaluate_act_c(env, act, jax.device_get(MG.index_tree(policies, i)),
+                               jax.random.split(key, k)[i], MG.stack_trees([MG.index_tree(goals, i)]), num_rollouts)
+                for i in range(k)]
+        return {name: np.concatenate([r[name] for r in rows])
+                for name in ("eval/success", "eval/success_ever", "eval/step_completion")}
+
+    return evaluate
+
+
+def make_host_chunk(env: Any, runner: Runner, rrf: RRFConfig, num_iterations: int, num_threads: int = 0):
+    """The goal-batched chunk of `run_method` with each (seed, goal) member's rollout stepped by C MuJoCo
+    (`c_rollout.hierarchical_rollout_c`) and its `runner.update` jitted; the keys as `make_chunk` over
+    `multigoal.make_goal_batched` splits them (member m: fold_in(key, m), then the rollout / update split of
+    `rrf.train_iteration`), so only the engine differs. DriverState [M] -> (DriverState, metrics [C, M])."""
+    update = jax.jit(runner.update)
+    b, t_len, h = rrf.num_rollouts, rrf.num_steps, runner.high_period
+    sample = jax.jit(c_rollout.sample_step(h))
+    worlds = c_rollout.CWorlds(env.mj_model, b, env.config.robot_noise_ratio, env.config.object_noise_ratio,
+                               num_threads, env.config.reset_noise)
+
+    def iteration(states, key):
+        out, metrics = [], []
+        for m in range(MG.num_goals(states)):
+            state = MG.index_tree(states, m)
+            k_roll, k_update = jax.random.split(jax.random.fold_in(key, m))
+            goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), state.goal)
+            ro = c_rollout.hierarchical_rollout_c(env, worlds, sample, state.params, k_roll, goals, t_len, h)
+            state, mt = update(state, ro, k_update)
+            out.append(state)
+            metrics.append(mt)
+        return MG.stack_trees(out), jax.tree.map(lambda *x: jnp.stack(x), *metrics)
+
+    def chunk(ds: DriverState):
+        states, key, metrics = ds.rrf, ds.key, []
+        for _ in range(num_iterations):
+            key, sub = jax.random.split(key)
+            states, mt = iteration(states, sub)
+            metrics.append(mt)
+        return DriverState(rrf=states, key=key), jax.tree.map(lambda *x: jnp.stack(x), *metrics)
+
+    return chunk
 
 
 def _concat(trees: list) -> Any:
@@ -401,6 +475,10 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...]) -> list[dict]:
         policy = runner.policy
     # A method's programs depend on its settings and batch size only (the seeds are in the states and keys), so a
     # later call with as many members reuses the jitted chunk and evaluation: no retrace, no recompile.
+    if name not in ctx.programs and c.physics == "c":
+        chunk = None if runner.update is None else make_host_chunk(ctx.env, runner, c.rrf, c.eval_every,
+                                                                  c.physics_threads)
+        ctx.programs[name] = (chunk, make_goal_eval_c(ctx.env, runner.act, c.eval_rollouts))
     if name not in ctx.programs:
         chunk = None
         if runner.iteration is not None:
@@ -473,7 +551,8 @@ def format_table(results: dict[str, dict], info: dict) -> str:
               (f"- fine-tuning budget per goal: {info['iterations']} iterations x {info['num_rollouts']} rollouts x "
                f"{info['num_steps']} steps; imitation: {info['imitation_steps']} Adam steps"),
               f"- goals: {'; '.join(info['goals'])}",
-              f"- data: {info['data_version']} ({info['num_demos']} demos); device {info['device']}",
+              f"- data: {info['data_version']} ({info['num_demos']} demos); device {info['device']}; physics "
+              f"{'C MuJoCo on the host' if info.get('physics') == 'c' else 'MJX (KitchenEnv)'}",
               f"- commit {info['commit']}", f"- command: `{info['command']}`", ""]
     return "\n".join(lines)
 
@@ -544,7 +623,7 @@ def _info(config: CompareConfig, names, version: str, num_demos: int, t_start: f
             "num_rollouts": config.rrf.num_rollouts, "num_steps": config.rrf.num_steps,
             "eval_rollouts": config.eval_rollouts, "imitation_steps": config.imitation_steps,
             "data_version": version, "num_demos": num_demos, "device": jax.devices()[0].device_kind,
-            "seconds": time.time() - t_start}
+            "physics": config.physics, "seconds": time.time() - t_start}
 
 
 def write_report(config: CompareConfig, results: dict[str, dict], info: dict,
@@ -579,9 +658,11 @@ def merge(config: CompareConfig, log=print) -> dict:
         if ref is None:
             ref, run_config = info, {**saved["config"], "methods": []}
         for k in _MERGE_KEYS:
-            if info.get(k) != ref.get(k):
+            # Runs written before a key existed held its first value (every run before --physics was MJX).
+            mine, theirs = info.get(k, _MERGE_DEFAULTS.get(k)), ref.get(k, _MERGE_DEFAULTS.get(k))
+            if mine != theirs:
                 raise ValueError(f"--merge: {path} differs from {config.merge[0]} in {k} "
-                                 f"({info.get(k)!r} vs {ref.get(k)!r}); only runs of the same comparison merge")
+                                 f"({mine!r} vs {theirs!r}); only runs of the same comparison merge")
         for name, r in saved["methods"].items():
             if name in results:
                 raise ValueError(f"--merge: method {name} is in more than one file ({path})")

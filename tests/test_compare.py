@@ -3,6 +3,7 @@ every method's runner built and traced (no compile), and one-line errors before 
 
 import dataclasses
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -162,6 +163,9 @@ def test_every_method_builds_and_its_iteration_traces(tmp_path):
     ({"flat_reward": "dense"}, "--flat-reward must be one of sparse"),
     ({"seeds": ()}, "--seeds must be distinct"),
     ({"goals": ("microwave,lamp",)}, "unknown kitchen element 'lamp'"),
+    ({"physics": "gpu"}, "--physics must be one of mjx, c"),
+    ({"physics": "c", "methods": ("rpl_npg", "hiro")}, "runs the hierarchical methods and nearest neighbour only, "
+                                                         "not hiro; valid: rpl_npg"),
 ])
 def test_validate_errors(tmp_path, change, needle):
     with pytest.raises(ValueError, match=None) as err:
@@ -180,6 +184,10 @@ def test_cli_errors_are_one_line_exit_2(args, needle, tmp_path):
     err = [ln for ln in proc.stderr.strip().splitlines() if "warp" not in ln.lower()]
     assert len(err) == 1 and err[0].startswith("error:") and needle in err[0], proc.stderr
     assert not (tmp_path / "r").exists()
+
+
+def parts_data(path: Path) -> dict:
+    return json.loads(path.read_text())
 
 
 def test_merge_combines_runs_of_one_comparison_and_refuses_others(smoke, tmp_path):
@@ -206,13 +214,49 @@ def test_merge_combines_runs_of_one_comparison_and_refuses_others(smoke, tmp_pat
     assert "(`pretrain_low`)" in text and "merged from `" in text and "2 goals x 2 seeds" in text
     assert out["paths"]["png"].endswith("compare_merged.png")
 
-    # A run with other seeds is another comparison; a method in two files is ambiguous; a missing file is named.
+    # A run with other seeds is another comparison, as is one in C MuJoCo (a file from before --physics was MJX);
+    # a method in two files is ambiguous; a missing file is named.
     other = {**saved, "info": {**saved["info"], "seeds": [5]}}
     (tmp_path / "other.json").write_text(json.dumps(other))
+    old = {**parts_data(parts[1]), "info": {k: v for k, v in saved["info"].items() if k != "physics"}}
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    compare.main(dataclasses.replace(compare.PRESETS["tiny"], merge=(str(parts[0]), str(tmp_path / "old.json")),
+                                     out_dir=str(tmp_path / "o")))
+    in_c = {**saved, "info": {**saved["info"], "physics": "c"}}
+    (tmp_path / "c.json").write_text(json.dumps(in_c))
     for files, needle in (((parts[0], tmp_path / "other.json"), "differs from"),
+                          ((tmp_path / "old.json", tmp_path / "c.json"), "in physics ('c' vs 'mjx')"),
                           ((parts[0], parts[0]), "method rpl_npg is in more than one file"),
                           ((parts[0], tmp_path / "missing.json"), "no such file")):
-        with pytest.raises((ValueError, FileNotFoundError), match=needle):
+        with pytest.raises((ValueError, FileNotFoundError), match=re.escape(needle)):
             compare.main(dataclasses.replace(compare.PRESETS["tiny"], merge=tuple(map(str, files)),
                                              out_dir=str(tmp_path / "x")))
     assert not (tmp_path / "x").exists()
+
+
+def test_hierarchical_methods_and_nearest_in_c_mujoco(tmp_path, monkeypatch):
+    """--physics c: the relay fine-tuning rollouts and every evaluation stepped by C MuJoCo in the kitchen's
+    MjModel (two (seed, goal) members, one after the other), reported as such; nearest neighbour's C evaluation
+    is `imitation.evaluate_act_c` of the replayed demo with the member's key."""
+    from experiments.imitation import evaluate_act_c
+    from rpl_jax import c_rollout
+    from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
+
+    monkeypatch.setattr(compare.common, "git_commit", lambda: "abc1234")
+    config = _config(tmp_path, methods=("rpl_npg", "nearest"), goals=GOALS[:1], iterations=1, physics="c",
+                     env=KitchenConfig(episode_length=12), tag="c")
+    env = KitchenEnv(config.env)
+    report = compare.main(config, env=env)
+    saved = json.loads(Path(report["paths"]["json"]).read_text())
+    assert saved["info"]["physics"] == "c"
+    assert "physics C MuJoCo on the host" in Path(report["paths"]["md"]).read_text()
+    r = saved["methods"]["rpl_npg"]
+    assert np.asarray(r["success"]).shape == (2, 2) and np.asarray(r["train_success"]).shape == (2, 1)
+    assert np.all(np.asarray(r["step_completion"]) >= 0) and np.all(np.asarray(r["step_completion"]) <= 2)
+    # Nearest neighbour at iteration 0, member 1 (seed 1): the same numbers by hand.
+    relay, play, _, _ = compare.load_relay_data(config.data)
+    goals = compare.make_goals([G.parse_goal(GOALS[0])], play, config.data.goal_state)
+    actions, _ = BL.nearest_neighbour_actions(relay, MG.index_tree(goals, 0))
+    key = jax.random.split(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(0), 0x5EED), 0), 2)[1]
+    ev = evaluate_act_c(env, c_rollout.replay_act, np.asarray(actions), key, goals, config.eval_rollouts)
+    assert saved["methods"]["nearest"]["step_completion"][1][0] == pytest.approx(float(ev["eval/step_completion"][0]))
