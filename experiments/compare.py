@@ -63,8 +63,6 @@ _MERGE_KEYS = ("seeds", "batch_seeds", "goals", "iterations", "num_rollouts", "n
                "imitation_steps", "data_version", "physics")
 _MERGE_DEFAULTS = {"physics": "mjx"}
 PHYSICS = ("mjx", "c")
-# The method kinds whose fine-tuning has a C MuJoCo path (an `update` that takes a rollout made elsewhere).
-C_KINDS = ("rpl", "oracle", "nearest")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,10 +137,9 @@ class CompareConfig(ExperimentConfig):
       hiro_period: HIRO's high-level period (10).
       hiro_low_reward: HIRO's low-level reward ("euclidean" is HIRO's -||s + g - s'||).
       flat_reward: the flat baselines' compound-goal reward (`baselines.GOAL_REWARDS`).
-      physics: "mjx": every rollout in KitchenEnv, each chunk one jitted program (the GPU path); "c": the
-        rollouts and evaluations of the hierarchical methods (rpl_*, oracle) and nearest neighbour stepped by C
-        MuJoCo on this machine's cores (`c_rollout`; their updates jitted), one (seed, goal) problem after
-        another, as `experiments.rpl --physics c` does (the CPU path; the flat and HRL baselines need "mjx").
+      physics: "mjx": every rollout in KitchenEnv, each chunk one jitted program (the GPU path); "c": every
+        method's rollouts and evaluations stepped by C MuJoCo on this machine's cores (`c_rollout`; the updates
+        jitted), one (seed, goal) problem after another, as `experiments.rpl --physics c` does (the CPU path).
       physics_threads: threads stepping the C MuJoCo worlds (0: one per core; results do not depend on it).
       merge: instead of running anything, combine the methods of these compare_*.json files (runs of the same
         goals, seeds, budget and evaluation, e.g. one method per process or machine) into one table and figure.
@@ -210,10 +207,6 @@ def validate(config: CompareConfig) -> None:
     req(len(set(config.methods)) == len(config.methods), f"methods repeat: {', '.join(config.methods)}")
     req(config.physics in PHYSICS, f"--physics must be one of {', '.join(PHYSICS)}, got {config.physics!r}")
     req(config.physics_threads >= 0, f"--physics-threads must be >= 0, got {config.physics_threads}")
-    if config.physics == "c":
-        no_c = [m for m in config.methods if METHODS[m].kind not in C_KINDS]
-        req(not no_c, f"--physics c runs the hierarchical methods and nearest neighbour only, not "
-            f"{', '.join(no_c)}; valid: {', '.join(m for m in METHODS if METHODS[m].kind in C_KINDS)}")
     req(bool(config.seeds) and len(set(config.seeds)) == len(config.seeds),
         f"--seeds must be distinct and not empty, got {config.seeds}")
     req(config.num_goals >= 0, f"--num-goals must be >= 0, got {config.num_goals}")
@@ -262,9 +255,12 @@ class Runner:
       rollout: (policy of one goal, key, goal [R]) -> deterministic `Rollout`.
       train_success: the metric of the training rollouts' success.
       info: what to report about the run (e.g. the oracle period).
-      update: (state, rollout, key) -> (state, metrics), `iteration` after its rollout (the C MuJoCo path).
+      update: (state, rollout, key) -> (state, metrics): `iteration` after its rollout, given the same
+        iteration key (the C MuJoCo path).
+      roll_key: iteration key -> the key `iteration` makes its rollout with.
       act: `c_rollout`'s act function of the deterministic rollout (C MuJoCo evaluation), or None.
-      high_period: the hierarchical rollouts' H (C MuJoCo sampling).
+      sample_of: params -> one world's sampling act (`c_rollout.sample_step`'s act_of; None: the relay policy's).
+      high_period: the rollouts' H (0: a flat policy).
     """
 
     states: Any
@@ -274,7 +270,9 @@ class Runner:
     train_success: str = ""
     info: dict = dataclasses.field(default_factory=dict)
     update: Callable | None = None
+    roll_key: Callable = BL.rollout_key
     act: Callable | None = None
+    sample_of: Callable | None = None
     high_period: int = 0
 
 
@@ -349,18 +347,21 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
                                          low_reward_timing=timing, high_period=h, w_low=None, w_high=None)
         init, iteration, update = make_rrf(env, rrf_config)
         states = _stack_inits(init, key, ctx.goals, params, relay if rrf_config.uses_demos else None)
-        return Runner(states, iteration, lambda s: s.params, hierarchical(h), "rrf/success",
-                      {"high_period": h}, update, c_rollout.policy_step(True, h), h)
+        # rrf.train_iteration splits its key in two: the rollout's and the update's.
+        return Runner(states, iteration, lambda s: s.params, hierarchical(h), "rrf/success", {"high_period": h},
+                      update=lambda s, ro, k: update(s, ro, jax.random.split(k)[1]),
+                      roll_key=lambda k: jax.random.split(k)[0], act=c_rollout.policy_step(True, h), high_period=h)
     if m.kind == "flat":
         params = ctx.imitation(m.imitation, seed)
         flat_config = BL.FlatConfig(variant=m.variant, relabel=m.relabel, reward=c.flat_reward, eps=c.rrf.eps,
                                     num_rollouts=c.rrf.num_rollouts, num_steps=t_len, npg=c.rrf.npg,
                                     demo_batch_size=c.rrf.demo_batch_size)
-        init, iteration = BL.make_flat_finetune(env, flat_config)
+        init, iteration, update = BL.make_flat_finetune(env, flat_config)
         relay = ctx.relay() if m.variant == "dapg" else None
         states = _stack_inits(init, key, ctx.goals, params, relay)
         return Runner(states, iteration, lambda s: s.params,
-                      lambda p, k, g: flat_rollout(env, p, k, g, t_len, deterministic=True), "flat/success")
+                      lambda p, k, g: flat_rollout(env, p, k, g, t_len, deterministic=True), "flat/success",
+                      update=update, act=c_rollout.policy_step(False), sample_of=lambda p: BL.act_fn("flat", p))
     if m.kind == "hrl":
         h = c.hiro_period if m.relative_goals else c.rrf.high_period
         if m.imitation:
@@ -371,12 +372,15 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
                                   low_reward=c.hiro_low_reward if m.relative_goals else c.rrf.low_reward,
                                   high_reward=c.rrf.high_reward, eps=c.rrf.eps, num_rollouts=c.rrf.num_rollouts,
                                   num_steps=t_len, high_period=h, npg=c.rrf.npg, npg_high=c.rrf.npg_high)
-        init, iteration = BL.make_hrl(env, hrl_config)
+        init, iteration, update = BL.make_hrl(env, hrl_config)
         states = _stack_inits(init, key, ctx.goals, params)
         rel = m.relative_goals
+        kind = "relative" if rel else "hierarchical"
         return Runner(states, iteration, lambda s: s.params,
                       lambda p, k, g: BL.hrl_rollout(env, p, k, g, t_len, h, rel, deterministic=True),
-                      "hrl/success", {"high_period": h})
+                      "hrl/success", {"high_period": h}, update=update,
+                      act=c_rollout.mean_step(lambda p: BL.act_fn(kind, p, h, deterministic=True)),
+                      sample_of=lambda p: BL.act_fn(kind, p, h), high_period=h)
     if m.kind == "nearest":
         relay = ctx.relay()
         actions, index = jax.jit(jax.vmap(lambda g: BL.nearest_neighbour_actions(relay, g)))(ctx.goals)
@@ -414,23 +418,23 @@ def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
 
 def make_host_chunk(env: Any, runner: Runner, rrf: RRFConfig, num_iterations: int, num_threads: int = 0):
     """The goal-batched chunk of `run_method` with each (seed, goal) member's rollout stepped by C MuJoCo
-    (`c_rollout.hierarchical_rollout_c`) and its `runner.update` jitted; the keys as `make_chunk` over
-    `multigoal.make_goal_batched` splits them (member m: fold_in(key, m), then the rollout / update split of
-    `rrf.train_iteration`), so only the engine differs. DriverState [M] -> (DriverState, metrics [C, M])."""
+    (`c_rollout.hierarchical_rollout_c` with the method's sampling act) and its `runner.update` jitted; the keys
+    as `make_chunk` over `multigoal.make_goal_batched` splits them (member m: fold_in(key, m), then the method's
+    own rollout / update split), so only the engine differs. DriverState [M] -> (DriverState, metrics [C, M])."""
     update = jax.jit(runner.update)
     b, t_len, h = rrf.num_rollouts, rrf.num_steps, runner.high_period
-    sample = jax.jit(c_rollout.sample_step(h))
+    sample = jax.jit(c_rollout.sample_step(h, runner.sample_of))
     worlds = c_rollout.CWorlds(env.mj_model, b, env.config.robot_noise_ratio, env.config.object_noise_ratio,
                                num_threads, env.config.reset_noise)
 
     def iteration(states, key):
         out, metrics = [], []
         for m in range(MG.num_goals(states)):
-            state = MG.index_tree(states, m)
-            k_roll, k_update = jax.random.split(jax.random.fold_in(key, m))
+            state, k_member = MG.index_tree(states, m), jax.random.fold_in(key, m)
             goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), state.goal)
-            ro = c_rollout.hierarchical_rollout_c(env, worlds, sample, state.params, k_roll, goals, t_len, h)
-            state, mt = update(state, ro, k_update)
+            ro = c_rollout.hierarchical_rollout_c(env, worlds, sample, state.params, runner.roll_key(k_member),
+                                                  goals, t_len, h)
+            state, mt = update(state, ro, k_member)
             out.append(state)
             metrics.append(mt)
         return MG.stack_trees(out), jax.tree.map(lambda *x: jnp.stack(x), *metrics)

@@ -248,10 +248,32 @@ class FlatState:
 
 
 class Functions(NamedTuple):
-    """Pure (init, train_iteration) of a baseline."""
+    """Pure (init, train_iteration, update) of a baseline: train_iteration(state, key) is the MJX rollout of
+    `rollout_key(key)` followed by update(state, rollout, key), which takes the same iteration key (a rollout
+    made elsewhere, e.g. by C MuJoCo in `c_rollout`, feeds it the same way)."""
 
     init: Any
     train_iteration: Any
+    update: Any
+
+
+def rollout_key(key: jax.Array) -> jax.Array:
+    """The rollout's key of a flat / HRL iteration key (the first of its three-way split)."""
+    return jax.random.split(key, 3)[0]
+
+
+def act_fn(kind: str, params: Any, high_period: int = 0, deterministic: bool = False):
+    """One world's act of a baseline's policy in `rollout`'s protocol, (key, state, goal, t, carried subgoal)
+    -> (action, subgoal, log_prob, high_log_prob): kind "flat", "hierarchical" (absolute subgoals every
+    high_period steps, RPL's) or "relative" (HIRO's goal transition; the carried subgoal is the absolute
+    target). For stepping the same policy outside MJX (`c_rollout.sample_step(act_of=...)`)."""
+    if kind == "flat":
+        return _rollout._flat_act(params, deterministic)
+    if kind == "hierarchical":
+        return _rollout._hierarchical_act(params, high_period, deterministic)
+    if kind == "relative":
+        return _relative_act(params, high_period, deterministic)
+    raise ValueError(f"act kind must be one of flat, hierarchical, relative, got {kind!r}")
 
 
 def make_flat_finetune(env: Any, config: FlatConfig, goal: Goal | None = None) -> Functions:
@@ -284,9 +306,8 @@ def make_flat_finetune(env: Any, config: FlatConfig, goal: Goal | None = None) -
                          relay_data=relay_data if uses_demos else None, goal=g,
                          iteration=jnp.zeros((), jnp.int32))
 
-    def train_iteration(state: FlatState, key: jax.Array):
-        k_roll, k_demo, k_value = jax.random.split(key, 3)
-        ro = flat_rollout(env, state.params, k_roll, _broadcast_goal(state.goal, b), t_len, deterministic=False)
+    def update(state: FlatState, ro: Rollout, key: jax.Array):
+        _, k_demo, k_value = jax.random.split(key, 3)
         ok = ro.valid * (1.0 - ro.invalid)
         rewards = goal_reward(config.reward, config.eps, ro) * ok
         obs = jnp.concatenate([ro.states[:-1], ro.subgoals], axis=-1)  # subgoals: the goal at every step
@@ -306,7 +327,12 @@ def make_flat_finetune(env: Any, config: FlatConfig, goal: Goal | None = None) -
         })
         return state.replace(params=params, value=value, iteration=state.iteration + 1), metrics
 
-    return Functions(init=init, train_iteration=train_iteration)
+    def train_iteration(state: FlatState, key: jax.Array):
+        ro = flat_rollout(env, state.params, rollout_key(key), _broadcast_goal(state.goal, b), t_len,
+                          deterministic=False)
+        return update(state, ro, key)
+
+    return Functions(init=init, train_iteration=train_iteration, update=update)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -580,9 +606,8 @@ def make_hrl(env: Any, config: HRLConfig, goal: Goal | None = None) -> Functions
                         value_high=value_high_fns.init(k_high, high_in), goal=g,
                         iteration=jnp.zeros((), jnp.int32))
 
-    def train_iteration(state: HRLState, key: jax.Array):
-        k_roll, k_low, k_high = jax.random.split(key, 3)  # as rrf.train_iteration
-        ro = hrl_rollout(env, state.params, k_roll, _broadcast_goal(state.goal, b), t_len, h, rel)
+    def update(state: HRLState, ro: Rollout, key: jax.Array):
+        _, k_low, k_high = jax.random.split(key, 3)  # as rrf.train_iteration
         ok = ro.valid * (1.0 - ro.invalid)
         r_low = low_reward(config.low_reward, config.eps, ro.states[1:], ro.subgoals) * ok
         n_segments = jnp.maximum(jnp.sum(ro.valid * seg_last[:, None]), 1.0)
@@ -616,7 +641,11 @@ def make_hrl(env: Any, config: HRLConfig, goal: Goal | None = None) -> Functions
                             iteration=state.iteration + 1)
         return new, metrics
 
-    return Functions(init=init, train_iteration=train_iteration)
+    def train_iteration(state: HRLState, key: jax.Array):
+        ro = hrl_rollout(env, state.params, rollout_key(key), _broadcast_goal(state.goal, b), t_len, h, rel)
+        return update(state, ro, key)
+
+    return Functions(init=init, train_iteration=train_iteration, update=update)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -683,9 +712,9 @@ def replay_rollout(env: Any, actions: jax.Array, key: jax.Array, goal: Goal, num
 
 __all__ = [
     "FLAT_VARIANTS", "GOAL_REWARDS", "HRL_FINETUNE", "ORACLE_ELEMENTS", "FlatConfig", "FlatState", "Functions",
-    "HRLConfig", "HRLState", "OracleData", "demo_end_states", "element_entry_mask", "episode_metrics",
+    "HRLConfig", "HRLState", "OracleData", "act_fn", "demo_end_states", "element_entry_mask", "episode_metrics",
     "goal_reward", "high_actions", "hrl_rollout", "level_update", "low_goals", "make_flat_finetune", "make_hrl",
     "make_oracle_data", "make_oracle_ril", "nearest_neighbour_actions", "oracle_next_split", "oracle_period",
-    "oracle_segments", "pretrain_low_params", "replay_rollout", "sample_oracle_high", "sample_oracle_low",
-    "semi_mdp_rewards",
+    "oracle_segments", "pretrain_low_params", "replay_rollout", "rollout_key", "sample_oracle_high",
+    "sample_oracle_low", "semi_mdp_rewards",
 ]

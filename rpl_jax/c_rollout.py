@@ -166,19 +166,38 @@ class CWorlds:
         return self.states.copy(), qpos, self.ok.copy()
 
 
-def sample_step(high_period: int = 30) -> Callable[..., tuple[jax.Array, ...]]:
+def sample_step(high_period: int = 30, act_of: Callable | None = None) -> Callable[..., tuple[jax.Array, ...]]:
     """One sampling step of the relay policy on a batch, with `rollout.hierarchical_rollout`'s key use (one
     step key split over the B worlds, then high/low as `networks.hierarchical_act`). Pure; jit it once.
+
+    Args:
+      high_period: H of the relay policy.
+      act_of: params -> one world's act in `rollout`'s protocol (e.g. `baselines.act_fn("flat", p)`) to sample
+        another kind of policy with the same key use; None: the relay policy's.
 
     Returns:
       sample(params, key, states [B, S], goals [B, G], t [] int32, subgoals [B, G]) ->
         (actions [B, A], subgoals [B, G], log_probs [B], high_log_probs [B]).
     """
     def sample(params, key, states, goals, t, subgoals):
-        act = jax.vmap(_hierarchical_act(params, high_period, False), in_axes=(0, 0, 0, None, 0))
+        one = act_of(params) if act_of is not None else _hierarchical_act(params, high_period, False)
+        act = jax.vmap(one, in_axes=(0, 0, 0, None, 0))
         return act(jax.random.split(key, states.shape[0]), states, goals, t, subgoals)
 
     return sample
+
+
+def mean_step(act_of: Callable) -> ActFn:
+    """`evaluate_c`'s act protocol from a deterministic act of `rollout`'s (params -> (key, state, goal, t,
+    subgoal) -> (action, subgoal, ...), e.g. `baselines.act_fn("relative", p, 10, deterministic=True)`), for
+    the policies `policy_step` does not cover (HIRO's relative goals). Pure; jit it once."""
+    def act(params, states, goals, t, subgoals):
+        keys = jax.random.split(jax.random.PRNGKey(0), states.shape[0])  # unused: the act is deterministic
+        actions, subgoals, _, _ = jax.vmap(act_of(params), in_axes=(0, 0, 0, None, 0))(keys, states, goals, t,
+                                                                                         subgoals)
+        return actions, subgoals
+
+    return act
 
 
 @functools.lru_cache(maxsize=8)
@@ -218,7 +237,8 @@ def hierarchical_rollout_c(
       key: PRNG key.
       goal: `Goal` with a leading [B] axis.
       num_steps: T.
-      high_period: H, as `sample` was built with (it only fills `Rollout.high_steps`).
+      high_period: H, as `sample` was built with (it only fills `Rollout.high_steps`; 0: none, a flat
+        policy's rollout).
 
     Returns:
       `Rollout` of T steps and B worlds (jax arrays).
@@ -255,7 +275,7 @@ def hierarchical_rollout_c(
         goals=goal_states,
         actions=stacked["actions"],
         subgoals=stacked["subgoals"],
-        high_steps=(jnp.arange(num_steps) % high_period == 0).astype(jnp.float32),
+        high_steps=(jnp.arange(num_steps) % max(high_period, 1) == 0).astype(jnp.float32) * (high_period > 0),
         rewards=reward[1:] * (1.0 - first_bad),
         dones=dones,
         valid=_valid_mask(dones),

@@ -191,7 +191,7 @@ FLAT_KEYS = {f"flat/{k}" for k in EPISODE_KEYS | {"reward", "return", "iteration
 
 @pytest.fixture(scope="module")
 def flat_run(env):
-    init, train_iteration = BL.make_flat_finetune(env, FLAT, GOAL_A)
+    init, train_iteration, _ = BL.make_flat_finetune(env, FLAT, GOAL_A)
     data = make_relay_data(*toy_demos(), w_low=10, w_high=30)
     state0 = init(jax.random.PRNGKey(1), init_policy(jax.random.PRNGKey(0), POLICY), data)
     step = jax.jit(chex.assert_max_traces(train_iteration, n=1))
@@ -229,13 +229,13 @@ def test_flat_config_and_init_errors(env):
         BL.FlatConfig(reward="dense")
     with pytest.raises(ValueError, match="num_steps must be >= 1"):
         BL.FlatConfig(num_steps=0)
-    init, _ = BL.make_flat_finetune(env, FLAT)
+    init, _, _ = BL.make_flat_finetune(env, FLAT)
     params = init_policy(jax.random.PRNGKey(0), POLICY)
     with pytest.raises(ValueError, match="no goal"):
         init(jax.random.PRNGKey(0), params)
     with pytest.raises(ValueError, match="needs relay_data"):
         init(jax.random.PRNGKey(0), params, goal=GOAL_A)
-    npg_init, _ = BL.make_flat_finetune(env, BL.FlatConfig(variant="npg"), GOAL_A)
+    npg_init, _, _ = BL.make_flat_finetune(env, BL.FlatConfig(variant="npg"), GOAL_A)
     assert npg_init(jax.random.PRNGKey(0), params, make_relay_data(*toy_demos())).relay_data is None
 
 
@@ -279,7 +279,7 @@ HRL_KEYS |= _high(NPG_KEYS | VALUE_KEYS)
 
 @pytest.fixture(scope="module")
 def hiro_run(env):
-    init, train_iteration = BL.make_hrl(env, HIRO, GOAL_A)
+    init, train_iteration, _ = BL.make_hrl(env, HIRO, GOAL_A)
     low = init_policy(jax.random.PRNGKey(0), POLICY)
     # A small initial std at the high level: its goals start near the current state, so the low level's
     # problem is a reachable one.
@@ -340,7 +340,7 @@ PTL = BL.HRLConfig(relative_goals=False, finetune="high", high_reward="euclidean
 
 @pytest.fixture(scope="module")
 def ptl_run(env):
-    init, train_iteration = BL.make_hrl(env, PTL, GOAL_A)
+    init, train_iteration, _ = BL.make_hrl(env, PTL, GOAL_A)
     ril_like = HierarchicalParams(low=controller(POLICY), high=init_policy(jax.random.PRNGKey(9),
                                                                             high_level_config(POLICY)))
     params = BL.pretrain_low_params(jax.random.PRNGKey(3), ril_like)
@@ -382,7 +382,7 @@ def test_pretrain_low_high_update_is_rrfs(env, ptl_run):
                        high_value=PTL.high_value, low_value=ValueConfig(hidden_sizes=(8,)))
     init, train_iteration, _ = make_rrf(env, config, GOAL_A)
     rrf_state = init(jax.random.PRNGKey(1), state0.params)
-    ours_init, ours_iteration = BL.make_hrl(env, dataclasses.replace(PTL, high_reward="progress"), GOAL_A)
+    ours_init, ours_iteration, _ = BL.make_hrl(env, dataclasses.replace(PTL, high_reward="progress"), GOAL_A)
     ours = ours_init(jax.random.PRNGKey(1), state0.params)
     chex.assert_trees_all_equal(ours.value_high, rrf_state.value_high)
     key = jax.random.PRNGKey(4)
@@ -402,7 +402,7 @@ def test_hrl_config_and_init_errors(env):
         BL.HRLConfig(low_reward="progress")
     with pytest.raises(ValueError, match="high_period must be >= 1"):
         BL.HRLConfig(high_period=0)
-    init, _ = BL.make_hrl(env, PTL)
+    init, _, _ = BL.make_hrl(env, PTL)
     with pytest.raises(ValueError, match="no goal"):
         init(jax.random.PRNGKey(0), init_hierarchical(jax.random.PRNGKey(0), POLICY))
 

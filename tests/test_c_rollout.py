@@ -102,10 +102,10 @@ def test_a_diverging_world_is_frozen_and_marked_invalid(model):
     assert m["eval/mean_invalid"] == pytest.approx(0.5)
 
 
-def _c_rollout(env, params, key, num_worlds=3, num_steps=7, high_period=3, num_threads=2):
+def _c_rollout(env, params, key, num_worlds=3, num_steps=7, high_period=3, num_threads=2, act_of=None):
     worlds = CWorlds(env.mj_model, num_worlds, num_threads=num_threads)
     goals = G.stack_goals([G.make_goal(G.PAPER_GOAL_A)] * num_worlds)
-    sample = jax.jit(sample_step(high_period))
+    sample = jax.jit(sample_step(high_period, act_of))
     return hierarchical_rollout_c(env, worlds, sample, params, key, goals, num_steps, high_period)
 
 
@@ -196,3 +196,48 @@ def test_c_training_rollout_marks_a_diverging_world(monkeypatch):
     np.testing.assert_array_equal(ro.invalid[:, 0], 0)
     np.testing.assert_array_equal(ro.valid[:, 1], [1, 1, 1, 0, 0])  # up to and including the first done
     np.testing.assert_array_equal(ro.states[3:, 1], np.broadcast_to(ro.states[2, 1], (3, 30)))  # frozen
+
+
+def test_c_rollouts_of_the_baselines_policies_feed_their_updates():
+    # Flat (GCBC + NPG) and HIRO (relative goals) policies stepped by C MuJoCo through `sample_step(act_of=...)`:
+    # the Rollout records what each policy saw and sampled, and the baselines' updates train on it.
+    from rpl_jax import baselines as BL
+    from rpl_jax.c_rollout import mean_step
+
+    env = KitchenEnv(KitchenConfig(episode_length=6))
+    config = PolicyConfig(hidden=(16, 16))
+    goal = G.make_goal(G.PAPER_GOAL_A)
+    flat = init_policy(jax.random.PRNGKey(1), config)
+    ro = _c_rollout(env, flat, jax.random.PRNGKey(2), num_steps=6, high_period=0,
+                    act_of=lambda p: BL.act_fn("flat", p))
+    np.testing.assert_array_equal(ro.high_steps, 0.0)
+    np.testing.assert_array_equal(ro.subgoals, jnp.broadcast_to(ro.goals, ro.subgoals.shape))  # the goal itself
+    logp = jax.vmap(jax.vmap(lambda s, g, a: gaussian_log_prob(*policy_apply(flat, s, g), a)))
+    np.testing.assert_allclose(ro.log_probs, logp(ro.states[:-1], ro.subgoals, ro.actions), rtol=1e-4, atol=1e-4)
+    init, _, update = BL.make_flat_finetune(env, BL.FlatConfig(variant="npg", num_rollouts=3, num_steps=6), goal)
+    state = init(jax.random.PRNGKey(0), flat)
+    new, metrics = jax.jit(update)(state, ro, jax.random.PRNGKey(3))
+    assert int(new.iteration) == 1 and float(metrics["npg/kl"]) > 0.0
+
+    hiro = init_hierarchical(jax.random.PRNGKey(4), config)
+    ro = _c_rollout(env, hiro, jax.random.PRNGKey(5), num_steps=6, high_period=3,
+                    act_of=lambda p: BL.act_fn("relative", p, 3))
+    np.testing.assert_array_equal(ro.high_steps, [1, 0, 0, 1, 0, 0])
+    # The carried subgoal is the segment's absolute target s_tj + g_tj; the low level saw target - s_t.
+    np.testing.assert_array_equal(ro.subgoals[1], ro.subgoals[0])
+    low = jax.vmap(jax.vmap(lambda s, g, a: gaussian_log_prob(*policy_apply(hiro.low, s, g), a)))
+    np.testing.assert_allclose(ro.log_probs, low(ro.states[:-1], BL.low_goals(ro, True), ro.actions), rtol=1e-4,
+                               atol=1e-4)
+    init, _, update = BL.make_hrl(env, BL.HRLConfig(num_rollouts=3, num_steps=6, high_period=3), goal)
+    state = init(jax.random.PRNGKey(0), hiro)
+    new, metrics = jax.jit(update)(state, ro, jax.random.PRNGKey(6))
+    assert int(new.iteration) == 1 and float(metrics["npg_high/kl"]) > 0.0
+    # HIRO's evaluation step (policy means) in evaluate_c's protocol: the deterministic relative act.
+    rng = np.random.default_rng(0)
+    states, goals = rng.normal(size=(2, 4, 30)).astype(np.float32)
+    a, target = jax.jit(mean_step(lambda p: BL.act_fn("relative", p, 3, deterministic=True)))(
+        hiro, states, goals, np.int32(0), np.zeros_like(goals))
+    np.testing.assert_allclose(target, states + jax.vmap(lambda s, g: policy_apply(hiro.high, s, g)[0])(states, goals),
+                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(a, jax.vmap(lambda s, g: policy_apply(hiro.low, s, g)[0])(states, target - states),
+                               rtol=1e-5, atol=1e-5)

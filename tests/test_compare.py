@@ -164,8 +164,6 @@ def test_every_method_builds_and_its_iteration_traces(tmp_path):
     ({"seeds": ()}, "--seeds must be distinct"),
     ({"goals": ("microwave,lamp",)}, "unknown kitchen element 'lamp'"),
     ({"physics": "gpu"}, "--physics must be one of mjx, c"),
-    ({"physics": "c", "methods": ("rpl_npg", "hiro")}, "runs the hierarchical methods and nearest neighbour only, "
-                                                         "not hiro; valid: rpl_npg"),
 ])
 def test_validate_errors(tmp_path, change, needle):
     with pytest.raises(ValueError, match=None) as err:
@@ -234,25 +232,26 @@ def test_merge_combines_runs_of_one_comparison_and_refuses_others(smoke, tmp_pat
     assert not (tmp_path / "x").exists()
 
 
-def test_hierarchical_methods_and_nearest_in_c_mujoco(tmp_path, monkeypatch):
-    """--physics c: the relay fine-tuning rollouts and every evaluation stepped by C MuJoCo in the kitchen's
-    MjModel (two (seed, goal) members, one after the other), reported as such; nearest neighbour's C evaluation
-    is `imitation.evaluate_act_c` of the replayed demo with the member's key."""
+def test_every_kind_of_method_in_c_mujoco(tmp_path, monkeypatch):
+    """--physics c: the fine-tuning rollouts (relay, flat DAPG, HIRO) and every evaluation stepped by C MuJoCo in
+    the kitchen's MjModel (two (seed, goal) members, one after the other), reported as such; nearest
+    neighbour's C evaluation is `imitation.evaluate_act_c` of the replayed demo with the member's key."""
     from experiments.imitation import evaluate_act_c
     from rpl_jax import c_rollout
     from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 
     monkeypatch.setattr(compare.common, "git_commit", lambda: "abc1234")
-    config = _config(tmp_path, methods=("rpl_npg", "nearest"), goals=GOALS[:1], iterations=1, physics="c",
-                     env=KitchenConfig(episode_length=12), tag="c")
+    config = _config(tmp_path, methods=("rpl_npg", "dapg_gcbc", "hiro", "nearest"), goals=GOALS[:1], iterations=1,
+                     physics="c", env=KitchenConfig(episode_length=12), tag="c")
     env = KitchenEnv(config.env)
     report = compare.main(config, env=env)
     saved = json.loads(Path(report["paths"]["json"]).read_text())
     assert saved["info"]["physics"] == "c"
     assert "physics C MuJoCo on the host" in Path(report["paths"]["md"]).read_text()
-    r = saved["methods"]["rpl_npg"]
-    assert np.asarray(r["success"]).shape == (2, 2) and np.asarray(r["train_success"]).shape == (2, 1)
-    assert np.all(np.asarray(r["step_completion"]) >= 0) and np.all(np.asarray(r["step_completion"]) <= 2)
+    for name in ("rpl_npg", "dapg_gcbc", "hiro"):
+        r = saved["methods"][name]
+        assert np.asarray(r["success"]).shape == (2, 2) and np.asarray(r["train_success"]).shape == (2, 1)
+        assert np.all(np.asarray(r["step_completion"]) >= 0) and np.all(np.asarray(r["step_completion"]) <= 2)
     # Nearest neighbour at iteration 0, member 1 (seed 1): the same numbers by hand.
     relay, play, _, _ = compare.load_relay_data(config.data)
     goals = compare.make_goals([G.parse_goal(GOALS[0])], play, config.data.goal_state)
