@@ -4,6 +4,7 @@
   python -m experiments.compare --methods rpl_npg hiro nearest --goals microwave,kettle,light,slider --seeds 0 1
   python -m experiments.compare --preset paper                   # Fig. 5: every baseline, 17 goals, 2 seeds (GPU)
   python -m experiments.compare --preset ablations               # Fig. 6: W_l in {15, 30, 60, 120}, rewards
+  python -m experiments.compare --preset paper --physics c ...   # any of them in C MuJoCo on the CPU's cores
   python -m experiments.compare --merge results/compare_a.json results/compare_b.json --tag fig5   # one report
 
 Every method gets the same env, play data, goals, seeds, fine-tuning budget (`--iterations` x `--num-rollouts`
