@@ -571,10 +571,12 @@ def plot(results: dict[str, dict], info: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), squeeze=False)
     panels = (("success", "success rate", 1.0), ("step_completion", "step completion", np.inf))
+    # More methods than the default cycle's 10 colours (Fig. 5 has 11): a 20-colour map, so no two share one.
+    colours = plt.get_cmap("tab10" if len(results) <= 10 else "tab20").colors
     for ax, (key, ylabel, top) in zip(axes[0], panels):
-        for name, r in results.items():
+        for i, (name, r) in enumerate(results.items()):
             x, mean, std = np.asarray(r["points"]), r[f"{key}_mean"], r[f"{key}_std"]
-            (line,) = ax.plot(x, mean, marker="o" if len(x) < 30 else None, label=name)
+            (line,) = ax.plot(x, mean, marker="o" if len(x) < 30 else None, label=name, color=colours[i % len(colours)])
             # The spread band stays within what the metric can take (a rate in [0, 1], a count >= 0).
             ax.fill_between(x, np.clip(mean - std, 0.0, top), np.clip(mean + std, 0.0, top), color=line.get_color(),
                             alpha=0.2)
