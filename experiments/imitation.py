@@ -250,13 +250,11 @@ def _compiled_c_step(hierarchical: bool, high_period: int = 30):
 
 def evaluate_act_c(env: KitchenEnv, act, policy: Any, key: jax.Array, goals: G.Goal,
                    num_rollouts: int) -> dict[str, np.ndarray]:
-    """`c_rollout.evaluate_c` of `act` (a policy step or `c_rollout.replay_act`) in env.mj_model with the env's
-    episode length, noise and start perturbation, seeded from `key` as every C evaluation of the drivers is."""
+    """`c_rollout.evaluate_c` of `act` (a policy step or `c_rollout.replay_act`) in the env's MjModel with its
+    episode length, noise, start perturbation and scorer, seeded from `key` as every C evaluation of the drivers
+    is."""
     seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
-    return c_rollout.evaluate_c(act, policy, env.mj_model, goals, num_rollouts, env.config.episode_length, seed=seed,
-                                robot_noise_ratio=env.config.robot_noise_ratio,
-                                object_noise_ratio=env.config.object_noise_ratio, eps=env.config.eps,
-                                reset_noise=env.config.reset_noise)
+    return c_rollout.evaluate_c(act, policy, env, goals, num_rollouts, env.config.episode_length, seed=seed)
 
 
 def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,

@@ -298,11 +298,8 @@ def make_eval_c(env: KitchenEnv, config: RPLConfig, goal: G.Goal):
 
     def run(params, iteration: int):
         seed = int(jax.random.randint(_eval_key(config, iteration), (), 0, 2**31 - 1))
-        metrics, states = c_rollout.evaluate_c(
-            act, params, env.mj_model, goals, config.eval_rollouts, config.rrf.num_steps, seed=seed,
-            robot_noise_ratio=env.config.robot_noise_ratio, object_noise_ratio=env.config.object_noise_ratio,
-            eps=env.config.eps, num_threads=config.physics_threads, first_states=True,
-            reset_noise=env.config.reset_noise)
+        metrics, states = c_rollout.evaluate_c(act, params, env, goals, config.eval_rollouts, config.rrf.num_steps,
+                                               seed=seed, num_threads=config.physics_threads, first_states=True)
         return _logged(metrics), states  # [T + 1, S], as make_eval returns them (for the video)
 
     return run

@@ -3,9 +3,9 @@
 MJX on a CPU takes ~1.5 s per batched kitchen step, so `rollout.evaluate` of 17 goals x 100 rollouts x 280 steps is
 a GPU job. Here the same protocol runs on the host: B `kitchen_c.CKitchen` worlds (the env's own MjModel, control
 law and observation noise) step under `mujoco.mj_step`, and the policy acts on all B observations at once through
-`policy_step`, which the caller jits. Success and step completion are judged as `KitchenEnv` judges them (true
-qpos, fixed element targets, eps 0.3), and the scores come from `rollout.score_worlds`, so both evaluations report
-the same keys. The physics is C MuJoCo's, not MJX's: the two engines agree to ~1e-4 over a few steps on this model
+`policy_step`, which the caller jits. Success and step completion are judged by `KitchenEnv.reward_and_metrics`
+itself (true qpos, fixed element targets, eps), as in training rollouts, and the scores come from
+`rollout.score_worlds`, so both evaluations report the same keys. The physics is C MuJoCo's, not MJX's: the two engines agree to ~1e-4 over a few steps on this model
 (tests/test_env.py), but a closed-loop policy can amplify small differences, so the two evaluations of one policy
 agree statistically, not world by world.
 
@@ -17,7 +17,7 @@ with C MuJoCo physics on a CPU (`experiments.rpl --physics c`). `CWorlds` steps 
 
 Usage:
   act = jax.jit(policy_step(hierarchical=True, high_period=30))
-  metrics = evaluate_c(act, params, env.mj_model, goals, num_rollouts=10)
+  metrics = evaluate_c(act, params, env, goals, num_rollouts=10)
   worlds, sample = CWorlds(env.mj_model, 100), jax.jit(sample_step(high_period=30))
   ro = hierarchical_rollout_c(env, worlds, sample, params, key, goals, 280, 30)   # goals: Goal [100]
 """
@@ -291,58 +291,59 @@ def hierarchical_rollout_c(
 def evaluate_c(
     act: ActFn,
     params: HierarchicalParams | PolicyParams,
-    model: mujoco.MjModel,
+    env: Any,
     goals: G.Goal,
     num_rollouts: int,
     num_steps: int = 280,
     seed: int = 0,
-    robot_noise_ratio: float = 0.01,
-    object_noise_ratio: float = 0.0005,
-    eps: float = G.BONUS_THRESH,
+    robot_noise_ratio: float | None = None,
+    object_noise_ratio: float | None = None,
     num_threads: int = 0,
     first_states: bool = False,
-    reset_noise: float = 0.0,
+    reset_noise: float | None = None,
 ) -> dict[str, np.ndarray] | tuple[dict[str, np.ndarray], np.ndarray]:
     """K goals x R rollouts of `act` in C MuJoCo, scored as `rollout.evaluate` scores them.
 
     Args:
       act: `policy_step(...)`, jitted by the caller.
       params: the policy `act` is called with.
-      model: the kitchen MjModel (`KitchenEnv.mj_model`).
+      env: the `KitchenEnv` whose mj_model the worlds step and whose `reward_and_metrics` judges every step
+        (the scorer of `hierarchical_rollout_c` too: eps and element targets as KitchenEnv's).
       goals: `Goal` with a leading [K] axis (world i evaluates goal i // R).
       num_rollouts: R per goal.
       num_steps: T control steps per episode.
       seed: seeds world i's observation noise with (seed, i).
-      robot_noise_ratio, object_noise_ratio: observation noise (the env's defaults).
-      eps: element completion threshold.
+      robot_noise_ratio, object_noise_ratio: observation noise (None: the env's).
       num_threads: threads stepping the worlds (`CWorlds`; 0: one per core); the result does not depend on it.
       first_states: also return world 0's observed states [T + 1, S] (for a video).
-      reset_noise: arm noise at reset (`KitchenConfig.reset_noise`; 0: the fixed start).
+      reset_noise: arm noise at reset (None: the env's `KitchenConfig.reset_noise`; 0: the fixed start).
 
     Returns:
       `rollout.evaluate`'s keys as numpy: per goal [K] "eval/success", "eval/success_ever",
       "eval/step_completion", "eval/step_completion_std", "eval/invalid", and the scalars "eval/mean_...";
       with first_states, (those metrics, states [T + 1, S]).
     """
+    config = env.config
+    robot = config.robot_noise_ratio if robot_noise_ratio is None else robot_noise_ratio
+    obj = config.object_noise_ratio if object_noise_ratio is None else object_noise_ratio
+    arm = config.reset_noise if reset_noise is None else reset_noise
     goal_states = np.repeat(np.asarray(goals.state, np.float32), num_rollouts, axis=0)  # [B, S]
     elements = np.repeat(np.asarray(goals.elements, np.float32), num_rollouts, axis=0)  # [B, 7]
     k, b = goals.state.shape[0], goal_states.shape[0]
-    success, valid, completion = (np.zeros((num_steps, b), np.float32) for _ in range(3))
+    qpos = np.zeros((num_steps, b, G.STATE_SIZE), np.float32)
     invalid = np.zeros((num_steps, b), np.float32)
-    with CWorlds(model, b, robot_noise_ratio, object_noise_ratio, num_threads, reset_noise) as worlds:
+    with CWorlds(env.mj_model, b, robot, obj, num_threads, arm) as worlds:
         states = worlds.reset([np.random.SeedSequence([seed, i]).generate_state(1)[0] for i in range(b)])
         subgoals = np.zeros_like(goal_states)
         first = [states[0]]
         for t in range(num_steps):
             actions, subgoals = act(params, states, goal_states, np.int32(t), subgoals)
             actions, subgoals = np.asarray(actions), np.asarray(subgoals)
-            states, qpos, ok = worlds.step(actions)
+            states, qpos[t], ok = worlds.step(actions)
             first.append(states[0])
-            done = np.asarray(G.element_goal_distances(jnp.asarray(qpos))) < eps  # [B, 7]
-            completion[t] = (done * elements).sum(axis=1)
-            success[t] = completion[t] >= np.maximum(elements.sum(axis=1), 1.0)
             invalid[t] = ~ok
-            valid[t] = 1.0 if t == 0 else 1.0 - invalid[t - 1]  # steps up to and including the first done
+    _, success, completion = _scorer(env)(jnp.asarray(qpos), jnp.asarray(goal_states), jnp.asarray(elements))
+    valid = 1.0 - np.concatenate([np.zeros((1, b), np.float32), invalid[:-1]])  # up to and including the first done
     metrics = score_worlds(success, valid, completion, invalid, k, num_rollouts)
     metrics = {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}
     return (metrics, np.stack(first)) if first_states else metrics

@@ -19,8 +19,8 @@ SEQ = G.SEQUENCES[15]  # top burner, bottom burner, light switch, slide cabinet
 
 
 @pytest.fixture(scope="module")
-def model():
-    return KitchenEnv(KitchenConfig()).mj_model
+def kitchen():
+    return KitchenEnv(KitchenConfig())
 
 
 def _replay(actions: np.ndarray):
@@ -31,12 +31,12 @@ def _replay(actions: np.ndarray):
     return act
 
 
-def test_a_completed_demo_is_judged_a_success(model):
-    demo = S.run_sequence(model, SEQ, 0)
+def test_a_completed_demo_is_judged_a_success(kitchen):
+    demo = S.run_sequence(kitchen.mj_model, SEQ, 0)
     assert demo.success
     # Noise-free replay of the demo's own actions reaches its four elements; the goal's state is arbitrary.
     goals = G.stack_goals([G.make_goal(SEQ), G.make_goal(SEQ).replace(state=jnp.zeros(30)), G.make_goal("kettle")])
-    m = evaluate_c(_replay(demo.actions), None, model, goals, num_rollouts=1, num_steps=len(demo.actions),
+    m = evaluate_c(_replay(demo.actions), None, kitchen, goals, num_rollouts=1, num_steps=len(demo.actions),
                    robot_noise_ratio=0.0, object_noise_ratio=0.0)
     np.testing.assert_array_equal(m["eval/success"], [1.0, 1.0, 0.0])
     np.testing.assert_array_equal(m["eval/step_completion"], [4.0, 4.0, 0.0])
@@ -44,9 +44,14 @@ def test_a_completed_demo_is_judged_a_success(model):
     assert m["eval/mean_success"] == pytest.approx(2 / 3)
     # Cut short, before the last element: not a success, 3 elements.
     done_at = int(np.argmax(S.element_done(demo.qpos)[:, G.ELEMENTS.index(SEQ[-1])]))
-    m = evaluate_c(_replay(demo.actions), None, model, goals, 1, num_steps=done_at - 1, robot_noise_ratio=0.0,
+    m = evaluate_c(_replay(demo.actions), None, kitchen, goals, 1, num_steps=done_at - 1, robot_noise_ratio=0.0,
                    object_noise_ratio=0.0)
     np.testing.assert_array_equal(m["eval/step_completion"], [3.0, 3.0, 0.0])
+    # The judge is the env's own reward_and_metrics: with its threshold at ~0 nothing counts as done.
+    strict = KitchenEnv(KitchenConfig(eps=1e-9))
+    m = evaluate_c(_replay(demo.actions), None, strict, goals, 1, num_steps=len(demo.actions),
+                   robot_noise_ratio=0.0, object_noise_ratio=0.0)
+    np.testing.assert_array_equal(m["eval/step_completion"], [0.0, 0.0, 0.0])
 
 
 def test_policy_step_matches_hierarchical_act():
@@ -77,18 +82,18 @@ def test_policy_step_matches_hierarchical_act():
         policy_step(False)(params, states, goals, np.int32(0), sub)
 
 
-def test_evaluate_c_shapes_and_seeds(model):
+def test_evaluate_c_shapes_and_seeds(kitchen):
     params = init_hierarchical(jax.random.PRNGKey(2), PolicyConfig(hidden=(16, 16)))
     act = jax.jit(policy_step(True))
     goals = G.stack_goals([G.make_goal(SEQ), G.make_goal(G.PAPER_GOAL_A)])
-    a = evaluate_c(act, params, model, goals, num_rollouts=2, num_steps=4, seed=1)
-    b = evaluate_c(act, params, model, goals, num_rollouts=2, num_steps=4, seed=1)
+    a = evaluate_c(act, params, kitchen, goals, num_rollouts=2, num_steps=4, seed=1)
+    b = evaluate_c(act, params, kitchen, goals, num_rollouts=2, num_steps=4, seed=1)
     for name in ("success", "success_ever", "step_completion", "step_completion_std", "invalid"):
         chex.assert_shape(a[f"eval/{name}"], (2,))
     chex.assert_trees_all_equal(a, b)  # the same seed, the same result
 
 
-def test_a_diverging_world_is_frozen_and_marked_invalid(model):
+def test_a_diverging_world_is_frozen_and_marked_invalid(kitchen):
     # World 0 gets a NaN action at step 2 (C MuJoCo would zero it and go on); the other world is untouched.
     def act(params, states, goals, t, subgoals):
         a = np.zeros((states.shape[0], 9), np.float32)
@@ -97,7 +102,7 @@ def test_a_diverging_world_is_frozen_and_marked_invalid(model):
         return a, subgoals
 
     goals = G.stack_goals([G.make_goal(SEQ)])
-    m = evaluate_c(act, None, model, goals, num_rollouts=2, num_steps=5)
+    m = evaluate_c(act, None, kitchen, goals, num_rollouts=2, num_steps=5)
     np.testing.assert_allclose(m["eval/invalid"], [0.5])
     assert m["eval/mean_invalid"] == pytest.approx(0.5)
 

@@ -688,8 +688,7 @@ def test_evaluate_nearest_neighbour_in_c_mujoco(work):
     assert result["demo"] == int(demo)
     env = common.kitchen_env(dataclasses.replace(evaluate.run_env_config({}), episode_length=STEPS, reset_noise=0.05))
     seed = int(jax.random.randint(jax.random.fold_in(jax.random.PRNGKey(0), 0), (), 0, 2**31 - 1))
-    ev = c_rollout.evaluate_c(c_rollout.replay_act, np.asarray(actions), env.mj_model, goals, 2, STEPS, seed=seed,
-                              reset_noise=0.05)
+    ev = c_rollout.evaluate_c(c_rollout.replay_act, np.asarray(actions), env, goals, 2, STEPS, seed=seed)
     got = result["rows"][0]["per_seed"][0]
     assert got["success"] == 100.0 * float(ev["eval/mean_success"])
     assert got["step_completion"] == float(ev["eval/mean_step_completion"])

@@ -33,7 +33,9 @@ CONFIG = RRFConfig(
     variant="npg", finetune="low", low_reward="euclidean", num_rollouts=B, num_steps=T, high_period=H,
     npg=NPGConfig(delta=0.1), low_value=ValueConfig(hidden_sizes=(32, 32), time_scale=float(H)),
 )
-LEARN_ITERS = 40
+# 60: at 40 iterations the success of this toy run ranged over 0.11-1.0 across seeds (and fell below the
+# threshold with jax 0.10's numerics); from 60 on every seed tried ends >= 0.96.
+LEARN_ITERS = 60
 
 NPG_KEYS = {"npg/kl", "npg/kl_mean", "npg/log_std", "npg/alpha", "npg/surr_improvement", "npg/grad_norm",
             "npg/cg_residual", "npg/cg_iters"}
@@ -88,7 +90,7 @@ def changed(a, b) -> bool:
 
 
 # ----------------------------------------------------------------------------------------------
-# Shared NPG setup: one compile, a trace counter, and one 40-iteration run.
+# Shared NPG setup: one compile, a trace counter, and one LEARN_ITERS-iteration run.
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +135,7 @@ def test_iteration_is_jittable_metrics_finite_layout_preserved_one_trace(npg, ru
     assert states[-1].relay_data is None and states[-1].value_high is None
     # KL of each step ~ delta / 2 (the NPG normalised step) on these samples.
     np.testing.assert_allclose(np.mean([m["npg/kl"] for m in history]), CONFIG.npg.delta / 2, rtol=0.3)
-    # 40 calls with new values, one trace; a state from init with another goal reuses it too.
+    # LEARN_ITERS calls with new values, one trace; a state from init with another goal reuses it too.
     other = fns.init(jax.random.PRNGKey(2), oracle_params(3), goal=GOAL_B)
     step(other, jax.random.PRNGKey(0))
     assert len(traces) == 1
@@ -160,7 +162,7 @@ def test_npg_rpl_learns_goal_reaching(run):
     last = {k: np.mean([m[k] for m in history[-5:]]) for k in history[0]}
     # Random low level: the worlds wander (low return ~ -60 per 30-step segment), rarely reach the goal.
     assert first["rrf/success_ever"] < 0.2 and first["rrf/success"] < 0.1, first
-    # After 40 iterations: low return ~ -20, nearly every world ends at the compound goal.
+    # After LEARN_ITERS iterations: low return ~ -20, nearly every world ends at the compound goal.
     assert last["rrf/low_return"] > first["rrf/low_return"] + 25.0, (first, last)
     assert last["rrf/low_reward"] > first["rrf/low_reward"] + 25.0 / H
     assert last["rrf/success"] > 0.75 and last["rrf/success_ever"] > 0.9, last
