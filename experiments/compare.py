@@ -407,10 +407,9 @@ def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
     act = jax.jit(act) if act is not c_rollout.replay_act else act
 
     def evaluate(policies, goals, key):
-        k = goals.state.shape[0]
-        rows = [evaluate_act_c(env, act, jax.device_get(MG.index_tree(policies, i)),
-                               jax.random.split(key, k)[i], MG.stack_trees([MG.index_tree(goals, i)]), num_rollouts)
-                for i in range(k)]
+        keys = jax.random.split(key, goals.state.shape[0])
+        rows = [evaluate_act_c(env, act, jax.device_get(MG.index_tree(policies, i)), k_i,
+                               MG.stack_trees([MG.index_tree(goals, i)]), num_rollouts) for i, k_i in enumerate(keys)]
         return {name: np.concatenate([r[name] for r in rows])
                 for name in ("eval/success", "eval/success_ever", "eval/step_completion")}
 
