@@ -46,6 +46,7 @@ import tyro
 from experiments import common  # sets XLA's CPU flags; importing jax starts no backend yet
 from experiments.finetune_config import ExperimentConfig
 from experiments.imitation import DataConfig, evaluate_act_c, load_relay_data, make_goals, train_imitation
+from experiments.rpl import make_host_chunk
 from experiments.rpl_all import DriverState, make_chunk
 from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
@@ -57,6 +58,7 @@ from rpl_jax.npg import NPGConfig
 from rpl_jax.relabel import make_relay_data
 from rpl_jax.rollout import flat_rollout, hierarchical_rollout
 from rpl_jax.rrf import LOW_REWARDS, RRFConfig, make_rrf
+from rpl_jax.rrf import rollout_key as rrf_rollout_key
 
 _VOLATILE = ("progress", "out_dir", "tag", "merge")
 # What runs must share to be merged into one table: the same comparison, apart from the methods.
@@ -348,10 +350,8 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
                                          low_reward_timing=timing, high_period=h, w_low=None, w_high=None)
         init, iteration, update = make_rrf(env, rrf_config)
         states = _stack_inits(init, key, ctx.goals, params, relay if rrf_config.uses_demos else None)
-        # rrf.train_iteration splits its key in two: the rollout's and the update's.
         return Runner(states, iteration, lambda s: s.params, hierarchical(h), "rrf/success", {"high_period": h},
-                      update=lambda s, ro, k: update(s, ro, jax.random.split(k)[1]),
-                      roll_key=lambda k: jax.random.split(k)[0], act=c_rollout.policy_step(True, h), high_period=h)
+                      update=update, roll_key=rrf_rollout_key, act=c_rollout.policy_step(True, h), high_period=h)
     if m.kind == "flat":
         params = ctx.imitation(m.imitation, seed)
         flat_config = BL.FlatConfig(variant=m.variant, relabel=m.relabel, reward=c.flat_reward, eps=c.rrf.eps,
@@ -416,40 +416,6 @@ def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
     return evaluate
 
 
-def make_host_chunk(env: Any, runner: Runner, rrf: RRFConfig, num_iterations: int, num_threads: int = 0):
-    """The goal-batched chunk of `run_method` with each (seed, goal) member's rollout stepped by C MuJoCo
-    (`c_rollout.hierarchical_rollout_c` with the method's sampling act) and its `runner.update` jitted; the keys
-    as `make_chunk` over `multigoal.make_goal_batched` splits them (member m: fold_in(key, m), then the method's
-    own rollout / update split), so only the engine differs. DriverState [M] -> (DriverState, metrics [C, M])."""
-    update = jax.jit(runner.update)
-    b, t_len, h = rrf.num_rollouts, rrf.num_steps, runner.high_period
-    sample = jax.jit(c_rollout.sample_step(h, runner.sample_of))
-    worlds = c_rollout.CWorlds(env.mj_model, b, env.config.robot_noise_ratio, env.config.object_noise_ratio,
-                               num_threads, env.config.reset_noise)
-
-    def iteration(states, key):
-        out, metrics = [], []
-        for m in range(MG.num_goals(states)):
-            state, k_member = MG.index_tree(states, m), jax.random.fold_in(key, m)
-            goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), state.goal)
-            ro = c_rollout.hierarchical_rollout_c(env, worlds, sample, state.params, runner.roll_key(k_member),
-                                                  goals, t_len, h)
-            state, mt = update(state, ro, k_member)
-            out.append(state)
-            metrics.append(mt)
-        return MG.stack_trees(out), jax.tree.map(lambda *x: jnp.stack(x), *metrics)
-
-    def chunk(ds: DriverState):
-        states, key, metrics = ds.rrf, ds.key, []
-        for _ in range(num_iterations):
-            key, sub = jax.random.split(key)
-            states, mt = iteration(states, sub)
-            metrics.append(mt)
-        return DriverState(rrf=states, key=key), jax.tree.map(lambda *x: jnp.stack(x), *metrics)
-
-    return chunk
-
-
 def _concat(trees: list) -> Any:
     """Trees with a leading [K] axis each -> one tree [len(trees) K] (seed-major)."""
     return trees[0] if len(trees) == 1 else jax.tree.map(lambda *x: jnp.concatenate(x), *trees)
@@ -480,8 +446,11 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...]) -> list[dict]:
     # A method's programs depend on its settings and batch size only (the seeds are in the states and keys), so a
     # later call with as many members reuses the jitted chunk and evaluation: no retrace, no recompile.
     if name not in ctx.programs and c.physics == "c":
-        chunk = None if runner.update is None else make_host_chunk(ctx.env, runner, c.rrf, c.eval_every,
-                                                                  c.physics_threads)
+        chunk = None
+        if runner.update is not None:
+            chunk = make_host_chunk(ctx.env, runner.update, c.eval_every, c.rrf.num_rollouts, c.rrf.num_steps,
+                                    runner.high_period, roll_key=runner.roll_key, sample_of=runner.sample_of,
+                                    num_threads=c.physics_threads, members=True)
         ctx.programs[name] = (chunk, make_goal_eval_c(ctx.env, runner.act, c.eval_rollouts))
     if name not in ctx.programs:
         chunk = None

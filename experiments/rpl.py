@@ -57,9 +57,10 @@ from experiments.finetune_config import FineTuneConfig
 from experiments.imitation import DataConfig, load_relay_data, make_goals, resolve_eval_physics, train_imitation
 from rpl_jax import c_rollout
 from rpl_jax import goals as G
+from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.npg import NPGConfig
-from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf, restored_state, stored_state
+from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf, restored_state, rollout_key, stored_state
 
 # Settings that do not change a run's result; a resumed run must agree on all the others.
 _VOLATILE = ("resume", "progress", "video", "stop_after", "keep_checkpoints", "iterations", "run_dir",
@@ -226,28 +227,51 @@ def compiled_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int):
 
 @functools.lru_cache(maxsize=4)
 def host_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int, num_threads: int = 0):
-    """(init, chunk) as `compiled_rrf`'s, with each iteration's rollout stepped by C MuJoCo on the host
-    (`c_rollout.hierarchical_rollout_c`) and its update (`make_rrf(...).update`) jitted. The keys are split as
-    `make_chunk` and `train_iteration` split them, so only the physics engine differs from the MJX chunk."""
+    """(init, chunk) as `compiled_rrf`'s, with each iteration's rollout stepped by C MuJoCo on the host and its
+    update (`make_rrf(...).update`) jitted (`make_host_chunk`): only the physics engine differs from the MJX chunk."""
     init, _, update = make_rrf(env, rrf_config)
+    return init, make_host_chunk(env, update, iters_per_chunk, rrf_config.num_rollouts, rrf_config.num_steps,
+                                 rrf_config.high_period, num_threads=num_threads)
+
+
+def make_host_chunk(env: KitchenEnv, update, num_iterations: int, num_rollouts: int, num_steps: int,
+                    high_period: int, *, roll_key=rollout_key, sample_of=None, num_threads: int = 0,
+                    members: bool = False):
+    """The host counterpart of `make_chunk(train_iteration)`: `num_iterations` iterations, each rollout of
+    num_rollouts x num_steps stepped by C MuJoCo (`c_rollout.hierarchical_rollout_c` with
+    `c_rollout.sample_step(high_period, sample_of)`: the relay policy, or a baseline's act) and followed by
+    `update(state, rollout, iteration key)`, jitted. The rollout takes `roll_key(iteration key)`, as the MJX
+    train_iteration does (`rrf.rollout_key`, `baselines.rollout_key`), so only the engine differs.
+
+    members=False: `DriverState.rrf` is one training state. members=True: states [M] of a goal-batched run, member
+    m taking fold_in(iteration key, m) as `multigoal.make_goal_batched` does. DriverState -> (DriverState,
+    metrics [C] or [C, M])."""
     update = jax.jit(update)
-    b, t_len, h = rrf_config.num_rollouts, rrf_config.num_steps, rrf_config.high_period
-    sample = jax.jit(c_rollout.sample_step(h))
-    worlds = c_rollout.CWorlds(env.mj_model, b, env.config.robot_noise_ratio, env.config.object_noise_ratio,
-                               num_threads, env.config.reset_noise)
+    sample = jax.jit(c_rollout.sample_step(high_period, sample_of))
+    worlds = c_rollout.CWorlds(env.mj_model, num_rollouts, env.config.robot_noise_ratio,
+                               env.config.object_noise_ratio, num_threads, env.config.reset_noise)
+
+    def one(state, key):
+        goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_rollouts,) + x.shape), state.goal)
+        ro = c_rollout.hierarchical_rollout_c(env, worlds, sample, state.params, roll_key(key), goals, num_steps,
+                                              high_period)
+        return update(state, ro, key)
+
+    def iteration(states, key):
+        if not members:
+            return one(states, key)
+        out = [one(MG.index_tree(states, m), jax.random.fold_in(key, m)) for m in range(MG.num_goals(states))]
+        return MG.stack_trees([s for s, _ in out]), MG.stack_trees([mt for _, mt in out])
 
     def chunk(ds: DriverState):
         state, key, metrics = ds.rrf, ds.key, []
-        for _ in range(iters_per_chunk):
+        for _ in range(num_iterations):
             key, sub = jax.random.split(key)
-            k_roll, k_update = jax.random.split(sub)
-            goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), state.goal)
-            ro = c_rollout.hierarchical_rollout_c(env, worlds, sample, state.params, k_roll, goals, t_len, h)
-            state, m = update(state, ro, k_update)
-            metrics.append(m)
-        return DriverState(rrf=state, key=key), jax.tree.map(lambda *x: jnp.stack(x), *metrics)
+            state, mt = iteration(state, sub)
+            metrics.append(mt)
+        return DriverState(rrf=state, key=key), MG.stack_trees(metrics)
 
-    return init, chunk
+    return chunk
 
 
 def make_chunk(train_iteration, num_iterations: int):

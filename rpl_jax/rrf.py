@@ -293,6 +293,12 @@ def _with_capacity(data: RelayData, capacity: int, horizon: int) -> RelayData:
     )
 
 
+def rollout_key(key: jax.Array) -> jax.Array:
+    """The rollout's key of an RRF iteration key (the first of its two-way split; `update` draws from the
+    second)."""
+    return jax.random.split(key)[0]
+
+
 def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> RRFFunctions:
     """Builds RRF for `env` (reset/step/State protocol of `rollout`) and `config`.
 
@@ -313,8 +319,9 @@ def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> RRFFuncti
           "npg/*" and "value/*" of the low level, "npg_high/*", "value_high/*", "rrf/high_return" with
           finetune="both", "rrf/buffer_rollouts" for IRIL.
         update(state, rollout, key) -> (state, metrics): steps 2-4 of the module docstring on a `Rollout` of
-          B x T steps made elsewhere (train_iteration is the MJX rollout followed by update; the C MuJoCo
-          rollout of `c_rollout.hierarchical_rollout_c` feeds it on a CPU).
+          B x T steps made elsewhere with `rollout_key(key)`; key is the whole iteration key, as
+          train_iteration's, which is the MJX rollout followed by update (the C MuJoCo rollout of
+          `c_rollout.hierarchical_rollout_c` feeds it on a CPU).
     """
     default_goal = goal
     b, t_len, h = config.num_rollouts, config.num_steps, config.high_period
@@ -438,7 +445,7 @@ def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> RRFFuncti
         return clamp_log_std(high), value_state, metrics
 
     def update(state: RRFState, ro: Rollout, key: jax.Array) -> tuple[RRFState, dict[str, jax.Array]]:
-        k_low, k_high = jax.random.split(key)
+        k_low, k_high = jax.random.split(jax.random.split(key)[1])  # [0] was the rollout's (rollout_key)
         data = state.relay_data
         metrics: dict[str, jax.Array] = {}
         if config.variant == "iril":
@@ -477,9 +484,8 @@ def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> RRFFuncti
         return new_state, metrics
 
     def train_iteration(state: RRFState, key: jax.Array) -> tuple[RRFState, dict[str, jax.Array]]:
-        k_roll, k_update = jax.random.split(key)
         goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), state.goal)
-        ro = hierarchical_rollout(env, state.params, k_roll, goals, t_len, h, deterministic=False)
-        return update(state, ro, k_update)
+        ro = hierarchical_rollout(env, state.params, rollout_key(key), goals, t_len, h, deterministic=False)
+        return update(state, ro, key)
 
     return RRFFunctions(init=init, train_iteration=train_iteration, update=update)
