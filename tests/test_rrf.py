@@ -24,7 +24,8 @@ from rpl_jax import goals as G
 from rpl_jax.networks import PolicyConfig, init_hierarchical
 from rpl_jax.npg import NPGConfig, gae
 from rpl_jax.relabel import make_relay_data
-from rpl_jax.rrf import RRFConfig, RRFState, _segment_layout, low_reward, make_rrf, segment_rewards
+from rpl_jax.rollout import hierarchical_rollout
+from rpl_jax.rrf import RRFConfig, RRFState, _segment_layout, low_reward, make_rrf, rollout_key, segment_rewards
 from rpl_jax.value import ValueConfig
 
 POLICY = PolicyConfig(hidden=(32, 32), init_log_std=-1.0)
@@ -154,6 +155,20 @@ def test_iteration_is_pure(npg):
     # eval_shape traces without running: nothing but arrays in, arrays out.
     shapes = jax.eval_shape(fns.train_iteration, state, key)
     chex.assert_trees_all_equal_shapes_and_dtypes(shapes, out1)
+
+
+def test_iteration_is_the_rollout_of_rollout_key_then_update_with_the_same_key(npg, env):
+    """The key convention every method's update shares (the C MuJoCo chunks rely on it): train_iteration(state,
+    key) == update(state, rollout made with rollout_key(key), key)."""
+    fns, step, _ = npg
+    state, key = fns.init(jax.random.PRNGKey(1), oracle_params(0)), jax.random.PRNGKey(11)
+    goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (CONFIG.num_rollouts,) + x.shape), state.goal)
+
+    def by_parts(state, key):
+        ro = hierarchical_rollout(env, state.params, rollout_key(key), goals, CONFIG.num_steps, CONFIG.high_period)
+        return fns.update(state, ro, key)
+
+    chex.assert_trees_all_close(jax.jit(by_parts)(state, key), step(state, key), rtol=1e-5, atol=1e-6)
 
 
 def test_npg_rpl_learns_goal_reaching(run):
