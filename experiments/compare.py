@@ -261,7 +261,8 @@ class Runner:
       update: (state, rollout, key) -> (state, metrics): `iteration` after its rollout, given the same
         iteration key (the C MuJoCo path).
       roll_key: iteration key -> the key `iteration` makes its rollout with.
-      act: `c_rollout`'s act function of the deterministic rollout (C MuJoCo evaluation), or None.
+      act: `c_rollout`'s act function of the deterministic rollout (C MuJoCo evaluation), jitted (numpy for
+        the replay), or None.
       sample_of: params -> one world's sampling act (`c_rollout.sample_step`'s act_of; None: the relay policy's).
       high_period: the rollouts' H (0: a flat policy).
     """
@@ -351,7 +352,8 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
         init, iteration, update = make_rrf(env, rrf_config)
         states = _stack_inits(init, key, ctx.goals, params, relay if rrf_config.uses_demos else None)
         return Runner(states, iteration, lambda s: s.params, hierarchical(h), "rrf/success", {"high_period": h},
-                      update=update, roll_key=rrf_rollout_key, act=c_rollout.policy_step(True, h), high_period=h)
+                      update=update, roll_key=rrf_rollout_key, act=jax.jit(c_rollout.policy_step(True, h)),
+                      high_period=h)
     if m.kind == "flat":
         params = ctx.imitation(m.imitation, seed)
         flat_config = BL.FlatConfig(variant=m.variant, relabel=m.relabel, reward=c.flat_reward, eps=c.rrf.eps,
@@ -362,7 +364,7 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
         states = _stack_inits(init, key, ctx.goals, params, relay)
         return Runner(states, iteration, lambda s: s.params,
                       lambda p, k, g: flat_rollout(env, p, k, g, t_len, deterministic=True), "flat/success",
-                      update=update, act=c_rollout.policy_step(False), sample_of=lambda p: BL.act_fn("flat", p))
+                      update=update, act=jax.jit(c_rollout.policy_step(False)), sample_of=lambda p: BL.act_fn("flat", p))
     if m.kind == "hrl":
         h = c.hiro_period if m.relative_goals else c.rrf.high_period
         if m.imitation:
@@ -380,7 +382,7 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
         return Runner(states, iteration, lambda s: s.params,
                       lambda p, k, g: BL.hrl_rollout(env, p, k, g, t_len, h, rel, deterministic=True),
                       "hrl/success", {"high_period": h}, update=update,
-                      act=c_rollout.mean_step(lambda p: BL.act_fn(kind, p, h, deterministic=True)),
+                      act=jax.jit(c_rollout.mean_step(lambda p: BL.act_fn(kind, p, h, deterministic=True))),
                       sample_of=lambda p: BL.act_fn(kind, p, h), high_period=h)
     if m.kind == "nearest":
         relay = ctx.relay()
@@ -404,8 +406,6 @@ def make_goal_eval(rollout: Callable, num_rollouts: int) -> Callable:
 def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
     """`make_goal_eval` in C MuJoCo: (policies [K], goals [K], key) -> the same metrics [K] as numpy, member k
     evaluated by `imitation.evaluate_act_c` with the k-th of split(key, K) (so the seeds differ from MJX's)."""
-    act = jax.jit(act) if act is not c_rollout.replay_act else act
-
     def evaluate(policies, goals, key):
         keys = jax.random.split(key, goals.state.shape[0])
         rows = [evaluate_act_c(env, act, jax.device_get(MG.index_tree(policies, i)), k_i,
