@@ -835,9 +835,11 @@ def validate_driver(config: Any, run_dir: Path, fingerprint: str, volatile: Sequ
                 f"--iterations {config.iterations}")
 
 
+@functools.lru_cache(maxsize=None)
 def git_commit() -> str:
     """Short commit of the working directory's repository, "unknown" outside one. $RPL_COMMIT wins: a copy of the
-    tree on another machine (the GPU runs) may carry no or a stale .git."""
+    tree on another machine (the GPU runs) may carry no or a stale .git. Read once per process: the drivers ask
+    at start, so a run that outlasts a commit reports the code it imported, not the HEAD at its end."""
     if os.environ.get("RPL_COMMIT"):
         return os.environ["RPL_COMMIT"]
     try:

@@ -565,6 +565,7 @@ def plot(results: dict[str, dict], info: dict, path: Path) -> None:
 def main(config: CompareConfig, env: Any = None) -> dict:
     """Runs the comparison; `env` replaces KitchenEnv(config.env) (any env of the same protocol; tests)."""
     validate(config)
+    common.git_commit()  # the commit of the code this process imported (read once)
     if config.merge:
         return merge(config)
     t_start = time.time()

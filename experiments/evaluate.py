@@ -125,6 +125,7 @@ def evaluate_nearest(env, actions, key, goals: G.Goal, num_rollouts: int, physic
 
 def main(config: EvaluateConfig) -> dict[str, Any]:
     validate(config)
+    common.git_commit()  # the commit of the code this process imported (read once)
     nearest = config.checkpoint == NEAREST
     if nearest:
         params, meta = None, {"goal": list(G.parse_goal(config.goal)), "physics": "-", "iteration": None}

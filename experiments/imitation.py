@@ -314,6 +314,7 @@ def format_table(results: dict[str, dict], info: dict) -> str:
 
 def main(config: ImitationConfig) -> dict:
     validate(config)
+    common.git_commit()  # the commit of the code this process imported (read once)
     common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
     goal_names = eval_goal_names(config.goals)
     relay, play, version, source = load_relay_data(config.data)

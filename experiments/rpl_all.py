@@ -198,6 +198,7 @@ def format_table(rows: list[dict], info: dict) -> str:
 def main(config: RPLAllConfig, env: Any = None) -> dict:
     """Runs the pipeline; `env` replaces KitchenEnv(config.env) (any env of the same protocol; tests)."""
     validate(config)
+    common.git_commit()  # the commit of the code this process imported (read once)
     t_start = time.time()
     names = goal_names(config)
     run_dir = run_directory(config)

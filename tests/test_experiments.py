@@ -869,3 +869,17 @@ def test_ril_cache_entry_appears_whole_and_a_concurrent_winner_is_kept(tmp_path,
     _, where2 = rpl.ril_initialisation(seed2, relay, "v1", log=logs.append)
     assert Path(where2) == stale and common.checkpoint_meta(stale / "checkpoints") is not None
     assert not any(p.name.startswith(".") for p in cache.parent.iterdir())
+
+
+def test_git_commit_is_read_once_per_process(monkeypatch):
+    """A run that outlasts a commit reports the commit it started from (the drivers ask at start)."""
+    from experiments import common
+
+    common.git_commit.cache_clear()
+    try:
+        monkeypatch.setenv("RPL_COMMIT", "aaa1111")
+        assert common.git_commit() == "aaa1111"
+        monkeypatch.setenv("RPL_COMMIT", "bbb2222")
+        assert common.git_commit() == "aaa1111"
+    finally:
+        common.git_commit.cache_clear()
