@@ -202,6 +202,7 @@ def validate(config: CompareConfig) -> None:
         for path in config.merge:
             if not Path(path).is_file():
                 raise FileNotFoundError(f"--merge {path}: no such file")
+        read_merge(config.merge)  # refuses files of different comparisons before anything is written
         return
     valid = ", ".join(METHODS)
     bad = [m for m in config.methods if m not in METHODS]
@@ -625,10 +626,11 @@ def write_report(config: CompareConfig, results: dict[str, dict], info: dict,
     return {k: str(v) for k, v in paths.items()}, text
 
 
-def merge(config: CompareConfig, log=print) -> dict:
-    """Combines the methods of several compare_*.json files of the same comparison into one report."""
+def read_merge(paths: tuple[str, ...]) -> tuple[dict, list[dict], dict, dict]:
+    """The compare_*.json files of one comparison: (results by method, sources, the first run's info, the runs'
+    config with every method). ValueError (one line) where they are not runs of the same comparison."""
     results, sources, ref, run_config = {}, [], None, None
-    for path in config.merge:
+    for path in paths:
         saved = json.loads(Path(path).read_text())
         info = saved["info"]
         if ref is None:
@@ -637,7 +639,7 @@ def merge(config: CompareConfig, log=print) -> dict:
             # Runs written before a key existed held its first value (every run before --physics was MJX).
             mine, theirs = info.get(k, _MERGE_DEFAULTS.get(k)), ref.get(k, _MERGE_DEFAULTS.get(k))
             if mine != theirs:
-                raise ValueError(f"--merge: {path} differs from {config.merge[0]} in {k} "
+                raise ValueError(f"--merge: {path} differs from {paths[0]} in {k} "
                                  f"({mine!r} vs {theirs!r}); only runs of the same comparison merge")
         for name, r in saved["methods"].items():
             if name in results:
@@ -649,6 +651,12 @@ def merge(config: CompareConfig, log=print) -> dict:
         sources.append({"file": str(path), "commit": info["commit"], "device": info["device"],
                         "command": info["command"]})
         run_config["methods"] += list(saved["methods"])
+    return results, sources, ref, run_config
+
+
+def merge(config: CompareConfig, log=print) -> dict:
+    """Combines the methods of several compare_*.json files of the same comparison into one report."""
+    results, sources, ref, run_config = read_merge(config.merge)
     merged = {**ref, "title": f"RPL vs baselines: {len(results)} methods, {ref['num_goals']} goals, "
                               f"{len(ref['seeds'])} seeds",
               "command": common.command_line(), "commit": ", ".join(dict.fromkeys(s["commit"] for s in sources)),

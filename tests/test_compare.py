@@ -188,7 +188,7 @@ def parts_data(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def test_merge_combines_runs_of_one_comparison_and_refuses_others(smoke, tmp_path):
+def test_merge_combines_runs_of_one_comparison_and_refuses_others(smoke, tmp_path, capsys):
     tmp, report, _ = smoke
     saved = json.loads(Path(report["paths"]["json"]).read_text())
     # Split the smoke run into two files as two processes would have written them, then merge them back.
@@ -229,6 +229,13 @@ def test_merge_combines_runs_of_one_comparison_and_refuses_others(smoke, tmp_pat
         with pytest.raises((ValueError, FileNotFoundError), match=re.escape(needle)):
             compare.main(dataclasses.replace(compare.PRESETS["tiny"], merge=tuple(map(str, files)),
                                              out_dir=str(tmp_path / "x")))
+    # On the command line a refusal is one line and exit code 2 (validate reads the files before main runs).
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as err:
+        compare.cli(["--merge", str(parts[0]), str(tmp_path / "other.json"), "--out-dir", str(tmp_path / "x")])
+    assert err.value.code == 2
+    line = capsys.readouterr().err.strip()
+    assert line.startswith("error: --merge: ") and "differs from" in line and "\n" not in line
     assert not (tmp_path / "x").exists()
 
 
