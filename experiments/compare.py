@@ -365,7 +365,8 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
         states = _stack_inits(init, key, ctx.goals, params, relay)
         return Runner(states, iteration, lambda s: s.params,
                       lambda p, k, g: flat_rollout(env, p, k, g, t_len, deterministic=True), "flat/success",
-                      update=update, act=jax.jit(c_rollout.policy_step(False)), sample_of=lambda p: BL.act_fn("flat", p))
+                      update=update, act=jax.jit(c_rollout.policy_step(False)),
+                      sample_of=lambda p: BL.act_fn("flat", p))
     if m.kind == "hrl":
         h = c.hiro_period if m.relative_goals else c.rrf.high_period
         if m.imitation:
