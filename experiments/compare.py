@@ -651,7 +651,9 @@ def read_merge(paths: tuple[str, ...]) -> tuple[dict, list[dict], dict, dict]:
                              for k, v in r.items() if k != "label"}
         sources.append({"file": str(path), "commit": info["commit"], "device": info["device"],
                         "command": info["command"]})
-        run_config["methods"] += list(saved["methods"])
+    # The registry's order, not the files': a table merged from runs of W_l = 30 and of 15 / 60 / 120 reads 15 ... 120.
+    results = {name: results[name] for name in METHODS if name in results}
+    run_config["methods"] = list(results)
     return results, sources, ref, run_config
 
 

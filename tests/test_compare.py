@@ -198,13 +198,14 @@ def test_merge_combines_runs_of_one_comparison_and_refuses_others(smoke, tmp_pat
                 "methods": {k: saved["methods"][k] for k in names}}
         parts.append(tmp_path / f"part{i}.json")
         parts[-1].write_text(json.dumps(part))
-    out = compare.main(dataclasses.replace(compare.PRESETS["tiny"], merge=tuple(map(str, parts)), tag="merged",
+    # Given in the other order, the methods still come in the registry's order.
+    out = compare.main(dataclasses.replace(compare.PRESETS["tiny"], merge=tuple(map(str, parts[::-1])), tag="merged",
                                            out_dir=str(tmp_path / "m")))
     merged = json.loads((tmp_path / "m" / "compare_merged.json").read_text())
     assert list(merged["methods"]) == ["rpl_npg", "pretrain_low", "nearest"]
     for name, r in merged["methods"].items():
         np.testing.assert_array_equal(r["success"], saved["methods"][name]["success"])
-    assert merged["info"]["commit"] == "c0, c1" and len(merged["sources"]) == 2
+    assert merged["info"]["commit"] == "c1, c0" and len(merged["sources"]) == 2
     # The merged file keeps the runs' settings (not the merging command's) and names every method merged.
     assert merged["config"]["goals"] == list(GOALS) and merged["config"]["seeds"] == [0, 1]
     assert merged["config"]["methods"] == ["rpl_npg", "pretrain_low", "nearest"]
