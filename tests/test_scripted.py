@@ -3,7 +3,6 @@
 import itertools
 import os
 
-import jax
 import numpy as np
 import pytest
 
@@ -104,24 +103,6 @@ def test_generate_and_c_gate(model):
 
 
 @pytest.mark.skipif(os.environ.get("JAX_PLATFORMS", "") not in ("cpu", ""), reason="CPU smoke test")
-def test_verify_in_mjx_smoke(model):
-    from rpl_jax.env_mjx import KitchenEnv
-
-    env = KitchenEnv()
-    demo = S.run_sequence(env.mj_model, G.SEQUENCES[15], 0)
-    t = 3
-    kept, states = S.verify_in_mjx(jax.jit(S.mjx_replay(env)), demo.states[None, :t], demo.actions[None, :t], np.array([t]),
-                                   [demo.sequence])
-    assert kept.shape == (1,) and kept.dtype == bool and not kept[0]
-    # The first observation is the reset state (reference initial qpos up to observation noise), as recorded,
-    # except the kettle's quaternion (qpos 26:30): the reference's initial one is not unit length (w = 1.006);
-    # KitchenEnv's reset observes it normalised, C MuJoCo only after its first step.
-    assert states.shape == (1, t, 30)
-    np.testing.assert_allclose(states[0, 0, :26], demo.states[0, :26], atol=5e-3)
-    q = demo.states[0, 26:30]
-    np.testing.assert_allclose(states[0, 0, 26:30], q / np.linalg.norm(q), atol=5e-3)
-
-
 def test_mjx_gated_keeps_passing_demos_with_their_mjx_states(monkeypatch):
     from rpl_jax import play_data as P
 

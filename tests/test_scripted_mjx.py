@@ -26,11 +26,8 @@ def test_lockstep_batch_records_kitchenenv_trajectories(env, fns):
     t = 3
     demos, info = SM.run_batch(env, fns, jobs, jax.random.PRNGKey(4), max_steps=t)
     assert info["errors"] == [] and info["steps"] == t  # both worlds stepped together, once per control step
-    reset_obs = np.asarray(jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(4), 2)).obs["state"])
-    for i, demo in enumerate(demos):
+    for demo in demos:
         assert demo.actions.shape == (t, 9) and demo.states.shape == (t, 30) and not demo.success
-        # The first state is the env's reset observation of this world's key (noise included).
-        np.testing.assert_allclose(demo.states[0], reset_obs[i], atol=1e-6)
         # The controller's MjData followed the MJX world: its qpos after step k is the env's next observation
         # up to the observation noise (<= 1e-3 rad robot, 5e-4 x amplitude objects).
         np.testing.assert_allclose(demo.qpos[:-1], demo.states[1:], atol=2e-3)
@@ -38,11 +35,21 @@ def test_lockstep_batch_records_kitchenenv_trajectories(env, fns):
     # state, same seed), since nothing has moved yet.
     c_demo = S.run_sequence(env.mj_model, *jobs[0], max_steps=1)
     np.testing.assert_allclose(demos[0].actions[0, 7:], c_demo.actions[0, 7:], atol=1e-6)
-    # The recorded pairs are KitchenEnv's: replaying the actions from the same reset keys reproduces the states.
-    kept, replayed = S.verify_in_mjx(jax.jit(S.mjx_replay(env)), np.stack([d.states for d in demos]), np.stack([d.actions for d in demos]),
-                                     np.array([t, t]), [j[0] for j in jobs], seed=4)
+    # The recorded pairs are KitchenEnv's: replaying the actions from the same reset keys (the MJX gate,
+    # `verify_in_mjx`, whose keys are split(PRNGKey(seed), N) as run_batch's) reproduces the states, the first
+    # one included: a demo starts at the env's reset observation of its world's key, noise included.
+    kept, replayed = S.verify_in_mjx(jax.jit(S.mjx_replay(env)), np.stack([d.states for d in demos]),
+                                     np.stack([d.actions for d in demos]), np.array([t, t]), [j[0] for j in jobs],
+                                     seed=4)
+    assert replayed.shape == (2, t, 30) and replayed.dtype == np.float32
     np.testing.assert_allclose(replayed, np.stack([d.states for d in demos]), atol=1e-4)
-    assert not kept.any()  # three steps complete nothing
+    assert kept.shape == (2,) and kept.dtype == bool and not kept.any()  # three steps complete nothing
+    # KitchenEnv's reset is the reference initial state as C MuJoCo's is (up to observation noise), except the
+    # kettle's quaternion (qpos 26:30): the reference's is not unit length (w = 1.006); KitchenEnv's reset observes
+    # it normalised, C MuJoCo only after its first step.
+    np.testing.assert_allclose(replayed[0, 0, :26], c_demo.states[0, :26], atol=5e-3)
+    q = c_demo.states[0, 26:30]
+    np.testing.assert_allclose(replayed[0, 0, 26:30], q / np.linalg.norm(q), atol=5e-3)
 
 
 def test_a_failing_controller_does_not_hang_the_batch(env, fns, monkeypatch):
