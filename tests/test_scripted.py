@@ -1,7 +1,6 @@
 """Scripted play in C MuJoCo: each primitive, chains of four within 280 steps, randomisation, gates, MJX smoke."""
 
 import itertools
-import os
 
 import numpy as np
 import pytest
@@ -102,7 +101,6 @@ def test_generate_and_c_gate(model):
         np.testing.assert_array_equal(data.actions[i, n:], 0)
 
 
-@pytest.mark.skipif(os.environ.get("JAX_PLATFORMS", "") not in ("cpu", ""), reason="CPU smoke test")
 def test_mjx_gated_keeps_passing_demos_with_their_mjx_states(monkeypatch):
     from rpl_jax import play_data as P
 

@@ -43,6 +43,7 @@ def test_lockstep_batch_records_kitchenenv_trajectories(env, fns):
                                      seed=4)
     assert replayed.shape == (2, t, 30) and replayed.dtype == np.float32
     np.testing.assert_allclose(replayed, np.stack([d.states for d in demos]), atol=1e-4)
+    np.testing.assert_allclose(replayed[:, 0], np.stack([d.states[0] for d in demos]), atol=1e-6)  # reset obs
     assert kept.shape == (2,) and kept.dtype == bool and not kept.any()  # three steps complete nothing
     # KitchenEnv's reset is the reference initial state as C MuJoCo's is (up to observation noise), except the
     # kettle's quaternion (qpos 26:30): the reference's is not unit length (w = 1.006); KitchenEnv's reset observes
