@@ -266,6 +266,7 @@ class Runner:
         the replay), or None.
       sample_of: params -> one world's sampling act (`c_rollout.sample_step`'s act_of; None: the relay policy's).
       high_period: the rollouts' H (0: a flat policy).
+      high_mean: the relay high level proposes its mean in the training rollouts (`RRFConfig.high_rollout`).
     """
 
     states: Any
@@ -279,6 +280,7 @@ class Runner:
     act: Callable | None = None
     sample_of: Callable | None = None
     high_period: int = 0
+    high_mean: bool = False
 
 
 class Context:
@@ -354,7 +356,7 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
         states = _stack_inits(init, key, ctx.goals, params, relay if rrf_config.uses_demos else None)
         return Runner(states, iteration, lambda s: s.params, hierarchical(h), "rrf/success", {"high_period": h},
                       update=update, roll_key=rrf_rollout_key, act=jax.jit(c_rollout.policy_step(True, h)),
-                      high_period=h)
+                      high_period=h, high_mean=rrf_config.high_rollout == "mean")
     if m.kind == "flat":
         params = ctx.imitation(m.imitation, seed)
         flat_config = BL.FlatConfig(variant=m.variant, relabel=m.relabel, reward=c.flat_reward, eps=c.rrf.eps,
@@ -452,7 +454,7 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...]) -> list[dict]:
         if runner.update is not None:
             chunk = make_host_chunk(ctx.env, runner.update, c.eval_every, c.rrf.num_rollouts, c.rrf.num_steps,
                                     runner.high_period, roll_key=runner.roll_key, sample_of=runner.sample_of,
-                                    num_threads=c.physics_threads, members=True)
+                                    num_threads=c.physics_threads, members=True, high_mean=runner.high_mean)
         ctx.programs[name] = (chunk, make_goal_eval_c(ctx.env, runner.act, c.eval_rollouts))
     if name not in ctx.programs:
         chunk = None

@@ -231,12 +231,13 @@ def host_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int, num_t
     update (`make_rrf(...).update`) jitted (`make_host_chunk`): only the physics engine differs from the MJX chunk."""
     init, _, update = make_rrf(env, rrf_config)
     return init, make_host_chunk(env, update, iters_per_chunk, rrf_config.num_rollouts, rrf_config.num_steps,
-                                 rrf_config.high_period, num_threads=num_threads)
+                                 rrf_config.high_period, num_threads=num_threads,
+                                 high_mean=rrf_config.high_rollout == "mean")
 
 
 def make_host_chunk(env: KitchenEnv, update, num_iterations: int, num_rollouts: int, num_steps: int,
                     high_period: int, *, roll_key=rollout_key, sample_of=None, num_threads: int = 0,
-                    members: bool = False):
+                    members: bool = False, high_mean: bool = False):
     """The host counterpart of `make_chunk(train_iteration)`: `num_iterations` iterations, each rollout of
     num_rollouts x num_steps stepped by C MuJoCo (`c_rollout.hierarchical_rollout_c` with
     `c_rollout.sample_step(high_period, sample_of)`: the relay policy, or a baseline's act) and followed by
@@ -245,9 +246,9 @@ def make_host_chunk(env: KitchenEnv, update, num_iterations: int, num_rollouts: 
 
     members=False: `DriverState.rrf` is one training state. members=True: states [M] of a goal-batched run, member
     m taking fold_in(iteration key, m) as `multigoal.make_goal_batched` does. DriverState -> (DriverState,
-    metrics [C] or [C, M])."""
+    metrics [C] or [C, M]). high_mean: the relay policy's high level acts with its mean (`RRFConfig.high_rollout`)."""
     update = jax.jit(update)
-    sample = jax.jit(c_rollout.sample_step(high_period, sample_of))
+    sample = jax.jit(c_rollout.sample_step(high_period, sample_of, high_mean))
     worlds = c_rollout.CWorlds(env.mj_model, num_rollouts, env.config.robot_noise_ratio,
                                env.config.object_noise_ratio, num_threads, env.config.reset_noise)
 

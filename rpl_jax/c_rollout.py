@@ -166,7 +166,8 @@ class CWorlds:
         return self.states.copy(), qpos, self.ok.copy()
 
 
-def sample_step(high_period: int = 30, act_of: Callable | None = None) -> Callable[..., tuple[jax.Array, ...]]:
+def sample_step(high_period: int = 30, act_of: Callable | None = None,
+                high_mean: bool = False) -> Callable[..., tuple[jax.Array, ...]]:
     """One sampling step of the relay policy on a batch, with `rollout.hierarchical_rollout`'s key use (one
     step key split over the B worlds, then high/low as `networks.hierarchical_act`). Pure; jit it once.
 
@@ -174,13 +175,14 @@ def sample_step(high_period: int = 30, act_of: Callable | None = None) -> Callab
       high_period: H of the relay policy.
       act_of: params -> one world's act in `rollout`'s protocol (e.g. `baselines.act_fn("flat", p)`) to sample
         another kind of policy with the same key use; None: the relay policy's.
+      high_mean: the relay policy's high level proposes its mean (as `rollout.hierarchical_rollout(high_mean=True)`).
 
     Returns:
       sample(params, key, states [B, S], goals [B, G], t [] int32, subgoals [B, G]) ->
         (actions [B, A], subgoals [B, G], log_probs [B], high_log_probs [B]).
     """
     def sample(params, key, states, goals, t, subgoals):
-        one = act_of(params) if act_of is not None else _hierarchical_act(params, high_period, False)
+        one = act_of(params) if act_of is not None else _hierarchical_act(params, high_period, False, high_mean)
         act = jax.vmap(one, in_axes=(0, 0, 0, None, 0))
         return act(jax.random.split(key, states.shape[0]), states, goals, t, subgoals)
 

@@ -82,11 +82,12 @@ def _sample(key: jax.Array, params: PolicyParams, state: jax.Array, goal: jax.Ar
     return x, gaussian_log_prob(mean, log_std, x)
 
 
-def _hierarchical_act(params: HierarchicalParams, high_period: int, deterministic: bool) -> _ActFn:
+def _hierarchical_act(params: HierarchicalParams, high_period: int, deterministic: bool,
+                      high_mean: bool = False) -> _ActFn:
     def act(key, state, goal, t, subgoal):
         # Same key split and selection as `networks.hierarchical_act`, so both give identical samples.
         k_high, k_low = jax.random.split(key)
-        proposal, high_logp = _sample(k_high, params.high, state, goal, deterministic)
+        proposal, high_logp = _sample(k_high, params.high, state, goal, deterministic or high_mean)
         is_high = t % high_period == 0
         subgoal = jnp.where(is_high, proposal, subgoal)
         action, logp = _sample(k_low, params.low, state, subgoal, deterministic)
@@ -173,6 +174,7 @@ def hierarchical_rollout(
     num_steps: int = 280,
     high_period: int = 30,
     deterministic: bool = False,
+    high_mean: bool = False,
 ) -> Rollout:
     """B rollouts of the relay policy, subgoal resampled every `high_period` steps.
 
@@ -184,13 +186,15 @@ def hierarchical_rollout(
       num_steps: T (static).
       high_period: H (static).
       deterministic: static; both levels act with their means.
+      high_mean: static; the high level proposes its mean subgoal while the low level samples
+        (`RRFConfig.high_rollout="mean"`; the high-level log-probabilities are then those of the means).
 
     Returns:
       `Rollout` with T steps and B worlds.
     """
     if high_period < 1:
         raise ValueError(f"high_period must be >= 1, got {high_period}")
-    act = _hierarchical_act(params, high_period, deterministic)
+    act = _hierarchical_act(params, high_period, deterministic, high_mean)
     out, final, init_completion = _scan(env, act, key, goal, num_steps, record=True)
     high_steps = (jnp.arange(num_steps) % high_period == 0).astype(jnp.float32)
     return _to_rollout(out, final, goal, init_completion, high_steps)

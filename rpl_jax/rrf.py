@@ -52,6 +52,7 @@ VARIANTS = ("npg", "dapg", "iril")
 FINETUNE = ("low", "both")
 LOW_REWARDS = ("sparse", "euclidean", "elementwise")
 LOW_REWARD_TIMINGS = ("step", "segment_end")
+HIGH_ROLLOUTS = ("sample", "mean")
 HIGH_REWARDS = ("progress", "env")
 
 
@@ -105,6 +106,9 @@ class RRFConfig:
       finetune_log_std: set the log-std parameter of the fine-tuned level(s) to this at `init` (floored at the
         policy's min_log_std); None keeps the imitation policy's. NPG moves the means far more than the
         log-std, so this sets the exploration noise of the whole run (BENCHMARKS.md, 2026-12-13).
+      high_rollout: how the high level acts in the training rollouts: "sample" (on-policy, as the paper) or
+        "mean" (finetune="low" only): its subgoal draws are noise the low level's gradient never uses, and they
+        cut RIL's success from 24 % to 5 % in C MuJoCo (`benchmarks/exploration_gap.py`, BENCHMARKS.md 2026-12-18).
     """
 
     variant: str = "npg"
@@ -125,6 +129,7 @@ class RRFConfig:
     w_low: int | None = None
     w_high: int | None = None
     finetune_log_std: float | None = None
+    high_rollout: str = "sample"
 
     def __post_init__(self):
         _check_choice("variant", self.variant, VARIANTS)
@@ -132,6 +137,9 @@ class RRFConfig:
         _check_choice("low_reward", self.low_reward, LOW_REWARDS)
         _check_choice("low_reward_timing", self.low_reward_timing, LOW_REWARD_TIMINGS)
         _check_choice("high_reward", self.high_reward, HIGH_REWARDS)
+        _check_choice("high_rollout", self.high_rollout, HIGH_ROLLOUTS)
+        if self.high_rollout == "mean" and self.finetune != "low":
+            raise ValueError('high_rollout="mean" needs finetune="low": the high level\'s gradient needs its samples')
         _check_sizes(self, ("num_rollouts", "num_steps", "high_period", "demo_batch_size"))
         if self.variant == "iril" and self.iril_capacity < self.num_rollouts:
             raise ValueError(
@@ -485,7 +493,8 @@ def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> RRFFuncti
 
     def train_iteration(state: RRFState, key: jax.Array) -> tuple[RRFState, dict[str, jax.Array]]:
         goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), state.goal)
-        ro = hierarchical_rollout(env, state.params, rollout_key(key), goals, t_len, h, deterministic=False)
+        ro = hierarchical_rollout(env, state.params, rollout_key(key), goals, t_len, h, deterministic=False,
+                                  high_mean=config.high_rollout == "mean")
         return update(state, ro, key)
 
     return RRFFunctions(init=init, train_iteration=train_iteration, update=update)

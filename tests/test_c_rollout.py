@@ -246,3 +246,18 @@ def test_c_rollouts_of_the_baselines_policies_feed_their_updates():
                                rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(a, jax.vmap(lambda s, g: policy_apply(hiro.low, s, g)[0])(states, target - states),
                                rtol=1e-5, atol=1e-5)
+
+
+def test_sample_step_high_mean_proposes_the_mean_and_samples_the_low_level():
+    params = init_hierarchical(jax.random.PRNGKey(7), PolicyConfig(hidden=(16, 16)))
+    states = jax.random.normal(jax.random.PRNGKey(8), (4, 30))
+    goals = jnp.broadcast_to(G.make_goal(G.PAPER_GOAL_A).state, (4, 30))
+    sub0 = jnp.zeros((4, 30))
+    mean_high = jax.vmap(lambda s, g: policy_apply(params.high, s, g)[0])(states, goals)
+    actions, subgoals, _, _ = jax.jit(sample_step(3, high_mean=True))(params, jax.random.PRNGKey(9), states, goals,
+                                                                     jnp.int32(0), sub0)
+    np.testing.assert_allclose(subgoals, mean_high, atol=1e-6)
+    low_mean = jax.vmap(lambda s, g: policy_apply(params.low, s, g)[0])(states, subgoals)
+    assert np.abs(np.asarray(actions - low_mean)).min() > 0
+    _, sampled, _, _ = jax.jit(sample_step(3))(params, jax.random.PRNGKey(9), states, goals, jnp.int32(0), sub0)
+    assert not np.allclose(sampled, mean_high)  # the default samples the high level (log-std 0)

@@ -152,6 +152,19 @@ def test_subgoal_resample_schedule(rollout_fn, params):
         np.testing.assert_allclose(det.actions[t], low_mean, atol=1e-6)
 
 
+def test_high_mean_rollout_samples_only_the_low_level(env, params):
+    goal = batch_goal(GOAL_A, B)
+    fn = jax.jit(lambda p, k, g: hierarchical_rollout(env, p, k, g, T, H, high_mean=True))
+    ro = fn(params, jax.random.PRNGKey(3), goal)
+    for t in (0, 3, 6):
+        mean, _ = policy_apply(params.high, ro.states[t], ro.goals)
+        np.testing.assert_allclose(ro.subgoals[t], mean, atol=1e-6)  # the high level's mean
+        low_mean, _ = policy_apply(params.low, ro.states[t], ro.subgoals[t])
+        assert np.abs(np.asarray(ro.actions[t] - low_mean)).min() > 0  # the low level still samples (log-std 0)
+    other = fn(params, jax.random.PRNGKey(4), goal)
+    assert not np.allclose(ro.actions, other.actions)
+
+
 def test_scan_matches_python_loop_with_hierarchical_act(env, rollout_fn, params):
     key, goal = jax.random.PRNGKey(4), batch_goal(GOAL_B, B)
     ro = rollout_fn(params, key, goal, False)

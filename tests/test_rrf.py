@@ -413,11 +413,17 @@ def test_segment_layout_and_no_bootstrap_across_segments():
     "field, value, choices",
     [("variant", "ppo", ["npg", "dapg", "iril"]), ("finetune", "high", ["low", "both"]),
      ("low_reward", "dense", ["sparse", "euclidean", "elementwise"]),
-     ("high_reward", "sparse", ["progress", "env"])],
+     ("high_reward", "sparse", ["progress", "env"]), ("high_rollout", "greedy", ["sample", "mean"])],
 )
 def test_bad_choice_names_valid_ones(field, value, choices):
     with pytest.raises(ValueError, match=re.escape(f"{field} must be one of {choices}, got {value!r}")):
         RRFConfig(**{field: value})
+
+
+def test_high_rollout_mean_needs_low_level_fine_tuning():
+    assert RRFConfig(high_rollout="mean").high_rollout == "mean"
+    with pytest.raises(ValueError, match='high_rollout="mean" needs finetune="low"'):
+        RRFConfig(high_rollout="mean", finetune="both")
 
 
 def test_bad_sizes_and_missing_goal(env):
