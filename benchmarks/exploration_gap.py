@@ -96,9 +96,9 @@ def main(config: C.CompareConfig, env=None) -> dict:
     print(table)
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    stem = out / f"exploration_gap_{config.tag}"
-    stem.with_suffix(".md").write_text(table)
-    stem.with_suffix(".json").write_text(json.dumps({"rows": rows, "commit": common.git_commit()}, indent=1))
+    stem = f"exploration_gap_{config.tag}"  # not Path.with_suffix: a tag like "noise0.1" has a dot
+    (out / f"{stem}.md").write_text(table)
+    (out / f"{stem}.json").write_text(json.dumps({"rows": rows, "commit": common.git_commit()}, indent=1))
     return {"rows": rows}
 
 
