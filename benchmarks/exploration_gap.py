@@ -29,7 +29,7 @@ from experiments.imitation import evaluate_act_c, load_relay_data, make_goals
 from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenEnv
 from rpl_jax.networks import gaussian_sample, policy_apply
-from rpl_jax.rrf import _with_log_std  # RRF's own init step, so the low level samples exactly as in training
+from rpl_jax.rrf import with_log_std  # RRF's own init step: the low level samples exactly as in training
 
 MODES = {  # name -> (high level samples, low level samples)
     "means (evaluation)": (False, False),
@@ -79,11 +79,12 @@ def main(config: C.CompareConfig, env=None) -> dict:
     for seed in config.seeds:
         params = ctx.imitation("ril", seed)
         if config.rrf.finetune_log_std is not None:
-            params = _with_log_std(params, config.rrf.finetune_log_std, both=False)
+            params = with_log_std(params, config.rrf.finetune_log_std, both=False)
         eval_root = jax.random.fold_in(jax.random.PRNGKey(seed), 0x5EED)
+        std = high_std(params, probe)
         for k, name in enumerate(names):
             goal = MG.stack_trees([MG.index_tree(goals, k)])
-            row = {"seed": seed, "goal": ", ".join(name), "high_std": high_std(params, probe)}
+            row = {"seed": seed, "goal": ", ".join(name), "high_std": std}
             for m, act in acts.items():
                 policy = (params, jax.random.fold_in(jax.random.PRNGKey(seed), 1000 + k))
                 ev = evaluate_act_c(env, act, policy, jax.random.fold_in(eval_root, k), goal, config.eval_rollouts)

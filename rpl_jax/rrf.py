@@ -278,7 +278,7 @@ def _prefix(metrics: dict[str, jax.Array], old: str, new: str) -> dict[str, jax.
     return {new + k[len(old):] if k.startswith(old) else k: v for k, v in metrics.items()}
 
 
-def _with_log_std(params: HierarchicalParams, log_std: float, both: bool) -> HierarchicalParams:
+def with_log_std(params: HierarchicalParams, log_std: float, both: bool) -> HierarchicalParams:
     """`params` with the log-std parameter of the low level (and the high level if `both`) set to `log_std`."""
     def set_level(p: PolicyParams) -> PolicyParams:
         net = dict(p.net)
@@ -356,7 +356,7 @@ def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> RRFFuncti
         elif config.variant == "npg":
             relay_data = None
         if config.finetune_log_std is not None:
-            ril_params = _with_log_std(ril_params, config.finetune_log_std, both)
+            ril_params = with_log_std(ril_params, config.finetune_log_std, both)
         k_low, k_high = jax.random.split(key)
         low_in = ril_params.low.config.obs_dim + ril_params.low.config.goal_dim
         high_in = ril_params.high.config.obs_dim + ril_params.high.config.goal_dim
