@@ -65,6 +65,9 @@ _VOLATILE = ("progress", "out_dir", "tag", "merge")
 _MERGE_KEYS = ("seeds", "batch_seeds", "goals", "iterations", "num_rollouts", "num_steps", "eval_rollouts",
                "imitation_steps", "data_version", "physics")
 _MERGE_DEFAULTS = {"physics": "mjx"}
+# Config fields runs of one comparison may differ in (where and how they ran, which methods, how often they were
+# evaluated); every other setting (reset noise, fine-tuning flags, networks, ...) must be equal.
+_MERGE_FREE = _VOLATILE + ("methods", "physics_threads", "eval_every", "data.dataset", "data.cache_dir")
 PHYSICS = ("mjx", "c")
 
 
@@ -82,6 +85,7 @@ class Method:
       window: W_l of imitation and H of fine-tuning (None: --data.w-low and --high-period).
       relabel: flat DAPG demo tuples relabelled (GCBC) or with the demo's final state (BC).
       relative_goals, finetune: `baselines.HRLConfig` fields.
+      high_rollout: `RRFConfig.high_rollout` of a relay method (None: the shared --high-rollout).
     """
 
     kind: str
@@ -94,6 +98,7 @@ class Method:
     relabel: bool = True
     relative_goals: bool = False
     finetune: str = "both"
+    high_rollout: str | None = None
 
 
 WINDOWS = (15, 30, 60, 120)
@@ -113,10 +118,15 @@ METHODS: dict[str, Method] = {
     **{f"rpl_{r}": Method("rpl", f"NPG-RPL, {r} reward", low_reward=r) for r in LOW_REWARDS},
     "rpl_sparse_end": Method("rpl", "NPG-RPL, sparse reward at segment ends", low_reward="sparse",
                              low_reward_timing="segment_end"),
+    # Our departure (not in the paper): the fixed high level proposes its mean subgoal in the training rollouts.
+    **{f"{n}_high_mean": Method("rpl", f"{lab}, high-level mean in rollouts", variant=v, high_rollout="mean")
+       for n, lab, v in (("rpl_npg", "NPG-RPL", "npg"), ("rpl_dapg", "DAPG-RPL", "dapg"),
+                         ("rpl_iril", "IRIL-RPL", "iril"))},
 }
 FIG5 = ("rpl_npg", "rpl_dapg", "rpl_iril", "bc_npg", "gcbc_npg", "dapg_bc", "dapg_gcbc", "oracle", "hiro",
         "pretrain_low", "nearest")
 ABLATIONS = tuple(f"rpl_w{w}" for w in WINDOWS) + tuple(f"rpl_{r}" for r in LOW_REWARDS) + ("rpl_sparse_end",)
+HIGH_MEAN = ("rpl_npg_high_mean", "rpl_dapg_high_mean", "rpl_iril_high_mean")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,7 +155,8 @@ class CompareConfig(ExperimentConfig):
         jitted), one (seed, goal) problem after another, as `experiments.rpl --physics c` does (the CPU path).
       physics_threads: threads stepping the C MuJoCo worlds (0: one per core; results do not depend on it).
       merge: instead of running anything, combine the methods of these compare_*.json files (runs of the same
-        goals, seeds, budget and evaluation, e.g. one method per process or machine) into one table and figure.
+        goals, seeds, budget, evaluation and settings, e.g. one method per process or machine) into one table and
+        figure; a run of rpl_X with --high-rollout mean merges as the method rpl_X_high_mean.
       tag: output name compare_<tag>.*; empty: a hash of the settings.
       out_dir: where the outputs go.
       progress: progress bars.
@@ -351,7 +362,8 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
         else:
             params, relay = ctx.imitation("ril", seed, m.window), ctx.relay(m.window)
         rrf_config = dataclasses.replace(c.rrf, variant=m.variant, finetune="low", low_reward=low_reward,
-                                         low_reward_timing=timing, high_period=h, w_low=None, w_high=None)
+                                         low_reward_timing=timing, high_period=h, w_low=None, w_high=None,
+                                         high_rollout=m.high_rollout or c.rrf.high_rollout)
         init, iteration, update = make_rrf(env, rrf_config)
         states = _stack_inits(init, key, ctx.goals, params, relay if rrf_config.uses_demos else None)
         return Runner(states, iteration, lambda s: s.params, hierarchical(h), "rrf/success", {"high_period": h},
@@ -629,22 +641,60 @@ def write_report(config: CompareConfig, results: dict[str, dict], info: dict,
     return {k: str(v) for k, v in paths.items()}, text
 
 
+def _flat_fields(fields: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in fields.items():
+        if isinstance(v, dict):
+            out.update(_flat_fields(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _as_named_methods(saved: dict) -> tuple[dict, dict]:
+    """(methods, config) of a saved run with `--high-rollout mean` given to every method written as the methods
+    that name it (rpl_iril -> rpl_iril_high_mean, the config's high_rollout back to "sample"), so such a run merges
+    beside the paper's RPL. Left as saved where a method it changed has no such name (e.g. the oracle)."""
+    methods, config = saved["methods"], saved["config"]
+    if config.get("rrf", {}).get("high_rollout", "sample") != "mean":
+        return methods, config
+    renamed = {}
+    for name, r in methods.items():
+        m = METHODS.get(name)
+        if m is not None and m.kind in ("rpl", "oracle") and m.high_rollout is None:
+            if f"{name}_high_mean" not in METHODS:
+                return methods, config
+            name = f"{name}_high_mean"
+        renamed[name] = r
+    return renamed, {**config, "rrf": {**config["rrf"], "high_rollout": "sample"}}
+
+
 def read_merge(paths: tuple[str, ...]) -> tuple[dict, list[dict], dict, dict]:
     """The compare_*.json files of one comparison: (results by method, sources, the first run's info, the runs'
-    config with every method). ValueError (one line) where they are not runs of the same comparison."""
-    results, sources, ref, run_config = {}, [], None, None
+    config with every method). ValueError (one line) where they are not runs of the same comparison: the same
+    goals, seeds, budget and evaluation (`_MERGE_KEYS` of their info) and the same settings (their config, but for
+    `_MERGE_FREE`: where they ran, and which methods)."""
+    results, sources, ref, run_config, ref_fields = {}, [], None, None, None
     for path in paths:
         saved = json.loads(Path(path).read_text())
         info = saved["info"]
+        methods, config = _as_named_methods(saved)
+        # A run written before a setting existed ran with its old-behaviour value.
+        fields = {**common.ADDED_FIELDS, **_flat_fields(config)}
         if ref is None:
-            ref, run_config = info, {**saved["config"], "methods": []}
+            ref, run_config, ref_fields = info, {**config, "methods": []}, fields
         for k in _MERGE_KEYS:
             # Runs written before a key existed held its first value (every run before --physics was MJX).
             mine, theirs = info.get(k, _MERGE_DEFAULTS.get(k)), ref.get(k, _MERGE_DEFAULTS.get(k))
             if mine != theirs:
                 raise ValueError(f"--merge: {path} differs from {paths[0]} in {k} "
                                  f"({mine!r} vs {theirs!r}); only runs of the same comparison merge")
-        for name, r in saved["methods"].items():
+        for k in sorted(set(fields) | set(ref_fields)):
+            if k.split(".")[0] not in _MERGE_FREE and k not in _MERGE_FREE and fields.get(k) != ref_fields.get(k):
+                raise ValueError(f"--merge: {path} differs from {paths[0]} in setting {k} "
+                                 f"({fields.get(k)!r} vs {ref_fields.get(k)!r}); only runs of the same "
+                                 "settings merge")
+        for name, r in methods.items():
             if name in results:
                 raise ValueError(f"--merge: method {name} is in more than one file ({path})")
             if name not in METHODS:

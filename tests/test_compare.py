@@ -152,6 +152,9 @@ def test_every_method_builds_and_its_iteration_traces(tmp_path):
     assert compare.build_runner("oracle", ctx, 0).info["high_period"] >= 1
     assert compare.build_runner("rpl_w60", ctx, 0).info["high_period"] == 60
     assert compare.build_runner("hiro", ctx, 0).info["high_period"] == 4
+    # The *_high_mean methods are their RPL variant with the high level's mean in the training rollouts.
+    assert compare.build_runner("rpl_iril_high_mean", ctx, 0).high_mean
+    assert not compare.build_runner("rpl_iril", ctx, 0).high_mean
 
 
 @pytest.mark.parametrize("change, needle", [
@@ -230,6 +233,23 @@ def test_merge_combines_runs_of_one_comparison_and_refuses_others(smoke, tmp_pat
         with pytest.raises((ValueError, FileNotFoundError), match=re.escape(needle)):
             compare.main(dataclasses.replace(compare.PRESETS["tiny"], merge=tuple(map(str, files)),
                                              out_dir=str(tmp_path / "x")))
+    # Runs of other settings are other comparisons, however equal their budget: reset noise, fine-tuning flags.
+    for field, value, needle in (("env", {"reset_noise": 0.1}, "in setting env.reset_noise (0.1 vs 0.0)"),
+                                 ("rrf", {"finetune_log_std": -3.0}, "in setting rrf.finetune_log_std (-3.0 vs None)")):
+        changed = {**parts_data(parts[1]), "config": {**saved["config"],
+                                                      field: {**saved["config"][field], **value}}}
+        (tmp_path / "changed.json").write_text(json.dumps(changed))
+        with pytest.raises(ValueError, match=re.escape(needle)):
+            compare.read_merge((str(parts[0]), str(tmp_path / "changed.json")))
+    # A run of rpl_npg with --high-rollout mean is the method rpl_npg_high_mean: it merges beside rpl_npg (the
+    # run_a / run_c_high_mean pair of results/compare_cpu_fixed).
+    mean = {**parts_data(parts[0]), "config": {**saved["config"], "rrf": {**saved["config"]["rrf"],
+                                                                            "high_rollout": "mean"}}}
+    (tmp_path / "mean.json").write_text(json.dumps(mean))
+    results, _, _, config = compare.read_merge((str(parts[0]), str(tmp_path / "mean.json"), str(parts[1])))
+    assert list(results) == ["rpl_npg", "pretrain_low", "nearest", "rpl_npg_high_mean"]
+    assert config["rrf"]["high_rollout"] == "sample"
+
     # On the command line a refusal is one line and exit code 2 (validate reads the files before main runs).
     capsys.readouterr()
     with pytest.raises(SystemExit) as err:
