@@ -68,6 +68,12 @@ _MERGE_DEFAULTS = {"physics": "mjx"}
 # Config fields runs of one comparison may differ in (where and how they ran, which methods, how often they were
 # evaluated); every other setting (reset noise, fine-tuning flags, networks, ...) must be equal.
 _MERGE_FREE = _VOLATILE + ("methods", "physics_threads", "eval_every", "data.dataset", "data.cache_dir")
+# The shared fine-tuning settings the flat and hierarchical baselines read (the relay methods read all of them).
+_RRF_READ = {
+    "flat": ("rrf.eps", "rrf.num_rollouts", "rrf.num_steps", "rrf.demo_batch_size", "rrf.npg."),
+    "hrl": ("rrf.eps", "rrf.num_rollouts", "rrf.num_steps", "rrf.low_reward", "rrf.high_reward", "rrf.high_period",
+            "rrf.npg.", "rrf.npg_high"),
+}
 PHYSICS = ("mjx", "c")
 
 
@@ -669,31 +675,49 @@ def _as_named_methods(saved: dict) -> tuple[dict, dict]:
     return renamed, {**config, "rrf": {**config["rrf"], "high_rollout": "sample"}}
 
 
+def _reads(kind: str, field: str) -> bool:
+    """Whether a method of `kind` depends on the config field (dotted): a run of nearest neighbour merges beside
+    RPL runs of any fine-tuning flags, as it fine-tunes nothing."""
+    top = field.split(".")[0]
+    if top in _MERGE_FREE or field in _MERGE_FREE:
+        return False
+    if top in ("ril", "policy", "imitation_steps", "imitation_chunk_steps"):
+        return kind != "nearest"
+    if top == "rrf":
+        return kind in ("rpl", "oracle") or any(field.startswith(p) for p in _RRF_READ.get(kind, ()))
+    only = {"hiro_period": "hrl", "hiro_low_reward": "hrl", "flat_reward": "flat", "oracle_threshold": "oracle"}
+    return only.get(field, kind) == kind
+
+
 def read_merge(paths: tuple[str, ...]) -> tuple[dict, list[dict], dict, dict]:
     """The compare_*.json files of one comparison: (results by method, sources, the first run's info, the runs'
     config with every method). ValueError (one line) where they are not runs of the same comparison: the same
-    goals, seeds, budget and evaluation (`_MERGE_KEYS` of their info) and the same settings (their config, but for
-    `_MERGE_FREE`: where they ran, and which methods)."""
-    results, sources, ref, run_config, ref_fields = {}, [], None, None, None
+    goals, seeds, budget and evaluation (`_MERGE_KEYS` of their info), and the same value of every setting that
+    methods of two files both depend on (`_reads`; not where they ran or which methods: `_MERGE_FREE`)."""
+    results, sources, ref, run_config = {}, [], None, None
+    seen: dict[str, tuple] = {}  # setting -> (value, file) of the first file whose methods depend on it
     for path in paths:
         saved = json.loads(Path(path).read_text())
         info = saved["info"]
         methods, config = _as_named_methods(saved)
-        # A run written before a setting existed ran with its old-behaviour value.
-        fields = {**common.ADDED_FIELDS, **_flat_fields(config)}
         if ref is None:
-            ref, run_config, ref_fields = info, {**config, "methods": []}, fields
+            ref, run_config = info, {**config, "methods": []}
         for k in _MERGE_KEYS:
             # Runs written before a key existed held its first value (every run before --physics was MJX).
             mine, theirs = info.get(k, _MERGE_DEFAULTS.get(k)), ref.get(k, _MERGE_DEFAULTS.get(k))
             if mine != theirs:
                 raise ValueError(f"--merge: {path} differs from {paths[0]} in {k} "
                                  f"({mine!r} vs {theirs!r}); only runs of the same comparison merge")
-        for k in sorted(set(fields) | set(ref_fields)):
-            if k.split(".")[0] not in _MERGE_FREE and k not in _MERGE_FREE and fields.get(k) != ref_fields.get(k):
-                raise ValueError(f"--merge: {path} differs from {paths[0]} in setting {k} "
-                                 f"({fields.get(k)!r} vs {ref_fields.get(k)!r}); only runs of the same "
-                                 "settings merge")
+        # A run written before a setting existed ran with its old-behaviour value.
+        fields = {**common.ADDED_FIELDS, **_flat_fields(config)}
+        kinds = {METHODS[n].kind for n in methods if n in METHODS}
+        for k, v in sorted(fields.items()):
+            if not any(_reads(kind, k) for kind in kinds):
+                continue
+            first, where = seen.setdefault(k, (v, path))
+            if v != first:
+                raise ValueError(f"--merge: {path} differs from {where} in setting {k} ({v!r} vs {first!r}); "
+                                 "only runs of the same settings merge")
         for name, r in methods.items():
             if name in results:
                 raise ValueError(f"--merge: method {name} is in more than one file ({path})")

@@ -233,14 +233,22 @@ def test_merge_combines_runs_of_one_comparison_and_refuses_others(smoke, tmp_pat
         with pytest.raises((ValueError, FileNotFoundError), match=re.escape(needle)):
             compare.main(dataclasses.replace(compare.PRESETS["tiny"], merge=tuple(map(str, files)),
                                              out_dir=str(tmp_path / "x")))
-    # Runs of other settings are other comparisons, however equal their budget: reset noise, fine-tuning flags.
-    for field, value, needle in (("env", {"reset_noise": 0.1}, "in setting env.reset_noise (0.1 vs 0.0)"),
-                                 ("rrf", {"finetune_log_std": -3.0}, "in setting rrf.finetune_log_std (-3.0 vs None)")):
-        changed = {**parts_data(parts[1]), "config": {**saved["config"],
-                                                      field: {**saved["config"][field], **value}}}
-        (tmp_path / "changed.json").write_text(json.dumps(changed))
+    # Runs of other settings are other comparisons, however equal their budget: reset noise, or fine-tuning flags
+    # that methods of both files read; nearest neighbour fine-tunes nothing and merges beside RPL of any flags.
+    def variant(name, methods, **changes):
+        config = {**saved["config"], **{k: {**saved["config"][k], **v} for k, v in changes.items()}}
+        (tmp_path / name).write_text(json.dumps({**saved, "config": config,
+                                                 "methods": {k: saved["methods"][v] for k, v in methods.items()}}))
+        return str(tmp_path / name)
+
+    noisy = variant("noisy.json", {"nearest": "nearest"}, env={"reset_noise": 0.1})
+    rpl_lstd = variant("lstd.json", {"rpl_dapg": "rpl_npg"}, rrf={"finetune_log_std": -3.0})
+    near_lstd = variant("near_lstd.json", {"nearest": "nearest"}, rrf={"finetune_log_std": -3.0})
+    for files, needle in (((parts[0], noisy), "in setting env.reset_noise (0.1 vs 0.0)"),
+                          ((parts[0], near_lstd, rpl_lstd), "in setting rrf.finetune_log_std (-3.0 vs None)")):
         with pytest.raises(ValueError, match=re.escape(needle)):
-            compare.read_merge((str(parts[0]), str(tmp_path / "changed.json")))
+            compare.read_merge(tuple(map(str, files)))
+    assert list(compare.read_merge((str(parts[0]), near_lstd))[0]) == ["rpl_npg", "nearest"]
     # A run of rpl_npg with --high-rollout mean is the method rpl_npg_high_mean: it merges beside rpl_npg (the
     # run_a / run_c_high_mean pair of results/compare_cpu_fixed).
     mean = {**parts_data(parts[0]), "config": {**saved["config"], "rrf": {**saved["config"]["rrf"],
