@@ -154,7 +154,7 @@ def config_hash(*objs: Any, length: int = 12) -> str:
 
 # Config fields added after runs with --resume existed, with the value that reproduces the older behaviour. A
 # fingerprint leaves such a field out while it has that value, so an older run keeps its fingerprint and resumes.
-ADDED_FIELDS: dict[str, Any] = {"env.reset_noise": 0.0, "rrf.high_rollout": "sample"}
+ADDED_FIELDS: dict[str, Any] = {"env.reset_noise": 0.0, "rrf.high_rollout": "sample", "flat_log_std": None}
 
 
 def without_added_defaults(fields: dict) -> dict:

@@ -156,6 +156,9 @@ class CompareConfig(ExperimentConfig):
       hiro_period: HIRO's high-level period (10).
       hiro_low_reward: HIRO's low-level reward ("euclidean" is HIRO's -||s + g - s'||).
       flat_reward: the flat baselines' compound-goal reward (`baselines.GOAL_REWARDS`).
+      flat_log_std: the flat baselines' log-std at the start of fine-tuning (`FlatConfig.finetune_log_std`;
+        None: the one imitation learned, about -2). Give it --finetune-log-std's value for a like-for-like
+        comparison: that flag sets only the relay low level's.
       physics: "mjx": every rollout in KitchenEnv, each chunk one jitted program (the GPU path); "c": every
         method's rollouts and evaluations stepped by C MuJoCo on this machine's cores (`c_rollout`; the updates
         jitted), one (seed, goal) problem after another, as `experiments.rpl --physics c` does (the CPU path).
@@ -186,6 +189,7 @@ class CompareConfig(ExperimentConfig):
     hiro_period: int = 10
     hiro_low_reward: str = "euclidean"
     flat_reward: str = "progress"
+    flat_log_std: float | None = None
     physics: str = "mjx"
     physics_threads: int = 0
     merge: tuple[str, ...] = ()
@@ -258,7 +262,7 @@ def validate(config: CompareConfig) -> None:
 def output_stem(config: CompareConfig) -> str:
     if config.tag:
         return f"compare_{config.tag}"
-    fields = {k: v for k, v in common.to_jsonable(config).items() if k not in _VOLATILE}
+    fields = {k: v for k, v in common.without_added_defaults(common.to_jsonable(config)).items() if k not in _VOLATILE}
     return f"compare_{common.config_hash(fields, length=8)}"
 
 
@@ -379,7 +383,7 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
         params = ctx.imitation(m.imitation, seed)
         flat_config = BL.FlatConfig(variant=m.variant, relabel=m.relabel, reward=c.flat_reward, eps=c.rrf.eps,
                                     num_rollouts=c.rrf.num_rollouts, num_steps=t_len, npg=c.rrf.npg,
-                                    demo_batch_size=c.rrf.demo_batch_size)
+                                    demo_batch_size=c.rrf.demo_batch_size, finetune_log_std=c.flat_log_std)
         init, iteration, update = BL.make_flat_finetune(env, flat_config)
         relay = ctx.relay() if m.variant == "dapg" else None
         states = _stack_inits(init, key, ctx.goals, params, relay)
@@ -685,7 +689,8 @@ def _reads(kind: str, field: str) -> bool:
         return kind != "nearest"
     if top == "rrf":
         return kind in ("rpl", "oracle") or any(field.startswith(p) for p in _RRF_READ.get(kind, ()))
-    only = {"hiro_period": "hrl", "hiro_low_reward": "hrl", "flat_reward": "flat", "oracle_threshold": "oracle"}
+    only = {"hiro_period": "hrl", "hiro_low_reward": "hrl", "flat_reward": "flat", "flat_log_std": "flat",
+            "oracle_threshold": "oracle"}
     return only.get(field, kind) == kind
 
 

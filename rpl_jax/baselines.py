@@ -53,7 +53,7 @@ from flax import struct
 
 from rpl_jax import rollout as _rollout
 from rpl_jax.goals import ELEMENT_INDICES, ELEMENTS, Goal, element_index_mask
-from rpl_jax.networks import HierarchicalParams, PolicyConfig, PolicyParams, clamp_log_std, init_policy
+from rpl_jax.networks import HierarchicalParams, PolicyConfig, PolicyParams, clamp_log_std, init_policy, set_log_std
 from rpl_jax.npg import NPGConfig, gae, npg_update
 from rpl_jax.relabel import RelayBatch, RelayData, sample_gcbc, sample_high
 from rpl_jax.ril import RILConfig, RILFunctions, TrainState, make_ril
@@ -216,6 +216,8 @@ class FlatConfig:
       npg: NPG/DAPG settings.
       value: value baseline; None is ValueConfig(time_scale=T) (time feature: steps to go in the episode).
       demo_batch_size: demo tuples per DAPG term.
+      finetune_log_std: set the policy's log-std parameter to this at `init` (floored at min_log_std), as
+        `RRFConfig.finetune_log_std` does for the relay low level; None keeps the imitation's.
     """
 
     variant: str = "npg"
@@ -228,6 +230,7 @@ class FlatConfig:
     npg: NPGConfig = NPGConfig()  # noqa: RUF009 (frozen)
     value: ValueConfig | None = None
     demo_batch_size: int = 128
+    finetune_log_std: float | None = None
 
     def __post_init__(self):
         _check_choice("variant", self.variant, FLAT_VARIANTS)
@@ -301,6 +304,8 @@ def make_flat_finetune(env: Any, config: FlatConfig, goal: Goal | None = None) -
             raise ValueError("no goal: pass one to make_flat_finetune or to init")
         if uses_demos and relay_data is None:
             raise ValueError("variant 'dapg' needs relay_data for its demo term")
+        if config.finetune_log_std is not None:
+            params = set_log_std(params, config.finetune_log_std)
         obs_dim = params.config.obs_dim + params.config.goal_dim
         return FlatState(params=params, value=value_fns.init(key, obs_dim),
                          relay_data=relay_data if uses_demos else None, goal=g,

@@ -224,6 +224,15 @@ def policy_apply(params: PolicyParams, state: jax.Array, goal: jax.Array) -> tup
     return mean, log_std
 
 
+def set_log_std(params: PolicyParams, log_std: float) -> PolicyParams:
+    """`params` with every entry of its log-std parameter set to `log_std` (floored at min_log_std): the
+    exploration noise fine-tuning starts from, whatever imitation learned."""
+    net = dict(params.net)
+    net["log_std"] = jnp.full_like(net["log_std"], log_std)
+    # Keep the container type (FrozenDict or dict): lax.scan carries need the treedef unchanged.
+    return clamp_log_std(params.replace(net=net if isinstance(params.net, dict) else type(params.net)(net)))
+
+
 def clamp_log_std(params: PolicyParams | HierarchicalParams) -> PolicyParams | HierarchicalParams:
     """Project the log-std parameter(s) onto [min_log_std, inf), as mjrl does after every update.
 

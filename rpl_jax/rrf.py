@@ -42,7 +42,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rpl_jax.goals import ELEMENT_INDICES, ELEMENTS, Goal
-from rpl_jax.networks import HierarchicalParams, PolicyParams, clamp_log_std, policy_apply
+from rpl_jax.networks import HierarchicalParams, PolicyParams, clamp_log_std, policy_apply, set_log_std
 from rpl_jax.npg import NPGConfig, gae, npg_update
 from rpl_jax.relabel import RelayData, append_rollouts, make_relay_data, relay_tables, sample_high, sample_low
 from rpl_jax.rollout import Rollout, hierarchical_rollout
@@ -280,14 +280,8 @@ def _prefix(metrics: dict[str, jax.Array], old: str, new: str) -> dict[str, jax.
 
 def with_log_std(params: HierarchicalParams, log_std: float, both: bool) -> HierarchicalParams:
     """`params` with the log-std parameter of the low level (and the high level if `both`) set to `log_std`."""
-    def set_level(p: PolicyParams) -> PolicyParams:
-        net = dict(p.net)
-        net["log_std"] = jnp.full_like(net["log_std"], log_std)
-        # Keep the container type (FrozenDict or dict): lax.scan carries need the treedef unchanged.
-        return clamp_log_std(p.replace(net=net if isinstance(p.net, dict) else type(p.net)(net)))
-
-    params = params.replace(low=set_level(params.low))
-    return params.replace(high=set_level(params.high)) if both else params
+    params = params.replace(low=set_log_std(params.low, log_std))
+    return params.replace(high=set_log_std(params.high, log_std)) if both else params
 
 
 def _with_capacity(data: RelayData, capacity: int, horizon: int) -> RelayData:

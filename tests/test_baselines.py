@@ -239,6 +239,23 @@ def test_flat_config_and_init_errors(env):
     assert npg_init(jax.random.PRNGKey(0), params, make_relay_data(*toy_demos())).relay_data is None
 
 
+def test_flat_finetune_log_std_sets_the_exploration_noise(env):
+    """FlatConfig.finetune_log_std: the flat policy's log-std at init (as RRF's for the relay low level), floored at
+    the policy's min_log_std; None keeps the imitation's; the iteration program is the same."""
+    params = init_policy(jax.random.PRNGKey(0), POLICY)
+    for value, want in ((-2.5, -2.5), (-10.0, POLICY.min_log_std)):
+        init, step, _ = BL.make_flat_finetune(env, dataclasses.replace(FLAT, variant="npg", finetune_log_std=value),
+                                              GOAL_A)
+        state = init(jax.random.PRNGKey(1), params)
+        np.testing.assert_array_equal(state.params.net["log_std"], np.full(POLICY.act_dim, want, np.float32))
+        assert jax.tree.structure(state.params) == jax.tree.structure(params)
+    new, _ = jax.jit(step)(state, jax.random.PRNGKey(2))
+    assert np.all(np.asarray(new.params.net["log_std"]) >= POLICY.min_log_std)
+    kept = BL.make_flat_finetune(env, dataclasses.replace(FLAT, variant="npg"), GOAL_A)[0](jax.random.PRNGKey(1),
+                                                                                          params)
+    chex.assert_trees_all_equal(kept.params, params)
+
+
 # ----------------------------------------------------------------------------------------------------------
 # HIRO: relative goals and the goal transition
 

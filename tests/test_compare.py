@@ -155,6 +155,10 @@ def test_every_method_builds_and_its_iteration_traces(tmp_path):
     # The *_high_mean methods are their RPL variant with the high level's mean in the training rollouts.
     assert compare.build_runner("rpl_iril_high_mean", ctx, 0).high_mean
     assert not compare.build_runner("rpl_iril", ctx, 0).high_mean
+    # --flat-log-std starts the flat baselines at that exploration noise (None: the imitation's).
+    ctx.config = dataclasses.replace(config, flat_log_std=-2.5)
+    for name in ("bc_npg", "dapg_gcbc"):
+        np.testing.assert_array_equal(compare.build_runner(name, ctx, 0).states.params.net["log_std"], -2.5)
 
 
 @pytest.mark.parametrize("change, needle", [
