@@ -124,15 +124,14 @@ METHODS: dict[str, Method] = {
     **{f"rpl_{r}": Method("rpl", f"NPG-RPL, {r} reward", low_reward=r) for r in LOW_REWARDS},
     "rpl_sparse_end": Method("rpl", "NPG-RPL, sparse reward at segment ends", low_reward="sparse",
                              low_reward_timing="segment_end"),
-    # Our departure (not in the paper): the fixed high level proposes its mean subgoal in the training rollouts.
-    **{f"{n}_high_mean": Method("rpl", f"{lab}, high-level mean in rollouts", variant=v, high_rollout="mean")
-       for n, lab, v in (("rpl_npg", "NPG-RPL", "npg"), ("rpl_dapg", "DAPG-RPL", "dapg"),
-                         ("rpl_iril", "IRIL-RPL", "iril"))},
 }
+# Our departure (not in the paper): the fixed high level proposes its mean subgoal in the training rollouts.
+METHODS.update({f"{n}_high_mean": dataclasses.replace(METHODS[n], label=f"{METHODS[n].label}, high-level mean in "
+                                                      "rollouts", high_rollout="mean")
+                for n in ("rpl_npg", "rpl_dapg", "rpl_iril")})
 FIG5 = ("rpl_npg", "rpl_dapg", "rpl_iril", "bc_npg", "gcbc_npg", "dapg_bc", "dapg_gcbc", "oracle", "hiro",
         "pretrain_low", "nearest")
 ABLATIONS = tuple(f"rpl_w{w}" for w in WINDOWS) + tuple(f"rpl_{r}" for r in LOW_REWARDS) + ("rpl_sparse_end",)
-HIGH_MEAN = ("rpl_npg_high_mean", "rpl_dapg_high_mean", "rpl_iril_high_mean")
 
 
 @dataclasses.dataclass(frozen=True)
