@@ -570,15 +570,7 @@ def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
     from experiments.make_play_data import generate  # the CLI's own pipeline: mjx play is also replay-gated
 
     data, report = generate(num, seed, physics, verify_mjx=physics == "mjx", log=log)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
-    os.close(fd)
-    try:
-        play_data.save_play_data(tmp, data)
-        os.chmod(tmp, _umask_mode())
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+    play_data.save_play_data(path, data)  # atomic: a parallel run sees the whole file or none
     log(f"generated {data.num} scripted demos in {physics} ({report['kept']}/{report['generated']} kept"
         + (f", {report['mjx_kept']} after the KitchenEnv replay gate" if "mjx_kept" in report else "")
         + f") in {time.time() - t0:.1f}s -> {path}")

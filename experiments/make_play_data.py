@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from pathlib import Path
 
 import jax
 import tyro
@@ -87,6 +88,14 @@ def generate(num: int, seed: int, physics: str = "c", verify_mjx: bool = False, 
 def main(cfg: Config) -> dict:
     if cfg.physics not in PHYSICS:
         raise SystemExit(f"--physics must be one of {list(PHYSICS)}, got {cfg.physics!r}")
+    # Check where the file goes before minutes of generation, not after.
+    out = Path(cfg.out)
+    if out.is_dir():
+        raise SystemExit(f"--out {cfg.out} is a folder; give a file path such as {out / 'play_data.npz'}")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise SystemExit(f"--out {cfg.out}: cannot create its folder ({err})") from None
     if cfg.from_data is not None:
         data = play_data.load_play_data(cfg.from_data)
         report = {"from_data": cfg.from_data, "generated": data.num, "kept": data.num, "kept_fraction": 1.0,

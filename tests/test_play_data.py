@@ -117,3 +117,26 @@ def test_d4rl_errors(tmp_path):
 def test_minari_missing_gives_import_error():
     with pytest.raises(ImportError, match="minari"):
         P.load_minari("D4RL/kitchen/mixed-v2")
+
+
+def test_save_makes_folders_and_keeps_old_file_on_failure(tmp_path, monkeypatch):
+    d = _data()
+    path = tmp_path / "new" / "deeper" / "p.npz"
+    P.save_play_data(path, d)  # parent folders made, not a FileNotFoundError after generation
+    np.testing.assert_array_equal(P.load_play_data(path).states, d.states)
+    noext = tmp_path / "plain"
+    P.save_play_data(noext, d)  # the name given, not "plain.npz"
+    assert noext.exists() and not (tmp_path / "plain.npz").exists()
+
+    def dies_mid_write(f, **arrays):
+        f.write(b"PK partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(P.np, "savez_compressed", dies_mid_write)
+    with pytest.raises(OSError, match="disk full"):
+        P.save_play_data(path, d)
+    monkeypatch.undo()
+    np.testing.assert_array_equal(P.load_play_data(path).states, d.states)  # the saved file survives
+    with pytest.raises(ValueError, match="is a folder"):
+        P.save_play_data(tmp_path, d)
+    assert sorted(p.name for p in path.parent.iterdir()) == ["p.npz"]  # no temporary left behind

@@ -137,3 +137,19 @@ def test_make_play_data_from_existing_file(tmp_path):
     again = P.load_play_data(dst)
     np.testing.assert_array_equal(again.actions, data.actions)
     assert again.sequences == data.sequences
+
+
+def test_make_play_data_checks_out_before_generating(tmp_path, monkeypatch):
+    from experiments import make_play_data as M
+
+    def no_generation(*a, **k):
+        raise AssertionError("generated before checking --out")
+
+    monkeypatch.setattr(M, "generate", no_generation)
+    with pytest.raises(SystemExit, match="is a folder"):
+        M.main(M.Config(num=2, out=str(tmp_path)))
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(SystemExit, match="cannot create its folder"):
+        M.main(M.Config(num=2, out=str(blocker / "sub" / "p.npz")))
+    assert blocker.read_text() == "x"
