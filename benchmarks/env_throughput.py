@@ -203,6 +203,7 @@ def main():
     p.add_argument("--time-only", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--out", default="env_throughput.json")
     args = p.parse_args()
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)  # before the run, not after it
     bad = [v for v in args.variants.split(",") if v not in VARIANTS]
     if bad:
         raise SystemExit(f"unknown variant(s) {bad}; valid: {list(VARIANTS)}")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import jax
@@ -29,6 +30,7 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="play_mjx_gate.json")
     args = p.parse_args()
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)  # before the run, not after it
     data, report = scripted.generate_play_data(args.num, args.seed, max_tries=3)
     env = KitchenEnv()
 

@@ -129,6 +129,7 @@ def main():
                    help="iterations per timed call of the 17-goal program (0: the size's default)")
     p.add_argument("--out", default="train_throughput.json")
     args = p.parse_args()
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)  # before the run, not after it
     variants = [v for v in args.variants.split(",") if v]
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
