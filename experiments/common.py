@@ -61,6 +61,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.gl import GL_BACKENDS, find_gl_backend  # noqa: F401 (re-exported)
+from experiments.gl import gl_env as _gl_env
 from rpl_jax.networks import (
     HierarchicalParams,
     PolicyConfig,
@@ -69,7 +71,6 @@ from rpl_jax.networks import (
     init_policy,
 )
 
-GL_BACKENDS = ("egl", "osmesa", "glfw")
 _POLICY_KINDS = ("hierarchical", "flat")
 DEFAULT_CACHE = Path(os.environ.get("RPL_CACHE", Path.home() / ".cache" / "rpl_jax"))
 
@@ -589,43 +590,6 @@ def play_data_version(data) -> str:
 
 
 _CAMERA = {"distance": 2.2, "azimuth": 70.0, "elevation": -35.0, "lookat": (-0.2, 0.5, 2.0)}
-_PROBE = """
-import mujoco
-m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size="0.1"/></worldbody></mujoco>')
-r = mujoco.Renderer(m, 8, 8)
-r.update_scene(mujoco.MjData(m))
-r.render()
-r.close()
-"""
-
-
-def _gl_env(backend: str) -> dict:
-    env = dict(os.environ, MUJOCO_GL=backend)
-    if backend in ("egl", "osmesa"):
-        env["PYOPENGL_PLATFORM"] = backend
-    else:
-        env.pop("PYOPENGL_PLATFORM", None)
-    return env
-
-
-def find_gl_backend(backends: Sequence[str] = GL_BACKENDS) -> tuple[str | None, str]:
-    """The first MUJOCO_GL backend that can render here (probed in child processes), and why the others
-    failed: (backend or None, one-line reason)."""
-    errors = []
-    for backend in backends:
-        try:
-            proc = subprocess.run([sys.executable, "-c", _PROBE], env=_gl_env(backend), capture_output=True,
-                                  text=True, timeout=60)
-        except subprocess.TimeoutExpired:
-            errors.append(f"{backend}: timed out")
-            continue
-        if proc.returncode == 0:
-            return backend, ""
-        last = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
-        errors.append(f"{backend}: {last[:100]}")
-    return None, "; ".join(errors)
-
-
 def save_video(qpos: np.ndarray, path: str | Path, backend: str, model_config: Any = None, fps: int = 12,
                size: tuple[int, int] = (320, 240)) -> Path:
     """Render a qpos trajectory [T, nq] of the kitchen (render model) with MUJOCO_GL=`backend` in a child

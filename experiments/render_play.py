@@ -20,23 +20,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import tyro
 
-_BACKENDS = ("egl", "osmesa")
-_PROBE = """
-import mujoco
-m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size="0.1"/></worldbody></mujoco>')
-r = mujoco.Renderer(m, 8, 8)
-r.update_scene(mujoco.MjData(m))
-assert r.render().shape == (8, 8, 3)
-r.close()
-print("ok")
-"""
+from experiments import gl
+
+_BACKENDS = ("egl", "osmesa")  # offscreen only: a GIF script has no window to draw in
 # Free camera per element: (lookat, distance, azimuth, elevation).
 _VIEWS = {
     "bottom burner": ((-0.27, 0.6, 2.26), 0.9, 75.0, -15.0),
@@ -73,30 +64,16 @@ class Config:
     backend: str | None = None
 
 
-def _gl_env(backend: str) -> dict:
-    env = dict(os.environ, MUJOCO_GL=backend, PYOPENGL_PLATFORM=backend)
-    return env
-
-
 def choose_backend(requested: str | None) -> str:
     """The MUJOCO_GL backend to render with: the requested one, else $MUJOCO_GL, else the first of egl, osmesa
-    that renders in a child process. SystemExit with a one-line message when none works."""
+    that renders in a child process (`experiments.gl`). SystemExit with a one-line message when none works."""
     candidates = [requested] if requested else ([os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else
                                                 list(_BACKENDS))
-    errors = []
-    for backend in candidates:
-        try:
-            proc = subprocess.run([sys.executable, "-c", _PROBE], env=_gl_env(backend), capture_output=True,
-                                  text=True, timeout=120, check=False)
-        except subprocess.TimeoutExpired:
-            errors.append(f"{backend}: timed out")
-            continue
-        if proc.returncode == 0 and proc.stdout.strip().endswith("ok"):
-            return backend
-        last = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"])[-1]
-        errors.append(f"{backend}: {last[:120]}")
-    raise SystemExit("render_play: no offscreen OpenGL works here; install libEGL and run with MUJOCO_GL=egl, or "
-                     f"OSMesa with MUJOCO_GL=osmesa (tried {'; '.join(errors)})")
+    backend, why = gl.find_gl_backend(candidates, timeout=120)
+    if backend is None:
+        raise SystemExit("render_play: no offscreen OpenGL works here; install libEGL and run with MUJOCO_GL=egl, "
+                         f"or OSMesa with MUJOCO_GL=osmesa (tried {why})")
+    return backend
 
 
 def check_same_layout(physics, render) -> None:
@@ -164,8 +141,7 @@ def main(cfg: Config) -> list[Path]:
     os.environ["PYOPENGL_PLATFORM"] = backend
     import mujoco
 
-    # Imported only now: experiments.common imports mujoco, which reads MUJOCO_GL when first imported (so the
-    # backend probe above keeps its own few lines instead of common.find_gl_backend).
+    # Imported only now: experiments.common imports mujoco, which reads MUJOCO_GL when first imported.
     from experiments import common
 
     from rpl_jax import goals as G
@@ -181,7 +157,10 @@ def main(cfg: Config) -> list[Path]:
     render = kitchen_model.build_model(render=True)
     check_same_layout(physics, render)
     out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise SystemExit(f"render_play: --out-dir {cfg.out_dir}: cannot create it ({err})") from None
     written = []
     for name in cfg.elements or G.ELEMENTS:
         demo = S.run_sequence(physics, (name,), cfg.seed)
