@@ -1,5 +1,6 @@
-"""benchmarks.env_throughput on CPU at a tiny size: the row plan, the worker argv filter and the C MuJoCo reference
-timer (the MJX rows are the GPU benchmark's; their rollout program is the env's own scan, tested in test_env)."""
+"""The device benchmarks on CPU at tiny sizes, so a device call does not die on a bug: env_throughput's row plan,
+worker argv filter and C MuJoCo reference timer, and train_throughput's --small RIL and C rows (their MJX rows are
+the GPU's; the programs they time are the library's own, tested in test_env, test_rrf and test_multigoal)."""
 
 import argparse
 import subprocess
@@ -7,6 +8,7 @@ import sys
 from pathlib import Path
 
 from benchmarks import env_throughput as E
+from rpl_jax.relabel import SEARCH_METHODS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,3 +40,21 @@ def test_unknown_variant_is_a_one_line_error_before_any_work(tmp_path):
     last = proc.stderr.strip().splitlines()[-1]
     assert proc.returncode != 0 and last.startswith("unknown variant(s) ['warp']") and E.DEFAULT in last
     assert not out.exists()
+
+
+def test_train_throughput_small_ril_and_c_rows(tmp_path):
+    """The device benchmark's CPU smoke size, its MJX rows skipped (each would compile the scene for ~40 s)."""
+    import json
+
+    out = tmp_path / "deep" / "t.json"
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.train_throughput", "--small", "--skip",
+                           "eval,rrf,multigoal", "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert res["c_reference"]["steps_per_s"] > 0
+    assert {r["search"] for r in res["ril"]} == set(SEARCH_METHODS)
+    assert all(r["steps"] == 50 and r["steps_per_s"] > 0 for r in res["ril"])
+    bad = subprocess.run([sys.executable, "-m", "benchmarks.train_throughput", "--variants", "ppo", "--out",
+                          str(tmp_path / "x.json")], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and bad.stderr.strip().splitlines()[-1].startswith("unknown variant(s) ['ppo']")
