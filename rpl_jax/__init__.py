@@ -3,6 +3,10 @@
 Public names are re-exported here; see README.md for the environment and training APIs.
 """
 
+from rpl_jax._blas import pin_openblas_core
+
+pin_openblas_core()  # before numpy loads OpenBLAS: the same play data on every processor
+
 from rpl_jax.env_mjx import REWARDS, KitchenConfig, KitchenEnv, State
 from rpl_jax.c_rollout import evaluate_c, policy_step
 from rpl_jax.goals import (ELEMENTS, EVAL_GOALS, PAPER_GOAL_A, SEQUENCES, Goal, make_goal, parse_goal, play_goal,
