@@ -481,11 +481,22 @@ def test_checkpointed_state_leaves_out_dapg_demos_and_restores_whole(env, tmp_pa
         if variant == "iril":  # the demos and the sampling tables are left out, the rollout slots kept
             assert slim.relay_data.states.shape[0] == config.iril_capacity and slim.relay_data.cum_low is None
 
-    def size(variant, kind):
-        return sum(f.stat().st_size for f in (tmp_path / variant / kind).rglob("*") if f.is_file())
+    # What was written, read from orbax's tree metadata (file sizes are no test: the toy demos are a few kB, of the
+    # order of orbax's own metadata, which varies from run to run).
+    def stored(variant, kind):
+        ckpt = common.Checkpointer(tmp_path / variant / kind)
+        paths = ckpt.stored_paths()
+        ckpt.close()
+        assert paths, (variant, kind)
+        return {tuple(k.strip("()").replace("'", "").replace(" ", "").split(",")) for k in paths}
 
-    assert size("dapg", "new") < size("dapg", "old")  # (the toy demos are small and compress well)
-    assert size("iril", "new") < size("iril", "old")
+    def relay(paths):
+        return {p[p.index("relay_data") + 1] for p in paths if "relay_data" in p}
+
+    assert relay(stored("dapg", "new")) == set() and {"states", "cum_low"} <= relay(stored("dapg", "old"))
+    assert {"states", "actions", "lengths"} <= relay(stored("iril", "new"))
+    assert not {"cum_low", "cum_high", "cum_full", "cum_pair"} & relay(stored("iril", "new"))
+    assert {"cum_low", "cum_pair"} <= relay(stored("iril", "old"))
 
     # Goal-batched IRIL states [K, ...] (rpl_all) go through the same pair.
     config = dataclasses.replace(CONFIG, variant="iril", iril_capacity=B, demo_batch_size=8)
