@@ -13,7 +13,7 @@ committed, so a kill -9 at any moment leaves the previous checkpoints intact; an
 directory (`<step>.orbax-checkpoint-tmp*`) is ignored by `latest_step` and `load_policy`, and deleted when the
 next `Checkpointer` opens the directory. `max_to_keep` keeps the last N.
 
-Other files (JSON, Markdown, PNG, play-data cache) are written to a temporary name and `os.replace`d,
+Other files (JSON, Markdown, PNG, play-data cache) are written to a temporary name and renamed (rpl_jax.files),
 so a reader never sees half a file. `metrics.jsonl` rows are appended and flushed one line at a time.
 
 Importing this module (every experiment does, before anything runs on a device) turns XLA's CPU fusion
@@ -63,6 +63,7 @@ import numpy as np
 
 from experiments.gl import GL_BACKENDS, find_gl_backend  # noqa: F401 (re-exported)
 from experiments.gl import gl_env as _gl_env
+from rpl_jax.files import atomic_open, atomic_write_bytes  # noqa: F401 (atomic_write_bytes re-exported)
 from rpl_jax.networks import (
     HierarchicalParams,
     PolicyConfig,
@@ -76,30 +77,6 @@ DEFAULT_CACHE = Path(os.environ.get("RPL_CACHE", Path.home() / ".cache" / "rpl_j
 
 
 # ----------------------------------------------------------------------------------------------- files
-
-
-def _umask_mode() -> int:
-    """0o666 minus the process umask: the mode `open()` would give a new file (mkstemp gives 0o600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write `data` to `path` through a temporary file in the same directory and an atomic rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, _umask_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
@@ -308,16 +285,8 @@ def plot_runs_curves(runs: Sequence[tuple[str, Sequence[Mapping[str, Any]]]], ke
 
 def atomic_savefig(fig: Any, path: str | Path, dpi: int = 100) -> None:
     """Saves a matplotlib figure as PNG through a temporary file renamed into place (no half-written PNG)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=dpi)
-        os.chmod(tmp, _umask_mode())
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+    with atomic_open(path) as f:
+        fig.savefig(f, dpi=dpi, format="png")
 
 
 # ------------------------------------------------------------------------------------------ checkpoints

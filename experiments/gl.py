@@ -33,6 +33,16 @@ def gl_env(backend: str) -> dict:
     return env
 
 
+def use_gl_backend(backend: str) -> None:
+    """Set `gl_env(backend)`'s two variables in this process's environment (before mujoco is first imported)."""
+    env = gl_env(backend)
+    for var in ("MUJOCO_GL", "PYOPENGL_PLATFORM"):
+        if var in env:
+            os.environ[var] = env[var]
+        else:
+            os.environ.pop(var, None)
+
+
 def find_gl_backend(backends: Sequence[str] = GL_BACKENDS, timeout: float = 60.0) -> tuple[str | None, str]:
     """The first of `backends` that renders here (each probed in a child process), and why the ones before it
     failed: (backend or None, one-line reason)."""

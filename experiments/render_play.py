@@ -96,10 +96,11 @@ def save_gif(frames: list[np.ndarray], path: Path, fps: int) -> Path:
     from PIL import Image
 
     images = [Image.fromarray(f).convert("P", palette=Image.Palette.ADAPTIVE, colors=96) for f in frames]
-    tmp = path.with_name(path.name + ".tmp")
-    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0,
-                   optimize=True)
-    os.replace(tmp, path)
+    from rpl_jax.files import atomic_open
+
+    with atomic_open(path) as f:
+        images[0].save(f, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps),
+                       loop=0, optimize=True)
     return path
 
 
@@ -128,17 +129,17 @@ def plot_distances(qpos: np.ndarray, sequence: tuple[str, ...], kept: bool, path
                  f"C MuJoCo replay gate: {'kept' if kept else 'dropped'} (other elements dotted)", fontsize=9)
     ax.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp)
+    from rpl_jax.files import atomic_open
+
+    with atomic_open(path) as f:
+        fig.savefig(f, format="png")
     plt.close(fig)
-    os.replace(tmp, path)
     return path
 
 
 def main(cfg: Config) -> list[Path]:
     backend = choose_backend(cfg.backend)
-    os.environ["MUJOCO_GL"] = backend  # read when mujoco is first imported, which happens below
-    os.environ["PYOPENGL_PLATFORM"] = backend
+    gl.use_gl_backend(backend)  # read when mujoco is first imported, which happens below
     import mujoco
 
     # Imported only now: experiments.common imports mujoco, which reads MUJOCO_GL when first imported.

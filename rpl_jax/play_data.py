@@ -15,12 +15,12 @@ Malformed or mis-shaped inputs raise ValueError naming the problem; nothing is r
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 
 import numpy as np
 
 from rpl_jax import goals as G
+from rpl_jax.files import atomic_open
 
 FORMAT_VERSION = 1
 _KEYS = ("format_version", "states", "actions", "lengths", "sequences", "generator", "seed")
@@ -114,19 +114,13 @@ def save_play_data(path: str | Path, data: PlayData) -> None:
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"{path}: is a folder; give a file path such as {path / 'play_data.npz'}")
-    path.parent.mkdir(parents=True, exist_ok=True)
     seqs = np.array(["|".join(q) for q in data.sequences], dtype=np.str_)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        # A file object, not a name: np.savez would append ".npz" to a name that lacks it.
-        with open(tmp, "wb") as f:
-            # Compressed: most object coordinates sit still for most of a demo (400 demos: ~17 MB raw).
-            np.savez_compressed(f, format_version=np.int32(FORMAT_VERSION), states=data.states.astype(np.float32),
-                                actions=data.actions.astype(np.float32), lengths=data.lengths.astype(np.int32),
-                                sequences=seqs, generator=np.str_(data.generator), seed=np.int64(data.seed))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    # A file object, not a name: np.savez would append ".npz" to a name that lacks it.
+    with atomic_open(path) as f:
+        # Compressed: most object coordinates sit still for most of a demo (400 demos: ~17 MB raw).
+        np.savez_compressed(f, format_version=np.int32(FORMAT_VERSION), states=data.states.astype(np.float32),
+                            actions=data.actions.astype(np.float32), lengths=data.lengths.astype(np.int32),
+                            sequences=seqs, generator=np.str_(data.generator), seed=np.int64(data.seed))
 
 
 def load_play_data(path: str | Path) -> PlayData:

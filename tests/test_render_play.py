@@ -45,6 +45,17 @@ def test_find_gl_backend_reports_each_failure():
     assert backend is None and why.startswith("no_such_backend: ") and "\n" not in why
 
 
+def test_use_gl_backend_sets_what_gl_env_sets(monkeypatch):
+    for var in ("MUJOCO_GL", "PYOPENGL_PLATFORM"):
+        monkeypatch.setenv(var, "stale")
+    for backend in ("egl", "osmesa", "glfw"):
+        gl.use_gl_backend(backend)
+        want = gl.gl_env(backend)
+        assert {v: os.environ.get(v) for v in ("MUJOCO_GL", "PYOPENGL_PLATFORM")} == \
+               {v: want.get(v) for v in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    assert os.environ["MUJOCO_GL"] == "glfw" and "PYOPENGL_PLATFORM" not in os.environ  # GLFW picks its own
+
+
 def test_check_same_layout():
     import mujoco
 
