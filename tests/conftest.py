@@ -30,3 +30,19 @@ def pytest_configure(config):
     jax.config.update("jax_compilation_cache_dir", cache_dir)
     jax.config.update("jax_persistent_cache_min_compile_time_secs",
                       float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")))
+
+
+# Test files by their measured cost on the 2-core CI machine (seconds, warm compilation cache, 2026-12-19), heaviest
+# first. With `--dist loadfile --no-loadscope-reorder` (pyproject.toml) the workers take files in this order, so
+# the last file to start is a short one; xdist's own order (most tests first) left test_scripted_mjx.py's single
+# 150 s test to start last on one worker while the other sat idle. Unlisted files keep their place after these.
+_HEAVY_FILES = ("test_experiments.py", "test_env.py", "test_scripted_mjx.py", "test_compare.py", "test_rrf.py",
+                "test_rpl_all.py", "test_env_throughput.py", "test_scripted.py", "test_blas_pin.py",
+                "test_plot_runs.py", "test_multigoal.py", "test_baselines.py", "test_c_rollout.py",
+                "test_render_play.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Heaviest files first (a stable sort: each file's tests stay together and in their order)."""
+    rank = {name: i for i, name in enumerate(_HEAVY_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
