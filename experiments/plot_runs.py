@@ -73,5 +73,9 @@ def main(config: PlotConfig) -> list[str]:
     return keys
 
 
+def cli(args: list[str] | None = None) -> list[str]:
+    return common.run_cli(main, PlotConfig, validate, args=args, description="Overlay experiments.rpl learning curves.")
+
+
 if __name__ == "__main__":
-    common.run_cli(main, PlotConfig, validate, description="Overlay experiments.rpl learning curves.")
+    cli()

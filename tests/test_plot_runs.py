@@ -35,14 +35,23 @@ def test_overlays_runs_and_leaves_out_keys_no_run_logged(tmp_path):
     (["EMPTY"], "no metrics rows"),
     (["A", "--keys", "nope"], "none of the keys nope is in any run"),
 ])
-def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, args, needle):
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, args, needle, capsys, monkeypatch):
+    # In process (the CLI's own parse-validate-run), and the first case also as the real command line.
     (tmp_path / "empty.jsonl").write_text("")
     _run(tmp_path / "a.jsonl", [{"iteration": 0, "eval/mean_success": 0.1}])
     subs = {"EMPTY": str(tmp_path / "empty.jsonl"), "A": str(tmp_path / "a.jsonl")}
     out = tmp_path / "out.png"
-    proc = subprocess.run([sys.executable, "-m", "experiments.plot_runs", *[subs.get(a, a) for a in args],
-                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2, proc.stderr
-    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("error")]
-    assert len(lines) == 1 and needle in lines[0], proc.stderr
+    argv = [subs.get(a, a) for a in args] + ["--out", str(out)]
+    monkeypatch.chdir(ROOT)
+    with pytest.raises(SystemExit) as err:
+        plot_runs.cli(argv)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert err.value.code == 2 and len(lines) == 1 and lines[0].startswith("error") and needle in lines[0], lines
     assert not out.exists()
+    if not args:
+        proc = subprocess.run([sys.executable, "-m", "experiments.plot_runs", *argv], cwd=ROOT, capture_output=True,
+                              text=True, timeout=120)
+        assert proc.returncode == 2, proc.stderr
+        lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("error")]
+        assert len(lines) == 1 and needle in lines[0], proc.stderr
+        assert not out.exists()

@@ -93,12 +93,19 @@ def test_existing_run_is_not_overwritten(runs):
 
 @pytest.mark.parametrize("flag,needle", [("--goals=kettle,lamp", "valid"), ("--variant=ppo", "dapg"),
                                          ("--preset=huge", "tiny, paper"), ("--iterations=3", "multiple")])
-def test_bad_flags_fail_in_one_line(flag, needle, tmp_path):
-    args = [sys.executable, "-m", "experiments.rpl_all", flag, "--run-dir", str(tmp_path / "r")]
-    if flag.startswith("--iterations"):
-        args += ["--iters-per-chunk=2"]
-    proc = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2, proc.stderr[-2000:]
-    err = [ln for ln in proc.stderr.strip().splitlines() if "warp" not in ln.lower()]
-    assert len(err) == 1 and err[0].startswith("error:") and needle in err[0], proc.stderr
+def test_bad_flags_fail_in_one_line(flag, needle, tmp_path, capsys, monkeypatch):
+    # In process with main replaced (no flag may reach it), and the first case also as the real command line.
+    args = [flag, "--run-dir", str(tmp_path / "r")] + (["--iters-per-chunk=2"] if flag.startswith("--iter") else [])
+    monkeypatch.setattr(rpl_all, "main", lambda config: pytest.fail(f"{flag} reached main"))
+    with pytest.raises(SystemExit) as err:
+        rpl_all.cli(args)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert err.value.code == 2 and len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0], lines
     assert not (tmp_path / "r").exists()
+    if flag.startswith("--goals"):
+        proc = subprocess.run([sys.executable, "-m", "experiments.rpl_all", *args], cwd=ROOT, capture_output=True,
+                              text=True, timeout=120)
+        assert proc.returncode == 2, proc.stderr[-2000:]
+        err = [ln for ln in proc.stderr.strip().splitlines() if "warp" not in ln.lower()]
+        assert len(err) == 1 and err[0].startswith("error:") and needle in err[0], proc.stderr
+        assert not (tmp_path / "r").exists()
