@@ -459,7 +459,11 @@ def test_checkpointed_state_leaves_out_dapg_demos_and_restores_whole(env, tmp_pa
         config = dataclasses.replace(CONFIG, variant=variant, iril_capacity=B, demo_batch_size=8)
         init, train_iteration, _ = make_rrf(env, config, GOAL_A)
         fresh = init(jax.random.PRNGKey(1), params, data)
-        trained, _ = jax.jit(train_iteration)(fresh, jax.random.PRNGKey(2))
+        # NPG-RPL's state is stored whole (no relay data): its round trip needs no trained state (one compile less).
+        jitted = jax.jit(train_iteration)
+        trained = fresh if variant == "npg" else jitted(fresh, jax.random.PRNGKey(2))[0]
+        if variant == "iril":
+            iril_step, iril_fresh, iril_trained = jitted, fresh, trained
         slim = stored_state(trained, config)
         assert (slim.relay_data is None) == (variant in ("npg", "dapg"))
         back = restored_state(slim, fresh, config)
@@ -498,11 +502,14 @@ def test_checkpointed_state_leaves_out_dapg_demos_and_restores_whole(env, tmp_pa
     assert not {"cum_low", "cum_high", "cum_full", "cum_pair"} & relay(stored("iril", "new"))
     assert {"cum_low", "cum_pair"} <= relay(stored("iril", "old"))
 
-    # Goal-batched IRIL states [K, ...] (rpl_all) go through the same pair.
+    # Goal-batched IRIL states [K, ...] (rpl_all) go through the same pair: two goals' states stacked, one trained
+    # one iteration further (the single-goal program above: a vmapped iteration's state has the same layout).
     config = dataclasses.replace(CONFIG, variant="iril", iril_capacity=B, demo_batch_size=8)
-    init, train_iteration, _ = make_rrf(env, config, GOAL_A)
-    fresh = jax.tree.map(lambda *x: jnp.stack(x), *[init(jax.random.PRNGKey(i), params, data) for i in range(2)])
-    trained, _ = jax.jit(jax.vmap(train_iteration))(fresh, jax.random.split(jax.random.PRNGKey(3), 2))
+    stack = lambda *trees: jax.tree.map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
+    fresh = stack(iril_fresh, iril_fresh)
+    trained = stack(iril_trained, iril_step(iril_trained, jax.random.PRNGKey(3))[0])
+    assert int(trained.relay_data.num_rollouts[0]) > 0  # the ring holds rollouts, and the two goals' differ
+    assert not np.array_equal(trained.relay_data.states[0], trained.relay_data.states[1])
     chex.assert_trees_all_equal(restored_state(stored_state(trained, config), fresh, config), trained)
 
 
