@@ -11,8 +11,10 @@ generator), and the module-scoped fixtures run, in this order:
   resumed_run   the same run stopped after 1 iteration (--stop-after), a half-written checkpoint and a torn
                 metrics line planted as a kill would leave them, then --resume (both in process: the resume
                 restores everything from disk; the slow test below does it with kill -9 and fresh processes);
-  imitation_run experiments.imitation on the same shapes: reuses the RIL and the relay-policy evaluation
-                programs, compiles the flat-policy evaluation.
+  imitation_run experiments.imitation on the same shapes, evaluated in C MuJoCo (the CPU route; its MJX
+                evaluation, `common.make_evaluator`, is `full_run`'s for the relay policy, and is checked for both
+                policy kinds against `rollout.evaluate` on the toy env: an MJX compile of the flat evaluation
+                here cost ~90 s of the 2-core CI machine).
 CLI error tests run in process (no compile may happen: counted with jax.monitoring) and, for the exact
 stderr and exit status, in a subprocess.
 """
@@ -201,7 +203,7 @@ def imitation_run(work, full_run) -> dict:
     out_dir, run_dir = work["root"] / "results", work["root"] / "imitation"
     args = ["--preset", "tiny", f"--data.dataset={work['dataset']}", f"--data.cache-dir={work['cache']}",
             f"--env.episode-length={STEPS}", "--steps=20", "--chunk-steps=20", "--seed=3", "--no-progress",
-            "--eval-physics=mjx", f"--out-dir={out_dir}", f"--run-dir={run_dir}"]
+            "--eval-physics=c", f"--out-dir={out_dir}", f"--run-dir={run_dir}"]
     report, out, seconds = run_in_process(imitation.cli, args)
     print(f"imitation run: {seconds:.0f}s")
     return {"report": report, "stdout": out, "out_dir": out_dir, "run_dir": run_dir, "args": args}
@@ -605,15 +607,28 @@ def test_c_physics_run_stops_and_resumes_bit_for_bit(work):
 # ------------------------------------------------------------------------------------------- Table 1
 
 
-def test_imitation_evaluated_in_c_mujoco(work, tmp_path):
-    # The CPU route: the same training, the evaluation in C MuJoCo on the host (no MJX compile).
-    args = ["--preset", "tiny", f"--data.dataset={work['dataset']}", f"--data.cache-dir={work['cache']}",
-            f"--env.episode-length={STEPS}", "--steps=20", "--chunk-steps=20", "--no-progress", "--methods", "gcbc",
-            "--eval-physics=c", f"--out-dir={tmp_path / 'out'}", f"--run-dir={tmp_path / 'runs'}"]
-    report, _, _ = run_in_process(imitation.cli, args)
-    assert report["info"]["eval_physics"] == "c" and report["info"]["goal_state"] == "play"
-    assert "C MuJoCo" in (tmp_path / "out" / "table1.md").read_text()
-    assert 0.0 <= report["ours"]["gcbc"]["step_completion"] <= 4.0
+def test_make_evaluator_is_rollout_evaluate_for_both_policy_kinds():
+    # The MJX evaluation of the drivers (`common.make_evaluator`: metrics plus world 0's trajectory for the video)
+    # on the toy env of the same protocol: its metrics are `rollout.evaluate`'s, for relay and flat policies.
+    from test_rollout import ToyKitchen, toy_goal
+
+    from rpl_jax import rollout
+
+    env = ToyKitchen()
+    goals = G.stack_goals([toy_goal(np.full(9, 0.2)), toy_goal(np.full(9, -0.3))])
+    key = jax.random.PRNGKey(4)
+    for hierarchical in (True, False):
+        small = PolicyConfig(hidden=(8,))
+        params = (init_hierarchical if hierarchical else init_policy)(jax.random.PRNGKey(1), small)
+        fn = common.make_evaluator(env, 3, 12, 5, hierarchical)
+        assert common.make_evaluator(env, 3, 12, 5, hierarchical) is fn  # memoised: one program per shape
+        metrics, states = fn(params, key, goals)
+        want = jax.jit(lambda p, k, g: rollout.evaluate(env, p, k, g, 3, 12, hierarchical, high_period=5))(
+            params, key, goals)
+        assert metrics.keys() == want.keys()
+        for k in want:
+            np.testing.assert_allclose(metrics[k], want[k], atol=1e-6, err_msg=k)
+        assert states.shape == (13, goals.state.shape[1])
 
 
 def test_imitation_window_sets_the_relay_high_period(work, tmp_path, monkeypatch):
@@ -753,6 +768,9 @@ def test_imitation_table(imitation_run):
         assert meta["method"] == method
         assert meta["kind"] == ("hierarchical" if method == "ril" else "flat")
     assert on_disk["info"]["eval_rollouts"] == 2 and on_disk["info"]["episode_length"] == STEPS
+    # The CPU route: the evaluation in C MuJoCo on the host, said so in the table.
+    assert on_disk["info"]["eval_physics"] == "c" and on_disk["info"]["goal_state"] == "play"
+    assert "C MuJoCo" in table
     assert report["ours"].keys() == on_disk["ours"].keys()
     # A second run into the same run directory is refused; nothing is touched.
     before = snapshot(imitation_run["run_dir"])
