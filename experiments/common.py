@@ -21,7 +21,7 @@ emitters off (`XLA_FLAGS=--xla_cpu_use_fusion_emitters=false`, ~100x faster MJX 
 on GPU) unless XLA_FLAGS already says otherwise. `enable_compilation_cache` turns on JAX's persistent
 compilation cache, so that a resumed or repeated run loads its compiled programs instead of recompiling.
 
-Videos are rendered in a child process (`python -m experiments.common render ...`) with the first of
+Videos (`save_video`, re-exported from experiments.video) are rendered in a child process with the first of
 MUJOCO_GL = egl, osmesa, glfw that a probe finds working: MuJoCo fixes its GL backend at import, and a
 broken GL stack can abort a process, which must not take a training run with it.
 """
@@ -35,7 +35,6 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -62,7 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.gl import GL_BACKENDS, find_gl_backend  # noqa: F401 (re-exported)
-from experiments.gl import gl_env as _gl_env
+from experiments.video import free_camera, render_frames, save_video  # noqa: F401 (re-exported)
 from rpl_jax.files import atomic_open, atomic_write_bytes  # noqa: F401 (atomic_write_bytes re-exported)
 from rpl_jax.networks import (
     HierarchicalParams,
@@ -558,79 +557,6 @@ def play_data_version(data) -> str:
 # --------------------------------------------------------------------------------------------- videos
 
 
-_CAMERA = {"distance": 2.2, "azimuth": 70.0, "elevation": -35.0, "lookat": (-0.2, 0.5, 2.0)}
-def save_video(qpos: np.ndarray, path: str | Path, backend: str, model_config: Any = None, fps: int = 12,
-               size: tuple[int, int] = (320, 240)) -> Path:
-    """Render a qpos trajectory [T, nq] of the kitchen (render model) with MUJOCO_GL=`backend` in a child
-    process, to `path` with suffix .mp4 if imageio-ffmpeg is installed, else .gif. Returns the file written."""
-    path = Path(path).absolute()  # the child runs in the repository root
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory() as tmp:
-        qfile = Path(tmp) / "qpos.npy"
-        np.save(qfile, np.asarray(qpos, np.float64))
-        cfg = json.dumps(to_jsonable(model_config) if model_config is not None else {})
-        cmd = [sys.executable, "-m", "experiments.common", "render", str(qfile), str(path), cfg, str(fps),
-               str(size[0]), str(size[1])]
-        proc = subprocess.run(cmd, env=_gl_env(backend), capture_output=True, text=True, timeout=1200,
-                              cwd=Path(__file__).resolve().parent.parent)
-    if proc.returncode != 0:
-        last = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"])[-1]
-        raise RuntimeError(f"rendering with MUJOCO_GL={backend} failed: {last[-300:]}")
-    return Path(proc.stdout.strip().splitlines()[-1])
-
-
-def free_camera(mujoco, lookat, distance: float, azimuth: float, elevation: float):
-    """A free MjvCamera (the `mujoco` module is passed in: it must be imported after MUJOCO_GL is set)."""
-    cam = mujoco.MjvCamera()
-    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-    cam.lookat[:] = lookat
-    cam.distance, cam.azimuth, cam.elevation = distance, azimuth, elevation
-    return cam
-
-
-def render_frames(mujoco, model, qpos: np.ndarray, camera, width: int, height: int) -> list[np.ndarray]:
-    """[T, nq] qpos of a render model -> T RGB frames [height, width, 3] uint8 (offscreen mujoco.Renderer)."""
-    data = mujoco.MjData(model)
-    renderer = mujoco.Renderer(model, height, width)
-    frames = []
-    try:
-        for q in qpos:
-            data.qpos[:] = q
-            mujoco.mj_forward(model, data)
-            renderer.update_scene(data, camera=camera)
-            # Shadows and reflections cost ~10x on a software GL (llvmpipe, OSMesa): ~0.2 s instead of ~2 s a frame.
-            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-            frames.append(renderer.render().copy())
-    finally:
-        renderer.close()
-    return frames
-
-
-def _render_main(qfile: str, out: str, cfg_json: str, fps: str, width: str, height: str) -> None:
-    import imageio.v2 as imageio
-    import mujoco
-
-    from rpl_jax.kitchen_model import KitchenModelConfig, build_model
-
-    fields = json.loads(cfg_json)
-    config = KitchenModelConfig(**fields) if fields else KitchenModelConfig()
-    model = build_model(config, render=True)
-    qpos = np.load(qfile)
-    camera = free_camera(mujoco, **_CAMERA)  # FrankaKitchen-v1's default view
-    frames = render_frames(mujoco, model, qpos, camera, int(width), int(height))
-    out_path = Path(out)
-    try:
-        import imageio_ffmpeg  # noqa: F401
-
-        out_path = out_path.with_suffix(".mp4")
-        imageio.mimsave(out_path, frames, fps=int(fps))
-    except ImportError:
-        out_path = out_path.with_suffix(".gif")
-        imageio.mimsave(out_path, frames, duration=1.0 / int(fps), loop=0)
-    print(out_path)
-
-
 def first_rollout_qpos(qpos: Any) -> np.ndarray:
     """[T, B, nq] (or [T, nq]) time-major qpos -> [T, nq] of the first rollout, on the host."""
     q = np.asarray(jax.device_get(qpos))
@@ -817,9 +743,3 @@ def run_cli(main_fn, config_cls, validate_fn=None, args: list[str] | None = None
         raise SystemExit(2) from None
     return main_fn(config)
 
-
-if __name__ == "__main__":
-    if len(sys.argv) == 8 and sys.argv[1] == "render":
-        _render_main(*sys.argv[2:])
-    else:
-        raise SystemExit("usage: python -m experiments.common render QPOS.npy OUT CONFIG_JSON FPS W H")

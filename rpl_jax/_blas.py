@@ -5,9 +5,8 @@ is built with DYNAMIC_ARCH and picks its kernels for the processor it loads on: 
 machine and AVX2 ones on another sum in different orders, the contact-rich demos amplify the last-bit differences,
 and the same seed gave two datasets (digests 5fdbae67d4 on an AVX-512 Xeon, d8f1ae0596 on an AMD EPYC; forcing the
 Haswell or Zen kernels on the Xeon gives d8f1ae0596). OpenBLAS reads OPENBLAS_CORETYPE once, when it is loaded
-with numpy, so this must run before numpy is first imported: `rpl_jax/__init__` calls it first thing;
-`experiments/__init__` repeats its two lines (importing this module would import rpl_jax, and so mujoco, before
-render_play sets MUJOCO_GL; tests/test_blas_pin.py checks both set the same value) and `benchmarks` imports
+with numpy, so this must run before numpy is first imported: `rpl_jax/__init__` calls it first thing (and loads
+nothing else until a public name is used), `experiments/__init__` imports and calls it, and `benchmarks` imports
 `experiments`. A value already in the environment is kept.
 """
 

@@ -40,6 +40,22 @@ def test_packages_pin_before_numpy_and_keep_a_users_choice():
     assert _child("import experiments.gl, sys; print('mujoco' in sys.modules)", _env()) == "False"
 
 
+def test_package_import_is_lazy_and_every_public_name_resolves():
+    # `import rpl_jax` (and so `import experiments`) pins OpenBLAS only: jax and mujoco load on a public name's use.
+    code = "import rpl_jax, experiments, sys; print(sorted({'jax', 'mujoco', 'numpy'} & set(sys.modules)))"
+    assert _child(code, _env()) == "[]"
+    import importlib
+
+    import rpl_jax
+    for name in rpl_jax.__all__:
+        value = getattr(rpl_jax, name)
+        module = importlib.import_module(f"rpl_jax.{rpl_jax._MODULE_OF[name]}") if name in rpl_jax._MODULE_OF else None
+        assert module is None or getattr(module, name) is value, name
+    assert set(rpl_jax.__all__) <= set(dir(rpl_jax))
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        rpl_jax.nope  # noqa: B018
+
+
 @x86
 @pytest.mark.parametrize("coretype", [None, "Zen"])
 def test_play_data_digest_is_the_same_on_every_processor(tmp_path, coretype):

@@ -468,6 +468,13 @@ def test_save_video_relative_path(tmp_path, monkeypatch):
     assert path.parent == tmp_path / "out" and path.stat().st_size > 0
 
 
+def test_render_child_imports_no_jax():
+    # The video's child process starts without jax (rpl_jax's names load lazily, kitchen_model needs only mujoco).
+    code = "import experiments.video, rpl_jax.kitchen_model, sys; print('jax' in sys.modules)"
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.split()[-1] == "False", proc.stderr[-1000:]
+
+
 def test_play_data_cache_generates_once(tmp_path, monkeypatch):
     from rpl_jax import scripted
 
