@@ -15,6 +15,7 @@ writes it, with the high level's mean std in the data's units, to `--out-dir`/ex
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from pathlib import Path
@@ -28,7 +29,7 @@ from experiments import compare as C
 from experiments.imitation import evaluate_act_c, load_relay_data, make_goals
 from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenEnv
-from rpl_jax.networks import gaussian_sample, policy_apply
+from rpl_jax.networks import hierarchical_act, policy_apply
 from rpl_jax.rrf import with_log_std  # RRF's own init step: the low level samples exactly as in training
 
 MODES = {  # name -> (high level samples, low level samples)
@@ -41,19 +42,16 @@ MODES = {  # name -> (high level samples, low level samples)
 
 def sampled_step(high_period: int, sample_high: bool, sample_low: bool):
     """`c_rollout.policy_step`'s act protocol for a relay policy whose levels may sample: the policy is
-    (params, key) and step t's draws use fold_in(key, t) split over the B worlds. Pure; jit it once."""
-    apply = jax.vmap(policy_apply, in_axes=(None, 0, 0))
-
-    def draw(key, params, states, goals, sample):
-        mean, log_std = apply(params, states, goals)
-        return gaussian_sample(key, mean, log_std) if sample else mean
+    (params, key), and step t acts with `hierarchical_act` (as training does) under fold_in(key, t) split over the
+    B worlds. Pure; jit it once."""
+    step = jax.vmap(functools.partial(hierarchical_act, high_period=high_period,
+                                      deterministic=(not sample_high, not sample_low)),
+                    in_axes=(None, 0, 0, 0, None, 0))
 
     def act(policy, states, goals, t, subgoals):
         params, key = policy
-        k_high, k_low = jax.random.split(jax.random.fold_in(key, t))
-        proposal = draw(k_high, params.high, states, goals, sample_high)
-        subgoals = jnp.where(t % high_period == 0, proposal, subgoals)
-        return draw(k_low, params.low, states, subgoals, sample_low), subgoals
+        keys = jax.random.split(jax.random.fold_in(key, t), states.shape[0])
+        return step(params, keys, states, goals, t, subgoals)
 
     return act
 

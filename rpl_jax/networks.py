@@ -297,7 +297,7 @@ def hierarchical_act(
     t: jax.Array,
     current_subgoal: jax.Array,
     high_period: int = 30,
-    deterministic: bool = False,
+    deterministic: bool | tuple[bool, bool] = False,
 ) -> tuple[jax.Array, jax.Array]:
     """One step of the relay policy: a new subgoal when t % high_period == 0, then a low-level action.
 
@@ -309,16 +309,18 @@ def hierarchical_act(
       t: [] int32 time step within the episode.
       current_subgoal: [S] subgoal held since the last resample (ignored when t % high_period == 0).
       high_period: H, steps between high-level decisions (30 in the paper).
-      deterministic: static flag; use both levels' means.
+      deterministic: static flag; use both levels' means. A pair (high, low) sets each level apart (the
+        exploration-gap benchmark acts with one level's mean and the other's samples).
 
     Returns:
       (action [A], subgoal [S]) where subgoal is the one the action was conditioned on, to be passed back
       as current_subgoal on the next step.
     """
+    det_high, det_low = deterministic if isinstance(deterministic, tuple) else (deterministic, deterministic)
     k_high, k_low = jax.random.split(key)
     # The high level is evaluated every step and selected with `where` rather than `lax.cond`: under
     # vmap over rollouts cond becomes a select anyway, and the extra MLP call is cheap.
-    proposal = policy_act(params.high, k_high, state, goal, deterministic)
+    proposal = policy_act(params.high, k_high, state, goal, det_high)
     subgoal = jnp.where(t % high_period == 0, proposal, current_subgoal)
-    action = policy_act(params.low, k_low, state, subgoal, deterministic)
+    action = policy_act(params.low, k_low, state, subgoal, det_low)
     return action, subgoal

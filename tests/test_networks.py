@@ -191,3 +191,23 @@ def test_hierarchical_act_resamples_every_period():
         params, jax.random.key(3), state, goal, jnp.int32(31), held, deterministic=True
     )
     np.testing.assert_array_equal(kept, held)
+
+
+def test_hierarchical_act_per_level_determinism():
+    params = init_hierarchical(jax.random.key(0), SMALL)
+    state, goal, key, t0 = jnp.ones(5), jnp.full((5,), 2.0), jax.random.key(3), jnp.int32(0)
+    a_mean, s_mean = hierarchical_act(params, key, state, goal, t0, jnp.zeros(5), deterministic=True)
+    a_both, s_both = hierarchical_act(params, key, state, goal, t0, jnp.zeros(5), deterministic=(True, True))
+    np.testing.assert_array_equal(a_both, a_mean)
+    np.testing.assert_array_equal(s_both, s_mean)
+    # High mean, low sampled: the mean's subgoal, a drawn action on it (the same draw as fully sampled acting).
+    a_low, s_low = hierarchical_act(params, key, state, goal, t0, jnp.zeros(5), deterministic=(True, False))
+    a_all, s_all = hierarchical_act(params, key, state, goal, t0, jnp.zeros(5))
+    np.testing.assert_array_equal(s_low, s_mean)
+    assert not np.allclose(a_low, a_mean) and not np.allclose(s_all, s_mean)
+    _, k_low = jax.random.split(key)
+    np.testing.assert_allclose(a_low, policy_act(params.low, k_low, state, s_mean), rtol=1e-6)
+    # High sampled, low mean: the low level's mean on the drawn subgoal.
+    a_high, s_high = hierarchical_act(params, key, state, goal, t0, jnp.zeros(5), deterministic=(False, True))
+    np.testing.assert_array_equal(s_high, s_all)
+    np.testing.assert_allclose(a_high, policy_apply(params.low, state, s_all)[0], rtol=1e-6)
