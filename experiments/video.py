@@ -32,7 +32,7 @@ def save_video(qpos: np.ndarray, path: str | Path, backend: str, model_config: A
     with tempfile.TemporaryDirectory() as tmp:
         qfile = Path(tmp) / "qpos.npy"
         np.save(qfile, np.asarray(qpos, np.float64))
-        cfg = json.dumps(_config_fields(model_config))
+        cfg = json.dumps(dataclasses.asdict(model_config) if model_config is not None else {})
         cmd = [sys.executable, "-m", "experiments.video", str(qfile), str(path), cfg, str(fps),
                str(size[0]), str(size[1])]
         proc = subprocess.run(cmd, env=gl_env(backend), capture_output=True, text=True, timeout=1200,
@@ -93,13 +93,6 @@ def main(qfile: str, out: str, cfg_json: str, fps: str, width: str, height: str)
         out_path = out_path.with_suffix(".gif")
         imageio.mimsave(out_path, frames, duration=1.0 / int(fps), loop=0)
     print(out_path)
-
-
-def _config_fields(model_config: Any) -> dict:
-    """A `KitchenModelConfig` (or None) -> its fields as JSON values, for the child's command line."""
-    if model_config is None:
-        return {}
-    return dataclasses.asdict(model_config)
 
 
 if __name__ == "__main__":
