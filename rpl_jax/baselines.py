@@ -53,7 +53,8 @@ from flax import struct
 
 from rpl_jax import rollout as _rollout
 from rpl_jax.goals import ELEMENT_INDICES, ELEMENTS, Goal, element_index_mask
-from rpl_jax.networks import HierarchicalParams, PolicyConfig, PolicyParams, clamp_log_std, init_policy, set_log_std
+from rpl_jax.networks import (HierarchicalParams, PolicyConfig, PolicyParams, clamp_log_std, init_policy, policy_sample,
+                              set_log_std)
 from rpl_jax.npg import NPGConfig, gae, npg_update
 from rpl_jax.relabel import RelayBatch, RelayData, sample_gcbc, sample_high
 from rpl_jax.ril import RILConfig, RILFunctions, TrainState, make_ril
@@ -473,10 +474,10 @@ def _relative_act(params: HierarchicalParams, high_period: int, deterministic: b
     """rollout's act protocol with HIRO goals; the carried "subgoal" is the segment's absolute target A."""
     def act(key, state, goal, t, target):
         k_high, k_low = jax.random.split(key)
-        delta, high_logp = _rollout._sample(k_high, params.high, state, goal, deterministic)
+        delta, high_logp = policy_sample(params.high, k_high, state, goal, deterministic)
         is_high = t % high_period == 0
         target = jnp.where(is_high, state + delta, target)
-        action, logp = _rollout._sample(k_low, params.low, state, target - state, deterministic)
+        action, logp = policy_sample(params.low, k_low, state, target - state, deterministic)
         return action, target, logp, jnp.where(is_high, high_logp, 0.0)
 
     return act

@@ -270,6 +270,26 @@ def gaussian_entropy(log_std: jax.Array) -> jax.Array:
     return jnp.sum(log_std + 0.5 * (_LOG_2PI + 1.0), axis=-1)
 
 
+def policy_sample(
+    params: PolicyParams, key: jax.Array, state: jax.Array, goal: jax.Array, deterministic: bool = False
+) -> tuple[jax.Array, jax.Array]:
+    """One action of a flat (or one level's) policy with its log-probability under the policy.
+
+    Args:
+      params: `PolicyParams`.
+      key: PRNG key (unused if deterministic).
+      state: [S].
+      goal: [G].
+      deterministic: static flag; the mean instead of a sample (evaluation).
+
+    Returns:
+      (action [A], log_prob []).
+    """
+    mean, log_std = policy_apply(params, state, goal)
+    x = mean if deterministic else gaussian_sample(key, mean, log_std)
+    return x, gaussian_log_prob(mean, log_std, x)
+
+
 def policy_act(
     params: PolicyParams, key: jax.Array, state: jax.Array, goal: jax.Array, deterministic: bool = False
 ) -> jax.Array:
@@ -285,8 +305,36 @@ def policy_act(
     Returns:
       [A] action.
     """
-    mean, log_std = policy_apply(params, state, goal)
-    return mean if deterministic else gaussian_sample(key, mean, log_std)
+    return policy_sample(params, key, state, goal, deterministic)[0]
+
+
+def hierarchical_sample(
+    params: HierarchicalParams,
+    key: jax.Array,
+    state: jax.Array,
+    goal: jax.Array,
+    t: jax.Array,
+    current_subgoal: jax.Array,
+    high_period: int = 30,
+    deterministic: bool | tuple[bool, bool] = False,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """One step of the relay policy with both levels' log-probabilities (what the rollouts record for NPG).
+
+    Args and the subgoal rule as `hierarchical_act`.
+
+    Returns:
+      (action [A], subgoal [S], log_prob [] of the action under the low level, high_log_prob [] of the subgoal
+      under the high level at steps where it was resampled, else 0).
+    """
+    det_high, det_low = deterministic if isinstance(deterministic, tuple) else (deterministic, deterministic)
+    k_high, k_low = jax.random.split(key)
+    # The high level is evaluated every step and selected with `where` rather than `lax.cond`: under
+    # vmap over rollouts cond becomes a select anyway, and the extra MLP call is cheap.
+    proposal, high_log_prob = policy_sample(params.high, k_high, state, goal, det_high)
+    is_high = t % high_period == 0
+    subgoal = jnp.where(is_high, proposal, current_subgoal)
+    action, log_prob = policy_sample(params.low, k_low, state, subgoal, det_low)
+    return action, subgoal, log_prob, jnp.where(is_high, high_log_prob, 0.0)
 
 
 def hierarchical_act(
@@ -310,17 +358,13 @@ def hierarchical_act(
       current_subgoal: [S] subgoal held since the last resample (ignored when t % high_period == 0).
       high_period: H, steps between high-level decisions (30 in the paper).
       deterministic: static flag; use both levels' means. A pair (high, low) sets each level apart (the
-        exploration-gap benchmark acts with one level's mean and the other's samples).
+        exploration-gap benchmark acts with one level's mean and the other's samples; training rollouts with
+        `high_rollout="mean"` use (True, False)).
 
     Returns:
       (action [A], subgoal [S]) where subgoal is the one the action was conditioned on, to be passed back
       as current_subgoal on the next step.
     """
-    det_high, det_low = deterministic if isinstance(deterministic, tuple) else (deterministic, deterministic)
-    k_high, k_low = jax.random.split(key)
-    # The high level is evaluated every step and selected with `where` rather than `lax.cond`: under
-    # vmap over rollouts cond becomes a select anyway, and the extra MLP call is cheap.
-    proposal = policy_act(params.high, k_high, state, goal, det_high)
-    subgoal = jnp.where(t % high_period == 0, proposal, current_subgoal)
-    action = policy_act(params.low, k_low, state, subgoal, det_low)
+    action, subgoal, _, _ = hierarchical_sample(params, key, state, goal, t, current_subgoal, high_period,
+                                                deterministic)
     return action, subgoal

@@ -25,13 +25,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rpl_jax.goals import Goal
-from rpl_jax.networks import (
-    HierarchicalParams,
-    PolicyParams,
-    gaussian_log_prob,
-    gaussian_sample,
-    policy_apply,
-)
+from rpl_jax.networks import HierarchicalParams, PolicyParams, hierarchical_sample, policy_sample
 
 
 @struct.dataclass
@@ -76,22 +70,12 @@ class Rollout:
 _ActFn = Callable[[jax.Array, jax.Array, jax.Array, jax.Array, jax.Array], tuple[jax.Array, ...]]
 
 
-def _sample(key: jax.Array, params: PolicyParams, state: jax.Array, goal: jax.Array, deterministic: bool):
-    mean, log_std = policy_apply(params, state, goal)
-    x = mean if deterministic else gaussian_sample(key, mean, log_std)
-    return x, gaussian_log_prob(mean, log_std, x)
-
-
 def _hierarchical_act(params: HierarchicalParams, high_period: int, deterministic: bool,
                       high_mean: bool = False) -> _ActFn:
     def act(key, state, goal, t, subgoal):
-        # Same key split and selection as `networks.hierarchical_act`, so both give identical samples.
-        k_high, k_low = jax.random.split(key)
-        proposal, high_logp = _sample(k_high, params.high, state, goal, deterministic or high_mean)
-        is_high = t % high_period == 0
-        subgoal = jnp.where(is_high, proposal, subgoal)
-        action, logp = _sample(k_low, params.low, state, subgoal, deterministic)
-        return action, subgoal, logp, jnp.where(is_high, high_logp, 0.0)
+        # `networks.hierarchical_sample`, so acting here and through `networks.hierarchical_act` is one function.
+        return hierarchical_sample(params, key, state, goal, t, subgoal, high_period,
+                                   (deterministic or high_mean, deterministic))
 
     return act
 
@@ -99,7 +83,7 @@ def _hierarchical_act(params: HierarchicalParams, high_period: int, deterministi
 def _flat_act(params: PolicyParams, deterministic: bool) -> _ActFn:
     def act(key, state, goal, t, subgoal):
         del t, subgoal
-        action, logp = _sample(key, params, state, goal, deterministic)
+        action, logp = policy_sample(params, key, state, goal, deterministic)
         return action, goal, logp, jnp.zeros((), jnp.float32)
 
     return act

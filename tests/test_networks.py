@@ -18,12 +18,14 @@ from rpl_jax.networks import (
     gaussian_log_prob,
     gaussian_sample,
     hierarchical_act,
+    hierarchical_sample,
     high_level_config,
     identity_normalizer,
     init_hierarchical,
     init_policy,
     policy_act,
     policy_apply,
+    policy_sample,
 )
 
 SMALL = PolicyConfig(hidden=(16, 16), obs_dim=5, goal_dim=5, act_dim=3)
@@ -211,3 +213,30 @@ def test_hierarchical_act_per_level_determinism():
     a_high, s_high = hierarchical_act(params, key, state, goal, t0, jnp.zeros(5), deterministic=(False, True))
     np.testing.assert_array_equal(s_high, s_all)
     np.testing.assert_allclose(a_high, policy_apply(params.low, state, s_all)[0], rtol=1e-6)
+
+
+def test_hierarchical_sample_log_probs_are_each_levels_density():
+    # The rollouts record these for NPG's likelihood ratios: the low level's density of the action on the held
+    # subgoal every step, the high level's density of the subgoal only at resampling steps (0 in between).
+    params = init_hierarchical(jax.random.key(0), SMALL)
+    state, goal, key = jnp.ones(5), jnp.full((5,), 2.0), jax.random.key(4)
+    held = jnp.full((5,), -1.0)
+    for t, resampled in ((0, True), (3, True), (4, False)):
+        action, subgoal, logp, high_logp = hierarchical_sample(params, key, state, goal, jnp.int32(t), held,
+                                                               high_period=3)
+        act_action, act_subgoal = hierarchical_act(params, key, state, goal, jnp.int32(t), held, high_period=3)
+        np.testing.assert_array_equal(action, act_action)
+        np.testing.assert_array_equal(subgoal, act_subgoal)
+        np.testing.assert_allclose(logp, gaussian_log_prob(*policy_apply(params.low, state, subgoal), action),
+                                   rtol=1e-6)
+        if resampled:
+            expected = gaussian_log_prob(*policy_apply(params.high, state, goal), subgoal)
+            assert not np.allclose(subgoal, held)
+            np.testing.assert_allclose(high_logp, expected, rtol=1e-6)
+        else:
+            np.testing.assert_array_equal(subgoal, held)
+            assert float(high_logp) == 0.0
+    # Flat counterpart: policy_sample's action is policy_act's, with its density.
+    a, lp = policy_sample(params.low, key, state, goal)
+    np.testing.assert_array_equal(a, policy_act(params.low, key, state, goal))
+    np.testing.assert_allclose(lp, gaussian_log_prob(*policy_apply(params.low, state, goal), a), rtol=1e-6)
