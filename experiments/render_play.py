@@ -86,9 +86,9 @@ def check_same_layout(physics, render) -> None:
                          "physics run")
 
 
-def _camera(common, mujoco, element: str):
+def _camera(video, mujoco, element: str):
     lookat, distance, azimuth, elevation = _VIEWS[element]
-    return common.free_camera(mujoco, lookat, distance, azimuth, elevation)
+    return video.free_camera(mujoco, lookat, distance, azimuth, elevation)
 
 
 def save_gif(frames: list[np.ndarray], path: Path, fps: int) -> Path:
@@ -142,8 +142,8 @@ def main(cfg: Config) -> list[Path]:
     gl.use_gl_backend(backend)  # read when mujoco is first imported, which happens below
     import mujoco
 
-    # Imported only now: experiments.common imports mujoco, which reads MUJOCO_GL when first imported.
-    from experiments import common
+    # The video helpers from their own module: experiments.common is the training runs' plumbing.
+    from experiments import video
 
     from rpl_jax import goals as G
     from rpl_jax import kitchen_model
@@ -166,7 +166,7 @@ def main(cfg: Config) -> list[Path]:
     for name in cfg.elements or G.ELEMENTS:
         demo = S.run_sequence(physics, (name,), cfg.seed)
         qpos = np.concatenate([G.INIT_QPOS[None], demo.qpos])
-        frames = common.render_frames(mujoco, render, qpos, _camera(common, mujoco, name), cfg.width, cfg.height)
+        frames = video.render_frames(mujoco, render, qpos, _camera(video, mujoco, name), cfg.width, cfg.height)
         path = save_gif(frames, out / f"{name.replace(' ', '_')}.gif", cfg.fps)
         written.append(path)
         print(f"{path}: {len(frames)} frames, {path.stat().st_size / 1e3:.0f} kB, element done: {demo.success}")
