@@ -57,8 +57,8 @@ def max_abs_diff(a: Any, b: Any) -> float:
 
 
 def one_pass(config: C.CompareConfig, env: Any, goals, relay, play, programs: dict | None) -> tuple[dict, Any]:
-    """One fresh `compare.Context` through every method: {method: {"imitation": {seed: digest}, "success",
-    "step_completion": [S K, P] lists, "eval_digest"}}, the Context (its programs and imitations)."""
+    """One fresh `compare.Context` through every method. Returns ({method: {"success", "step_completion": [S K, P]
+    lists, "eval_digest"}, "imitation": {"method/seed/W_l": digest}}, the Context: its programs and imitations)."""
     ctx = C.Context(config, env, goals, relay, play, log=lambda *_: None)
     if programs is not None:
         ctx.programs = programs  # the same jitted programs: a pass differs only in what it computes
