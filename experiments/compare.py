@@ -529,18 +529,26 @@ def aggregate(per_seed: list[dict]) -> dict:
 
 def format_table(results: dict[str, dict], info: dict) -> str:
     lines = [f"# {info['title']}", "",
-             ("| method | success at iteration 0 | final success | best success | final step completion | "
-              "last training success | seconds |"), "|---|---|---|---|---|---|---|"]
+             ("| method | success at iteration 0 | final success | change in success | best success | "
+              "final step completion | change in step completion | last training success | seconds |"),
+             "|---|---|---|---|---|---|---|---|---|"]
 
     def pm(r, k, i, scale=100.0, unit=" %"):
         return f"{scale * r[f'{k}_mean'][i]:.1f} +- {scale * r[f'{k}_std'][i]:.1f}{unit}"
+
+    def change(r, k, scale=100.0, unit=" pts", digits=1):
+        # Each member's last evaluation minus its own first: a run's policies at iteration 0 move with rounding
+        # (GPU processes, processors: BENCHMARKS), so the paired change is the fairer comparison between runs.
+        d = scale * (np.asarray(r[k])[:, -1] - np.asarray(r[k])[:, 0])
+        return f"{d.mean():+.{digits}f} +- {d.std():.{digits}f}{unit}"
 
     for name, r in results.items():
         best = int(np.argmax(r["success_mean"]))
         train = (f"{100 * r['train_success_mean'][-1]:.1f} %" if r["train_success"].shape[1] else "-")
         lines.append(f"| {METHODS[name].label} (`{name}`) | {pm(r, 'success', 0)} | {pm(r, 'success', -1)} | "
-                     f"{100 * r['success_mean'][best]:.1f} % (it. {r['points'][best]}) | "
-                     f"{pm(r, 'step_completion', -1, 1.0, '')} | {train} | {r['seconds']:.0f} |")
+                     f"{change(r, 'success')} | {100 * r['success_mean'][best]:.1f} % (it. {r['points'][best]}) | "
+                     f"{pm(r, 'step_completion', -1, 1.0, '')} | {change(r, 'step_completion', 1.0, '', 2)} | "
+                     f"{train} | {r['seconds']:.0f} |")
     seeds = ", ".join(map(str, info["seeds"]))
     lines += ["", (f"- {info['num_goals']} goals x {len(info['seeds'])} seeds ({seeds}); mean +- std over goals x "
                    "seeds; success: every goal element done at the last step of an evaluation episode "

@@ -299,3 +299,23 @@ def test_every_kind_of_method_in_c_mujoco(tmp_path, monkeypatch):
     key = jax.random.split(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(0), 0x5EED), 0), 2)[1]
     ev = evaluate_act_c(env, c_rollout.replay_act, np.asarray(actions), key, goals, config.eval_rollouts)
     assert saved["methods"]["nearest"]["step_completion"][1][0] == pytest.approx(float(ev["eval/step_completion"][0]))
+
+
+def test_table_reports_each_members_change_from_its_own_iteration_0():
+    # Two members: one starts high and loses 10 points, the other starts at 0 and gains 30: +10 +- 20 points, while
+    # the means alone (5 -> 15 %) would hide that one member fell.
+    curves = {"success": np.array([[0.2, 0.15, 0.1], [0.0, 0.1, 0.3]]),
+              "success_ever": np.array([[0.2, 0.15, 0.1], [0.0, 0.1, 0.3]]),
+              "step_completion": np.array([[1.0, 1.2, 1.5], [0.5, 0.5, 0.4]]),
+              "train_success": np.zeros((2, 2))}
+    r = compare.aggregate([{"points": [0, 1, 2], "curves": curves, "seconds": 3.0, "info": {}}])
+    info = {"title": "t", "seeds": [0], "num_goals": 2, "eval_rollouts": 4, "iterations": 2, "num_rollouts": 2,
+            "num_steps": 12, "imitation_steps": 20, "goals": ["a", "b"], "data_version": "v", "num_demos": 8,
+            "device": "cpu", "commit": "abc1234", "command": "c"}
+    text = compare.format_table({"rpl_npg": r}, info)
+    header, _, row = text.splitlines()[2:5]
+    cells = dict(zip([c.strip() for c in header.split("|")[1:-1]], [c.strip() for c in row.split("|")[1:-1]]))
+    assert cells["success at iteration 0"] == "10.0 +- 10.0 %" and cells["final success"] == "20.0 +- 10.0 %"
+    assert cells["change in success"] == "+10.0 +- 20.0 pts"
+    assert cells["change in step completion"] == "+0.20 +- 0.30"  # +0.5 and -0.1
+    assert cells["best success"] == "20.0 % (it. 2)" and cells["seconds"] == "3"
