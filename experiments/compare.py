@@ -540,7 +540,8 @@ def format_table(results: dict[str, dict], info: dict) -> str:
         # Each member's last evaluation minus its own first: a run's policies at iteration 0 move with rounding
         # (GPU processes, processors: BENCHMARKS), so the paired change is the fairer comparison between runs.
         d = scale * (np.asarray(r[k])[:, -1] - np.asarray(r[k])[:, 0])
-        return f"{d.mean():+.{digits}f} +- {d.std():.{digits}f}{unit}"
+        mean = float(np.round(d.mean(), digits)) + 0.0  # + 0.0: no "-0.0"
+        return f"{mean:+.{digits}f} +- {d.std():.{digits}f}{unit}"
 
     for name, r in results.items():
         best = int(np.argmax(r["success_mean"]))

@@ -319,3 +319,5 @@ def test_table_reports_each_members_change_from_its_own_iteration_0():
     assert cells["change in success"] == "+10.0 +- 20.0 pts"
     assert cells["change in step completion"] == "+0.20 +- 0.30"  # +0.5 and -0.1
     assert cells["best success"] == "20.0 % (it. 2)" and cells["seconds"] == "3"
+    flat = dict(r, success=np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2 - 1e-9]]))
+    assert "| +0.0 +- 0.0 pts |" in compare.format_table({"rpl_npg": flat}, info)  # not "-0.0"
