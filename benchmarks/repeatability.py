@@ -69,7 +69,7 @@ def one_pass(config: C.CompareConfig, env: Any, goals, relay, play, programs: di
         evals = {k: np.asarray(curves[k]) for k in ("success", "step_completion")}
         out[name] = {"success": evals["success"].tolist(), "step_completion": evals["step_completion"].tolist(),
                      "eval_digest": tree_digest(evals)}
-    out["imitation"] = {"/".join(map(str, k)): tree_digest(v) for k, v in ctx._imitation.items()}
+    out["imitation"] = {"/".join(map(str, k)): tree_digest(v) for k, v in ctx.imitations.items()}
     return out, ctx
 
 
@@ -133,7 +133,7 @@ def main(config: C.CompareConfig, env: Any = None) -> dict:
         programs = ctx.programs
         passes.append(p)
         contexts.append(ctx)
-    diffs = [{"/".join(map(str, k)): max_abs_diff(contexts[0]._imitation[k], v) for k, v in ctx._imitation.items()}
+    diffs = [{"/".join(map(str, k)): max_abs_diff(contexts[0].imitations[k], v) for k, v in ctx.imitations.items()}
              for ctx in contexts]
     result = {"config": {"methods": list(config.methods), "seeds": list(config.seeds),
                          "iterations": config.iterations, "physics": config.physics,

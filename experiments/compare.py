@@ -312,6 +312,11 @@ class Context:
         self._imitation: dict = {}
         self.programs: dict = {}  # method -> (jitted chunk or None, jitted evaluation), shared by the seeds
 
+    @property
+    def imitations(self) -> dict:
+        """The imitation initialisations trained so far: {(method, seed, W_l): params (oracle: (params, data))}."""
+        return dict(self._imitation)
+
     def relay(self, w_low: int | None = None):
         w = self.config.data.w_low if w_low is None else w_low
         if w not in self._relay:
