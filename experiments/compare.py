@@ -569,6 +569,22 @@ def format_table(results: dict[str, dict], info: dict) -> str:
     return "\n".join(lines)
 
 
+def curve_colours(n: int) -> list[tuple[float, float, float]]:
+    """n distinct colours for the learning curves, in legend order.
+
+    More methods than the default cycle's 10 colours (Fig. 5 has 11) take tab20's ten dark colours first, then its
+    light ones: tab20 lists each dark colour beside its light one, so in its own order neighbours look alike.
+    """
+    from matplotlib import colormaps
+
+    if n <= 10:
+        return list(colormaps["tab10"].colors[:n])
+    tab20 = colormaps["tab20"].colors
+    ordered = tab20[0::2] + tab20[1::2]
+    # Past 20 (all of METHODS at once) colours repeat; the legend and the table still name every curve.
+    return [ordered[i % len(ordered)] for i in range(n)]
+
+
 def plot(results: dict[str, dict], info: dict, path: Path) -> None:
     """Success and step completion vs iteration, mean +- std over goals x seeds, command and commit below."""
     import matplotlib
@@ -578,12 +594,11 @@ def plot(results: dict[str, dict], info: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), squeeze=False)
     panels = (("success", "success rate", 1.0), ("step_completion", "step completion", np.inf))
-    # More methods than the default cycle's 10 colours (Fig. 5 has 11): a 20-colour map, so no two share one.
-    colours = plt.get_cmap("tab10" if len(results) <= 10 else "tab20").colors
+    colours = curve_colours(len(results))
     for ax, (key, ylabel, top) in zip(axes[0], panels):
         for i, (name, r) in enumerate(results.items()):
             x, mean, std = np.asarray(r["points"]), r[f"{key}_mean"], r[f"{key}_std"]
-            (line,) = ax.plot(x, mean, marker="o" if len(x) < 30 else None, label=name, color=colours[i % len(colours)])
+            (line,) = ax.plot(x, mean, marker="o" if len(x) < 30 else None, label=name, color=colours[i])
             # The spread band stays within what the metric can take (a rate in [0, 1], a count >= 0).
             ax.fill_between(x, np.clip(mean - std, 0.0, top), np.clip(mean + std, 0.0, top), color=line.get_color(),
                             alpha=0.2)
@@ -594,7 +609,8 @@ def plot(results: dict[str, dict], info: dict, path: Path) -> None:
     fig.suptitle(info["title"], fontsize=10)
     footer = textwrap.fill(f"commit {info['commit']}  |  {info['command']}", width=190)
     fig.text(0.01, 0.01, footer, fontsize=6, family="monospace")
-    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
+    # A merged table's command runs to several lines: keep them clear of the axis labels.
+    fig.tight_layout(rect=(0, min(0.3, 0.035 * (footer.count("\n") + 1) + 0.02), 1, 0.95))
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)

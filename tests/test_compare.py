@@ -321,3 +321,17 @@ def test_table_reports_each_members_change_from_its_own_iteration_0():
     assert cells["best success"] == "20.0 % (it. 2)" and cells["seconds"] == "3"
     flat = dict(r, success=np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2 - 1e-9]]))
     assert "| +0.0 +- 0.0 pts |" in compare.format_table({"rpl_npg": flat}, info)  # not "-0.0"
+
+
+def test_curve_colours_stay_distinct_past_ten_methods():
+    """Fig. 5's 11 methods (and the 12-row CPU table) get distinct colours, no dark/light tab20 pair side by side."""
+    from matplotlib import colormaps
+
+    for n in (3, 10, 11, 12, 20):
+        colours = compare.curve_colours(n)
+        assert len(colours) == n and len(set(colours)) == n
+    tab20 = colormaps["tab20"].colors
+    pairs = {frozenset((tab20[i], tab20[i + 1])) for i in range(0, 20, 2)}
+    twelve = compare.curve_colours(12)
+    assert not any(frozenset(ab) in pairs for ab in zip(twelve, twelve[1:]))
+    assert len(compare.curve_colours(25)) == 25  # every method of METHODS at once still plots
