@@ -285,9 +285,15 @@ def policy_sample(
     Returns:
       (action [A], log_prob []).
     """
-    mean, log_std = policy_apply(params, state, goal)
-    x = mean if deterministic else gaussian_sample(key, mean, log_std)
+    x, mean, log_std = _policy_draw(params, key, state, goal, deterministic)
     return x, gaussian_log_prob(mean, log_std, x)
+
+
+def _policy_draw(params: PolicyParams, key: jax.Array, state: jax.Array, goal: jax.Array,
+                 deterministic: bool) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(action [A], mean [A], log_std [A]): the draw shared by the `*_sample` and `*_act` functions."""
+    mean, log_std = policy_apply(params, state, goal)
+    return (mean if deterministic else gaussian_sample(key, mean, log_std)), mean, log_std
 
 
 def policy_act(
@@ -305,7 +311,9 @@ def policy_act(
     Returns:
       [A] action.
     """
-    return policy_sample(params, key, state, goal, deterministic)[0]
+    # Not `policy_sample(...)[0]`: called outside jit (rendering, examples) that would compute the unused
+    # log-probability eagerly; under jit XLA drops it either way.
+    return _policy_draw(params, key, state, goal, deterministic)[0]
 
 
 def hierarchical_sample(
@@ -326,15 +334,26 @@ def hierarchical_sample(
       (action [A], subgoal [S], log_prob [] of the action under the low level, high_log_prob [] of the subgoal
       under the high level at steps where it was resampled, else 0).
     """
+    (action, subgoal), (low, high, is_high) = _relay_draw(params, key, state, goal, t, current_subgoal, high_period,
+                                                          deterministic)
+    high_log_prob = gaussian_log_prob(high[1], high[2], high[0])
+    return action, subgoal, gaussian_log_prob(low[1], low[2], action), jnp.where(is_high, high_log_prob, 0.0)
+
+
+def _relay_draw(params, key, state, goal, t, current_subgoal, high_period, deterministic):
+    """The relay step shared by `hierarchical_sample` and `hierarchical_act`, without log-probabilities.
+
+    Returns ((action [A], subgoal [S]), (low draw, high draw, is_high [])) with each draw as `_policy_draw`'s.
+    """
     det_high, det_low = deterministic if isinstance(deterministic, tuple) else (deterministic, deterministic)
     k_high, k_low = jax.random.split(key)
     # The high level is evaluated every step and selected with `where` rather than `lax.cond`: under
     # vmap over rollouts cond becomes a select anyway, and the extra MLP call is cheap.
-    proposal, high_log_prob = policy_sample(params.high, k_high, state, goal, det_high)
+    high = _policy_draw(params.high, k_high, state, goal, det_high)
     is_high = t % high_period == 0
-    subgoal = jnp.where(is_high, proposal, current_subgoal)
-    action, log_prob = policy_sample(params.low, k_low, state, subgoal, det_low)
-    return action, subgoal, log_prob, jnp.where(is_high, high_log_prob, 0.0)
+    subgoal = jnp.where(is_high, high[0], current_subgoal)
+    low = _policy_draw(params.low, k_low, state, subgoal, det_low)
+    return (low[0], subgoal), (low, high, is_high)
 
 
 def hierarchical_act(
@@ -365,6 +384,5 @@ def hierarchical_act(
       (action [A], subgoal [S]) where subgoal is the one the action was conditioned on, to be passed back
       as current_subgoal on the next step.
     """
-    action, subgoal, _, _ = hierarchical_sample(params, key, state, goal, t, current_subgoal, high_period,
-                                                deterministic)
-    return action, subgoal
+    # Not `hierarchical_sample`: outside jit that would compute both unused log-probabilities eagerly.
+    return _relay_draw(params, key, state, goal, t, current_subgoal, high_period, deterministic)[0]
