@@ -1,6 +1,7 @@
 """Test-wide settings: CPU JAX, and XLA's CPU fusion emitters off (MJX kinematics ~100x faster on CPU)."""
 
 import os
+import pathlib
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
@@ -42,7 +43,17 @@ _HEAVY_FILES = ("test_experiments.py", "test_env.py", "test_scripted_mjx.py", "t
                 "test_render_play.py")
 
 
+_TESTS_DIR = pathlib.Path(__file__).resolve().parent
+
+
 def pytest_collection_modifyitems(session, config, items):
     """Heaviest files first (a stable sort: each file's tests stay together and in their order)."""
+    # A renamed or deleted file would silently lose its place in the order: say so instead.
+    missing = [name for name in _HEAVY_FILES if not (_TESTS_DIR / name).is_file()]
+    if missing:
+        import pytest
+
+        raise pytest.UsageError(f"tests/conftest.py: _HEAVY_FILES names {missing}, not in tests/; valid names are "
+                                f"the test_*.py files there: {sorted(f.name for f in _TESTS_DIR.glob('test_*.py'))}")
     rank = {name: i for i, name in enumerate(_HEAVY_FILES)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
