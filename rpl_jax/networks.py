@@ -336,8 +336,10 @@ def hierarchical_sample(
     """
     (action, subgoal), (low, high, is_high) = _relay_draw(params, key, state, goal, t, current_subgoal, high_period,
                                                           deterministic)
-    high_log_prob = gaussian_log_prob(high[1], high[2], high[0])
-    return action, subgoal, gaussian_log_prob(low[1], low[2], action), jnp.where(is_high, high_log_prob, 0.0)
+    _, low_mean, low_log_std = low
+    proposal, high_mean, high_log_std = high
+    log_prob = gaussian_log_prob(low_mean, low_log_std, action)
+    return action, subgoal, log_prob, jnp.where(is_high, gaussian_log_prob(high_mean, high_log_std, proposal), 0.0)
 
 
 def _relay_draw(params, key, state, goal, t, current_subgoal, high_period, deterministic):

@@ -3,6 +3,8 @@
 import os
 import pathlib
 
+import pytest
+
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
@@ -51,8 +53,6 @@ def pytest_collection_modifyitems(session, config, items):
     # A renamed or deleted file would silently lose its place in the order: say so instead.
     missing = [name for name in _HEAVY_FILES if not (_TESTS_DIR / name).is_file()]
     if missing:
-        import pytest
-
         raise pytest.UsageError(f"tests/conftest.py: _HEAVY_FILES names {missing}, not in tests/; valid names are "
                                 f"the test_*.py files there: {sorted(f.name for f in _TESTS_DIR.glob('test_*.py'))}")
     rank = {name: i for i, name in enumerate(_HEAVY_FILES)}
