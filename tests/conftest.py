@@ -14,10 +14,10 @@ if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
 # by a later identical compile, e.g. the --resume run of test_experiments.py, and by the next pytest session.
 # It lives in pytest's cache directory (.pytest_cache/d/jax_compilation_cache; `pytest --cache-clear` or
 # RPL_NO_COMPILATION_CACHE=1 for a cold run); a JAX_COMPILATION_CACHE_DIR set outside wins.
-if not os.environ.get("RPL_NO_COMPILATION_CACHE") and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-    from pathlib import Path as _Path
+_TESTS_DIR = pathlib.Path(__file__).resolve().parent
 
-    _JAX_CACHE = _Path(__file__).resolve().parent.parent / ".pytest_cache" / "d" / "jax_compilation_cache"
+if not os.environ.get("RPL_NO_COMPILATION_CACHE") and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    _JAX_CACHE = _TESTS_DIR.parent / ".pytest_cache" / "d" / "jax_compilation_cache"
     os.environ["JAX_COMPILATION_CACHE_DIR"] = str(_JAX_CACHE)
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
@@ -43,9 +43,6 @@ _HEAVY_FILES = ("test_experiments.py", "test_env.py", "test_scripted_mjx.py", "t
                 "test_rpl_all.py", "test_env_throughput.py", "test_repeatability.py", "test_scripted.py",
                 "test_blas_pin.py", "test_plot_runs.py", "test_multigoal.py", "test_baselines.py", "test_c_rollout.py",
                 "test_render_play.py")
-
-
-_TESTS_DIR = pathlib.Path(__file__).resolve().parent
 
 
 def pytest_collection_modifyitems(session, config, items):
