@@ -638,15 +638,18 @@ def main(config: CompareConfig, env: Any = None) -> dict:
         r = results[name]
         log(f"{name}: success {100 * r['success_mean'][0]:.1f} % -> {100 * r['success_mean'][-1]:.1f} % "
             f"({r['seconds']:.0f}s)")
-        info = _info(config, names, version, play.num, t_start)
+        info = _info(config, names, version, play.num, t_start, done=len(results))
         paths, text = write_report(config, results, info)  # after every method: a killed run keeps what it finished
     log(text)
     log(f"wrote {paths['md']}, {paths['png']} and {paths['json']}")
     return {"results": results, "info": info, "paths": paths}
 
 
-def _info(config: CompareConfig, names, version: str, num_demos: int, t_start: float) -> dict:
-    return {"title": f"RPL vs baselines: {len(config.methods)} methods, {len(names)} goals, "
+def _info(config: CompareConfig, names, version: str, num_demos: int, t_start: float, done: int) -> dict:
+    """The report's settings; `done` methods of config.methods have finished (a partial report says so)."""
+    todo = len(config.methods)
+    methods = f"{todo} methods" if done == todo else f"{done} of {todo} methods"
+    return {"title": f"RPL vs baselines: {methods}, {len(names)} goals, "
                      f"{len(config.seeds)} seeds",
             "command": common.command_line(), "commit": common.git_commit(), "seeds": list(config.seeds),
             "batch_seeds": config.batch_seeds and len(config.seeds) > 1,

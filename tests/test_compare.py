@@ -90,6 +90,26 @@ def test_smoke_run_shares_the_imitation_between_methods(smoke):
     assert set(report["results"]) == {"rpl_npg", "pretrain_low", "nearest"}
 
 
+def test_a_run_killed_part_way_keeps_the_methods_it_finished(tmp_path, monkeypatch):
+    # The report is rewritten after every method; one cut short says how many of the methods it holds.
+    monkeypatch.setattr(compare.common, "git_commit", lambda: "abc1234")
+    run_method = compare.run_method
+
+    def killed_at_the_second(name, *a, **k):
+        if name == "rpl_npg":
+            raise KeyboardInterrupt  # what a timeout's signal or Ctrl-C does mid-method
+        return run_method(name, *a, **k)
+
+    monkeypatch.setattr(compare, "run_method", killed_at_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        compare.main(_config(tmp_path, methods=("nearest", "rpl_npg"), seeds=(0,)), env=ToyKitchen())
+    text = (tmp_path / "results" / "compare_smoke.md").read_text()
+    assert text.startswith("# RPL vs baselines: 1 of 2 methods, 2 goals, 1 seeds\n")
+    assert "(`nearest`)" in text and "(`rpl_npg`)" not in text
+    saved = json.loads((tmp_path / "results" / "compare_smoke.json").read_text())
+    assert set(saved["methods"]) == {"nearest"}
+
+
 def test_unbatched_seeds_run_alone_and_batched_seeds_keep_their_own_initialisation(tmp_path):
     # --no-batch-seeds: seed 1 of a (0, 1) run is the run of seed 1 alone (its own stream, bit for bit on CPU).
     kw = {"methods": ("rpl_npg",), "iterations": 1, "tag": ""}
