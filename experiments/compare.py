@@ -645,12 +645,15 @@ def main(config: CompareConfig, env: Any = None) -> dict:
     return {"results": results, "info": info, "paths": paths}
 
 
-def _info(config: CompareConfig, names, version: str, num_demos: int, t_start: float, done: int) -> dict:
-    """The report's settings; `done` methods of config.methods have finished (a partial report says so)."""
-    todo = len(config.methods)
+def _title(done: int, todo: int, num_goals: int, num_seeds: int) -> str:
+    """A report's title; `done` of the `todo` methods have finished (a partial report says so)."""
     methods = f"{todo} methods" if done == todo else f"{done} of {todo} methods"
-    return {"title": f"RPL vs baselines: {methods}, {len(names)} goals, "
-                     f"{len(config.seeds)} seeds",
+    return f"RPL vs baselines: {methods}, {num_goals} goals, {num_seeds} seeds"
+
+
+def _info(config: CompareConfig, names, version: str, num_demos: int, t_start: float, done: int) -> dict:
+    """The report's settings; `done` methods of config.methods have finished."""
+    return {"title": _title(done, len(config.methods), len(names), len(config.seeds)),
             "command": common.command_line(), "commit": common.git_commit(), "seeds": list(config.seeds),
             "batch_seeds": config.batch_seeds and len(config.seeds) > 1,
             "num_goals": len(names), "goals": [", ".join(g) for g in names], "iterations": config.iterations,
@@ -773,8 +776,7 @@ def read_merge(paths: tuple[str, ...]) -> tuple[dict, list[dict], dict, dict]:
 def merge(config: CompareConfig, log=print) -> dict:
     """Combines the methods of several compare_*.json files of the same comparison into one report."""
     results, sources, ref, run_config = read_merge(config.merge)
-    merged = {**ref, "title": f"RPL vs baselines: {len(results)} methods, {ref['num_goals']} goals, "
-                              f"{len(ref['seeds'])} seeds",
+    merged = {**ref, "title": _title(len(results), len(results), ref["num_goals"], len(ref["seeds"])),
               "command": common.command_line(), "commit": ", ".join(dict.fromkeys(s["commit"] for s in sources)),
               "device": ", ".join(dict.fromkeys(s["device"] for s in sources))}
     paths, text = write_report(config, results, merged, sources=sources, run_config=run_config)
