@@ -7,13 +7,14 @@
 # so one after another they would not fit a 600 s device call.
 # Start with the device header of ../shared/device/prepare.sh (carry .whl, .assets and the data file); ~4 minutes
 # on one H100. Comes back in $OUT: repeat_{a,b,det}.json and .log, and repeat.md. A CPU check of the script itself:
-# REPEAT_PRESET=tiny REPEAT_ARGS="--physics c" OUT=/tmp/r bash benchmarks/repeatability.sh
+# REPEAT_PRESET=tiny REPEAT_ARGS="--physics c" OUT=/tmp/r bash benchmarks/repeatability.sh. REPEAT_RUNS (below) picks
+# the processes and their XLA flags.
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 DATA=${RPL_DATA:-.data/play_c400.npz}
 export RPL_CACHE=${RPL_CACHE:-/tmp/rpl_cache} XLA_PYTHON_CLIENT_PREALLOCATE=false
 X="--env.reset-noise 0.1 --finetune-log-std -3 --low-reward-timing segment_end --flat-log-std -3"
-one() {  # TAG [XLA flag]: XLA_FLAGS only when there is a flag (XLA reads a blank value as a file name and aborts)
+one() {  # TAG [XLA flags]: XLA_FLAGS only when there is a flag (XLA reads a blank value as a file name and aborts)
   local flags="${XLA_FLAGS:-}"; [ -n "${2:-}" ] && flags="${flags:+$flags }$2"
   env ${flags:+XLA_FLAGS="$flags"} JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache_$1 timeout ${REPEAT_SECONDS:-480} \
     python -m benchmarks.repeatability --preset ${REPEAT_PRESET:-paper} ${REPEAT_ARGS:-} \
@@ -21,7 +22,13 @@ one() {  # TAG [XLA flag]: XLA_FLAGS only when there is a flag (XLA reads a blan
     --goals 'microwave,kettle,light switch,slide cabinet' --iterations 1 --eval-every 1 --eval-rollouts 40 \
     --data.dataset "$DATA" --no-progress $X --tag "$1" --out-dir "$OUT" 2>&1 | grep -v -i warp > "$OUT/repeat_$1.log"
 }
-one a & one b & one det --xla_gpu_deterministic_ops=true & wait
-tail -n 14 "$OUT"/repeat_{a,b,det}.log
-python -m benchmarks.repeatability --merge "$OUT"/repeat_a.json "$OUT"/repeat_b.json "$OUT"/repeat_det.json \
-  2>&1 | grep -v -i warp | tee "$OUT/repeat.md"
+# REPEAT_RUNS: one process per word, TAG or TAG:FLAG:FLAG... (its XLA flags)
+RUNS=${REPEAT_RUNS:-a b det:--xla_gpu_deterministic_ops=true}
+TAGS=()
+for spec in $RUNS; do
+  tag=${spec%%:*}; flags=""; [[ $spec == *:* ]] && flags=${spec#*:}
+  TAGS+=("$tag"); one "$tag" "${flags//:/ }" &
+done
+wait
+for tag in "${TAGS[@]}"; do tail -n 14 "$OUT/repeat_$tag.log"; done
+python -m benchmarks.repeatability --merge $(printf "$OUT/repeat_%s.json " "${TAGS[@]}") 2>&1 | grep -v -i warp | tee "$OUT/repeat.md"
