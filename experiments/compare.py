@@ -773,12 +773,17 @@ def read_merge(paths: tuple[str, ...]) -> tuple[dict, list[dict], dict, dict]:
     return results, sources, ref, run_config
 
 
+def _union(joined) -> str:
+    """", "-joined lists (a merged file's commits or devices) as one list, each item once, in first-seen order."""
+    return ", ".join(dict.fromkeys(item for text in joined for item in text.split(", ")))
+
+
 def merge(config: CompareConfig, log=print) -> dict:
     """Combines the methods of several compare_*.json files of the same comparison into one report."""
     results, sources, ref, run_config = read_merge(config.merge)
     merged = {**ref, "title": _title(len(results), len(results), ref["num_goals"], len(ref["seeds"])),
-              "command": common.command_line(), "commit": ", ".join(dict.fromkeys(s["commit"] for s in sources)),
-              "device": ", ".join(dict.fromkeys(s["device"] for s in sources))}
+              "command": common.command_line(), "commit": _union(s["commit"] for s in sources),
+              "device": _union(s["device"] for s in sources)}
     paths, text = write_report(config, results, merged, sources=sources, run_config=run_config)
     log(text)
     log(f"wrote {paths['md']}, {paths['png']} and {paths['json']}")

@@ -233,6 +233,8 @@ def test_merge_combines_runs_of_one_comparison_and_refuses_others(smoke, tmp_pat
     for name, r in merged["methods"].items():
         np.testing.assert_array_equal(r["success"], saved["methods"][name]["success"])
     assert merged["info"]["commit"] == "c1, c0" and len(merged["sources"]) == 2
+    # A merged file's sources are lists already: merged again beside a run of one of them, each is named once.
+    assert compare._union(["H200, H100", "H100"]) == "H200, H100" and compare._union(["c1, c0", "c2"]) == "c1, c0, c2"
     # The merged file keeps the runs' settings (not the merging command's) and names every method merged.
     assert merged["config"]["goals"] == list(GOALS) and merged["config"]["seeds"] == [0, 1]
     assert merged["config"]["methods"] == ["rpl_npg", "pretrain_low", "nearest"]
