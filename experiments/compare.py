@@ -647,8 +647,11 @@ def main(config: CompareConfig, env: Any = None) -> dict:
 
 def _title(done: int, todo: int, num_goals: int, num_seeds: int) -> str:
     """A report's title; `done` of the `todo` methods have finished (a partial report says so)."""
-    methods = f"{todo} methods" if done == todo else f"{done} of {todo} methods"
-    return f"RPL vs baselines: {methods}, {num_goals} goals, {num_seeds} seeds"
+    def n(count: int, noun: str) -> str:
+        return f"{count} {noun}" + ("" if count == 1 else "s")
+
+    methods = n(todo, "method") if done == todo else f"{done} of {n(todo, 'method')}"
+    return f"RPL vs baselines: {methods}, {n(num_goals, 'goal')}, {n(num_seeds, 'seed')}"
 
 
 def _info(config: CompareConfig, names, version: str, num_demos: int, t_start: float, done: int) -> dict:

@@ -104,7 +104,7 @@ def test_a_run_killed_part_way_keeps_the_methods_it_finished(tmp_path, monkeypat
     with pytest.raises(KeyboardInterrupt):
         compare.main(_config(tmp_path, methods=("nearest", "rpl_npg"), seeds=(0,)), env=ToyKitchen())
     text = (tmp_path / "results" / "compare_smoke.md").read_text()
-    assert text.startswith("# RPL vs baselines: 1 of 2 methods, 2 goals, 1 seeds\n")
+    assert text.startswith("# RPL vs baselines: 1 of 2 methods, 2 goals, 1 seed\n")
     assert "(`nearest`)" in text and "(`rpl_npg`)" not in text
     saved = json.loads((tmp_path / "results" / "compare_smoke.json").read_text())
     assert set(saved["methods"]) == {"nearest"}
