@@ -16,10 +16,14 @@ next `Checkpointer` opens the directory. `max_to_keep` keeps the last N.
 Other files (JSON, Markdown, PNG, play-data cache) are written to a temporary name and renamed (rpl_jax.files),
 so a reader never sees half a file. `metrics.jsonl` rows are appended and flushed one line at a time.
 
-Importing this module (every experiment does, before anything runs on a device) turns XLA's CPU fusion
-emitters off (`XLA_FLAGS=--xla_cpu_use_fusion_emitters=false`, ~100x faster MJX kinematics on CPU; no effect
-on GPU) unless XLA_FLAGS already says otherwise. `enable_compilation_cache` turns on JAX's persistent
-compilation cache, so that a resumed or repeated run loads its compiled programs instead of recompiling.
+Importing this module (every experiment does, before anything runs on a device) sets two XLA flags, each
+unless XLA_FLAGS already names it: `--xla_cpu_use_fusion_emitters=false` (~100x faster MJX kinematics on CPU; no
+effect on GPU) and `--xla_gpu_deterministic_ops=true`, so that a GPU run repeats bit for bit: with XLA's defaults
+two passes of the same imitation and NPG iteration in one process evaluated 2.5 and 6.3 % success, and two
+processes trained different imitations; with it every pass and process agreed, on an H100 and an H200 alike
+(results/repeatability_gpu, BENCHMARKS). `XLA_FLAGS=--xla_gpu_deterministic_ops=false` turns it off.
+`enable_compilation_cache` turns on JAX's persistent compilation cache, so that a resumed or repeated run loads
+its compiled programs instead of recompiling.
 
 Videos (`save_video`, re-exported from experiments.video) are rendered in a child process with the first of
 MUJOCO_GL = egl, osmesa, glfw that a probe finds working: MuJoCo fixes its GL backend at import, and a
@@ -52,9 +56,16 @@ def _jaxlib_has_fusion_emitter_flag() -> bool:
     return (major, minor) < (0, 11)
 
 
-if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", "") and _jaxlib_has_fusion_emitter_flag():
-    # Read when the XLA backend starts (first device use), so this must run before any computation.
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+def _default_xla_flag(flag: str) -> None:
+    """Appends `--name=value` to XLA_FLAGS unless XLA_FLAGS names the flag already (the user's choice wins).
+    XLA reads the flags when its backend starts (first device use), so this must run before any computation."""
+    if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+
+
+if _jaxlib_has_fusion_emitter_flag():
+    _default_xla_flag("--xla_cpu_use_fusion_emitters=false")
+_default_xla_flag("--xla_gpu_deterministic_ops=true")
 
 import jax
 import jax.numpy as jnp
