@@ -1,8 +1,9 @@
 """Does a comparison repeat bit for bit? Digests of its imitation policies and first evaluations, per process.
 
-    python -m benchmarks.repeatability --preset paper --methods rpl_npg --seeds 0 1 \
-        --goals 'microwave,kettle,light switch,slide cabinet' --data.dataset .data/play_c400.npz --tag a
-    XLA_FLAGS=--xla_gpu_deterministic_ops=true python -m benchmarks.repeatability ... --tag det
+    XLA_FLAGS=--xla_gpu_deterministic_ops=false python -m benchmarks.repeatability --preset paper \
+        --methods rpl_npg --seeds 0 1 --goals 'microwave,kettle,light switch,slide cabinet' \
+        --data.dataset .data/play_c400.npz --tag a      # XLA's default GPU ops
+    python -m benchmarks.repeatability ... --tag det     # experiments.common's default: deterministic GPU ops
     python -m benchmarks.repeatability --merge repeat_a.json repeat_det.json   # where two processes differ
 
 Why: on the GPU two `experiments.compare` runs that share one imitation and the evaluation keys differed at
@@ -16,7 +17,9 @@ one process tells whether repeats in a process agree (a nondeterministic op: ato
 scatter-adds), two processes whether they agree across processes (per-process choices such as autotuned kernels),
 and an `XLA_FLAGS` run whether XLA's deterministic ops remove the difference. Writes
 `--out-dir`/repeat_<tag>.json and prints a Markdown summary; `--merge A.json B.json ...` (no run) prints, per
-method and seed, whether the files' digests agree.
+method and seed, whether the files' digests agree. Measured (results/repeatability_gpu): with XLA's default GPU ops
+the imitation differs between processes and the evaluations even between passes; deterministic ops remove both,
+on an H100 and an H200 alike, which is why experiments.common turns them on.
 """
 
 from __future__ import annotations

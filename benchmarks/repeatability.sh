@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # Where GPU runs stop repeating (benchmarks/repeatability.py): three processes of the same comparison member
-# (RIL imitation + one NPG-RPL iteration, 2 seeds, goal (a), paper sizes, the compare runs' flags), each repeating it
-# twice in-process: two with XLA's defaults, each compiling afresh (its own compilation cache, as two machines
-# would), one with --xla_gpu_deterministic_ops=true; then --merge says which digests the processes share.
+# (RIL imitation + one NPG-RPL iteration, 2 seeds, goal (a), paper sizes, the compare runs' flags), each repeating
+# it twice in-process: two with XLA's default (nondeterministic) GPU ops, each compiling afresh (its own compilation
+# cache, as two machines would), one with --xla_gpu_deterministic_ops=true; then --merge says which digests they
+# share.
 # The three share the GPU at once (no preallocation): one process takes over 180 s, mostly compiling on the CPU,
 # so one after another they would not fit a 600 s device call.
-# Start with the device header of ../shared/device/prepare.sh (carry .whl, .assets and the data file); ~4 minutes
-# on one H100. Comes back in $OUT: repeat_{a,b,det}.json and .log, and repeat.md. A CPU check of the script itself:
-# REPEAT_PRESET=tiny REPEAT_ARGS="--physics c" OUT=/tmp/r bash benchmarks/repeatability.sh. REPEAT_RUNS (below) picks
-# the processes and their XLA flags.
+# Start with the device header of ../shared/device/prepare.sh (carry .whl, .assets and the data file); 290 s on an
+# H100, 376 s on an H200. Comes back in $OUT: repeat_<tag>.json and .log, and repeat.md. REPEAT_RUNS (below) picks
+# the processes and their XLA flags. A CPU check of the script itself:
+#   REPEAT_PRESET=tiny REPEAT_ARGS="--physics c" OUT=/tmp/r bash benchmarks/repeatability.sh
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 DATA=${RPL_DATA:-.data/play_c400.npz}
@@ -23,7 +24,9 @@ one() {  # TAG [XLA flags]: XLA_FLAGS only when there is a flag (XLA reads a bla
     --data.dataset "$DATA" --no-progress $X --tag "$1" --out-dir "$OUT" 2>&1 | grep -v -i warp > "$OUT/repeat_$1.log"
 }
 # REPEAT_RUNS: one process per word, TAG or TAG:FLAG:FLAG... (its XLA flags)
-RUNS=${REPEAT_RUNS:-a b det:--xla_gpu_deterministic_ops=true}
+# (experiments.common turns deterministic ops on unless XLA_FLAGS names them, so a and b turn them off.)
+NONDET=--xla_gpu_deterministic_ops=false
+RUNS=${REPEAT_RUNS:-a:$NONDET b:$NONDET det:--xla_gpu_deterministic_ops=true}
 TAGS=()
 for spec in $RUNS; do
   tag=${spec%%:*}; flags=""; [[ $spec == *:* ]] && flags=${spec#*:}
@@ -31,4 +34,5 @@ for spec in $RUNS; do
 done
 wait
 for tag in "${TAGS[@]}"; do tail -n 14 "$OUT/repeat_$tag.log"; done
-python -m benchmarks.repeatability --merge $(printf "$OUT/repeat_%s.json " "${TAGS[@]}") 2>&1 | grep -v -i warp | tee "$OUT/repeat.md"
+python -m benchmarks.repeatability --merge $(printf "$OUT/repeat_%s.json " "${TAGS[@]}") 2>&1 | grep -v -i warp \
+  | tee "$OUT/repeat.md"
