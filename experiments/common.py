@@ -19,7 +19,7 @@ so a reader never sees half a file. `metrics.jsonl` rows are appended and flushe
 Importing this module (every experiment does, before anything runs on a device) sets two XLA flags, each
 unless XLA_FLAGS already names it: `--xla_cpu_use_fusion_emitters=false` (~100x faster MJX kinematics on CPU; no
 effect on GPU) and `--xla_gpu_deterministic_ops=true`, so that a GPU run repeats bit for bit: with XLA's defaults
-two passes of the same imitation and NPG iteration in one process evaluated 2.5 and 6.3 % success, and two
+two passes of the same imitation and NPG iteration in one process evaluated 2.5 and 6.3 % success (2 seeds), and two
 processes trained different imitations; with it every pass and process agreed, on an H100 and an H200 alike
 (results/repeatability_gpu, BENCHMARKS). `XLA_FLAGS=--xla_gpu_deterministic_ops=false` turns it off.
 `enable_compilation_cache` turns on JAX's persistent compilation cache, so that a resumed or repeated run loads
