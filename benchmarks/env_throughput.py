@@ -1,6 +1,12 @@
 """Env throughput: KitchenEnv (MJX) steps/s at several batch sizes, beside the C MuJoCo reference in the same run.
 
-    python -m benchmarks.env_throughput --batches 1,100,1700,8192 --jobs 8 --out results.json
+    python -m benchmarks.env_throughput --engines jax,warp --batches 1,100,1700,8192 --out results.json
+
+Every row names its MJX engine (`--engines`: MJX's JAX engine and/or its Warp engine, `rpl_jax.engine`); the
+stock-scene variants run on Warp only (the JAX engine rejects the stock meshes). A Warp row sizes the contact pool
+for its batch (`max_worlds` = B) and also reports the most constraint rows any world used and the most contacts
+per world (the whole pool's count / B) over the rollout, and which overflow bits were raised: the numbers that
+size `KitchenModelConfig.contacts_per_world` / `constraints_per_world`.
 
 For each physics variant and batch size B this jits one `lax.scan` of `vmap(env.step)` with random actions over
 `--steps` control steps (280, the paper's episode; `--big-steps` for B >= 4096 and `--variant-steps` for the
@@ -18,6 +24,7 @@ Results are written to `--out` after every row, so a timeout keeps what was meas
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -38,9 +45,16 @@ from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 
 KMC = kitchen_model.KitchenModelConfig
 DEFAULT = "default_0.008x10_newton4/8_condim3"
+STOCK_REF = "stock_0.002x40_newton100/50"
 # name -> (physics, collisions on). The last two are levers the parity test rejects (BENCHMARKS.md) and a floor.
 VARIANTS = {
     DEFAULT: (KMC(), True),
+    "0.008x10_newton8/16_condim3": (KMC(iterations=8, ls_iterations=16), True),
+    "0.002x40_newton4/8_condim3": (KMC(timestep=0.002), True),
+    STOCK_REF: (KMC(scene="stock", timestep=0.002, iterations=100, ls_iterations=50), True),
+    "stock_0.004x20_newton100/50": (KMC(scene="stock", timestep=0.004, iterations=100, ls_iterations=50), True),
+    "stock_0.008x10_newton100/50": (KMC(scene="stock", timestep=0.008, iterations=100, ls_iterations=50), True),
+    "stock_0.008x10_newton8/16": (KMC(scene="stock", timestep=0.008, iterations=8, ls_iterations=16), True),
     "0.008x10_newton4/8_stock_condim": (KMC(max_condim=None), True),
     "0.008x10_newton3/6_condim3": (KMC(iterations=3, ls_iterations=6), True),
     "0.004x20_newton4/8_condim3": (KMC(timestep=0.004), True),
@@ -49,8 +63,9 @@ VARIANTS = {
 }
 
 
-def make_env(name: str) -> KitchenEnv:
+def make_env(name: str, engine: str = "jax", batch: int = 1) -> KitchenEnv:
     physics, collisions = VARIANTS[name]
+    physics = dataclasses.replace(physics, engine=engine, max_worlds=max(batch, 1))
     env = KitchenEnv(KitchenConfig(model=physics))
     if not collisions:
         # Profiling floor: no geom may collide, so MJX allocates no contact slots and the solver has only the
@@ -59,7 +74,7 @@ def make_env(name: str) -> KitchenEnv:
 
         env.mj_model.geom_contype[:] = 0
         env.mj_model.geom_conaffinity[:] = 0
-        env.mjx_model = mjx.put_model(env.mj_model)
+        env.mjx_model = mjx.put_model(env.mj_model, impl=env.engine)
     return env
 
 
@@ -71,10 +86,14 @@ def _rollout_fn(env: KitchenEnv, batch: int, steps: int):
         def body(state, k):
             action = jax.random.uniform(k, (batch, 9), minval=-0.3, maxval=0.3)
             state = jax.vmap(env.step)(state, action)
-            return state, state.metrics["invalid"].sum()
+            if env.engine == "warp":  # capacity use: most rows of any world, contacts of the whole pool
+                use = (state.data._impl.nefc.max(), state.data._impl.nacon.reshape(-1)[0])
+            else:
+                use = (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+            return state, (state.metrics["invalid"].sum(), state.metrics["solver_limit"].mean(), *use)
 
-        state, invalid = jax.lax.scan(body, state, jax.random.split(k_act, steps))
-        return state.data.qpos, invalid.sum()
+        state, (invalid, limit, nefc, nacon) = jax.lax.scan(body, state, jax.random.split(k_act, steps))
+        return state.data.qpos, invalid[-1], limit.mean(), nefc.max(), nacon.max(), state.metrics["overflow"].sum()
 
     return jax.jit(run)
 
@@ -83,11 +102,17 @@ def plan(args) -> list[dict]:
     """The (variant, batch, steps) rows to time, in order: the default physics at the paper's sizes (100, 1,700)
     first, then the variants, then the other default batches, so that a timeout cuts the least informative rows."""
     rows = []
-    for name in args.variants.split(","):
-        batches = args.batches if name == DEFAULT else args.variant_batches
-        for b in [int(x) for x in batches.split(",") if x]:
-            steps = args.steps if name == DEFAULT else args.variant_steps
-            rows.append({"variant": name, "batch": b, "steps": args.big_steps if b >= 4096 else steps})
+    for engine in args.engines.split(","):
+        for name in args.variants.split(","):
+            if engine == "jax" and VARIANTS[name][0].scene == "stock":
+                continue  # MJX's JAX engine rejects the stock scene's meshes
+            batches = args.batches if name == DEFAULT else args.variant_batches
+            if engine == "warp" and name == DEFAULT and args.warp_batches:
+                batches = args.warp_batches
+            for b in [int(x) for x in batches.split(",") if x]:
+                steps = args.steps if name == DEFAULT else args.variant_steps
+                rows.append({"engine": engine, "variant": name, "batch": b,
+                             "steps": args.big_steps if b >= 4096 else steps})
     first = [r for r in rows if r["variant"] == DEFAULT and r["batch"] in (100, 1700)]
     return first + [r for r in rows if r["variant"] != DEFAULT] + [r for r in rows if r not in first
                                                                    and r["variant"] == DEFAULT]
@@ -97,7 +122,7 @@ def compile_rows(rows: list[dict]) -> list[dict]:
     """Compile each row's program (filling the persistent cache when one is set); returns compile seconds."""
     out = []
     for row in rows:
-        env = make_env(row["variant"])
+        env = make_env(row["variant"], row["engine"], row["batch"])
         t0 = time.perf_counter()
         _rollout_fn(env, row["batch"], row["steps"]).lower(jax.random.PRNGKey(0)).compile()
         out.append({**row, "compile_s": time.perf_counter() - t0})
@@ -106,19 +131,21 @@ def compile_rows(rows: list[dict]) -> list[dict]:
 
 
 def time_row(row: dict) -> dict:
-    env = make_env(row["variant"])
+    env = make_env(row["variant"], row["engine"], row["batch"])
     t0 = time.perf_counter()
     fn = _rollout_fn(env, row["batch"], row["steps"]).lower(jax.random.PRNGKey(0)).compile()
+    jax.block_until_ready(fn(jax.random.PRNGKey(0)))  # first run: module load, allocations (Warp: kernel builds)
     load_s = time.perf_counter() - t0
-    jax.block_until_ready(fn(jax.random.PRNGKey(0)))  # first run: module load, allocations
     t0 = time.perf_counter()
-    qpos, invalid = jax.block_until_ready(fn(jax.random.PRNGKey(1)))
+    qpos, invalid, limit, nefc, nacon, overflow = jax.block_until_ready(fn(jax.random.PRNGKey(1)))
     run_s = time.perf_counter() - t0
     stats = jax.devices()[0].memory_stats() or {}
     b, steps = row["batch"], row["steps"]
     return {**row, "load_or_compile_s": load_s, "rollout_s": run_s, "steps_per_s": b * steps / run_s,
             "ms_per_env_step": 1e3 * run_s / steps, "rollout_280_s": 280 * run_s / steps,
             "finite": bool(np.isfinite(np.asarray(qpos)).all()), "invalid_worlds": int(invalid),
+            "overflow_worlds": int(overflow), "solver_limit_fraction": float(limit),
+            "max_rows_per_world": int(nefc), "max_contacts_per_world": float(nacon) / b,
             "peak_gpu_mem_gb": stats.get("peak_bytes_in_use", 0) / 2**30}
 
 
@@ -189,6 +216,8 @@ def main():
     p.add_argument("--batches", default="1,100,1700,8192", help="batches of the default physics")
     p.add_argument("--variant-batches", default="100,1700", help="batches timed for the other variants")
     p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--engines", default="jax", help="MJX engines, comma-separated: jax, warp")
+    p.add_argument("--warp-batches", default="", help="batches of the default physics on Warp (default: --batches)")
     p.add_argument("--steps", type=int, default=280)
     p.add_argument("--variant-steps", type=int, default=56)
     p.add_argument("--big-steps", type=int, default=56, help="scan length for B >= 4096")
@@ -196,6 +225,7 @@ def main():
     p.add_argument("--jobs", type=int, default=1, help="compile worker processes (1: compile while timing)")
     p.add_argument("--cache", default="/tmp/rpl_env_bench_cache", help="persistent compilation cache for --jobs")
     p.add_argument("--check", action="store_true", help="also compare MJX with C MuJoCo over the slide push")
+    p.add_argument("--check-variants", default=DEFAULT, help="variants compared by --check, on every engine")
     p.add_argument("--no-c", action="store_true", help="skip the C MuJoCo reference")
     p.add_argument("--beside-compile", default="", help="a shell command run (and waited for) beside the compile "
                    "workers, e.g. another GPU job that must not overlap the timings")
@@ -207,6 +237,9 @@ def main():
     bad = [v for v in args.variants.split(",") if v not in VARIANTS]
     if bad:
         raise SystemExit(f"unknown variant(s) {bad}; valid: {list(VARIANTS)}")
+    bad = [e for e in args.engines.split(",") if e not in ("jax", "warp")]
+    if bad:
+        raise SystemExit(f"unknown engine(s) {bad}; valid: ['jax', 'warp']")
     rows = plan(args)
     if args.compile_only is not None or args.time_only is not None:  # one-row worker processes
         jax.config.update("jax_compilation_cache_dir", args.cache)
@@ -261,13 +294,22 @@ def main():
         else:
             r = time_row(row)
         result["mjx"].append(r)
-        print(f"MJX {r['variant']:34s} B={r['batch']:5d} steps {r['steps']:3d} load/compile {r['load_or_compile_s']:6.1f}s "
+        print(f"MJX {r['engine']:4s} {r['variant']:34s} B={r['batch']:5d} steps {r['steps']:3d} load/compile {r['load_or_compile_s']:6.1f}s "
               f"{r['ms_per_env_step']:7.2f} ms/step {r['steps_per_s']:10.0f} steps/s (280 steps: "
-              f"{r['rollout_280_s']:6.2f}s) invalid {r['invalid_worlds']}", flush=True)
+              f"{r['rollout_280_s']:6.2f}s) invalid {r['invalid_worlds']} overflow {r['overflow_worlds']} "
+              f"solver-limit {r['solver_limit_fraction']:.2f} rows {r['max_rows_per_world']} "
+              f"contacts/world {r['max_contacts_per_world']:.1f}", flush=True)
         save()
     if args.check:
-        result["mjx_vs_c_slide"] = mjx_vs_c(make_env(DEFAULT), kitchen_c.scripted_contact_actions("slide", 150))
-        print("MJX vs C MuJoCo, slide contact sequence:", result["mjx_vs_c_slide"], flush=True)
+        result["mjx_vs_c_slide"] = []
+        for engine in args.engines.split(","):
+            for name in args.check_variants.split(","):
+                if engine == "jax" and VARIANTS[name][0].scene == "stock":
+                    continue
+                row = {"engine": engine, "variant": name,
+                       **mjx_vs_c(make_env(name, engine), kitchen_c.scripted_contact_actions("slide", 150))}
+                result["mjx_vs_c_slide"].append(row)
+                print("MJX vs C MuJoCo (same model), slide contact sequence:", row, flush=True)
         save()
 
 

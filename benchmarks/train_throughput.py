@@ -1,6 +1,6 @@
 """Training throughput: RIL steps/s, the 17-goal evaluation, one RRF iteration, one 17-goal RRF iteration.
 
-    python -m benchmarks.train_throughput --out train_throughput.json          # paper sizes (GPU)
+    python -m benchmarks.train_throughput --engine warp --out train_throughput.json   # paper sizes (GPU)
     python -m benchmarks.train_throughput --small                              # CPU smoke sizes
 
 Each jitted function is called once to compile (reported separately) and then timed on fresh keys; times are
@@ -17,6 +17,7 @@ the same number of env steps as one iteration (28,000), spread over all CPU core
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -29,6 +30,7 @@ from benchmarks.env_throughput import time_c
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
+from rpl_jax.kitchen_model import KitchenModelConfig
 from rpl_jax.networks import PolicyConfig
 from rpl_jax.relabel import SEARCH_METHODS, make_relay_data
 from rpl_jax.ril import RILConfig, make_ril
@@ -123,6 +125,8 @@ def bench_multigoal(env, params, data, config: RRFConfig, num_goals: int, iterat
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--small", action="store_true", help="CPU smoke sizes")
+    p.add_argument("--engine", default="auto", choices=["auto", "jax", "warp"], help="MJX engine (rpl_jax.engine)")
+    p.add_argument("--scene", default="edited", choices=["edited", "stock"], help="kitchen model (stock: Warp only)")
     p.add_argument("--variants", default="npg,dapg,iril")
     p.add_argument("--skip", default="", help="comma list of ril,eval,rrf,multigoal,c to skip")
     p.add_argument("--multigoal-iterations", type=int, default=0,
@@ -162,7 +166,12 @@ def main():
         res["c_reference"] = c
         print("C MuJoCo FrankaKitchen-v1 physics", c, flush=True)
         save()
-    env = KitchenEnv(KitchenConfig(episode_length=steps))
+    # The Warp contact pool holds the largest call's worlds: the 17-goal program's K x rollouts.
+    model = KitchenModelConfig(engine=args.engine, scene=args.scene, max_worlds=goals * max(rollouts, eval_rollouts))
+    if args.scene == "stock":
+        model = dataclasses.replace(model, timestep=0.002, iterations=100, ls_iterations=50)
+    env = KitchenEnv(KitchenConfig(model=model, episode_length=steps))
+    res["engine"], res["scene"] = env.engine, args.scene
     data = synthetic_relay_data(demos, length)
     init_ril, _ = make_ril(RILConfig(), PolicyConfig())
     params = jax.jit(init_ril)(jax.random.PRNGKey(0), data).params

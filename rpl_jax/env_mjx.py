@@ -12,6 +12,12 @@ in the state so that rollouts stay pure.
 A physics NaN or blow-up in one world must not poison a vmapped batch: after the substeps the new data is checked
 (finite, |qvel| below a bound); a bad world keeps its previous data, is marked done and `metrics["invalid"] = 1`,
 and the batch continues.
+
+The physics is advanced by MJX's JAX engine or its Warp engine (`KitchenModelConfig.engine`, `rpl_jax.engine`);
+everything else here (control law, noise, freeze, reward, metrics) is the same code for both. On Warp a world
+whose contact pool or constraint rows overflowed is marked invalid in the same way (`metrics["overflow"]`), and
+`metrics["solver_limit"]` is 1 on a step where the solver (or its line search) stopped at its iteration limit
+(always 0 on the JAX engine, which does not report it).
 """
 
 from __future__ import annotations
@@ -22,11 +28,14 @@ import functools
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from flax import struct
-from mujoco import mjx
 
+from rpl_jax import engine as E
 from rpl_jax import goals as G
 from rpl_jax import kitchen_model
+
+mjx = E.import_mjx()
 
 REWARDS = ("sparse", "euclidean", "elementwise")
 CONTROL_DT = 0.08
@@ -81,7 +90,8 @@ class State:
       obs: {"state": [S] noisy observed qpos, "goal": [S] the goal state given to policies (not used to judge)}.
       reward: [] float32.
       done: [] float32 0/1 (episode over: time limit or invalid physics).
-      metrics: {"success", "step_completion", "invalid", "element/<name>"} float32 scalars.
+      metrics: {"success", "step_completion", "invalid", "overflow", "solver_limit", "element/<name>"} float32
+        scalars.
       info: {"rng", "step" (int32), "last_robot_qpos" [9], "goal_elements" [7], "truncation"}.
     """
 
@@ -93,14 +103,49 @@ class State:
     info: dict
 
 
+def _template_leaf(x) -> tuple:
+    """A host copy of one leaf of a Data template: ("full", shape, dtype, value) when every entry is equal (made
+    in the program by jnp.full: Warp's contact pool would otherwise be a constant of tens of MB), else
+    ("array", value)."""
+    x = np.asarray(x)
+    flat = x.reshape(-1)
+    if flat.size and (flat == flat[0]).all():
+        return ("full", x.shape, x.dtype, flat[0].item())
+    if not flat.size:
+        return ("full", x.shape, x.dtype, 0)
+    return ("array", x)
+
+
+def _from_template(leaf: tuple) -> jax.Array:
+    if leaf[0] == "full":
+        _, shape, dtype, value = leaf
+        return jnp.full(shape, value, dtype)
+    return jnp.asarray(leaf[1])
+
+
 class KitchenEnv:
-    """Pure-functional MJX FrankaKitchen. `mj_model` is the compiled physics model (C MuJoCo uses the same one)."""
+    """Pure-functional MJX FrankaKitchen. `mj_model` is the compiled physics model (C MuJoCo uses the same one);
+    `engine` is the MJX engine that steps it ("jax" or "warp")."""
 
     def __init__(self, config: KitchenConfig = KitchenConfig()):
         self.config = config
-        self.mj_model = kitchen_model.build_model(config.model)
-        self.mjx_model = mjx.put_model(self.mj_model)
-        self.n_substeps = config.model.substeps
+        model_cfg = config.model
+        self.engine = E.resolve_engine(model_cfg.engine)
+        if model_cfg.scene == "stock" and self.engine == "jax":
+            raise ValueError("scene='stock' needs engine='warp' (MJX's JAX engine rejects the stock scene's meshes); "
+                             "use scene='edited' or engine='warp' on a GPU")
+        self.mj_model = kitchen_model.build_model(model_cfg)
+        if self.engine == "warp":
+            self.mjx_model = E.quiet_warp_model(mjx.put_model(self.mj_model, impl="warp"))
+            self.naconmax = model_cfg.contacts_per_world * model_cfg.max_worlds
+            self.njmax = model_cfg.constraints_per_world
+            data0 = mjx.make_data(self.mj_model, impl="warp", naconmax=self.naconmax, njmax=self.njmax)
+            leaves, self._data_treedef = jax.tree_util.tree_flatten(data0)
+            self._data_leaves = [_template_leaf(x) for x in leaves]
+        else:
+            self.mjx_model = mjx.put_model(self.mj_model)
+            self.naconmax = self.njmax = None
+        self.n_substeps = model_cfg.substeps
         pos_bound, vel_bound = kitchen_model.robot_bounds()
         self._pos_lo, self._pos_hi = jnp.asarray(pos_bound[:, 0], jnp.float32), jnp.asarray(pos_bound[:, 1], jnp.float32)
         self._vel_lo, self._vel_hi = jnp.asarray(vel_bound[:, 0], jnp.float32), jnp.asarray(vel_bound[:, 1], jnp.float32)
@@ -111,6 +156,12 @@ class KitchenEnv:
         self._object_noise = jnp.asarray(config.object_noise_ratio * obj_amp, jnp.float32)
         self.default_goal = G.make_goal(config.goal)
         self._init_qpos = jnp.asarray(G.INIT_QPOS, jnp.float32)
+
+    def make_data(self) -> mjx.Data:
+        """Fresh `mjx.Data` of this env's engine (Warp: buffers sized by the model config's capacities)."""
+        if self.engine == "warp":
+            return jax.tree_util.tree_unflatten(self._data_treedef, [_from_template(x) for x in self._data_leaves])
+        return mjx.make_data(self.mjx_model)
 
     @property
     def observation_size(self) -> dict:
@@ -123,6 +174,8 @@ class KitchenEnv:
     @functools.cached_property
     def render_model(self) -> mujoco.MjModel:
         """The full-visual model (same qpos layout) for `mujoco.Renderer`."""
+        if self.config.model.scene == "stock":
+            return self.mj_model
         return kitchen_model.build_model(self.config.model, render=True)
 
     def _observe(self, rng: jax.Array, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -137,7 +190,7 @@ class KitchenEnv:
         """Reference initial state (qvel 0), the arm perturbed by `reset_noise` if set. `goal` defaults to the
         config's compound goal."""
         goal = self.default_goal if goal is None else goal
-        data = mjx.make_data(self.mjx_model)
+        data = self.make_data()
         qpos = self._init_qpos
         if self.config.reset_noise > 0:  # static: the default start draws nothing, so its key stream is unchanged
             rng, k_reset = jax.random.split(rng)
@@ -148,7 +201,8 @@ class KitchenEnv:
         rng, k_obs = jax.random.split(rng)
         obs_state, robot = self._observe(k_obs, data.qpos)
         reward, metrics = self.reward_and_metrics(data.qpos, goal)
-        metrics["invalid"] = jnp.zeros((), jnp.float32)
+        for name in ("invalid", "overflow", "solver_limit"):
+            metrics[name] = jnp.zeros((), jnp.float32)
         info = {
             "rng": rng,
             "step": jnp.zeros((), jnp.int32),
@@ -165,25 +219,36 @@ class KitchenEnv:
         velocity = jnp.clip(2.0 * action, self._vel_lo, self._vel_hi)
         return jnp.clip(last_robot_qpos + velocity * CONTROL_DT, self._pos_lo, self._pos_hi)
 
-    def physics(self, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
-        """Run the substeps of one control period with the actuator targets held."""
+    def physics(self, data: mjx.Data, ctrl: jax.Array) -> tuple[mjx.Data, jax.Array]:
+        """Run the substeps of one control period with the actuator targets held.
+
+        Returns the new data and the [] int32 overflow bitmask of this period (Warp's `OverflowType`; 0 on the
+        JAX engine). Warp ORs its flags into the data, so they are cleared first: the mask is this step's."""
         data = data.replace(ctrl=ctrl)
-        return jax.lax.fori_loop(0, self.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+        if self.engine == "warp":
+            data = data.replace(_impl=data._impl.replace(overflow=jnp.zeros_like(data._impl.overflow)))
+        data = jax.lax.fori_loop(0, self.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+        flags = data._impl.overflow.astype(jnp.int32) if self.engine == "warp" else jnp.zeros((), jnp.int32)
+        return data, flags
 
     def step(self, state: State, action: jax.Array) -> State:
         """One 0.08 s control step. action: [9] in [-1, 1]."""
         ctrl = self.control(state.info["last_robot_qpos"], action.astype(jnp.float32))
-        new_data = self.physics(state.data, ctrl)
+        new_data, flags = self.physics(state.data, ctrl)
+        overflow = (flags & E.CAPACITY_BITS) != 0
         ok = jnp.isfinite(new_data.qpos).all() & jnp.isfinite(new_data.qvel).all()
-        ok = ok & (jnp.abs(new_data.qvel).max() < QVEL_LIMIT)
-        # A diverged world keeps its last good data so that later steps (and batch statistics) stay finite.
-        data = jax.tree_util.tree_map(lambda new, old: jnp.where(ok, new, old), new_data, state.data)
+        ok = ok & (jnp.abs(new_data.qvel).max() < QVEL_LIMIT) & ~overflow
+        # A diverged (or, on Warp, overflowed) world keeps its last good data so that later steps and batch
+        # statistics stay finite. Data.where merges only the per-world fields (Warp's contact pool is shared).
+        data = new_data.where(~ok, state.data)
         rng, k_obs = jax.random.split(state.info["rng"])
         obs_state, robot = self._observe(k_obs, data.qpos)
         goal = G.Goal(state=state.obs["goal"], elements=state.info["goal_elements"])
         reward, metrics = self.reward_and_metrics(data.qpos, goal)
         invalid = jnp.maximum(state.metrics["invalid"], 1.0 - ok.astype(jnp.float32))
         metrics["invalid"] = invalid
+        metrics["overflow"] = jnp.maximum(state.metrics["overflow"], overflow.astype(jnp.float32))
+        metrics["solver_limit"] = ((flags & (E.ITERATIONS | E.LS_ITERATIONS)) != 0).astype(jnp.float32)
         step = state.info["step"] + 1
         truncation = (step >= self.config.episode_length).astype(jnp.float32)
         done = jnp.maximum(truncation, invalid)

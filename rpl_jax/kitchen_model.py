@@ -1,11 +1,16 @@
-"""The Franka kitchen model, edited in code with `mujoco.MjSpec` so that MJX accepts it and runs it fast.
+"""The Franka kitchen model: the stock FrankaKitchen-v1 scene, or that scene edited in code with `mujoco.MjSpec`.
+
+`KitchenModelConfig.scene` picks the model: "edited" (the default; MJX's JAX engine accepts it and runs it fast)
+or "stock" (the unedited scene with its meshes and every collision, only the solver options set; MJX's Warp engine
+and C MuJoCo run it, the JAX engine does not). `engine` picks MJX's engine (`rpl_jax.engine`), and
+`max_worlds` / `contacts_per_world` / `constraints_per_world` size the Warp engine's preallocated buffers.
 
 The scene is the adept/D4RL kitchen of the paper as shipped by `gymnasium-robotics` (FrankaKitchen-v1). The XML is
 read from the installed package (its folder is located without importing it) or from `$RPL_KITCHEN_ASSETS`, which
 points at a `kitchen_franka/` folder. Every edit below keeps the qpos/qvel/ctrl layout (nq=30, nv=29, nu=9), so the
 reference's initial state, element indices and goals carry over unchanged.
 
-Edits, and why (see ../shared/KITCHEN.md for the measurements behind them):
+Edits of the "edited" scene, and why (BENCHMARKS.md, "Parity", has the measurements behind them):
 1. Inertias frozen. Every moving body gets an explicit inertial equal to the stock compiled one, so that replacing,
    resizing or dropping geoms below cannot change the dynamics (the stock model derives inertia from its geoms).
 2. Collision whitelist. The stock scene makes ~3,700 candidate geom pairs (7,445 contact slots); MJX evaluates every
@@ -79,23 +84,36 @@ _KETTLE_BODY = "kettleroot"
 _G = mujoco.mjtGeom
 
 
+SCENES = ("edited", "stock")
+
+
 @dataclasses.dataclass(frozen=True)
 class KitchenModelConfig:
-    """Physics of the edited kitchen.
+    """Physics of the kitchen.
 
     Attributes:
+      scene: "edited" (the MjSpec edits below) or "stock" (FrankaKitchen-v1's scene unedited; only timestep,
+        iterations, ls_iterations, solver and cone apply to it; needs engine "warp" in MJX).
+      engine: MJX engine, "auto" (Warp on a GPU where warp-lang is installed, else JAX), "jax" or "warp"
+        (`rpl_jax.engine`). C MuJoCo paths ignore it.
       timestep: physics timestep in seconds; the env runs round(0.08 / timestep) substeps per control step.
       iterations: constraint solver iterations.
       ls_iterations: line-search iterations of the Newton solver.
       solver: "newton" or "cg".
       cone: "pyramidal" (stock) or "elliptic" friction cone.
-      gripper_vs_furniture: also collide the gripper with static furniture (counters, cabinets, walls).
-      lean: fuse static bodies and drop visual geoms in the physics model (render model keeps them).
+      gripper_vs_furniture: also collide the gripper with static furniture (counters, cabinets, walls). Edited only.
+      lean: fuse static bodies and drop visual geoms in the physics model (render model keeps them). Edited only.
       max_condim: clamp every colliding geom's contact dimensionality to this (None keeps the stock 3/4/6). Each
-        pyramidal contact costs 2 (condim - 1) constraint rows in every solver iteration: the stock finger and
-        kettle condims (6 and 4) make 2,642 rows per world, 3 makes 1,594 at the same parity (BENCHMARKS.md).
+        pyramidal contact costs 2 (condim - 1) constraint rows in every solver iteration. Edited only.
+      max_worlds: Warp engine: the most worlds one jitted call steps (all vmapped axes together); the contact
+        pool is sized for it. More worlds than this overflow the pool, and the env marks them invalid.
+      contacts_per_world: Warp engine: contact slots per world (naconmax = contacts_per_world x max_worlds, one
+        pool shared by all worlds: a busy world may use a quiet world's slots).
+      constraints_per_world: Warp engine: constraint rows per world (njmax; a strict per-world limit).
     """
 
+    scene: str = "edited"
+    engine: str = "auto"
     timestep: float = 0.008
     iterations: int = 4
     ls_iterations: int = 8
@@ -104,14 +122,26 @@ class KitchenModelConfig:
     gripper_vs_furniture: bool = False
     lean: bool = True
     max_condim: int | None = 3
+    max_worlds: int = 2048
+    contacts_per_world: int = 64
+    constraints_per_world: int = 512
 
     def __post_init__(self):
+        from rpl_jax.engine import ENGINES
+
+        if self.scene not in SCENES:
+            raise ValueError(f"scene must be one of {list(SCENES)}, got {self.scene!r}")
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {list(ENGINES)}, got {self.engine!r}")
         if self.solver not in ("newton", "cg"):
             raise ValueError(f"solver must be one of ['newton', 'cg'], got {self.solver!r}")
         if self.cone not in ("pyramidal", "elliptic"):
             raise ValueError(f"cone must be one of ['pyramidal', 'elliptic'], got {self.cone!r}")
         if self.max_condim is not None and self.max_condim not in (1, 3, 4, 6):
             raise ValueError(f"max_condim must be one of [None, 1, 3, 4, 6], got {self.max_condim!r}")
+        for name in ("max_worlds", "contacts_per_world", "constraints_per_world"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         n = 0.08 / self.timestep
         if self.timestep <= 0 or abs(n - round(n)) > 1e-6:
             raise ValueError(f"timestep must divide the 0.08 s control period, got {self.timestep}")
@@ -351,20 +381,32 @@ def build_spec(config: KitchenModelConfig = KitchenModelConfig(), render: bool =
             sb.iquat = stock.body_iquat[b].copy()
             sb.inertia = stock.body_inertia[b].copy()
     _edit_collisions(spec, stock, config)
-    opt = spec.option
-    opt.timestep = config.timestep
-    opt.iterations = config.iterations
-    opt.ls_iterations = config.ls_iterations
-    opt.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}[config.solver]
-    opt.cone = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}[config.cone]
+    _set_options(spec.option, config)
     if config.lean and not render:
         spec.compiler.fusestatic = True
         spec.compiler.discardvisual = True
     return spec
 
 
+def _set_options(opt, config: KitchenModelConfig) -> None:
+    """Solver options of `config` on an MjSpec's or MjModel's option struct."""
+    opt.timestep = config.timestep
+    opt.iterations = config.iterations
+    opt.ls_iterations = config.ls_iterations
+    opt.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}[config.solver]
+    opt.cone = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}[config.cone]
+
+
 def build_model(config: KitchenModelConfig = KitchenModelConfig(), render: bool = False) -> mujoco.MjModel:
-    """Compile the edited kitchen. Same nq/nv/nu and joint order as the stock model."""
+    """Compile the kitchen of `config.scene`. Same nq/nv/nu and joint order as the stock model.
+
+    "stock": FrankaKitchen-v1's own model with `config`'s solver options (its physics model is also its render
+    model). The stock options (0.002 s, NEWTON 100/50) are `KitchenModelConfig(scene="stock", timestep=0.002,
+    iterations=100, ls_iterations=50)`."""
+    if config.scene == "stock":
+        model = load_stock_model()
+        _set_options(model.opt, config)
+        return model
     model = build_spec(config, render=render).compile()
     stock = load_stock_model()
     if (model.nq, model.nv, model.nu) != (stock.nq, stock.nv, stock.nu):

@@ -110,6 +110,8 @@ def _scan(env: Any, act: _ActFn, key: jax.Array, goal: Goal, num_steps: int, rec
             "step_completion": env_state.metrics["step_completion"],
             "invalid": env_state.metrics["invalid"],
             "dones": env_state.done,
+            # The kitchen on MJX's Warp engine: 1 where the solver stopped at its iteration limit.
+            "solver_limit": env_state.metrics.get("solver_limit", jnp.zeros_like(env_state.done)),
         }
         if record:
             out.update(states=obs_state, actions=action, subgoals=subgoal, rewards=env_state.reward,
@@ -242,7 +244,8 @@ def evaluate(
       Per goal, [K] arrays: "eval/success", "eval/success_ever", "eval/step_completion" (mean at the final
       step), "eval/step_completion_std", "eval/invalid"; over all K R worlds, scalars:
       "eval/mean_success", "eval/mean_success_ever", "eval/mean_step_completion",
-      "eval/std_step_completion", "eval/mean_invalid".
+      "eval/std_step_completion", "eval/mean_invalid", and "eval/solver_limit" (fraction of world-steps at which
+      the physics solver stopped at its iteration limit; 0 where the env does not report it).
     """
     chex.assert_rank(goals.state, 2)
     k = goals.state.shape[0]
@@ -257,8 +260,10 @@ def evaluate(
             raise ValueError("hierarchical=False needs the flat policy's PolicyParams")
         act = _flat_act(params, deterministic)
     out, _, _ = _scan(env, act, key, tiled, num_steps, record=False)
-    return score_worlds(out["success"], _valid_mask(out["dones"]), out["step_completion"], out["invalid"], k,
-                        num_rollouts)
+    metrics = score_worlds(out["success"], _valid_mask(out["dones"]), out["step_completion"], out["invalid"], k,
+                           num_rollouts)
+    metrics["eval/solver_limit"] = jnp.mean(out["solver_limit"])
+    return metrics
 
 
 def score_worlds(success: jax.Array, valid: jax.Array, step_completion: jax.Array, invalid: jax.Array,
