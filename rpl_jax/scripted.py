@@ -171,12 +171,36 @@ def _draw_style(rng: np.random.Generator) -> _Style:
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class SceneTuning:
+    """Primitive clearances that depend on the scene's contacts (`SCENE_TUNINGS`: "edited" all zero, "stock").
+
+    Attributes:
+      kettle_dz: extra height (m) of the kettle push.
+      light_dy, light_dz: shift (m) of the light-switch sweep's line.
+    """
+
+    kettle_dz: float = 0.0
+    light_dy: float = 0.0
+    light_dz: float = 0.0
+    light_v: float = 0.5
+    light_roll: float = -np.pi / 2
+    knob_dy: float = 0.0
+    knob_dz: float = 0.0
+    knob_steps: int = 24
+
+
+SCENE_TUNINGS = {"edited": SceneTuning(), "stock": SceneTuning(kettle_dz=0.04, light_roll=0.0, light_dz=0.01,
+                                                        knob_steps=40)}
+
+
 class _Arm:
     """The scripted hand on a CKitchen: IK actions, recording of (observed state, action) pairs, step budget."""
 
     def __init__(self, sim: CKitchen, style: _Style, rng: np.random.Generator, config: ControllerConfig,
-                 max_steps: int, obs: np.ndarray):
+                 max_steps: int, obs: np.ndarray, tuning: SceneTuning = SceneTuning()):
         self.sim, self.m, self.d = sim, sim.model, sim.data
+        self.tune = tuning
         self.style, self.rng, self.config, self.max_steps = style, rng, config, max_steps
         self.site = self.m.site(_EE_SITE).id
         self.kp_act = self.m.actuator_gainprm[:7, 0].copy()
@@ -378,7 +402,7 @@ def kettle(arm: _Arm) -> None:
     pos = arm.d.qpos[23:26].copy()
     goal = np.asarray(G.ELEMENT_GOALS["kettle"][:3])
     r = _rot(_Z, -0.15 + 2.0 * o[1]) @ _rot(_X, -0.8) @ arm.r_home
-    z = pos[2] + 0.04 + o[2]
+    z = pos[2] + 0.04 + o[2] + arm.tune.kettle_dz
     back = np.array([pos[0] + o[0], pos[1] - 0.172, z])
     end = np.array([goal[0] + o[0], goal[1] - 0.152 + 0.01 * dep, z])
     arm.move(back + np.array([0.0, -0.06, 0.05]), r, _OPEN, steps=30, tol=0.03)
@@ -390,7 +414,6 @@ def kettle(arm: _Arm) -> None:
 
 _KNOB_LEAD = 0.6        # hand ahead of the knob (rad) ...
 _KNOB_LEAD_MIN = 0.3    # ... tapering to this near the target (4 x the remaining angle)
-_KNOB_STEPS = 24
 
 
 def _knob(arm: _Arm, body: str, qadr: int, name: str, target: float, depth: float) -> None:
@@ -406,7 +429,8 @@ def _knob(arm: _Arm, body: str, qadr: int, name: str, target: float, depth: floa
     o, dep = arm.style.offset[k], arm.style.depth[k]
     axis = arm.d.xaxis[arm.m.body_jntadr[arm.m.body(body).id]].copy()
     c = arm.joint_anchor(body)
-    c[1] = depth + 0.5 * o[1]
+    c[1] = depth + 0.5 * o[1] + arm.tune.knob_dy
+    c[2] = c[2] + arm.tune.knob_dz
     r = arm.r_home
     # The style offsets move only the approach: the twist must turn the hand about the knob's own axis, or the pads
     # lever the bar sideways and one finger is forced open.
@@ -415,7 +439,7 @@ def _knob(arm: _Arm, body: str, qadr: int, name: str, target: float, depth: floa
     for _ in range(3):
         arm.step(arm.action(c, r, _CLOSED, None))
     target = target - 0.05 * dep
-    for _ in range(_KNOB_STEPS):
+    for _ in range(arm.tune.knob_steps):
         th = float(arm.d.qpos[qadr])
         if th <= target:
             break
@@ -445,12 +469,12 @@ def light_switch(arm: _Arm) -> None:
     k = _k("light switch")
     o = arm.style.offset[k]
     s = arm.site_pos("light_site")
-    y, z = 0.565 + 0.5 * o[1], s[2] + 0.4 * o[2]
-    r = _rot(arm.r_home[:, 2], -np.pi / 2) @ arm.r_home
+    y, z = 0.565 + 0.5 * o[1] + arm.tune.light_dy, s[2] + 0.4 * o[2] + arm.tune.light_dz
+    r = _rot(arm.r_home[:, 2], arm.tune.light_roll) @ arm.r_home
     start = np.array([s[0] + 0.075, y, z])
     arm.move(start + np.array([0.01, -0.10, 0.0]), r, _CLOSED, steps=30, tol=0.03)
     arm.insert(start, _Y, r, _CLOSED, steps=14, tol=0.006)
-    arm.move(np.array([s[0] - 0.13, y, z]), r, _CLOSED, steps=14, tol=0.015, v_max=0.5)
+    arm.move(np.array([s[0] - 0.13, y, z]), r, _CLOSED, steps=14, tol=0.015, v_max=arm.tune.light_v)
     p, r = arm.ee()
     arm.move(p - 0.08 * _Y, r, _CLOSED, steps=6, tol=0.03)
 
@@ -527,7 +551,8 @@ class Demo:
 
 def run_sequence(model: mujoco.MjModel, sequence: tuple[str, ...], seed: int,
                  config: ControllerConfig = ControllerConfig(), max_steps: int = MAX_STEPS,
-                 robot_noise_ratio: float = 0.01, object_noise_ratio: float = 0.0005, sim=None) -> Demo:
+                 robot_noise_ratio: float = 0.01, object_noise_ratio: float = 0.0005, sim=None,
+                 tuning: SceneTuning = SceneTuning()) -> Demo:
     """Perform the sequence's primitives one after another in C MuJoCo from the reference initial state.
 
     Args:
@@ -538,6 +563,8 @@ def run_sequence(model: mujoco.MjModel, sequence: tuple[str, ...], seed: int,
       sim: what the controller drives; None is a fresh `CKitchen(model, ...)` with the given noise. Anything with
         CKitchen's `model`, `data` (kept current), `reset() -> obs` and `step(action) -> obs` works: the
         `scripted_mjx.MJXWorld` of a KitchenEnv batch, for play generated in the training physics.
+      tuning: the primitives' scene-dependent clearances: `SCENE_TUNINGS["edited"]` (the default) for the edited
+        model, `SCENE_TUNINGS["stock"]` for the stock one (`kitchen_model.load_stock_model()`).
     Returns:
       a Demo (states [T, 30], actions [T, 9], T <= max_steps).
     """
@@ -547,7 +574,7 @@ def run_sequence(model: mujoco.MjModel, sequence: tuple[str, ...], seed: int,
         sim = CKitchen(model, robot_noise_ratio, object_noise_ratio, seed=noise_seed)
     obs = sim.reset()
     style = _draw_style(rng)
-    arm = _Arm(sim, style, rng, config, max_steps, obs)
+    arm = _Arm(sim, style, rng, config, max_steps, obs, tuning)
     qpos = []
     step = arm.step
 
