@@ -32,13 +32,17 @@ broken GL stack can abort a process, which must not take a training run with it.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
 import json
 import os
+import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -536,12 +540,7 @@ def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
     from rpl_jax import play_data
 
     if dataset:
-        path = Path(dataset)
-        if not path.exists():
-            raise FileNotFoundError(f"dataset {path} does not exist")
-        if path.suffix in (".hdf5", ".h5"):
-            return play_data.load_d4rl_hdf5(path), str(path)
-        return play_data.load_play_data(path), str(path)
+        return read_dataset(dataset), str(dataset)
     physics = resolve_play_physics(physics)
     path = play_data_cache_path(num, seed, cache_dir, physics)
     if path.exists():
@@ -555,6 +554,32 @@ def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
         + (f", {report['mjx_kept']} after the KitchenEnv replay gate" if "mjx_kept" in report else "")
         + f") in {time.time() - t0:.1f}s -> {path}")
     return data, str(path)
+
+
+def read_dataset(dataset: str | Path):
+    """The PlayData of a dataset file (.hdf5 / .h5: D4RL kitchen, anything else: rpl_jax.play_data .npz), read
+    and validated whole. Any missing, unreadable or malformed file raises one ValueError (FileNotFoundError if
+    missing) naming the file and what was expected: the drivers call this in their checks, before they create a
+    run directory, and the read is memoised per file version, so that the run itself does not read it again."""
+    path = Path(dataset)
+    if not path.exists():
+        raise FileNotFoundError(f"dataset {path} does not exist")
+    if not path.is_file():
+        raise ValueError(f"dataset {path} is not a file; expected a play-data .npz (rpl_jax.play_data) or a D4RL "
+                         ".hdf5")
+    stat = path.stat()
+    return _read_dataset(str(path.resolve()), str(path), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=2)
+def _read_dataset(resolved: str, shown: str, mtime_ns: int, size: int):
+    """`read_dataset` of one version (path, mtime, size) of a file; `shown` is the name the messages use."""
+    del resolved, mtime_ns, size  # the cache key
+    from rpl_jax import play_data
+
+    if Path(shown).suffix in (".hdf5", ".h5"):
+        return play_data.load_d4rl_hdf5(shown)
+    return play_data.load_play_data(shown)
 
 
 def play_data_version(data) -> str:
@@ -668,8 +693,10 @@ def validate_driver(config: Any, run_dir: Path, fingerprint: str, volatile: Sequ
                     positive: Sequence[str]) -> None:
     """The checks the fine-tuning drivers (experiments.rpl, experiments.rpl_all) share, all before any compile:
     `positive` fields >= 1; iterations, checkpoint_every, eval_every and stop_after in whole chunks; the episode
-    covers the RRF path; the dataset exists; and the run directory: checkpoints there are only continued with
-    --resume, by a run with the same `fingerprint` (only `volatile` settings may change) and not past them."""
+    covers the RRF path; iterations and the rollout batches of a size this machine can hold; the dataset reads as
+    play data; and the run directory: no live process holds its lock, --resume needs a checkpoint there, and
+    checkpoints there are only continued with --resume, by a run with the same `fingerprint` (only `volatile`
+    settings may change) and not past them."""
     for name in positive:
         require(getattr(config, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(config, name)}")
     c = config.iters_per_chunk
@@ -683,9 +710,21 @@ def validate_driver(config: Any, run_dir: Path, fingerprint: str, volatile: Sequ
                     f"--{name.replace('_', '-')} ({v}) must be 0 or a positive multiple of --iters-per-chunk ({c})")
     require(config.env.episode_length >= config.rrf.num_steps,
             f"--env.episode-length ({config.env.episode_length}) must be >= --num-steps ({config.rrf.num_steps})")
-    if config.data.dataset and not Path(config.data.dataset).exists():
-        raise FileNotFoundError(f"--data.dataset {config.data.dataset} does not exist")
+    require(config.iterations <= MAX_ITERATIONS, f"--iterations must be <= {MAX_ITERATIONS:_}, got "
+            f"{config.iterations:_}")
+    available = available_memory()
+    for flag, rollouts in (("--num-rollouts", config.rrf.num_rollouts), ("--eval-rollouts", config.eval_rollouts)):
+        check_rollout_memory(flag, rollouts, config.rrf.num_steps, available)
+    if config.data.dataset:
+        check_dataset("--data.dataset", config.data.dataset)
+    holder = run_dir_holder(run_dir)
+    require(holder is None, f"{run_dir} is in use by {holder}; wait for it to end or choose another --run-dir "
+            f"(lock file {run_dir / LOCK_FILE})")
     latest = checkpoint_meta(run_dir / "checkpoints")
+    if config.resume and latest is None:
+        what = "does not exist" if not run_dir.exists() else "holds no checkpoint"
+        raise ValueError(f"--resume: {run_dir} {what}, so there is nothing to resume; give the --run-dir of the run "
+                         "to continue, or drop --resume to start a fresh run")
     if latest is not None and not config.resume:
         raise ValueError(f"{run_dir} already has checkpoints (newest: iteration {latest[0]}); pass --resume to "
                          "continue it, or choose another --run-dir (nothing was deleted)")
@@ -695,6 +734,186 @@ def validate_driver(config: Any, run_dir: Path, fingerprint: str, volatile: Sequ
                 f"{fingerprint}); only {', '.join(volatile)} may change on resume")
         require(latest[0] <= config.iterations, f"--resume: {run_dir} is at iteration {latest[0]}, past "
                 f"--iterations {config.iterations}")
+
+
+def check_dataset(flag: str, dataset: str | Path) -> None:
+    """`read_dataset` for a driver's checks: any problem with the file as one ValueError naming `flag`."""
+    try:
+        read_dataset(dataset)
+    except (ValueError, FileNotFoundError) as err:
+        raise type(err)(f"{flag} {err}" if str(err).startswith("dataset ") else f"{flag}: {err}") from None
+
+
+# --------------------------------------------------------------------------------------- size limits
+
+MAX_ITERATIONS = 10**7  # ~4 months at the paper setting's ~1 s per iteration on a GPU: a typo, not a plan
+# float32 numbers a rollout keeps per world and step (`rollout.Rollout`): state, subgoal, action, and eight scalars
+# (reward, done, valid, success, step completion, invalid, two log-probabilities). A lower bound of what one batch
+# of rollouts needs: the physics state of each world and the update's intermediates come on top.
+ROLLOUT_FLOATS_PER_STEP = 30 + 30 + 9 + 8
+
+
+def rollout_bytes(num_rollouts: int, num_steps: int) -> int:
+    """Lower bound on the bytes of one batch of `num_rollouts` rollouts of `num_steps` steps."""
+    return num_rollouts * (num_steps + 1) * ROLLOUT_FLOATS_PER_STEP * 4
+
+
+def available_memory() -> int | None:
+    """Bytes of memory this machine can still give a process (MemAvailable of /proc/meminfo, else the physical
+    memory); None where neither is known."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_rollout_memory(flag: str, num_rollouts: int, num_steps: int, available: int | None) -> None:
+    """ValueError (one line) when `num_rollouts` x `num_steps` rollouts cannot fit in `available` bytes: rejected
+    up front instead of after minutes of setup by an out-of-memory kill."""
+    need = rollout_bytes(num_rollouts, num_steps)
+    require(available is None or need <= available,
+            f"{flag} {num_rollouts:_} x --num-steps {num_steps:_} needs at least {need / 2**30:,.1f} GiB for the "
+            f"rollouts alone, more than the {(available or 0) / 2**30:,.1f} GiB of memory available here; lower "
+            f"{flag} or --num-steps")
+
+
+# --------------------------------------------------------------------------------------- run-dir lock
+
+LOCK_FILE = "run.lock"
+
+
+class RunDirInUse(ValueError):
+    """Another live process holds the run directory's lock."""
+
+
+def _lock_text(path: Path) -> str:
+    try:
+        text = " ".join(path.read_text().split())
+    except OSError:
+        text = ""
+    return text or "another process"
+
+
+def run_dir_holder(run_dir: str | Path) -> str | None:
+    """Who holds `run_dir`'s lock ("process 123 on host h since ..."), or None when it is free. The lock is a
+    flock on `<run_dir>/run.lock`, which the kernel drops when its process ends however it ends, so the file a
+    killed run leaves behind never blocks. Probing takes a shared lock for an instant and changes nothing."""
+    import fcntl
+
+    path = Path(run_dir) / LOCK_FILE
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # no lock file (or no directory): nobody ran here under a lock
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return _lock_text(path)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
+class RunLock:
+    """An exclusive lock on a run directory, held while a run writes there (`lock_run_dir`); a context manager
+    that releases it. The lock file stays (with the last holder's pid): deleting it would let two runs lock two
+    different files of the same name."""
+
+    def __init__(self, fd: int):
+        self._fd = fd
+
+    def release(self) -> None:
+        import fcntl
+
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> RunLock:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def lock_run_dir(run_dir: str | Path, tries: int = 20) -> RunLock:
+    """Lock `run_dir` (it must exist) for this process: RunDirInUse naming the holder when a live process holds it.
+    A few short retries ride out another process's probe (`run_dir_holder`) holding its shared lock."""
+    import fcntl
+
+    path = Path(run_dir) / LOCK_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    for attempt in range(tries):
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            if attempt == tries - 1:
+                os.close(fd)
+                raise RunDirInUse(f"{run_dir} is in use by {_lock_text(path)}; wait for it to end or choose another "
+                                  f"--run-dir (lock file {path})") from None
+            time.sleep(0.05)
+    os.ftruncate(fd, 0)
+    os.write(fd, f"process {os.getpid()} on host {socket.gethostname()} since "
+                 f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')}\n".encode())
+    return RunLock(fd)
+
+
+# ----------------------------------------------------------------------------------------- interrupts
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread as a KeyboardInterrupt is for SIGINT, so one handler serves both."""
+
+    def __init__(self, signum: int = signal.SIGTERM):
+        super().__init__(signum)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def sigterm_raises():
+    """Within it, SIGTERM raises `Terminated` (in the main thread; elsewhere it changes nothing) instead of ending
+    the process at once, so that a driver can say where it stopped; the previous handler comes back after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Terminated(signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def interrupted_exit(err: KeyboardInterrupt, message: str):
+    """Print `message` on stderr and exit with the shell's status of the signal: 130 for SIGINT (Ctrl-C), 143 for
+    SIGTERM."""
+    signum = err.signum if isinstance(err, Terminated) else signal.SIGINT
+    print(message, file=sys.stderr, flush=True)
+    raise SystemExit(128 + int(signum))
+
+
+def interrupted_message(iteration: int | None, checkpoint: int | None) -> str:
+    """The line an interrupted driver prints: the iterations done and how to go on (--resume continues from the
+    newest checkpoint `checkpoint`; with none there is nothing to resume)."""
+    where = "before training began" if iteration is None else f"after iteration {iteration}"
+    if checkpoint is None:
+        return f"interrupted {where}, before the first checkpoint; start it again without --resume"
+    if checkpoint != iteration:
+        return f"interrupted {where}; continue with --resume (from the checkpoint of iteration {checkpoint})"
+    return f"interrupted {where}; continue with --resume"
 
 
 @functools.lru_cache(maxsize=None)
@@ -750,7 +969,7 @@ def run_cli(main_fn, config_cls, validate_fn=None, args: list[str] | None = None
         print(f"error: {message} ({hint})", file=sys.stderr)
         raise SystemExit(2) from None
     except (ValueError, FileNotFoundError) as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
         raise SystemExit(2) from None
     return main_fn(config)
 

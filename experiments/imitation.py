@@ -156,8 +156,8 @@ def validate(config: ImitationConfig) -> None:
     common.require(1 <= config.data.w_low <= config.data.w_high,
                    f"need 1 <= w_low <= w_high, got {config.data.w_low}, {config.data.w_high}")
     eval_goal_names(config.goals)
-    if config.data.dataset and not Path(config.data.dataset).exists():
-        raise FileNotFoundError(f"--data.dataset {config.data.dataset} does not exist")
+    if config.data.dataset:
+        common.check_dataset("--data.dataset", config.data.dataset)
     for method in config.methods:
         ckpts = Path(config.run_dir) / method / "checkpoints"
         if any(ckpts.glob("[0-9]" * 12)):

@@ -30,8 +30,11 @@ memoised per configuration within a process and kept in JAX's persistent compila
 The PRNG key lives in the checkpointed driver state and evaluation draws its keys from a separate
 stream, so `--resume` after a kill reproduces the uninterrupted run exactly (same compiled chunk, same
 keys; bit-for-bit on CPU). Presets give whole settings (`tiny`, the default, and `paper`); explicit
-flags override the preset's values. Flags and goals are checked before anything is compiled, and an
-existing run directory with checkpoints is only ever continued (`--resume`), never overwritten.
+flags override the preset's values. Flags, goals, the dataset file (read whole) and sizes are checked before
+anything is created or compiled, and an existing run directory with checkpoints is only ever continued
+(`--resume`, which needs one), never overwritten. A run holds a lock on its run directory (a second run into it
+fails naming the first's pid; the kernel drops the lock of a killed process), and Ctrl-C or SIGTERM end it with
+one line saying where it stopped (exit status 130 / 143).
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import time
 import uuid
 from pathlib import Path
@@ -374,11 +378,44 @@ def record_video(states, out: Path, model_config: Any, log=print) -> str | None:
 
 
 def main(config: RPLConfig) -> dict:
+    """Validate, lock the run directory (a second run into it fails in one line naming this process) and run the
+    pipeline (`_run`). Ctrl-C or SIGTERM end it with one line on stderr, where it stopped and how to go on, and
+    the shell's status of the signal (130 for SIGINT, 143 for SIGTERM) instead of a traceback."""
     validate(config)
-    t_start = time.time()
-    goal_names = G.parse_goal(config.goal)
     run_dir = run_directory(config)
     run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        lock = common.lock_run_dir(run_dir)
+    except common.RunDirInUse as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    done = {"iteration": None}  # the iterations done, for the interruption's message
+    try:
+        with lock, common.sigterm_raises():
+            return _run(config, run_dir, done)
+    except KeyboardInterrupt as err:
+        latest = common.checkpoint_meta(run_dir / "checkpoints")
+        common.interrupted_exit(err, common.interrupted_message(done["iteration"], latest and latest[0]))
+
+
+def last_train_metrics(run_dir: Path, iteration: int) -> dict:
+    """The training metrics of iteration `iteration` from an earlier invocation's outputs (summary.json's, else the
+    metrics.jsonl row without the evaluation's): a resume that trains no iteration (it starts at the final
+    checkpoint) keeps them in the summary it rewrites, rather than an empty record."""
+    try:
+        old = json.loads((run_dir / "summary.json").read_text()).get("last_train_metrics") or {}
+    except (OSError, ValueError, AttributeError):
+        old = {}
+    if old.get("iteration") == iteration:
+        return old
+    rows = [r for r in common.read_metrics(run_dir / "metrics.jsonl") if r.get("iteration") == iteration]
+    return {k: v for k, v in rows[-1].items() if not k.startswith("eval/")} if rows else {}
+
+
+def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
+    """The pipeline of `main` in a locked `run_dir`; `done["iteration"]` follows the iterations done."""
+    t_start = time.time()
+    goal_names = G.parse_goal(config.goal)
     log = print
     jit_cache = common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
     relay, play, version, source = load_relay_data(config.data, log=log)
@@ -400,6 +437,7 @@ def main(config: RPLConfig) -> dict:
     if config.resume and ckpt.latest_step() is not None:
         start, state = restore_driver(ckpt, state, config.rrf)
         log(f"resumed {run_dir} at iteration {start}")
+    done["iteration"] = start
     # Rows logged after the checkpoint we restart from belong to iterations about to be redone (from scratch:
     # all of them, the iteration-0 evaluation included).
     if start == 0:
@@ -425,26 +463,31 @@ def main(config: RPLConfig) -> dict:
     if config.evaluate and config.eval_every and start == 0:
         common.append_metrics(metrics_path, {"iteration": 0, **common.scalars(evaluate(ril_params, 0)[0])})
     it, stopped, last = start, False, {}
-    while it < config.iterations:
-        t0 = time.time()
-        state, metrics = chunk(state)
-        rows = _rows(metrics, it)
-        it += config.iters_per_chunk
-        rows[-1]["time_per_iteration"] = (time.time() - t0) / config.iters_per_chunk
-        if config.evaluate and config.eval_every and it % config.eval_every == 0 and it < config.iterations:
-            rows[-1].update(common.scalars(evaluate(state.rrf.params, it)[0]))
-        for row in rows:
-            common.append_metrics(metrics_path, row)
-        last = rows[-1]
-        bar.update(config.iters_per_chunk, last)
-        if it % config.checkpoint_every == 0 or it == config.iterations:
-            ckpt.save(it, state.rrf.params, common.policy_meta(state.rrf.params, **meta, iteration=it),
-                      train_state=state.replace(rrf=stored_state(state.rrf, config.rrf)))
-        if config.stop_after and it - start >= config.stop_after and it < config.iterations:
-            stopped = True
-            break
-    bar.close()
-    ckpt.close()
+    try:
+        while it < config.iterations:
+            t0 = time.time()
+            state, metrics = chunk(state)
+            rows = _rows(metrics, it)
+            it += config.iters_per_chunk
+            done["iteration"] = it
+            rows[-1]["time_per_iteration"] = (time.time() - t0) / config.iters_per_chunk
+            if config.evaluate and config.eval_every and it % config.eval_every == 0 and it < config.iterations:
+                rows[-1].update(common.scalars(evaluate(state.rrf.params, it)[0]))
+            for row in rows:
+                common.append_metrics(metrics_path, row)
+            last = rows[-1]
+            bar.update(config.iters_per_chunk, last)
+            if it % config.checkpoint_every == 0 or it == config.iterations:
+                ckpt.save(it, state.rrf.params, common.policy_meta(state.rrf.params, **meta, iteration=it),
+                          train_state=state.replace(rrf=stored_state(state.rrf, config.rrf)))
+            if config.stop_after and it - start >= config.stop_after and it < config.iterations:
+                stopped = True
+                break
+    finally:  # an interruption too: the bar's line ends before the message, the manager's threads stop
+        bar.close()
+        ckpt.close()
+    if not last and start > 0:  # a resume at the final checkpoint: no iteration trained here
+        last = last_train_metrics(run_dir, start)
     if stopped:
         log(f"stopped after iteration {it} (--stop-after {config.stop_after}); continue with --resume")
         return {"stopped_at": it}

@@ -15,6 +15,8 @@ Malformed or mis-shaped inputs raise ValueError naming the problem; nothing is r
 from __future__ import annotations
 
 import dataclasses
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -123,23 +125,52 @@ def save_play_data(path: str | Path, data: PlayData) -> None:
                             sequences=seqs, generator=np.str_(data.generator), seed=np.int64(data.seed))
 
 
+def _brief(err: BaseException) -> str:
+    """An exception as one short line (library messages can span lines)."""
+    return " ".join(f"{type(err).__name__}: {err}".split())[:200]
+
+
+_NPZ_EXPECTED = f"expected a play-data .npz of rpl_jax.play_data.save_play_data (arrays {', '.join(_KEYS)})"
+# What numpy, zipfile and zlib raise on a file that is not a readable .npz (random bytes, truncated, not a zip).
+_READ_ERRORS = (OSError, ValueError, EOFError, KeyError, TypeError, zipfile.BadZipFile, zlib.error)
+
+
 def load_play_data(path: str | Path) -> PlayData:
-    """Read a file written by `save_play_data`; ValueError on a missing key, unknown version or bad shapes."""
+    """Read a file written by `save_play_data`. Every unreadable or malformed file (not a zip of arrays, truncated,
+    missing keys, unknown version, bad shapes or values) raises one ValueError naming the file and what was
+    expected, so that a driver can report it in one line before it creates anything."""
     try:
+        with open(path, "rb") as raw:
+            head = raw.read(6)
+        if not head.startswith((b"PK", b"\x93NUMPY")):  # numpy would blame pickles and suggest allow_pickle
+            why = "an empty file" if not head else "not a zip archive"
+            raise ValueError(f"{path}: not a play-data .npz file ({why}); {_NPZ_EXPECTED}")
         f = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as err:
-        raise ValueError(f"{path}: not a play-data .npz file ({err})") from err
+    except _READ_ERRORS as err:
+        if str(err).startswith(f"{path}: "):
+            raise
+        raise ValueError(f"{path}: not a play-data .npz file ({_brief(err)}); {_NPZ_EXPECTED}") from err
+    if not isinstance(f, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path}: a single .npy array, not a play-data .npz; {_NPZ_EXPECTED}")
     with f:
         missing = [k for k in _KEYS if k not in f.files]
         if missing:
-            raise ValueError(f"{path}: play-data file lacks keys {missing}")
-        version = int(f["format_version"])
-        if version != FORMAT_VERSION:
-            raise ValueError(f"{path}: play-data format version {version}, this code reads {FORMAT_VERSION}")
-        seqs = tuple(tuple(x for x in str(q).split("|") if x) for q in f["sequences"])
-        return PlayData(states=f["states"].astype(np.float32), actions=f["actions"].astype(np.float32),
-                        lengths=f["lengths"].astype(np.int32), sequences=seqs, generator=str(f["generator"]),
-                        seed=int(f["seed"]))
+            raise ValueError(f"{path}: play-data file lacks keys {missing}; {_NPZ_EXPECTED}")
+        try:
+            version = int(f["format_version"])
+            arrays = {k: f[k] for k in ("states", "actions", "lengths", "sequences", "generator", "seed")}
+        except _READ_ERRORS as err:  # a member truncated or corrupt inside an intact zip directory
+            raise ValueError(f"{path}: unreadable play-data .npz ({_brief(err)}); {_NPZ_EXPECTED}") from err
+    if version != FORMAT_VERSION:
+        raise ValueError(f"{path}: play-data format version {version}, this code reads {FORMAT_VERSION}")
+    try:
+        seqs = tuple(tuple(x for x in str(q).split("|") if x) for q in np.atleast_1d(arrays["sequences"]))
+        return PlayData(states=arrays["states"].astype(np.float32), actions=arrays["actions"].astype(np.float32),
+                        lengths=arrays["lengths"].astype(np.int32), sequences=seqs,
+                        generator=str(arrays["generator"]), seed=int(arrays["seed"]))
+    except (ValueError, TypeError) as err:  # validate()'s message, or a key of the wrong kind
+        raise ValueError(f"{path}: malformed play data: {_brief(err) if isinstance(err, TypeError) else err}") \
+            from err
 
 
 def _split_episodes(obs: np.ndarray, actions: np.ndarray, ends: np.ndarray, source: str,
@@ -167,27 +198,40 @@ def load_d4rl_hdf5(path: str | Path) -> PlayData:
 
     Episodes end where terminals or timeouts is set (and at the last step); sequences are unknown (()).
     """
-    import h5py
+    try:
+        import h5py
+    except ImportError as err:
+        raise ValueError(f"{path}: reading a D4RL .hdf5 needs the h5py package (pip install h5py)") from err
 
+    expected = ("expected a D4RL kitchen HDF5 with datasets 'observations' [T, >=30], 'actions' [T, 9] and "
+                "'terminals' and/or 'timeouts' [T]")
     try:
         f = h5py.File(path, "r")
     except OSError as err:
-        raise ValueError(f"{path}: not an HDF5 file ({err})") from err
+        raise ValueError(f"{path}: not an HDF5 file ({_brief(err)}); {expected}") from err
     with f:
         for key in ("observations", "actions"):
             if key not in f:
-                raise ValueError(f"{path}: D4RL file lacks dataset {key!r} (has {sorted(f.keys())})")
+                raise ValueError(f"{path}: D4RL file lacks dataset {key!r} (has {sorted(f.keys())}); {expected}")
         if "terminals" not in f and "timeouts" not in f:
             raise ValueError(f"{path}: D4RL file has neither 'terminals' nor 'timeouts' to split episodes")
-        obs, actions = np.asarray(f["observations"]), np.asarray(f["actions"])
-        ends = np.zeros(len(obs), bool)
-        for key in ("terminals", "timeouts"):
-            if key in f:
-                flag = np.asarray(f[key])
-                if flag.shape != (len(obs),):
-                    raise ValueError(f"{path}: {key} must be [T] = [{len(obs)}], got {flag.shape}")
-                ends |= flag.astype(bool)
-    return _split_episodes(obs, actions, ends, str(path), generator="d4rl")
+        try:
+            obs, actions = np.asarray(f["observations"]), np.asarray(f["actions"])
+            flags = {key: np.asarray(f[key]) for key in ("terminals", "timeouts") if key in f}
+        except (OSError, ValueError, KeyError, TypeError) as err:  # corrupt chunks, or a group where data belongs
+            raise ValueError(f"{path}: unreadable D4RL HDF5 ({_brief(err)}); {expected}") from err
+    if obs.ndim != 2:
+        raise ValueError(f"{path}: observations must be [T, >=30] (first 30 columns the state), got {obs.shape}")
+    ends = np.zeros(len(obs), bool)
+    for key, flag in flags.items():
+        if flag.shape != (len(obs),):
+            raise ValueError(f"{path}: {key} must be [T] = [{len(obs)}], got {flag.shape}")
+        ends |= flag.astype(bool)
+    try:
+        return _split_episodes(obs, actions, ends, str(path), generator="d4rl")
+    except ValueError as err:
+        msg = str(err)
+        raise ValueError(msg if msg.startswith(str(path)) else f"{path}: malformed play data: {msg}") from err
 
 
 def load_minari(dataset_id: str) -> PlayData:
