@@ -173,25 +173,56 @@ def _draw_style(rng: np.random.Generator) -> _Style:
 
 @dataclasses.dataclass(frozen=True)
 class SceneTuning:
-    """Primitive clearances that depend on the scene's contacts (`SCENE_TUNINGS`: "edited" all zero, "stock").
+    """Primitive settings that depend on the scene's contacts and meshes (`SCENE_TUNINGS`).
+
+    The defaults are the edited model's (`kitchen_model.build_model()`: pad-box fingers that touch only the
+    elements, no gripper-furniture contacts), with which every primitive behaves exactly as before this class
+    existed. The stock scene (`kitchen_model.load_stock_model()`, FrankaKitchen-v1 unedited) differs where it
+    matters to the primitives (measured in C MuJoCo, results/play_stock/README.md):
+      - the fingertips of the kettle push drag on the stove top (the edited gripper ignores furniture), so the
+        push runs `kettle_dz` higher; the kettle's spout, colliding there with the microwave's front, and a single
+        pad touching the kettle's back let it yaw by 0.5-0.9 rad, so the push steers on the kettle's measured yaw
+        (`kettle_steer`, `kettle_steer_max`) from a hand yawed `kettle_yaw`;
+      - each finger is a stack of capsules: the light-switch lever wedged into the seam between vertical closed
+        fingers, pried them open and slipped through, so the stock sweep keeps the initial roll (`light_roll`
+        0: capsule axes vertical, contact normals horizontal) `light_dz` higher;
+      - the knob grasp slips more, so the twist gets `knob_steps` steps instead of 24.
 
     Attributes:
       kettle_dz: extra height (m) of the kettle push.
-      light_dy, light_dz: shift (m) of the light-switch sweep's line.
+      kettle_yaw: hand yaw (rad) of the kettle push.
+      kettle_steer: closed-loop push (0: the edited model's straight push): the hand shifts in x by kettle_steer
+        times the kettle's yaw error (m/rad; negative: a kettle turned anticlockwise past its goal yaw is pushed
+        further left, which turns it back), clipped to +-kettle_steer_max (m).
+      light_roll: roll (rad) of the hand about its pointing axis in the light-switch sweep.
+      light_dz: extra height (m) of the light-switch sweep.
+      knob_steps: step budget of the knob twist.
     """
 
     kettle_dz: float = 0.0
-    light_dy: float = 0.0
-    light_dz: float = 0.0
-    light_v: float = 0.5
+    kettle_yaw: float = -0.15
+    kettle_steer: float = 0.0
+    kettle_steer_max: float = 0.05
     light_roll: float = -np.pi / 2
-    knob_dy: float = 0.0
-    knob_dz: float = 0.0
+    light_dz: float = 0.0
     knob_steps: int = 24
 
 
-SCENE_TUNINGS = {"edited": SceneTuning(), "stock": SceneTuning(kettle_dz=0.04, light_roll=0.0, light_dz=0.01,
-                                                        knob_steps=40)}
+SCENES = ("edited", "stock")
+SCENE_TUNINGS = {
+    "edited": SceneTuning(),
+    "stock": SceneTuning(kettle_dz=0.04, kettle_yaw=-0.2, kettle_steer=-0.6, light_roll=0.0, light_dz=0.01,
+                         knob_steps=40),
+}
+
+
+def scene_model(scene: str) -> mujoco.MjModel:
+    """The physics model of a scene: "edited" `kitchen_model.build_model()`, "stock" `load_stock_model()`."""
+    from rpl_jax import kitchen_model
+
+    if scene not in SCENES:
+        raise ValueError(f"scene must be one of {list(SCENES)}, got {scene!r}")
+    return kitchen_model.build_model() if scene == "edited" else kitchen_model.load_stock_model()
 
 
 class _Arm:
@@ -331,6 +362,12 @@ _Z = np.array([0.0, 0.0, 1.0])
 _TIP = 0.05
 
 
+def _yaw(quat: np.ndarray) -> float:
+    """Yaw (rad, about world z) of a (w, x, y, z) quaternion."""
+    w, x, y, z = quat
+    return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
 def _k(name: str) -> int:
     return G.ELEMENTS.index(name)
 
@@ -401,13 +438,25 @@ def kettle(arm: _Arm) -> None:
     o, dep = arm.style.offset[k], arm.style.depth[k]
     pos = arm.d.qpos[23:26].copy()
     goal = np.asarray(G.ELEMENT_GOALS["kettle"][:3])
-    r = _rot(_Z, -0.15 + 2.0 * o[1]) @ _rot(_X, -0.8) @ arm.r_home
+    r = _rot(_Z, arm.tune.kettle_yaw + 2.0 * o[1]) @ _rot(_X, -0.8) @ arm.r_home
     z = pos[2] + 0.04 + o[2] + arm.tune.kettle_dz
     back = np.array([pos[0] + o[0], pos[1] - 0.172, z])
     end = np.array([goal[0] + o[0], goal[1] - 0.152 + 0.01 * dep, z])
     arm.move(back + np.array([0.0, -0.06, 0.05]), r, _OPEN, steps=30, tol=0.03)
     arm.move(back, r, _OPEN, steps=14, tol=0.01)
-    arm.move(end, r, _OPEN, steps=25, tol=0.01, v_max=0.55)
+    t = arm.tune
+    if t.kettle_steer == 0.0:
+        arm.move(end, r, _OPEN, steps=25, tol=0.01, v_max=0.55)
+    else:
+        # Closed loop on the kettle's yaw: pushing left of its centre turns it clockwise, right of it anticlockwise.
+        psi_goal = _yaw(np.asarray(G.ELEMENT_GOALS["kettle"][3:]))
+        for _ in range(25):
+            shift = np.clip(t.kettle_steer * (_yaw(arm.d.qpos[26:30]) - psi_goal), -t.kettle_steer_max,
+                            t.kettle_steer_max)
+            target = end + shift * _X
+            arm.step(arm.action(target, r, _OPEN, 0.55))
+            if np.linalg.norm(arm.ee()[0] - target) < 0.01:
+                break
     p, r = arm.ee()
     arm.move(p + np.array([0.0, -0.08, 0.05]), r, _OPEN, steps=6, tol=0.03)
 
@@ -429,8 +478,7 @@ def _knob(arm: _Arm, body: str, qadr: int, name: str, target: float, depth: floa
     o, dep = arm.style.offset[k], arm.style.depth[k]
     axis = arm.d.xaxis[arm.m.body_jntadr[arm.m.body(body).id]].copy()
     c = arm.joint_anchor(body)
-    c[1] = depth + 0.5 * o[1] + arm.tune.knob_dy
-    c[2] = c[2] + arm.tune.knob_dz
+    c[1] = depth + 0.5 * o[1]
     r = arm.r_home
     # The style offsets move only the approach: the twist must turn the hand about the knob's own axis, or the pads
     # lever the bar sideways and one finger is forced open.
@@ -469,12 +517,12 @@ def light_switch(arm: _Arm) -> None:
     k = _k("light switch")
     o = arm.style.offset[k]
     s = arm.site_pos("light_site")
-    y, z = 0.565 + 0.5 * o[1] + arm.tune.light_dy, s[2] + 0.4 * o[2] + arm.tune.light_dz
+    y, z = 0.565 + 0.5 * o[1], s[2] + 0.4 * o[2] + arm.tune.light_dz
     r = _rot(arm.r_home[:, 2], arm.tune.light_roll) @ arm.r_home
     start = np.array([s[0] + 0.075, y, z])
     arm.move(start + np.array([0.01, -0.10, 0.0]), r, _CLOSED, steps=30, tol=0.03)
     arm.insert(start, _Y, r, _CLOSED, steps=14, tol=0.006)
-    arm.move(np.array([s[0] - 0.13, y, z]), r, _CLOSED, steps=14, tol=0.015, v_max=arm.tune.light_v)
+    arm.move(np.array([s[0] - 0.13, y, z]), r, _CLOSED, steps=14, tol=0.015, v_max=0.5)
     p, r = arm.ee()
     arm.move(p - 0.08 * _Y, r, _CLOSED, steps=6, tol=0.03)
 
@@ -681,20 +729,27 @@ def mjx_gated(replay, data, seed: int = 0):
 
 
 def generate_play_data(num: int, seed: int, model: mujoco.MjModel | None = None, max_tries: int = 3,
-                       max_steps: int = MAX_STEPS, log=None):
+                       max_steps: int = MAX_STEPS, log=None, scene: str = "edited"):
     """Scripted play spread evenly over the 23 sequences, kept only where the C MuJoCo replay gate passes.
 
     A demo that fails (the controller's own run or its replay) is retried with the next seed, up to max_tries
     attempts per slot; a slot without a passing attempt is dropped.
 
+    scene: "edited" (the default: the package's edited physics, `kitchen_model.build_model()`) or "stock"
+    (FrankaKitchen-v1's unedited model and physics, `kitchen_model.load_stock_model()`, ~10x slower to step):
+    picks the model where `model` is None, and the primitives' `SCENE_TUNINGS`. Demos made on the stock scene
+    replay open loop in FrankaKitchen-v1 itself; the edited scene's complete about half their elements there.
+
     Returns:
       (PlayData with [N <= num, max_steps] arrays, report dict: generated, kept, kept_fraction, per_sequence
       kept counts, seconds).
     """
-    from rpl_jax import kitchen_model
     from rpl_jax.play_data import make_play_data
 
-    model = kitchen_model.build_model() if model is None else model
+    if scene not in SCENES:
+        raise ValueError(f"scene must be one of {list(SCENES)}, got {scene!r}")
+    tuning = SCENE_TUNINGS[scene]
+    model = scene_model(scene) if model is None else model
     t0 = time.time()
     states, actions, seqs = [], [], []
     generated = 0
@@ -704,7 +759,7 @@ def generate_play_data(num: int, seed: int, model: mujoco.MjModel | None = None,
         for attempt in range(max_tries):
             demo_seed = (seed * 1_000_003 + i) * max_tries + attempt
             generated += 1
-            demo = run_sequence(model, seq, demo_seed, max_steps=max_steps)
+            demo = run_sequence(model, seq, demo_seed, max_steps=max_steps, tuning=tuning)
             if demo.success and replay_c(model, demo.actions, seq, seed=demo_seed + 7):
                 states.append(demo.states)
                 actions.append(demo.actions)
@@ -715,7 +770,8 @@ def generate_play_data(num: int, seed: int, model: mujoco.MjModel | None = None,
             log(f"{i + 1}/{num} slots, {len(states)} kept, {time.time() - t0:.1f}s")
     if not states:
         raise RuntimeError(f"no demo passed the gate in {generated} attempts")
-    data = make_play_data(states, actions, seqs, GENERATOR_VERSION, seed, horizon=max_steps)
-    report = {"generated": generated, "kept": len(states), "kept_fraction": len(states) / max(generated, 1),
+    generator = GENERATOR_VERSION if scene == "edited" else f"{GENERATOR_VERSION}+{scene}"
+    data = make_play_data(states, actions, seqs, generator, seed, horizon=max_steps)
+    report = {"scene": scene, "generated": generated, "kept": len(states), "kept_fraction": len(states) / max(generated, 1),
               "per_sequence": per_seq, "seconds": time.time() - t0}
     return data, report
