@@ -395,7 +395,7 @@ def main(config: RPLConfig) -> dict:
             return _run(config, run_dir, done)
     except KeyboardInterrupt as err:
         latest = common.checkpoint_meta(run_dir / "checkpoints")
-        common.interrupted_exit(err, common.interrupted_message(done["iteration"], latest and latest[0]))
+        common.interrupted_exit(err, common.interrupted_message(done["iteration"], latest[0] if latest else None))
 
 
 def last_train_metrics(run_dir: Path, iteration: int) -> dict:
