@@ -1,6 +1,7 @@
 """Generate scripted kitchen play data: `python -m experiments.make_play_data --num 400 --seed 0 --out PATH`.
 
-Demos are spread evenly over the 23 sequences and kept only when the C MuJoCo replay gate passes;
+Demos are spread evenly over the 23 sequences and kept only when the C MuJoCo replay gate passes; `--scene stock`
+makes them on FrankaKitchen-v1's unedited model and physics (gated there too) instead of the package's edited one;
 `--verify-mjx` adds the MJX replay gate (cheap on a GPU, slow on a CPU): only demos that also complete in
 KitchenEnv are kept, with the states KitchenEnv observed. `--from-data PATH` gates an existing file instead of
 generating (e.g. C-gated data made on a CPU, then gated on the GPU). Prints the kept fraction, per-sequence counts
@@ -35,6 +36,9 @@ class Config:
       physics: "c" runs the controller on C MuJoCo (gated by an open-loop C replay); "mjx" runs it closed loop on
         KitchenEnv worlds in lockstep (`rpl_jax.scripted_mjx`; meant for a GPU), keeping demos that complete in
         MJX. With --verify-mjx either is then replayed open loop in KitchenEnv with fresh observation noise.
+      scene: with physics "c", the model the controller and the C gate run on: "edited" (the package's edited
+        physics, 0.008 s x 10) or "stock" (FrankaKitchen-v1's unedited model, 0.002 s x 40, NEWTON 100/50, every
+        collision; ~10x slower), whose demos replay in FrankaKitchen-v1 itself (results/play_stock).
     """
 
     num: int = 400
@@ -44,6 +48,7 @@ class Config:
     verify_mjx: bool = False
     from_data: str | None = None
     physics: str = "c"
+    scene: str = "edited"
 
 
 PHYSICS = ("c", "mjx")
@@ -69,9 +74,10 @@ def gate_in_mjx(env, data: play_data.PlayData, seed: int, report: dict) -> tuple
 
 
 def generate(num: int, seed: int, physics: str = "c", verify_mjx: bool = False, max_tries: int = 3,
-             log=None) -> tuple[play_data.PlayData, dict]:
-    """Scripted play made in C MuJoCo ("c") or closed loop in KitchenEnv ("mjx"), then optionally gated in
-    KitchenEnv (`gate_in_mjx`). Returns (data, report); one KitchenEnv serves generation and gate."""
+             log=None, scene: str = "edited") -> tuple[play_data.PlayData, dict]:
+    """Scripted play made in C MuJoCo ("c", on the `scene` model) or closed loop in KitchenEnv ("mjx"), then
+    optionally gated in KitchenEnv (`gate_in_mjx`). Returns (data, report); one KitchenEnv serves generation and
+    gate."""
     env = _kitchen_env() if physics == "mjx" or verify_mjx else None
     if physics == "mjx":
         from rpl_jax import scripted_mjx
@@ -79,7 +85,7 @@ def generate(num: int, seed: int, physics: str = "c", verify_mjx: bool = False, 
         fns = scripted_mjx.BatchFns(*map(jax.jit, scripted_mjx.batch_fns(env)))
         data, report = scripted_mjx.generate_play_data_mjx(env, fns, num, seed, max_tries=max_tries, log=log or print)
     else:
-        data, report = scripted.generate_play_data(num, seed, max_tries=max_tries, log=log)
+        data, report = scripted.generate_play_data(num, seed, max_tries=max_tries, log=log, scene=scene)
     if verify_mjx:
         data, report = gate_in_mjx(env, data, seed, report)
     return data, report
@@ -88,6 +94,10 @@ def generate(num: int, seed: int, physics: str = "c", verify_mjx: bool = False, 
 def main(cfg: Config) -> dict:
     if cfg.physics not in PHYSICS:
         raise SystemExit(f"--physics must be one of {list(PHYSICS)}, got {cfg.physics!r}")
+    if cfg.scene not in scripted.SCENES:
+        raise SystemExit(f"--scene must be one of {list(scripted.SCENES)}, got {cfg.scene!r}")
+    if cfg.scene != "edited" and (cfg.physics != "c" or cfg.from_data is not None):
+        raise SystemExit("--scene applies to C MuJoCo generation only (--physics c, no --from-data)")
     # Check where the file goes before minutes of generation, not after.
     out = Path(cfg.out)
     if out.is_dir():
@@ -103,11 +113,12 @@ def main(cfg: Config) -> dict:
         if cfg.verify_mjx:
             data, report = gate_in_mjx(_kitchen_env(), data, cfg.seed, report)
     else:
-        data, report = generate(cfg.num, cfg.seed, cfg.physics, cfg.verify_mjx, cfg.max_tries, log=print)
+        data, report = generate(cfg.num, cfg.seed, cfg.physics, cfg.verify_mjx, cfg.max_tries, log=print,
+                                scene=cfg.scene)
     play_data.save_play_data(cfg.out, data)
     print(json.dumps(report, indent=1))
     line = (f"kept {report['kept']}/{report['generated']} ({100 * report['kept_fraction']:.1f} %) in the "
-            f"{'MJX closed-loop run' if cfg.physics == 'mjx' else 'C gate'}, "
+            f"{'MJX closed-loop run' if cfg.physics == 'mjx' else f'C gate ({cfg.scene} scene)'}, "
             f"{report['seconds']:.1f}s")
     if cfg.verify_mjx:
         line += (f"; {report['mjx_kept']}/{report['kept']} ({100 * report['mjx_kept_fraction']:.1f} %) in the MJX "
