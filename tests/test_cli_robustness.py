@@ -191,6 +191,19 @@ def test_bad_dataset_is_one_line_before_anything_is_created(name, work, tmp_path
     assert not run_dir.exists() and not cache.exists()
 
 
+def test_bad_dataset_in_imitation_is_one_line(tmp_path, monkeypatch, capsys):
+    # experiments.imitation reads --data.dataset through the same check.
+    from experiments import imitation
+
+    bad = tmp_path / "x.npz"
+    bad.write_bytes(np.random.default_rng(2).bytes(100))
+    monkeypatch.setattr(imitation, "main", lambda config: pytest.fail("reached main"))
+    with pytest.raises(SystemExit) as err:
+        imitation.cli([f"--data.dataset={bad}", f"--run-dir={tmp_path / 'runs'}", f"--out-dir={tmp_path / 'out'}"])
+    one_error_line(err, capsys, "--data.dataset", str(bad), "not a zip archive", "expected")
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "out").exists()
+
+
 def test_bad_dataset_subprocess_exit_status_and_nothing_created(tmp_path):
     # The report as typed: 100 random bytes named x.npz gave a 38-line traceback and an empty run directory.
     bad = tmp_path / "x.npz"
