@@ -500,7 +500,8 @@ def make_evaluator(env: Any, num_rollouts: int, num_steps: int, high_period: int
             ro = rollout.hierarchical_rollout(env, params, key, tiled, num_steps, high_period, deterministic=True)
         else:
             ro = rollout.flat_rollout(env, params, key, tiled, num_steps, deterministic=True)
-        metrics = rollout.score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, k, num_rollouts)
+        metrics = rollout.score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, k, num_rollouts,
+                                       ro.solver_limit)
         return metrics, ro.states[:, 0]
 
     return jax.jit(evaluate)

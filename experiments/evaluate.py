@@ -110,7 +110,7 @@ def _replay_evaluator(env, num_rollouts: int, num_steps: int):
     def run(actions, key, goals):
         tiled = jax.tree.map(lambda x: jnp.repeat(x, num_rollouts, axis=0), goals)
         ro = BL.replay_rollout(env, actions, key, tiled, num_steps)
-        return score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, 1, num_rollouts)
+        return score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, 1, num_rollouts, ro.solver_limit)
 
     return jax.jit(run)
 

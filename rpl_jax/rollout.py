@@ -48,6 +48,8 @@ class Rollout:
       initial_completion: [B] metrics["step_completion"] at reset (for progress rewards).
       log_probs: [T, B] log pi_l(a_t | s_t, subgoal_t) under the acting policy.
       high_log_probs: [T, B] log pi_h(subgoal_t | s_t, goal) at high steps, 0 elsewhere.
+      solver_limit: [T, B] env metrics["solver_limit"] after each action (the kitchen on MJX's Warp engine: 1
+        where the physics solver stopped at its iteration limit), or None where the env does not report it.
     """
 
     states: jax.Array
@@ -64,6 +66,7 @@ class Rollout:
     initial_completion: jax.Array
     log_probs: jax.Array
     high_log_probs: jax.Array
+    solver_limit: jax.Array | None = None
 
 
 # act(key, state [S], goal [G], t [], subgoal [G]) -> (action [A], subgoal [G], log_prob [], high_log_prob [])
@@ -149,6 +152,7 @@ def _to_rollout(out: dict, final_state: jax.Array, goal: Goal, init_completion: 
         initial_completion=init_completion,
         log_probs=out["log_probs"],
         high_log_probs=out["high_log_probs"],
+        solver_limit=out["solver_limit"],
     )
 
 
@@ -260,16 +264,15 @@ def evaluate(
             raise ValueError("hierarchical=False needs the flat policy's PolicyParams")
         act = _flat_act(params, deterministic)
     out, _, _ = _scan(env, act, key, tiled, num_steps, record=False)
-    metrics = score_worlds(out["success"], _valid_mask(out["dones"]), out["step_completion"], out["invalid"], k,
-                           num_rollouts)
-    metrics["eval/solver_limit"] = jnp.mean(out["solver_limit"])
-    return metrics
+    return score_worlds(out["success"], _valid_mask(out["dones"]), out["step_completion"], out["invalid"], k,
+                        num_rollouts, out["solver_limit"])
 
 
 def score_worlds(success: jax.Array, valid: jax.Array, step_completion: jax.Array, invalid: jax.Array,
-                 num_goals: int, num_rollouts: int) -> dict[str, jax.Array]:
+                 num_goals: int, num_rollouts: int, solver_limit: jax.Array | None = None) -> dict[str, jax.Array]:
     """`evaluate`'s metrics from per-step [T, K R] success, valid mask, step completion and invalid flags
-    (world i evaluates goal i // R): per goal [K] and over all worlds (scalars); see `evaluate`."""
+    (world i evaluates goal i // R), and optionally the [T, K R] solver-limit flags: per goal [K] and over all
+    worlds (scalars); see `evaluate`."""
     per_world = {
         "success": success[-1],
         # After a done the kitchen's metrics are those of a frozen or timed-out world: do not count them.
@@ -283,4 +286,6 @@ def score_worlds(success: jax.Array, valid: jax.Array, step_completion: jax.Arra
     for name, v in per_world.items():
         metrics[f"eval/mean_{name}"] = jnp.mean(v)
     metrics["eval/std_step_completion"] = jnp.std(per_world["step_completion"])
+    metrics["eval/solver_limit"] = (jnp.zeros((), jnp.float32) if solver_limit is None
+                                    else jnp.mean(solver_limit).astype(jnp.float32))
     return metrics

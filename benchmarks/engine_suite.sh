@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# The engines side by side on one GPU machine where the package is installed (the `warp` extra included):
+#   OUT=results/engines bash benchmarks/engine_suite.sh env      # env throughput: C MuJoCo, Warp, JAX engine
+#   OUT=results/engines bash benchmarks/engine_suite.sh train    # training throughput on Warp
+#   OUT=results/engines bash benchmarks/engine_suite.sh stock    # the stock FrankaKitchen-v1 scene on Warp
+# Each part writes its JSON and log under $OUT and fits one 10-minute call (the first Warp call also builds
+# MuJoCo Warp's kernels: ~1 min for the edited model, ~5 min for the stock scene; cached in ~/.cache/warp).
+set -u -o pipefail
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee -a "$OUT/gpu.txt"
+quiet() { grep -v -E '^Module |^Warp |^   ' ; }  # Warp's kernel-cache lines
+D=default_0.008x10_newton4/8_condim3
+case "${1:-env}" in
+  env)
+    timeout ${T_WARP:-330} python -m benchmarks.env_throughput --engines warp \
+      --variants $D,0.008x10_newton8/16_condim3,0.002x40_newton4/8_condim3 --batches 1,100,1700,8192,32768 \
+      --variant-batches 1700 --steps 280 --variant-steps 56 --big-steps 56 --check \
+      --check-variants $D,0.008x10_newton8/16_condim3 --out "$OUT/env_warp.json" 2>&1 | quiet | tee "$OUT/env_warp.log"
+    timeout ${T_JAX:-230} python -m benchmarks.env_throughput --engines jax --no-c --variants $D --batches 100,1700,8192 \
+      --steps 28 --big-steps 28 --jobs 3 --out "$OUT/env_jax.json" 2>&1 | quiet | tee "$OUT/env_jax.log" ;;
+  train)
+    timeout ${T_TRAIN:-560} python -m benchmarks.train_throughput --engine warp --variants npg,dapg --skip ril \
+      --out "$OUT/train_warp.json" 2>&1 | quiet | tee "$OUT/train_warp.log" ;;
+  stock)
+    timeout ${T_STOCK:-560} python -m benchmarks.env_throughput --engines warp --no-c \
+      --variants stock_0.002x40_newton100/50,stock_0.008x10_newton8/16 --variant-batches 100,1700,8192 \
+      --variant-steps 28 --check --check-variants stock_0.002x40_newton100/50 \
+      --out "$OUT/env_stock.json" 2>&1 | quiet | tee "$OUT/env_stock.log" ;;
+  *) echo "usage: engine_suite.sh env|train|stock" >&2; exit 2 ;;
+esac
