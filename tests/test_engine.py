@@ -88,11 +88,9 @@ def test_overflow_marks_world_invalid_and_frozen(jax_env):
     an iteration-limit bit is only counted."""
     env = jax_env
     flags = {"bits": 0}
-    real = env.physics
 
-    def physics(data, ctrl):
-        new, _ = real(data, ctrl)
-        return new, jnp.asarray(flags["bits"], jnp.int32)
+    def physics(data, ctrl):  # moves the arm a little; no contact solve to compile
+        return data.replace(qpos=data.qpos.at[:9].add(0.01), ctrl=ctrl), jnp.asarray(flags["bits"], jnp.int32)
 
     env2 = KitchenEnv.__new__(KitchenEnv)
     env2.__dict__.update(env.__dict__)
