@@ -59,6 +59,12 @@ missed late in a chain after two knob twists, and a kettle push that lets the ke
 Unstructured: each demo draws a `_Style` from its own seed (speed, approach offsets, pauses, a detour waypoint
 between elements, push depths and action noise), so demos of the same sequence differ.
 
+Stock scene (`generate_play_data(scene="stock")`, `make_play_data --scene stock`): the same controller on
+FrankaKitchen-v1's unedited model and physics (`kitchen_model.load_stock_model()`: 0.002 s x 40, NEWTON 100/50,
+every collision, capsule-stack fingers), with the primitive settings of `SCENE_TUNINGS["stock"]` (`SceneTuning`
+says what differs and why), gated by `replay_c` on the stock model. Demos made on the edited model complete only
+~40 % of their elements replayed in FrankaKitchen-v1; stock-made demos all of them (results/play_stock/README.md).
+
 The quality gates: `replay_c` replays recorded actions open-loop in C MuJoCo (fresh observation noise) and
 `verify_in_mjx` replays them in `KitchenEnv` (MJX), vmapped over demos in one jitted `lax.scan`; a demo is kept
 when its four elements complete in order and stay completed.
@@ -432,7 +438,8 @@ def kettle(arm: _Arm) -> None:
 
     The two open pads touch the back face 11 cm apart, a pusher that holds the kettle's yaw (a single contact
     point, closed fingers, let it yaw by +-0.4 rad from seed to seed); the pitch keeps the arm inside its joint
-    limits low and far out, where the initial orientation runs joint 7 into its limit.
+    limits low and far out, where the initial orientation runs joint 7 into its limit. On the stock scene
+    (`SceneTuning`) the push runs higher (fingertips off the stove top) and steers on the kettle's yaw.
     """
     k = _k("kettle")
     o, dep = arm.style.offset[k], arm.style.depth[k]
@@ -512,7 +519,9 @@ def light_switch(arm: _Arm) -> None:
     The pads must straddle the lever's axis height: pressing the capsule below or above its equator tilts the
     contact normal and the pads slide under or over the lever instead of turning it. Vertical fingers make the pads
     7 cm tall (4 cm with the initial roll), which keeps the sweep working for a hand arriving off by a few cm; the
-    fingertips stop short of the knob bars' front face (y 0.622), so turned knobs are never touched.
+    fingertips stop short of the knob bars' front face (y 0.622), so turned knobs are never touched. On the stock
+    scene the hand keeps its initial roll instead (`SceneTuning.light_roll`: the lever wedged between the vertical
+    capsule-stack fingers).
     """
     k = _k("light switch")
     o = arm.style.offset[k]
