@@ -36,7 +36,6 @@ import mujoco
 import numpy as np
 
 from rpl_jax import goals as G
-from rpl_jax.env_mjx import QVEL_LIMIT
 from rpl_jax.kitchen_c import CKitchen
 from rpl_jax.networks import HierarchicalParams, PolicyParams, policy_apply
 from rpl_jax.rollout import Rollout, _hierarchical_act, _valid_mask, score_worlds
@@ -133,8 +132,8 @@ class CWorlds:
             w.rng = np.random.default_rng(int(seed))
             qpos = None
             if self.reset_noise > 0:  # as KitchenEnv.reset; the default start draws nothing
-                qpos = np.array(G.INIT_QPOS, np.float64)
-                qpos[:7] += self.reset_noise * w.rng.uniform(-1.0, 1.0, 7)
+                qpos = w.rules.start_qpos(np.array(G.INIT_QPOS, np.float64), self.reset_noise,
+                                          w.rng.uniform(-1.0, 1.0, 7))
             w.reset(qpos)
         self.ok[:] = True
         self.states = np.stack([w.observe() for w in self.worlds]).astype(np.float32)
@@ -150,8 +149,7 @@ class CWorlds:
             self.states[i] = w.step(actions[i])
             # C MuJoCo zeroes a bad control and resets the data on a bad acceleration (with a warning) rather than
             # propagate NaN; KitchenEnv marks such a world invalid, so the count of those warnings is checked too.
-            if (_bad_value_warnings(w.data) > warned or not np.isfinite(w.data.qpos).all()
-                    or np.abs(w.data.qvel).max() >= QVEL_LIMIT):
+            if _bad_value_warnings(w.data) > warned or not w.rules.physics_ok(w.data.qpos, w.data.qvel):
                 self.ok[i] = False
                 w.data.qpos[:], w.data.qvel[:], self.states[i] = qpos, qvel, obs
 

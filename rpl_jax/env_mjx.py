@@ -34,12 +34,11 @@ from flax import struct
 from rpl_jax import engine as E
 from rpl_jax import goals as G
 from rpl_jax import kitchen_model
+from rpl_jax.kitchen_rules import Rules
 
 mjx = E.import_mjx()
 
 REWARDS = ("sparse", "euclidean", "elementwise")
-CONTROL_DT = 0.08
-QVEL_LIMIT = 1e3  # rad/s or m/s; nothing in the kitchen moves near this unless the solver has diverged
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,14 +145,7 @@ class KitchenEnv:
             self.mjx_model = mjx.put_model(self.mj_model)
             self.naconmax = self.njmax = None
         self.n_substeps = model_cfg.substeps
-        pos_bound, vel_bound = kitchen_model.robot_bounds()
-        self._pos_lo, self._pos_hi = jnp.asarray(pos_bound[:, 0], jnp.float32), jnp.asarray(pos_bound[:, 1], jnp.float32)
-        self._vel_lo, self._vel_hi = jnp.asarray(vel_bound[:, 0], jnp.float32), jnp.asarray(vel_bound[:, 1], jnp.float32)
-        amp = kitchen_model.robot_pos_noise_amp()
-        self._robot_noise = jnp.asarray(config.robot_noise_ratio * amp[:9], jnp.float32)
-        # The reference indexes the object amplitudes one entry early (robot_pos_noise_amp[8:]); kept for parity.
-        obj_amp = kitchen_model.pos_noise_amp_all()[8:8 + self.mj_model.nq - 9]
-        self._object_noise = jnp.asarray(config.object_noise_ratio * obj_amp, jnp.float32)
+        self.rules = Rules(jnp, self.mj_model.nq, config.robot_noise_ratio, config.object_noise_ratio)
         self.default_goal = G.make_goal(config.goal)
         self._init_qpos = jnp.asarray(G.INIT_QPOS, jnp.float32)
 
@@ -181,10 +173,9 @@ class KitchenEnv:
     def _observe(self, rng: jax.Array, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Noisy 30-D observation of qpos (reference: uniform noise, robot and objects separately)."""
         k_robot, k_obj = jax.random.split(rng)
-        robot = qpos[:9] + self._robot_noise * jax.random.uniform(k_robot, (9,), minval=-1.0, maxval=1.0)
-        objects = qpos[9:] + self._object_noise * jax.random.uniform(
-            k_obj, qpos[9:].shape, minval=-1.0, maxval=1.0)
-        return jnp.concatenate([robot, objects]), robot
+        u_robot = jax.random.uniform(k_robot, (9,), minval=-1.0, maxval=1.0)
+        u_objects = jax.random.uniform(k_obj, qpos[9:].shape, minval=-1.0, maxval=1.0)
+        return self.rules.observe(qpos, u_robot, u_objects)
 
     def reset(self, rng: jax.Array, goal: G.Goal | None = None) -> State:
         """Reference initial state (qvel 0), the arm perturbed by `reset_noise` if set. `goal` defaults to the
@@ -194,8 +185,8 @@ class KitchenEnv:
         qpos = self._init_qpos
         if self.config.reset_noise > 0:  # static: the default start draws nothing, so its key stream is unchanged
             rng, k_reset = jax.random.split(rng)
-            qpos = qpos.at[:7].add(self.config.reset_noise * jax.random.uniform(k_reset, (7,), minval=-1.0,
-                                                                              maxval=1.0))
+            u_arm = jax.random.uniform(k_reset, (7,), minval=-1.0, maxval=1.0)
+            qpos = self.rules.start_qpos(qpos, self.config.reset_noise, u_arm)
         data = data.replace(qpos=qpos, qvel=jnp.zeros_like(data.qvel), ctrl=qpos[:9])
         data = mjx.forward(self.mjx_model, data)
         rng, k_obs = jax.random.split(rng)
@@ -214,10 +205,8 @@ class KitchenEnv:
                      done=jnp.zeros((), jnp.float32), metrics=metrics, info=info)
 
     def control(self, last_robot_qpos: jax.Array, action: jax.Array) -> jax.Array:
-        """[9] observed robot qpos, [9] action -> [9] position-actuator targets (the reference's mapping)."""
-        action = jnp.clip(action, -1.0, 1.0)
-        velocity = jnp.clip(2.0 * action, self._vel_lo, self._vel_hi)
-        return jnp.clip(last_robot_qpos + velocity * CONTROL_DT, self._pos_lo, self._pos_hi)
+        """[9] observed robot qpos, [9] action -> [9] position-actuator targets (`kitchen_rules.Rules.control`)."""
+        return self.rules.control(last_robot_qpos, action)
 
     def physics(self, data: mjx.Data, ctrl: jax.Array) -> tuple[mjx.Data, jax.Array]:
         """Run the substeps of one control period with the actuator targets held.
@@ -236,8 +225,7 @@ class KitchenEnv:
         ctrl = self.control(state.info["last_robot_qpos"], action.astype(jnp.float32))
         new_data, flags = self.physics(state.data, ctrl)
         overflow = (flags & E.CAPACITY_BITS) != 0
-        ok = jnp.isfinite(new_data.qpos).all() & jnp.isfinite(new_data.qvel).all()
-        ok = ok & (jnp.abs(new_data.qvel).max() < QVEL_LIMIT) & ~overflow
+        ok = self.rules.physics_ok(new_data.qpos, new_data.qvel) & ~overflow
         # A diverged (or, on Warp, overflowed) world keeps its last good data so that later steps and batch
         # statistics stay finite. Data.where merges only the per-world fields (Warp's contact pool is shared).
         data = new_data.where(~ok, state.data)

@@ -16,8 +16,8 @@ import numpy as np
 
 from rpl_jax import goals as G
 from rpl_jax import kitchen_model
+from rpl_jax.kitchen_rules import CONTROL_DT, Rules
 
-CONTROL_DT = 0.08
 
 
 class CKitchen:
@@ -34,11 +34,7 @@ class CKitchen:
         self.model = model
         self.data = mujoco.MjData(model)
         self.n_substeps = int(round(CONTROL_DT / model.opt.timestep))
-        pos_bound, vel_bound = kitchen_model.robot_bounds()
-        self.pos_bound, self.vel_bound = pos_bound, vel_bound
-        amp = kitchen_model.pos_noise_amp_all()
-        self.robot_noise = robot_noise_ratio * amp[:9]
-        self.object_noise = object_noise_ratio * amp[8:8 + model.nq - 9]
+        self.rules = Rules(np, model.nq, robot_noise_ratio, object_noise_ratio)
         self.rng = np.random.default_rng(seed)
         self.reset()
 
@@ -50,14 +46,13 @@ class CKitchen:
         return self.observe()
 
     def observe(self) -> np.ndarray:
-        robot = self.data.qpos[:9] + self.robot_noise * self.rng.uniform(-1, 1, 9)
-        objects = self.data.qpos[9:] + self.object_noise * self.rng.uniform(-1, 1, self.model.nq - 9)
-        self.last_robot_qpos = robot
-        return np.concatenate([robot, objects])
+        u_robot = self.rng.uniform(-1, 1, 9)
+        u_objects = self.rng.uniform(-1, 1, self.model.nq - 9)
+        obs, self.last_robot_qpos = self.rules.observe(self.data.qpos, u_robot, u_objects)
+        return obs
 
     def control(self, action: np.ndarray) -> np.ndarray:
-        velocity = np.clip(2.0 * np.clip(action, -1.0, 1.0), self.vel_bound[:, 0], self.vel_bound[:, 1])
-        return np.clip(self.last_robot_qpos + velocity * CONTROL_DT, self.pos_bound[:, 0], self.pos_bound[:, 1])
+        return self.rules.control(self.last_robot_qpos, action)
 
     def step(self, action: np.ndarray) -> np.ndarray:
         self.data.ctrl[:] = self.control(action)
