@@ -957,6 +957,9 @@ def run_cli(main_fn, config_cls, validate_fn=None, args: list[str] | None = None
             config = parse()
         if validate_fn is not None:
             validate_fn(config)
+        from rpl_jax.engine import check_engines
+
+        check_engines(config)  # an engine that cannot run here, before anything compiles
     except SystemExit as err:
         if err.code in (0, None):
             raise

@@ -102,6 +102,30 @@ def resolve_engine(engine: str, backend: str | None = None) -> str:
     return "warp"
 
 
+def resolve_model_engine(model_config) -> str:
+    """The engine of a `KitchenModelConfig` ("jax" or "warp"), checked against its scene: one-line ValueErrors as
+    `resolve_engine`'s, and for the stock scene on the JAX engine (which rejects its meshes)."""
+    engine = resolve_engine(model_config.engine)
+    if model_config.scene == "stock" and engine == "jax":
+        raise ValueError("scene='stock' needs engine='warp' (MJX's JAX engine rejects the stock scene's meshes); "
+                         "use scene='edited' or engine='warp' on a GPU")
+    return engine
+
+
+def check_engines(config) -> None:
+    """Resolve every `KitchenModelConfig` inside a (nested) dataclass config, so that a CLI rejects an engine that
+    cannot run here before anything compiles."""
+    import dataclasses
+
+    from rpl_jax.kitchen_model import KitchenModelConfig
+
+    if isinstance(config, KitchenModelConfig):
+        resolve_model_engine(config)
+    elif dataclasses.is_dataclass(config) and not isinstance(config, type):
+        for f in dataclasses.fields(config):
+            check_engines(getattr(config, f.name))
+
+
 def quiet_warp_model(mx):
     """An `mjx.Model` of the Warp engine with MuJoCo Warp's console overflow warnings off (`opt.warn_overflow = 0`;
     fixed at trace time). The conditions are still flagged in each world's overflow bitmask, which the env reads."""

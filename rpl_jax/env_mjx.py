@@ -129,10 +129,7 @@ class KitchenEnv:
     def __init__(self, config: KitchenConfig = KitchenConfig()):
         self.config = config
         model_cfg = config.model
-        self.engine = E.resolve_engine(model_cfg.engine)
-        if model_cfg.scene == "stock" and self.engine == "jax":
-            raise ValueError("scene='stock' needs engine='warp' (MJX's JAX engine rejects the stock scene's meshes); "
-                             "use scene='edited' or engine='warp' on a GPU")
+        self.engine = E.resolve_model_engine(model_cfg)
         self.mj_model = kitchen_model.build_model(model_cfg)
         if self.engine == "warp":
             self.mjx_model = E.quiet_warp_model(mjx.put_model(self.mj_model, impl="warp"))

@@ -234,6 +234,9 @@ _VALID_ELEMENTS = ("microwave", "kettle", "light switch", "slide cabinet")
     (["--ril.lr-schedule=bogus"], ("lr_schedule", "cosine", "constant")),
     (["--physics=gpu"], ("--physics", "auto", "mjx", "c")),
     (["--physics-threads=-1"], ("--physics-threads", ">= 0")),
+    (["--env.model.engine=cuda"], ("engine", "auto", "jax", "warp")),
+    (["--env.model.engine=warp"], ("engine='warp'", "engine='jax'")),  # no GPU here (or no warp-lang)
+    (["--env.model.scene=stock", "--env.model.engine=jax"], ("scene='stock' needs engine='warp'",)),
 ])
 def test_rpl_bad_input_fails_fast_in_one_line(args, expected, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(rpl, "main", lambda config: pytest.fail(f"{args} reached main"))
