@@ -71,11 +71,14 @@ def test_capacity_message_names_the_setting():
 
 
 def test_mjx_import_prints_nothing():
-    """Importing the env must not print mujoco.mjx's "Failed to import warp" lines (nor anything else)."""
-    out = subprocess.run([sys.executable, "-c", "import rpl_jax.env_mjx"], capture_output=True, text=True,
+    """Importing the env must not print mujoco.mjx's "Failed to import warp" lines (nor anything else), here with
+    warp made unimportable; the Warp engine then reports itself as not installed."""
+    code = ("import sys; sys.modules['warp'] = None\n"
+            "import rpl_jax.env_mjx\nfrom rpl_jax import engine\nprint('warp', engine.warp_installed())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env={**os.environ, "JAX_PLATFORMS": "cpu"}, check=True, timeout=300)
     assert "Failed to import" not in out.stdout + out.stderr
-    assert out.stdout == ""
+    assert out.stdout == "warp False\n"
 
 
 @pytest.fixture(scope="module")
