@@ -1,6 +1,10 @@
-"""Parity of the edited kitchen with FrankaKitchen-v1 (C MuJoCo on the same MjModel as KitchenEnv; noise 0).
+"""Parity of the kitchen models with FrankaKitchen-v1 (C MuJoCo on the same MjModel as KitchenEnv; noise 0).
 
-    python -m benchmarks.parity
+    python -m benchmarks.parity [--demos 16]
+
+Settings span model (the edited scene, the stock scene) x timestep (0.008, 0.004, 0.002) x solver iterations.
+`--demos N` also replays N scripted play demos (made on the edited model, `scripted.generate_play_data`) open loop
+under each setting and reports the fraction of their elements done at the end (observation noise as the env's).
 
 Feeds the same action sequences (smooth random actions of several seeds, and closed-loop scripted pushes into the
 microwave handle, the slide door and the kettle, recorded on the stock model) to FrankaKitchen-v1 and to our model
@@ -27,13 +31,43 @@ SETTINGS = {
     "0.008x10, newton 4/8, stock condim": kitchen_model.KitchenModelConfig(max_condim=None),
     "default, elliptic cone": kitchen_model.KitchenModelConfig(cone="elliptic"),
     "0.008x10, newton 3/6": kitchen_model.KitchenModelConfig(iterations=3, ls_iterations=6),
+    "0.008x10, newton 8/16": kitchen_model.KitchenModelConfig(iterations=8, ls_iterations=16),
+    "0.002x40, newton 4/8": kitchen_model.KitchenModelConfig(timestep=0.002),
+    "stock scene, reference physics": kitchen_model.KitchenModelConfig(scene="stock", timestep=0.002, iterations=100,
+                                                                       ls_iterations=50),
+    "stock scene, 0.004x20, newton 100/50": kitchen_model.KitchenModelConfig(scene="stock", timestep=0.004,
+                                                                             iterations=100, ls_iterations=50),
+    "stock scene, 0.008x10, newton 100/50": kitchen_model.KitchenModelConfig(scene="stock", iterations=100,
+                                                                             ls_iterations=50),
+    "stock scene, 0.008x10, newton 8/16": kitchen_model.KitchenModelConfig(scene="stock", iterations=8,
+                                                                           ls_iterations=16),
+    "stock scene, 0.004x20, newton 8/16": kitchen_model.KitchenModelConfig(scene="stock", timestep=0.004,
+                                                                           iterations=8, ls_iterations=16),
 }
+
+
+def demo_elements(model, data) -> float:
+    """Fraction of the demos' goal elements done at the end of an open-loop replay of their actions in `model`."""
+    from rpl_jax import goals as G
+    from rpl_jax import scripted
+
+    done_n = total = 0
+    for i in range(data.num):
+        n = int(data.lengths[i])
+        sim = kitchen_c.CKitchen(model, robot_noise_ratio=0.01, object_noise_ratio=0.0005, seed=i)
+        done = scripted.element_done(sim.rollout(np.asarray(data.actions[i, :n])))
+        for e in data.sequences[i]:
+            done_n += int(done[-1, G.ELEMENTS.index(e)])
+            total += 1
+    return done_n / max(total, 1)
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--settings", default=";".join(SETTINGS), help="semicolon-separated labels of SETTINGS")
-    labels = p.parse_args().settings.split(";")
+    p.add_argument("--demos", type=int, default=0, help="also replay this many scripted demos under each setting")
+    args = p.parse_args()
+    labels = args.settings.split(";")
     bad = [x for x in labels if x not in SETTINGS]
     if bad:
         raise SystemExit(f"unknown setting(s) {bad}; valid: {list(SETTINGS)}")
@@ -51,7 +85,13 @@ def main():
             q = kitchen_c.CKitchen(model).rollout(actions)
             err = np.abs(q - refs[name])
             cells.append(f"{err[:, :9].max():.3f} / {err[:, 9:].max():.3f}")
-        print(f"| {name} | " + " | ".join(cells) + " |")
+        print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
+    if args.demos > 0:
+        from rpl_jax import scripted
+
+        data, _ = scripted.generate_play_data(args.demos, 0, max_tries=3)
+        cells = [f"{demo_elements(model, data):.3f}" for model in models.values()]
+        print(f"| {data.num} scripted demos: elements done, open loop | " + " | ".join(cells) + " |", flush=True)
 
 
 if __name__ == "__main__":
