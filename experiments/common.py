@@ -522,18 +522,21 @@ def resolve_play_physics(physics: str) -> str:
     return physics
 
 
-def play_data_cache_path(num: int, seed: int, cache_dir: str | Path = DEFAULT_CACHE, physics: str = "c") -> Path:
+def play_data_cache_path(num: int, seed: int, cache_dir: str | Path = DEFAULT_CACHE, physics: str = "c",
+                         scene: str = "edited") -> Path:
     from rpl_jax import scripted
 
-    tag = "" if physics == "c" else f"-{physics}"
+    tag = ("" if physics == "c" else f"-{physics}") + ("" if scene == "edited" else f"-{scene}")
     return Path(cache_dir) / "play_data" / f"{scripted.GENERATOR_VERSION}{tag}-seed{seed}-num{num}.npz"
 
 
 def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
-                               cache_dir: str | Path = DEFAULT_CACHE, log=print, physics: str = "c"):
+                               cache_dir: str | Path = DEFAULT_CACHE, log=print, physics: str = "c",
+                               scene: str = "edited"):
     """The play data of a run: `dataset` if given (.npz of rpl_jax.play_data, or a D4RL .hdf5), else
-    scripted play generated once into the cache (keyed by generator version, physics, seed and num) and reused.
-    `physics` ("c", "mjx" or "auto", see `resolve_play_physics`) says where generated play is made.
+    scripted play generated once into the cache (keyed by generator version, physics, scene, seed and num) and
+    reused. `physics` ("c", "mjx" or "auto", see `resolve_play_physics`) says where generated play is made, `scene`
+    on which model ("stock": FrankaKitchen-v1's own, always in C MuJoCo).
 
     Returns:
       (PlayData, source: the path it was read from).
@@ -542,14 +545,14 @@ def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
 
     if dataset:
         return read_dataset(dataset), str(dataset)
-    physics = resolve_play_physics(physics)
-    path = play_data_cache_path(num, seed, cache_dir, physics)
+    physics = "c" if scene == "stock" else resolve_play_physics(physics)
+    path = play_data_cache_path(num, seed, cache_dir, physics, scene)
     if path.exists():
         return play_data.load_play_data(path), str(path)
     t0 = time.time()
     from experiments.make_play_data import generate  # the CLI's own pipeline: mjx play is also replay-gated
 
-    data, report = generate(num, seed, physics, verify_mjx=physics == "mjx", log=log)
+    data, report = generate(num, seed, physics, verify_mjx=physics == "mjx", log=log, scene=scene)
     play_data.save_play_data(path, data)  # atomic: a parallel run sees the whole file or none
     log(f"generated {data.num} scripted demos in {physics} ({report['kept']}/{report['generated']} kept"
         + (f", {report['mjx_kept']} after the KitchenEnv replay gate" if "mjx_kept" in report else "")

@@ -137,7 +137,7 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
         data = dataclasses.replace(data, dataset=config.dataset)
     goal_names = G.parse_goal(config.goal or ",".join(meta["goal"]))
     play, source = common.load_or_generate_play_data(data.dataset or None, data.num_demos, data.data_seed,
-                                                     data.cache_dir, physics=data.physics)
+                                                     data.cache_dir, physics=data.physics, scene=data.scene)
     goals = make_goals([goal_names], play, data.goal_state)
     if nearest:
         relay = make_relay_data(play.states, play.actions, play.lengths, w_low=data.w_low, w_high=data.w_high)

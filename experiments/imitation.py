@@ -69,6 +69,9 @@ class DataConfig:
         physics; 96 % of demos pass the KitchenEnv replay gate, ~3.5 minutes for 400 on one GPU), "c" in C MuJoCo
         (minutes on a CPU, where MJX is too slow; ~70 % of those demos also complete in KitchenEnv), "auto" picks
         "mjx" when JAX runs on a GPU or TPU and "c" otherwise.
+      scene: the model generated play is made on: "edited" (the package's edited kitchen) or "stock"
+        (FrankaKitchen-v1's own model and physics, in C MuJoCo whatever `physics` says: demos that replay in the
+        stock env; use it with `--env.model.scene stock`).
     """
 
     dataset: str = ""
@@ -79,10 +82,13 @@ class DataConfig:
     w_high: int = 260
     physics: str = "auto"
     goal_state: str = "play"
+    scene: str = "edited"
 
     def __post_init__(self):
         if self.physics not in common.PLAY_PHYSICS:
             raise ValueError(f"--data.physics must be one of {list(common.PLAY_PHYSICS)}, got {self.physics!r}")
+        if self.scene not in ("edited", "stock"):
+            raise ValueError(f"--data.scene must be one of ['edited', 'stock'], got {self.scene!r}")
         if self.goal_state not in GOAL_STATES:
             raise ValueError(f"--data.goal-state must be one of {list(GOAL_STATES)}, got {self.goal_state!r}")
 
@@ -169,7 +175,7 @@ def load_relay_data(data_config: DataConfig, capacity: int = 0, horizon: int | N
     """(RelayData on device, PlayData, data version string) for a DataConfig."""
     play, source = common.load_or_generate_play_data(
         data_config.dataset or None, data_config.num_demos, data_config.data_seed, data_config.cache_dir, log=log,
-        physics=data_config.physics)
+        physics=data_config.physics, scene=data_config.scene)
     relay = make_relay_data(play.states, play.actions, play.lengths, w_low=data_config.w_low,
                             w_high=data_config.w_high, capacity=capacity, horizon=horizon)
     return relay, play, common.play_data_version(play), source

@@ -237,6 +237,7 @@ _VALID_ELEMENTS = ("microwave", "kettle", "light switch", "slide cabinet")
     (["--env.model.engine=cuda"], ("engine", "auto", "jax", "warp")),
     (["--env.model.engine=warp"], ("engine='warp'", "engine='jax'")),  # no GPU here (or no warp-lang)
     (["--env.model.scene=stock", "--env.model.engine=jax"], ("scene='stock' needs engine='warp'",)),
+    (["--data.scene=full"], ("--data.scene", "edited", "stock")),
 ])
 def test_rpl_bad_input_fails_fast_in_one_line(args, expected, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(rpl, "main", lambda config: pytest.fail(f"{args} reached main"))
@@ -926,3 +927,22 @@ def test_git_commit_is_read_once_per_process(monkeypatch):
         assert common.git_commit() == "aaa1111"
     finally:
         common.git_commit.cache_clear()
+
+
+def test_stock_scene_play_is_made_in_c_on_the_stock_model(tmp_path, monkeypatch):
+    """--data.scene stock: generated play comes from the C generator on the stock model, under its own cache key."""
+    import experiments.make_play_data as mpd
+
+    calls = []
+
+    def fake_generate(num, seed, physics, verify_mjx=False, log=None, scene="edited"):
+        calls.append((physics, verify_mjx, scene))
+        from rpl_jax import scripted
+
+        return scripted.generate_play_data(1, seed, max_tries=1)[0], {"kept": 1, "generated": 1}
+
+    monkeypatch.setattr(mpd, "generate", fake_generate)
+    _, path = common.load_or_generate_play_data(None, 1, 0, tmp_path, log=lambda *_: None, physics="mjx",
+                                                scene="stock")
+    assert calls == [("c", False, "stock")]
+    assert path.endswith("-stock-seed0-num1.npz") and path != str(common.play_data_cache_path(1, 0, tmp_path, "c"))
