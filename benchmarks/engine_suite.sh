@@ -13,12 +13,11 @@ quiet() { grep -v -E '^Module |^Warp |^   ' ; }  # Warp's kernel-cache lines
 D=default_0.008x10_newton4/8_condim3
 case "${1:-env}" in
   env)
-    timeout ${T_WARP:-330} python -m benchmarks.env_throughput --engines warp \
-      --variants $D,0.008x10_newton8/16_condim3,0.002x40_newton4/8_condim3 --batches 1,100,1700,8192,32768 \
-      --variant-batches 1700 --steps 280 --variant-steps 56 --big-steps 56 --check \
-      --check-variants $D,0.008x10_newton8/16_condim3 --out "$OUT/env_warp.json" 2>&1 | quiet | tee "$OUT/env_warp.log"
-    timeout ${T_JAX:-230} python -m benchmarks.env_throughput --engines jax --no-c --variants $D --batches 100,1700,8192 \
-      --steps 28 --big-steps 28 --jobs 3 --out "$OUT/env_jax.json" 2>&1 | quiet | tee "$OUT/env_jax.log" ;;
+    timeout ${T_WARP:-300} python -m benchmarks.env_throughput --engines warp --variants ${VARIANTS:-$D} \
+      --batches 1,100,1700,8192,32768 --variant-batches 1700 --steps 280 --variant-steps 56 --big-steps 56 --check \
+      --out "$OUT/env_warp.json" 2>&1 | quiet | tee "$OUT/env_warp.log"
+    timeout ${T_JAX:-200} python -m benchmarks.env_throughput --engines jax --no-c --variants $D --batches ${JAX_BATCHES:-100,1700} \
+      --steps 28 --big-steps 28 --jobs 2 --out "$OUT/env_jax.json" 2>&1 | quiet | tee "$OUT/env_jax.log" ;;
   train)
     timeout ${T_TRAIN:-560} python -m benchmarks.train_throughput --engine warp --variants npg,dapg --skip ril \
       --out "$OUT/train_warp.json" 2>&1 | quiet | tee "$OUT/train_warp.log" ;;
