@@ -14,12 +14,22 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_plan_puts_the_paper_sizes_first():
-    other = next(v for v in E.VARIANTS if v != E.DEFAULT)
+    other = next(v for v in E.VARIANTS if v != E.DEFAULT and E.VARIANTS[v][0].scene == "edited")
     args = argparse.Namespace(variants=f"{E.DEFAULT},{other}", batches="1,100,1700,8192", variant_batches="100",
-                              steps=280, variant_steps=56, big_steps=40)
+                              steps=280, variant_steps=56, big_steps=40, engines="jax", warp_batches="")
     rows = E.plan(args)
     assert [(r["variant"] == E.DEFAULT, r["batch"], r["steps"]) for r in rows] == [
         (True, 100, 280), (True, 1700, 280), (False, 100, 56), (True, 1, 280), (True, 8192, 40)]
+    assert {r["engine"] for r in rows} == {"jax"}
+
+
+def test_plan_engines_and_the_stock_scene_on_warp_only():
+    args = argparse.Namespace(variants=f"{E.DEFAULT},{E.STOCK_REF}", batches="100", variant_batches="100",
+                              steps=28, variant_steps=28, big_steps=28, engines="jax,warp", warp_batches="100,32768")
+    rows = [(r["engine"], r["variant"], r["batch"]) for r in E.plan(args)]
+    assert ("jax", E.STOCK_REF, 100) not in rows  # MJX's JAX engine rejects the stock meshes
+    assert {("jax", E.DEFAULT, 100), ("warp", E.DEFAULT, 100), ("warp", E.DEFAULT, 32768),
+            ("warp", E.STOCK_REF, 100)} == set(rows)
 
 
 def test_strip_removes_flags_and_values():
