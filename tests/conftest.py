@@ -35,13 +35,14 @@ def pytest_configure(config):
                       float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")))
 
 
-# Test files by their measured cost on the 2-core CI machine (seconds, warm compilation cache, 2026-12-19), heaviest
-# first. With `--dist loadfile --no-loadscope-reorder` (pyproject.toml) the workers take files in this order, so
+# Test files by their measured cost on the 2-core CI machine (warm compilation cache; 2026-12-19, the files added
+# on 2026-12-22 placed by their own timings), heaviest first. With `--dist loadfile --no-loadscope-reorder` (pyproject.toml) the workers take files in this order, so
 # the last file to start is a short one; xdist's own order (most tests first) left test_scripted_mjx.py's single
 # 150 s test to start last on one worker while the other sat idle. Unlisted files keep their place after these.
-_HEAVY_FILES = ("test_experiments.py", "test_env.py", "test_scripted_mjx.py", "test_compare.py", "test_rrf.py",
-                "test_rpl_all.py", "test_env_throughput.py", "test_repeatability.py", "test_scripted.py",
-                "test_blas_pin.py", "test_plot_runs.py", "test_multigoal.py", "test_baselines.py", "test_c_rollout.py",
+_HEAVY_FILES = ("test_experiments.py", "test_env.py", "test_cli_robustness.py", "test_scripted_mjx.py",
+                "test_compare.py", "test_rrf.py", "test_engine.py", "test_rpl_all.py", "test_env_throughput.py",
+                "test_repeatability.py", "test_scripted.py", "test_scripted_stock.py", "test_blas_pin.py",
+                "test_plot_runs.py", "test_multigoal.py", "test_baselines.py", "test_c_rollout.py",
                 "test_render_play.py")
 
 
