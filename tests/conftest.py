@@ -40,7 +40,8 @@ def pytest_configure(config):
 # the last file to start is a short one; xdist's own order (most tests first) left test_scripted_mjx.py's single
 # 150 s test to start last on one worker while the other sat idle. Unlisted files keep their place after these.
 _HEAVY_FILES = ("test_experiments.py", "test_env.py", "test_cli_robustness.py", "test_scripted_mjx.py",
-                "test_compare.py", "test_rrf.py", "test_engine.py", "test_rpl_all.py", "test_env_throughput.py",
+                "test_compare.py", "test_rrf.py", "test_engine.py", "test_gym_env.py", "test_rpl_all.py",
+                "test_env_throughput.py",
                 "test_repeatability.py", "test_scripted.py", "test_scripted_stock.py", "test_blas_pin.py",
                 "test_plot_runs.py", "test_multigoal.py", "test_baselines.py", "test_c_rollout.py",
                 "test_render_play.py")
