@@ -146,6 +146,15 @@ class KitchenEnv:
         self.default_goal = G.make_goal(config.goal)
         self._init_qpos = jnp.asarray(G.INIT_QPOS, jnp.float32)
 
+    def check_worlds(self, num_worlds: int) -> None:
+        """Raise a one-line ValueError if one call's `num_worlds` cannot fit Warp's contact pool (sized for
+        `KitchenModelConfig.max_worlds`); no limit on the JAX engine. `rollout` calls it with its batch; a vmap
+        around that (K goals at once) multiplies the worlds, which the overflow flags still catch."""
+        limit = self.config.model.max_worlds
+        if self.engine == "warp" and num_worlds > limit:
+            raise ValueError(f"{num_worlds} worlds in one call exceed KitchenModelConfig.max_worlds={limit} (the Warp "
+                             f"engine's contact pool); set --env.model.max-worlds to at least {num_worlds}")
+
     def make_data(self) -> mjx.Data:
         """Fresh `mjx.Data` of this env's engine (Warp: buffers sized by the model config's capacities)."""
         if self.engine == "warp":

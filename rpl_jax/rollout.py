@@ -96,6 +96,8 @@ def _scan(env: Any, act: _ActFn, key: jax.Array, goal: Goal, num_steps: int, rec
     """Shared scan. Returns (per-step outputs [T, B, ...] dict, final obs state [B, S], reset completion [B])."""
     chex.assert_rank([goal.state, goal.elements], 2)
     b = goal.state.shape[0]
+    if hasattr(env, "check_worlds"):  # the kitchen on Warp: the batch must fit its contact pool
+        env.check_worlds(b)
     k_reset, k_steps = jax.random.split(key)
     env_state = jax.vmap(env.reset)(jax.random.split(k_reset, b), goal)
     step_keys = jax.random.split(k_steps, num_steps)

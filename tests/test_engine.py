@@ -117,6 +117,24 @@ def test_overflow_marks_world_invalid_and_frozen(jax_env):
     assert float(s3.metrics["overflow"]) == 1.0 and float(s3.metrics["invalid"]) == 1.0  # sticky
 
 
+def test_too_many_worlds_for_the_warp_pool_is_one_line(jax_env):
+    from rpl_jax import goals as G
+    from rpl_jax.networks import PolicyConfig, init_hierarchical
+    from rpl_jax.rollout import evaluate
+
+    env = KitchenEnv.__new__(KitchenEnv)
+    env.__dict__.update(jax_env.__dict__)
+    env.engine = "warp"  # the check only; nothing is stepped
+    env.config = dataclasses.replace(env.config, model=dataclasses.replace(env.config.model, max_worlds=4))
+    env.check_worlds(4)
+    params = init_hierarchical(jax.random.PRNGKey(0), PolicyConfig(hidden=(8,)))
+    goals = G.stack_goals([G.make_goal("kettle")] * 3)
+    with pytest.raises(ValueError, match=r"6 worlds in one call exceed KitchenModelConfig.max_worlds=4 .*"
+                                         r"--env.model.max-worlds"):
+        evaluate(env, params, jax.random.PRNGKey(1), goals, num_rollouts=2, num_steps=2)
+    jax_env.check_worlds(10**6)  # the JAX engine has no pool
+
+
 def _batched_rollout(env, actions, batch):
     def run(key):
         s = jax.vmap(env.reset)(jax.random.split(key, batch))
