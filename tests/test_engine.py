@@ -148,7 +148,7 @@ def _batched_rollout(env, actions, batch):
     return jax.jit(run)(jax.random.PRNGKey(0))
 
 
-@pytest.mark.skipif(not HAS_WARP, reason="warp-lang not installed (pip install -e '.[warp]')")
+@pytest.mark.skipif(not HAS_WARP, reason="warp-lang not installed (pip install -e '.[test,warp]')")
 def test_warp_engine_on_cpu(monkeypatch):
     """MJX's Warp engine (MuJoCo Warp on the CPU) steps the kitchen as C MuJoCo does on the same MjModel, and an
     undersized contact pool is caught: every world is marked overflowed and invalid, and stays finite."""
