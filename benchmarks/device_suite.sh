@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call for the environment: C MuJoCo reference, then every MJX (variant, batch) program compiled by
 # parallel workers while the scripted play data is gated in MJX, then the timings one by one.
-#   bash benchmarks/device_suite.sh    (after the device header of ../shared/device/prepare.sh; carry .data/$PLAY)
+#   bash benchmarks/device_suite.sh    (on a GPU machine with the package installed; PLAY names the play data)
 # Writes $OUT/env_throughput.json, $OUT/env.log, $OUT/gate.log and the MJX-gated play data $OUT/play_mjx.npz.
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"

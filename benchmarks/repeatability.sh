@@ -6,7 +6,7 @@
 # share.
 # The three share the GPU at once (no preallocation): one process takes over 180 s, mostly compiling on the CPU,
 # so one after another they would not fit a 600 s device call.
-# Start with the device header of ../shared/device/prepare.sh (carry .whl, .assets and the data file); 290 s on an
+# Run on a GPU machine with the package installed and the data file present; 290 s on an
 # H100, 376 s on an H200. Comes back in $OUT: repeat_<tag>.json and .log, and repeat.md. REPEAT_RUNS (below) picks
 # the processes and their XLA flags. A CPU check of the script itself:
 #   REPEAT_PRESET=tiny REPEAT_ARGS="--physics c" OUT=/tmp/r bash benchmarks/repeatability.sh

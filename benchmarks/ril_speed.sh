@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # RIL gradient steps/s on the device (benchmarks.train_throughput's RIL row: both samplers' searchsorted methods),
 # once with XLA's defaults and once with the while loop captured as a CUDA-graph command buffer, so that the scan's
-# per-step kernel launches are replayed from a graph. Start with the device header of ../shared/device/prepare.sh.
+# per-step kernel launches are replayed from a graph. Run on a GPU machine with the package installed.
 # Writes $OUT/ril_speed.json and $OUT/ril_speed_cmdbuf.json; ~1 minute.
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"

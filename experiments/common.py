@@ -1,6 +1,6 @@
 """Host-side plumbing shared by the experiment CLIs: checkpoints, logs, plots, videos, the play-data cache.
 
-Everything here touches files; `rpl_jax` stays pure computation (STYLE.md).
+Everything here touches files; `rpl_jax` stays pure computation.
 
 Checkpoints (Brax layout). A run directory holds `{step:012d}/` checkpoints written by orbax's
 `CheckpointManager`: each has the items

@@ -1,5 +1,5 @@
 # Shared set-up of the device-call scripts (sourced by gpu_rpl_variants.sh and gpu_compare.sh). Before the first
-# call: bash ../shared/device/prepare.sh && bash experiments/device_wheels.sh (tyro is not in the GPU image; run it with
+# call on a GPU machine with the package installed: bash experiments/device_wheels.sh (tyro is not in the GPU image; run it with
 # the project's venv active or PYTHON=path/to/its/python).
 #   device_setup JOBS SECONDS MEM_FRACTION   sets OUT, WORK, DATA, the caches and `seconds` (each job's time limit)
 #   launch CMD...                            runs CMD in the background, or in the foreground with SERIAL=1

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# After ../shared/device/prepare.sh: add to .whl/ the pure-Python wheels of this project's CLI that the GPU image
+# Add to .whl/ the pure-Python wheels of this project's CLI that the GPU image
 # lacks (tyro and the packages it needs; found missing there on 2026-12-14), at the versions installed here, so
 # the device header's `pip install --target /tmp/site .whl/*.whl` gives experiments.* their imports.
 set -euo pipefail

@@ -7,7 +7,7 @@
 #   CMP_METHODS="rpl_iril gcbc_npg dapg_gcbc hiro nearest" CMP_ITERATIONS=4 CMP_EVAL_EVERY=2 \
 #     RPL_DATA=.data/play_closed384.npz bash experiments/gpu_compare.sh
 # CMP_EXTRA adds flags to every run (e.g. "--finetune-log-std -3").
-# Start with the device header of ../shared/device/prepare.sh (carry .whl, .assets and the data file). Times are
+# Run on a GPU machine with the package installed and the data file present. Times are
 # under the other processes' load. Comes back in $OUT: compare_<tag>.{md,png,json} and compare_runs.tgz (logs).
 set -u
 source "$(dirname "$0")/device_common.sh"

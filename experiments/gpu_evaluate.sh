@@ -3,7 +3,7 @@
 # machine, e.g. fine-tuned with --physics c on a CPU) and nearest neighbour on EVAL_GOAL, in MJX on the card, at
 # the start-noise levels EVAL_NOISE, EVAL_SEEDS x 100 worlds each; then, with EVAL_C_ITERATIONS > 0, that many
 # paper-size RRF iterations with --physics c (C MuJoCo rollouts on this machine's cores, the update on the card)
-# from the first policy, for the per-iteration time. Start with the device header of ../shared/device/prepare.sh
+# from the first policy, for the per-iteration time. Run on a GPU machine with the package installed
 # (carry .whl, .assets, the data file and .data/policies). Comes back in $OUT: one JSON per evaluation, the logs.
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"

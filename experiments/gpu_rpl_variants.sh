@@ -5,7 +5,7 @@
 #   RPL_VARIANTS="iril npg dapg" RPL_DATA=.data/play_closed384.npz RPL_SECONDS=480 bash experiments/gpu_rpl_variants.sh
 # An entry LABEL=VARIANT runs VARIANT under the name LABEL with the flags of RPL_EXTRA_LABEL added to RPL_EXTRA's:
 #   RPL_VARIANTS="lowstd=iril npg" RPL_EXTRA="--eval-every 5" RPL_EXTRA_lowstd="--finetune-log-std -3" SERIAL=1 ...
-# Start with the device header of ../shared/device/prepare.sh (carry .whl, .assets and the data file). A run killed
+# Run on a GPU machine with the package installed and the data file present. A run killed
 # by its timeout keeps its metrics.jsonl and its checkpoints (every 10 iterations); what comes back ($OUT, at most 8
 # files): <variant>_metrics.jsonl, the logs and run configs in rpl_runs.tgz, and the newest checkpoint of each
 # variant whose checkpoint is small enough (npg, dapg) in <variant>_ckpt.tgz, for a --resume in a later call.

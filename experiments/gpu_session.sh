@@ -5,7 +5,7 @@
 #   for RPL_ITERATIONS iterations (checkpoints and metrics.jsonl survive a timeout kill).
 # Needs the play data at $RPL_DATA (carried), or GENERATE_MJX=1 to first generate 400 demos closed loop in KitchenEnv
 # (make_play_data --physics mjx --verify-mjx: 122 s, and 87 s for its replay gate, on one H100 on 2026-12-13).
-# Start with the device header of ../shared/device/prepare.sh. Writes logs and results to $WORK (default
+# Run on a GPU machine with the package installed. Writes logs and results to $WORK (default
 # $OUT/work) and packs them into $OUT/learning.tgz (at most 8 files come back).
 # Times measured here are under the other job's load: say so where they are quoted.
 set -u

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One device call: play data in KitchenEnv, then Table 1 (experiments.imitation: RIL, GCBC-relabel, GCBC; 17 goals
-# x 100 rollouts). Start with the device header of ../shared/device/prepare.sh.
+# x 100 rollouts). Run on a GPU machine with the package installed.
 #   GATE_FROM=PATH     C-made play data (carried): replayed open loop in KitchenEnv first; the kept demos, with the
 #                      states KitchenEnv observed, go to $OUT/play_gated.npz and are what Table 1 trains on.
 #   GENERATE_MJX=1     beside it, 400 demos generated closed loop in KitchenEnv (scripted_mjx) -> $OUT/play_closed.npz.

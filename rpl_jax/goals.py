@@ -1,4 +1,4 @@
-"""Kitchen elements, compound goals and goal-name parsing (paper Section 5; ../shared/KITCHEN.md).
+"""Kitchen elements, compound goals and goal-name parsing (paper Section 5).
 
 A compound goal is an ordered tuple of four element names. Whether it is reached is judged, as FrankaKitchen-v1
 does, on the fixed element targets `ELEMENT_GOALS` (`element_goal_distances` < 0.3 for every goal element). The goal
@@ -64,7 +64,7 @@ ALIASES = {
     "microwave": "microwave", "kettle": "kettle",
 }
 
-# The 23 sequences of the human demos, in KITCHEN.md's numbering; 1-17 are the evaluation goals.
+# The 23 sequences of the human demos, in the human demo folders' numbering; 1-17 are the evaluation goals.
 _S = {"k": "kettle", "b": "bottom burner", "t": "top burner", "l": "light switch", "s": "slide cabinet",
       "h": "hinge cabinet", "m": "microwave"}
 SEQUENCES: tuple[tuple[str, ...], ...] = tuple(tuple(_S[c] for c in code) for code in (

@@ -7,7 +7,7 @@ padding). With windows W_l = 30, W_h = 260,
   D_h = {(s_t, s_{t+min(w, W_l)}, s_{t+w})   : 0 <= t < L_n - 1, 1 <= w <= min(W_h, L_n - 1 - t)}
 
 as multisets ordered by (n, t, w). The paper's loops run w = 1..W and would index past a demo's end
-near it; here windows are clipped there (ALGORITHMS.md), so no tuple crosses an end. `relabel_low_np`
+near it; here windows are clipped there, so no tuple crosses an end. `relabel_low_np`
 and `relabel_high_np` materialise these sets (the definition, for small inputs and tests).
 
 Sampling. D_h of the kitchen demos is ~26 M tuples, so the jitted samplers draw (n, t, w) indices

@@ -9,7 +9,7 @@ Controller (`_Arm.action`): end-effector waypoints (site "end_effector"), damped
 mujoco's site Jacobian (position and orientation), a null-space pull towards the initial posture plus a push away
 from joint limits (a wrist at its limit drops out of the solve and the hand drifts off target), a speed floor (a
 proportional approach crawls over its last centimetres), and the gravity feed-forward
-a_hold = qfrc_bias[:7] / (2 * kp * 0.08) without which the position servo sags (KITCHEN.md). Joint damping
+a_hold = qfrc_bias[:7] / (2 * kp * 0.08) without which the position servo sags. Joint damping
 (100 on joints 1-4, 10 on 5-7) makes a joint move at only kp dt / (kp dt + b) of the commanded 2a (0.41 / 0.49), so
 the IK velocities are divided by that ratio; joint 2 starts past its limit, so joints at a limit are dropped from the
 DLS solve. Grasps approach along a funnel (`_Arm.insert`: line up first, then slide on), so the open fingers never

@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 
 from rpl_jax import goals as G
+from rpl_jax import play_data
 from rpl_jax.play_data import PlayData, save_play_data
 
 
@@ -19,3 +20,29 @@ def write_random_walk_play(path: Path, num: int, horizon: int, step: float, seed
                     generator="test-synthetic", seed=seed)
     save_play_data(path, data)
     return path
+
+
+def synthetic_play_data(path: Path, num: int = 4, horizon: int = 80, seed: int = 0) -> Path:
+    """A small rpl_jax.play_data .npz: random walks around the kitchen's initial state."""
+    rng = np.random.default_rng(seed)
+    states, actions = [], []
+    for i in range(num):
+        n = horizon - 10 * (i % 2)
+        walk = np.cumsum(rng.normal(0.0, 0.01, (n, G.STATE_SIZE)), axis=0)
+        states.append((G.INIT_QPOS[None] + walk).astype(np.float32))
+        actions.append(rng.uniform(-0.5, 0.5, (n, G.ACTION_SIZE)).astype(np.float32))
+    seqs = [G.SEQUENCES[i % len(G.SEQUENCES)] for i in range(num)]
+    data = play_data.make_play_data(states, actions, seqs, generator="synthetic-test", seed=seed, horizon=horizon)
+    play_data.save_play_data(path, data)
+    return path
+
+
+def tiny_rpl_work(root: Path, steps: int, *extra: str) -> dict:
+    """A play-data file in `root` and the tiny `experiments.rpl` flags the driver tests share (40-step episodes,
+    a short RIL, 2 iterations, 2 evaluation rollouts) plus `extra`: {"root", "dataset", "cache", "base"}."""
+    dataset = synthetic_play_data(root / "play.npz")
+    cache = root / "cache"
+    base = ["--goal=microwave,kettle,light,slider", f"--data.dataset={dataset}", f"--data.cache-dir={cache}",
+            f"--num-steps={steps}", f"--env.episode-length={steps}", "--ril-steps=20", "--ril-chunk-steps=20",
+            "--iterations=2", "--eval-rollouts=2", "--seed=3", "--no-progress", *extra]
+    return {"root": root, "dataset": dataset, "cache": cache, "base": base}

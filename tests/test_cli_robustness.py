@@ -26,20 +26,10 @@ from experiments import common, rpl
 from rpl_jax import goals as G
 from rpl_jax import play_data
 
+from synthetic import synthetic_play_data, tiny_rpl_work  # noqa: E402
+
 REPO = Path(__file__).resolve().parent.parent
 STEPS = 40
-
-
-def synthetic_play_data(path: Path, num: int = 4, horizon: int = 80, seed: int = 0) -> Path:
-    """A small rpl_jax.play_data .npz: random walks around the kitchen's initial state."""
-    rng = np.random.default_rng(seed)
-    states = [(G.INIT_QPOS[None] + np.cumsum(rng.normal(0.0, 0.01, (horizon, G.STATE_SIZE)), axis=0)).astype(np.float32)
-              for _ in range(num)]
-    actions = [rng.uniform(-0.5, 0.5, (horizon, G.ACTION_SIZE)).astype(np.float32) for _ in range(num)]
-    seqs = [G.SEQUENCES[i % len(G.SEQUENCES)] for i in range(num)]
-    play_data.save_play_data(path, play_data.make_play_data(states, actions, seqs, generator="synthetic-test",
-                                                            seed=seed, horizon=horizon))
-    return path
 
 
 def one_error_line(err, capsys, *expected: str) -> str:
@@ -69,13 +59,7 @@ def refused(args: list[str], monkeypatch, capsys, *expected: str) -> str:
 
 @pytest.fixture(scope="module")
 def work(tmp_path_factory) -> dict:
-    root = tmp_path_factory.mktemp("cli_robustness")
-    dataset = synthetic_play_data(root / "play.npz")
-    cache = root / "cache"
-    base = ["--goal=microwave,kettle,light,slider", f"--data.dataset={dataset}", f"--data.cache-dir={cache}",
-            f"--num-steps={STEPS}", f"--env.episode-length={STEPS}", "--ril-steps=20", "--ril-chunk-steps=20",
-            "--iterations=2", "--eval-rollouts=2", "--seed=3", "--no-progress", "--physics=c", "--no-video"]
-    return {"root": root, "dataset": dataset, "cache": cache, "base": base}
+    return tiny_rpl_work(tmp_path_factory.mktemp("cli_robustness"), STEPS, "--physics=c", "--no-video")
 
 
 @pytest.fixture(scope="module")

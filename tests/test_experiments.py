@@ -49,6 +49,8 @@ from rpl_jax.networks import HierarchicalParams, PolicyConfig, PolicyParams, ini
 
 REPO = Path(__file__).resolve().parent.parent
 CLI_SECONDS = 20.0  # a bad flag must fail within this, compile-free
+from synthetic import synthetic_play_data, tiny_rpl_work  # noqa: E402
+
 STEPS = 40  # episode length of the MJX runs
 
 # Backend compiles in this process (a persistent-cache hit does not count).
@@ -64,21 +66,6 @@ jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
 # ------------------------------------------------------------------------------------------ helpers
-
-
-def synthetic_play_data(path: Path, num: int = 4, horizon: int = 80, seed: int = 0) -> Path:
-    """A small rpl_jax.play_data .npz: random walks around the kitchen's initial state."""
-    rng = np.random.default_rng(seed)
-    states, actions = [], []
-    for i in range(num):
-        n = horizon - 10 * (i % 2)
-        walk = np.cumsum(rng.normal(0.0, 0.01, (n, G.STATE_SIZE)), axis=0)
-        states.append((G.INIT_QPOS[None] + walk).astype(np.float32))
-        actions.append(rng.uniform(-0.5, 0.5, (n, G.ACTION_SIZE)).astype(np.float32))
-    seqs = [G.SEQUENCES[i % len(G.SEQUENCES)] for i in range(num)]
-    data = play_data.make_play_data(states, actions, seqs, generator="synthetic-test", seed=seed, horizon=horizon)
-    play_data.save_play_data(path, data)
-    return path
 
 
 def assert_one_error_line(err, capsys, expected=()) -> str:
@@ -156,15 +143,9 @@ def metric_rows(path: Path) -> list[dict]:
 
 @pytest.fixture(scope="module")
 def work(tmp_path_factory) -> dict:
-    root = tmp_path_factory.mktemp("experiments")
-    dataset = synthetic_play_data(root / "play.npz")
-    cache = root / "cache"
-    # The tiny preset with 40-step episodes (segments of H = 30 and 10 steps); a short RIL; evaluations at
-    # every iteration (and the final one).
-    base = ["--goal=microwave,kettle,light,slider", f"--data.dataset={dataset}", f"--data.cache-dir={cache}",
-            f"--num-steps={STEPS}", f"--env.episode-length={STEPS}", "--ril-steps=20", "--ril-chunk-steps=20",
-            "--iterations=2", "--eval-every=1", "--eval-rollouts=2", "--seed=3", "--no-progress", "--physics=mjx"]
-    return {"root": root, "dataset": dataset, "cache": cache, "base": base}
+    # The tiny preset with 40-step episodes (segments of H = 30 and 10 steps); evaluations at every iteration (and
+    # the final one).
+    return tiny_rpl_work(tmp_path_factory.mktemp("experiments"), STEPS, "--eval-every=1", "--physics=mjx")
 
 
 @pytest.fixture(scope="module")
