@@ -902,11 +902,16 @@ def sigterm_raises():
 
 
 def interrupted_exit(err: KeyboardInterrupt, message: str):
-    """Print `message` on stderr and exit with the shell's status of the signal: 130 for SIGINT (Ctrl-C), 143 for
-    SIGTERM."""
+    """Print `message` on stderr and end the process with the shell's status of the signal: 130 for SIGINT
+    (Ctrl-C), 143 for SIGTERM.
+
+    Called once the driver's `with` blocks have closed (checkpoints written and committed, the lock released). The
+    process ends with `os._exit`: a normal interpreter shutdown after an interrupt let background threads (orbax's
+    async checkpointing, asyncio loops) print "Event loop is closed" tracebacks after the one line."""
     signum = err.signum if isinstance(err, Terminated) else signal.SIGINT
     print(message, file=sys.stderr, flush=True)
-    raise SystemExit(128 + int(signum))
+    sys.stdout.flush()
+    os._exit(128 + int(signum))
 
 
 def interrupted_message(iteration: int | None, checkpoint: int | None) -> str:
