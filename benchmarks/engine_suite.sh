@@ -3,6 +3,9 @@
 #   OUT=results/engines bash benchmarks/engine_suite.sh env      # env throughput: C MuJoCo, Warp, JAX engine
 #   OUT=results/engines bash benchmarks/engine_suite.sh train    # training throughput on Warp
 #   OUT=results/engines bash benchmarks/engine_suite.sh stock    # the stock FrankaKitchen-v1 scene on Warp
+#   OUT=results/engines bash benchmarks/engine_suite.sh core     # one call: DAPG training sizes on Warp, then
+#                                                                # env steps/s on Warp and the JAX engine at 100
+#   OUT=results/engines bash benchmarks/engine_suite.sh graph    # Warp's CUDA-graph modes and fewer substeps
 # Each part writes its JSON and log under $OUT and fits one 10-minute call (the first Warp call also builds
 # MuJoCo Warp's kernels: ~1 min for the edited model, ~5 min for the stock scene; cached in ~/.cache/warp).
 set -u -o pipefail
@@ -26,5 +29,21 @@ case "${1:-env}" in
       --variants stock_0.002x40_newton100/50,stock_0.008x10_newton8/16 --variant-batches 100,1700,8192 \
       --variant-steps 28 --check --check-variants stock_0.002x40_newton100/50 \
       --out "$OUT/env_stock.json" 2>&1 | quiet | tee "$OUT/env_stock.log" ;;
-  *) echo "usage: engine_suite.sh env|train|stock" >&2; exit 2 ;;
+  core)
+    timeout ${T_TRAIN:-300} python -m benchmarks.train_throughput --engine warp --variants dapg --skip ril \
+      --out "$OUT/train_warp.json" 2>&1 | quiet | tee "$OUT/train_warp.log"
+    timeout ${T_WARP:-150} python -m benchmarks.env_throughput --engines warp --variants $D \
+      --batches 100,1700,8192 --variant-batches 1700 --steps 280 --variant-steps 56 --big-steps 56 --check \
+      --out "$OUT/env_warp.json" 2>&1 | quiet | tee "$OUT/env_warp.log"
+    timeout ${T_JAX:-90} python -m benchmarks.env_throughput --engines jax --no-c --variants $D --batches 100 \
+      --variant-batches 100 --steps 28 --big-steps 28 --out "$OUT/env_jax.json" 2>&1 | quiet | tee "$OUT/env_jax.log" ;;
+  graph)  # Warp's per-step latency at 100 worlds: CUDA-graph capture modes, XLA command buffers, fewer substeps
+    G=$D,default_graph_jax,default_graph_none,default_graph_warp_staged,0.016x5_newton4/8_condim3
+    timeout ${T_GRAPH:-250} python -m benchmarks.env_throughput --engines warp --no-c --variants $G --batches 100,1700 \
+      --variant-batches 100,1700 --steps 56 --variant-steps 56 --out "$OUT/env_graph.json" 2>&1 | quiet | tee "$OUT/env_graph.log"
+    XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
+    timeout ${T_GRAPH_CB:-150} python -m benchmarks.env_throughput --engines warp --no-c --variants $D,default_graph_jax \
+      --batches 100 --variant-batches 100 --steps 56 --variant-steps 56 --out "$OUT/env_graph_cmdbuf.json" 2>&1 | quiet \
+      | tee "$OUT/env_graph_cmdbuf.log" ;;
+  *) echo "usage: engine_suite.sh env|train|stock|core|graph" >&2; exit 2 ;;
 esac

@@ -60,6 +60,8 @@ VARIANTS = {
     "0.004x20_newton4/8_condim3": (KMC(timestep=0.004), True),
     "0.016x5_newton4/8_condim3": (KMC(timestep=0.016), True),
     "profile_no_collisions": (KMC(), False),
+    # Warp only: the default physics with another CUDA-graph capture mode (KitchenModelConfig.warp_graph_mode).
+    **{f"default_graph_{m}": (KMC(warp_graph_mode=m), True) for m in ("jax", "none", "warp_staged")},
 }
 
 
@@ -104,8 +106,8 @@ def plan(args) -> list[dict]:
     rows = []
     for engine in args.engines.split(","):
         for name in args.variants.split(","):
-            if engine == "jax" and VARIANTS[name][0].scene == "stock":
-                continue  # MJX's JAX engine rejects the stock scene's meshes
+            if engine == "jax" and (VARIANTS[name][0].scene == "stock" or name.startswith("default_graph_")):
+                continue  # MJX's JAX engine rejects the stock scene's meshes and has no graph modes
             batches = args.batches if name == DEFAULT else args.variant_batches
             if engine == "warp" and name == DEFAULT and args.warp_batches:
                 batches = args.warp_batches

@@ -2,16 +2,8 @@
 
 Everything here touches files; `rpl_jax` stays pure computation.
 
-Checkpoints (Brax layout). A run directory holds `{step:012d}/` checkpoints written by orbax's
-`CheckpointManager`: each has the items
-  policy/      the policy pytree (`HierarchicalParams` or a flat `PolicyParams`), orbax StandardSave;
-  meta/        JSON: {"kind": "hierarchical"|"flat", "policy_config": PolicyConfig fields, ...}, so that
-               the checkpoint alone rebuilds the policy (`load_policy`);
-  train_state/ optional: the whole training state (the driver's, PRNG key included) for `--resume`.
-Orbax writes each checkpoint into a temporary directory and renames it only once all items are
-committed, so a kill -9 at any moment leaves the previous checkpoints intact; an unfinished temporary
-directory (`<step>.orbax-checkpoint-tmp*`) is ignored by `latest_step` and `load_policy`, and deleted when the
-next `Checkpointer` opens the directory. `max_to_keep` keeps the last N.
+Checkpoints live in experiments.checkpoints (layout, SHA256SUMS, damaged ones, failed writes); the names the
+drivers use (`Checkpointer`, `load_policy`, `checkpoint_meta`, `policy_meta`, ...) are re-exported here.
 
 Other files (JSON, Markdown, PNG, play-data cache) are written to a temporary name and renamed (rpl_jax.files),
 so a reader never sees half a file. `metrics.jsonl` rows are appended and flushed one line at a time.
@@ -75,18 +67,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.checkpoints import (  # noqa: F401 (re-exported: the drivers' names for the checkpoint code)
+    _POLICY_KINDS,
+    CheckpointError,
+    Checkpointer,
+    CheckpointWriteError,
+    DamagedCheckpoint,
+    NoIntactCheckpoint,
+    _abstract,
+    _data_to_keys,
+    _is_key,
+    _keys_to_data,
+    _resolve_checkpoint,
+    _uncommitted,
+    checkpoint_meta,
+    load_policy,
+    policy_kind,
+    policy_meta,
+    policy_template,
+)
 from experiments.gl import GL_BACKENDS, find_gl_backend  # noqa: F401 (re-exported)
 from experiments.video import free_camera, render_frames, save_video  # noqa: F401 (re-exported)
 from rpl_jax.files import atomic_open, atomic_write_bytes  # noqa: F401 (atomic_write_bytes re-exported)
-from rpl_jax.networks import (
-    HierarchicalParams,
-    PolicyConfig,
-    PolicyParams,
-    init_hierarchical,
-    init_policy,
-)
 
-_POLICY_KINDS = ("hierarchical", "flat")
 DEFAULT_CACHE = Path(os.environ.get("RPL_CACHE", Path.home() / ".cache" / "rpl_jax"))
 
 
@@ -146,7 +149,12 @@ def config_hash(*objs: Any, length: int = 12) -> str:
 
 # Config fields added after runs with --resume existed, with the value that reproduces the older behaviour. A
 # fingerprint leaves such a field out while it has that value, so an older run keeps its fingerprint and resumes.
-ADDED_FIELDS: dict[str, Any] = {"env.reset_noise": 0.0, "rrf.high_rollout": "sample", "flat_log_std": None}
+ADDED_FIELDS: dict[str, Any] = {
+    "env.reset_noise": 0.0, "rrf.high_rollout": "sample", "flat_log_std": None,
+    # The engines and the stock scene (before them: the edited scene on MJX's JAX engine, no Warp buffers).
+    "data.scene": "edited", "env.model.scene": "edited", "env.model.engine": "auto", "env.model.max_worlds": 2048,
+    "env.model.contacts_per_world": 64, "env.model.constraints_per_world": 512, "env.model.warp_graph_mode": "warp",
+}
 
 
 def without_added_defaults(fields: dict) -> dict:
@@ -230,7 +238,9 @@ def truncate_metrics(path: str | Path, max_step: int, key: str = "step") -> None
 def scalars(metrics: Mapping[str, Any]) -> dict[str, float]:
     """Device metrics (scalars, or per-goal vectors averaged) -> host floats, one transfer."""
     host = jax.device_get(dict(metrics))
-    return {k: float(np.mean(v)) for k, v in host.items()}
+    # Bitmasks (MuJoCo Warp's capacity bits) are OR-ed, not averaged.
+    return {k: float(np.bitwise_or.reduce(np.asarray(v, np.int64).ravel())) if k.endswith("overflow_bits")
+            else float(np.mean(v)) for k, v in host.items()}
 
 
 class Progress:
@@ -241,8 +251,10 @@ class Progress:
 
         self._bar = tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True, disable=disable,
                          file=sys.stderr)
+        self._warned = 0
 
     def update(self, n: int, metrics: Mapping[str, float]) -> None:
+        self._warn_capacity(metrics)
         post = {}
         for name, short in (("success", "succ"), ("step_completion", "steps")):
             keys = [k for k in metrics if k.endswith(name)]
@@ -255,6 +267,19 @@ class Progress:
 
     def close(self) -> None:
         self._bar.close()
+
+    def _warn_capacity(self, metrics: Mapping[str, float]) -> None:
+        """One line per new kind of MuJoCo Warp capacity overflow (those worlds were scored invalid)."""
+        from rpl_jax.engine import capacity_message
+
+        bits = 0
+        for k, v in metrics.items():
+            if k.endswith("overflow_bits"):
+                bits |= int(v)
+        new = bits & ~self._warned
+        if new:
+            self._warned |= new
+            self._bar.write(f"warning: {capacity_message(new)} (those worlds are scored invalid)", file=sys.stderr)
 
 
 def plot_curves(rows: Sequence[Mapping[str, Any]], keys: Sequence[str], path: str | Path,
@@ -303,164 +328,6 @@ def atomic_savefig(fig: Any, path: str | Path, dpi: int = 100) -> None:
         fig.savefig(f, dpi=dpi, format="png")
 
 
-# ------------------------------------------------------------------------------------------ checkpoints
-
-
-def _ocp():
-    import orbax.checkpoint as ocp
-
-    return ocp
-
-
-def _is_key(x: Any) -> bool:
-    return isinstance(x, jax.Array | jax.ShapeDtypeStruct) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
-
-
-def _keys_to_data(tree: Any) -> Any:
-    """Typed PRNG keys -> their uint32 data (orbax stores plain arrays)."""
-    def conv(x):
-        if not _is_key(x):
-            return x
-        if isinstance(x, jax.ShapeDtypeStruct):
-            return jax.eval_shape(jax.random.key_data, x)
-        return jax.random.key_data(x)
-
-    return jax.tree.map(conv, tree)
-
-
-def _data_to_keys(restored: Any, template: Any) -> Any:
-    def conv(r, t):
-        return jax.random.wrap_key_data(r, impl=jax.random.key_impl(t)) if _is_key(t) else r
-
-    return jax.tree.map(conv, restored, template)
-
-
-def _uncommitted(tree: Any) -> Any:
-    """Restored arrays -> uncommitted default-device arrays, like freshly computed ones. Orbax returns arrays
-    committed to a device; jit lowers those with sharding annotations, i.e. to a different program than the
-    one a fresh run compiled, which costs a full recompile (and misses the persistent compilation cache)."""
-    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), tree)
-
-
-def _abstract(tree: Any) -> Any:
-    """Shape-only restore target on this process's default device: a checkpoint written on another machine
-    (a GPU run, read on a laptop) records that machine's devices, which orbax cannot place arrays on."""
-    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-    return jax.tree.map(
-        lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=device) if not _is_key(x) else x, tree)
-
-
-def policy_kind(params: Any) -> str:
-    if isinstance(params, HierarchicalParams):
-        return "hierarchical"
-    if isinstance(params, PolicyParams):
-        return "flat"
-    raise TypeError(f"expected HierarchicalParams or PolicyParams, got {type(params).__name__}")
-
-
-def policy_meta(params: Any, **extra: Any) -> dict:
-    """The JSON that rebuilds `params`' structure: kind and the (low-level / flat) PolicyConfig."""
-    config = params.low.config if isinstance(params, HierarchicalParams) else params.config
-    return {"kind": policy_kind(params), "policy_config": to_jsonable(config), **to_jsonable(extra)}
-
-
-def policy_template(meta: Mapping[str, Any]) -> Any:
-    """Abstract (shape-only) policy pytree described by a checkpoint's meta JSON."""
-    kind = meta.get("kind")
-    if kind not in _POLICY_KINDS:
-        raise ValueError(f"checkpoint meta has kind {kind!r}; expected one of {list(_POLICY_KINDS)}")
-    config = from_jsonable(PolicyConfig, meta["policy_config"])
-    init = init_hierarchical if kind == "hierarchical" else init_policy
-    return jax.eval_shape(lambda: init(jax.random.PRNGKey(0), config))
-
-
-class Checkpointer:
-    """`{step:012d}/` checkpoints of one run directory (orbax, synchronous, atomic, last `keep` kept).
-
-    Args:
-      directory: the run's checkpoint directory (created if missing; never emptied here).
-      keep: how many of the newest checkpoints to keep.
-    """
-
-    def __init__(self, directory: str | Path, keep: int = 3):
-        ocp = _ocp()
-        self.directory = Path(directory).absolute()
-        options = ocp.CheckpointManagerOptions(
-            max_to_keep=keep, step_format_fixed_length=12, create=True, enable_async_checkpointing=False,
-            cleanup_tmp_directories=True)
-        self._mgr = ocp.CheckpointManager(self.directory, options=options)
-
-    def save(self, step: int, policy: Any, meta: Mapping[str, Any], train_state: Any = None) -> None:
-        """Write checkpoint `step`: the policy, its meta JSON and optionally the full training state."""
-        ocp = _ocp()
-        items = {"policy": ocp.args.StandardSave(policy), "meta": ocp.args.JsonSave(to_jsonable(meta))}
-        if train_state is not None:
-            items["train_state"] = ocp.args.StandardSave(_keys_to_data(train_state))
-        self._mgr.save(int(step), args=ocp.args.Composite(**items), force=True)
-        self._mgr.wait_until_finished()
-
-    def stored_paths(self, step: int | None = None) -> list[str] | None:
-        """Key paths of the arrays (not the None leaves) of the training state in checkpoint `step` (default:
-        latest), as orbax lists them ("('rrf', 'relay_data', 'states')", ...); None if there is none or orbax's
-        tree metadata is unreadable."""
-        step = self.latest_step() if step is None else step
-        path = self.directory / f"{step:012d}" / "train_state" / "_METADATA" if step is not None else None
-        try:
-            tree = json.loads(path.read_text())["tree_metadata"]
-            return [k for k, v in tree.items() if v.get("value_metadata", {}).get("value_type") != "None"]
-        except (AttributeError, OSError, KeyError, ValueError):
-            return None
-
-    def latest_step(self) -> int | None:
-        return self._mgr.latest_step()
-
-    def all_steps(self) -> list[int]:
-        return list(self._mgr.all_steps())
-
-    def restore_train_state(self, template: Any, step: int | None = None) -> tuple[int, Any, dict]:
-        """(step, training state shaped like `template`, meta) of checkpoint `step` (default: latest)."""
-        ocp = _ocp()
-        step = self.latest_step() if step is None else step
-        if step is None:
-            raise FileNotFoundError(f"no checkpoint in {self.directory}")
-        abstract = _abstract(_keys_to_data(template))
-        out = self._mgr.restore(step, args=ocp.args.Composite(
-            train_state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
-        return step, _data_to_keys(_uncommitted(out.train_state), template), dict(out.meta)
-
-    def close(self) -> None:
-        self._mgr.close()
-
-
-def _resolve_checkpoint(path: str | Path) -> Path:
-    """A `{step:012d}/` directory, or a run directory (-> its newest complete checkpoint)."""
-    path = Path(path).absolute()
-    if (path / "meta").exists() and (path / "policy").exists():
-        return path
-    steps = sorted(p for p in path.glob("[0-9]" * 12) if (p / "meta").exists() and (p / "policy").exists())
-    if not steps:
-        raise FileNotFoundError(f"{path}: neither a checkpoint nor a directory of checkpoints")
-    return steps[-1]
-
-
-def load_policy(path: str | Path) -> tuple[Any, dict]:
-    """Rebuild a policy from a checkpoint alone.
-
-    Args:
-      path: a `{step:012d}/` checkpoint directory, or a run's checkpoint directory (newest checkpoint).
-
-    Returns:
-      (params, meta): `HierarchicalParams` or `PolicyParams` on the default device, and the meta JSON
-      (kind, policy_config and whatever the run stored beside them).
-    """
-    ocp = _ocp()
-    ckpt = _resolve_checkpoint(path)
-    meta = ocp.Checkpointer(ocp.JsonCheckpointHandler()).restore(ckpt / "meta")
-    template = _abstract(policy_template(meta))
-    params = ocp.StandardCheckpointer().restore(ckpt / "policy", template)
-    return _uncommitted(params), dict(meta)
-
-
 # ------------------------------------------------------------------------------------------ evaluation
 #
 # The MJX programs take tens of seconds to trace and minutes to compile on a CPU. The environment and the
@@ -501,7 +368,7 @@ def make_evaluator(env: Any, num_rollouts: int, num_steps: int, high_period: int
         else:
             ro = rollout.flat_rollout(env, params, key, tiled, num_steps, deterministic=True)
         metrics = rollout.score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, k, num_rollouts,
-                                       ro.solver_limit)
+                                       ro.solver_limit, ro.overflow_bits)
         return metrics, ro.states[:, 0]
 
     return jax.jit(evaluate)
@@ -533,7 +400,8 @@ def play_data_cache_path(num: int, seed: int, cache_dir: str | Path = DEFAULT_CA
 def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
                                cache_dir: str | Path = DEFAULT_CACHE, log=print, physics: str = "c",
                                scene: str = "edited"):
-    """The play data of a run: `dataset` if given (.npz of rpl_jax.play_data, or a D4RL .hdf5), else
+    """The play data of a run: `dataset` if given (see `read_dataset`: a play-data .npz, a D4RL .hdf5 or a Minari
+    dataset), else
     scripted play generated once into the cache (keyed by generator version, physics, scene, seed and num) and
     reused. `physics` ("c", "mjx" or "auto", see `resolve_play_physics`) says where generated play is made, `scene`
     on which model ("stock": FrankaKitchen-v1's own, always in C MuJoCo).
@@ -561,27 +429,43 @@ def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
 
 
 def read_dataset(dataset: str | Path):
-    """The PlayData of a dataset file (.hdf5 / .h5: D4RL kitchen, anything else: rpl_jax.play_data .npz), read
-    and validated whole. Any missing, unreadable or malformed file raises one ValueError (FileNotFoundError if
-    missing) naming the file and what was expected: the drivers call this in their checks, before they create a
-    run directory, and the read is memoised per file version, so that the run itself does not read it again."""
+    """The PlayData of a dataset, read and validated whole: "minari:ID" (a local Minari dataset, under
+    $MINARI_DATASETS_PATH or ~/.minari/datasets) or a Minari dataset's folder (`play_data.load_minari`), a .hdf5 /
+    .h5 file (D4RL kitchen), any other file an rpl_jax.play_data .npz. Anything missing, unreadable or malformed
+    raises one ValueError (FileNotFoundError if missing) naming the dataset and what was expected, and creates
+    nothing: the drivers call this in their checks, before they create a run directory, and the read is memoised
+    per version of the file (a Minari dataset: of its metadata.json, which minari rewrites on every change), so
+    that the run itself does not read it again."""
+    from rpl_jax import play_data
+
+    if play_data.is_minari_name(dataset):
+        data = play_data.minari_data_path(dataset)
+        stat = (data / "metadata.json").stat()
+        return _read_dataset("minari", str(data.resolve()), str(dataset), stat.st_mtime_ns, stat.st_size)
     path = Path(dataset)
     if not path.exists():
-        raise FileNotFoundError(f"dataset {path} does not exist")
+        raise FileNotFoundError(f"dataset {path} does not exist"
+                                + (f" (a Minari dataset id is written {play_data.MINARI_PREFIX}{path})"
+                                   if play_data.is_minari_id(str(path)) else ""))
     if not path.is_file():
-        raise ValueError(f"dataset {path} is not a file; expected a play-data .npz (rpl_jax.play_data) or a D4RL "
-                         ".hdf5")
+        raise ValueError(f"dataset {path} is not a file; expected a play-data .npz (rpl_jax.play_data), a D4RL "
+                         f".hdf5, or a Minari dataset ({play_data.MINARI_PREFIX}ID or a folder holding "
+                         "data/metadata.json)")
     stat = path.stat()
-    return _read_dataset(str(path.resolve()), str(path), stat.st_mtime_ns, stat.st_size)
+    kind = "d4rl" if path.suffix in (".hdf5", ".h5") else "npz"
+    return _read_dataset(kind, str(path.resolve()), str(path), stat.st_mtime_ns, stat.st_size)
 
 
 @functools.lru_cache(maxsize=2)
-def _read_dataset(resolved: str, shown: str, mtime_ns: int, size: int):
-    """`read_dataset` of one version (path, mtime, size) of a file; `shown` is the name the messages use."""
+def _read_dataset(kind: str, resolved: str, shown: str, mtime_ns: int, size: int):
+    """`read_dataset` of one version (path, mtime, size) of a file ("npz", "d4rl") or Minari dataset ("minari");
+    `shown` is the name the messages use."""
     del resolved, mtime_ns, size  # the cache key
     from rpl_jax import play_data
 
-    if Path(shown).suffix in (".hdf5", ".h5"):
+    if kind == "minari":
+        return play_data.load_minari(shown)
+    if kind == "d4rl":
         return play_data.load_d4rl_hdf5(shown)
     return play_data.load_play_data(shown)
 
@@ -681,24 +565,12 @@ def run_preset_cli(main_fn, config_cls, validate_fn, presets: Mapping[str, Any],
     return run_cli(main_fn, config_cls, validate_fn, args=rest, default=presets[preset], description=description)
 
 
-def checkpoint_meta(directory: str | Path) -> tuple[int, dict] | None:
-    """(step, meta) of the newest complete checkpoint in `directory`, read without orbax managers; None if none."""
-    try:
-        ckpt = _resolve_checkpoint(Path(directory))
-    except FileNotFoundError:
-        return None
-    import orbax.checkpoint as ocp
-
-    meta = ocp.Checkpointer(ocp.JsonCheckpointHandler()).restore(ckpt / "meta")
-    return int(ckpt.name), dict(meta)
-
-
 def validate_driver(config: Any, run_dir: Path, fingerprint: str, volatile: Sequence[str],
                     positive: Sequence[str]) -> None:
     """The checks the fine-tuning drivers (experiments.rpl, experiments.rpl_all) share, all before any compile:
     `positive` fields >= 1; iterations, checkpoint_every, eval_every and stop_after in whole chunks; the episode
     covers the RRF path; iterations and the rollout batches of a size this machine can hold; the dataset reads as
-    play data; and the run directory: no live process holds its lock, --resume needs a checkpoint there, and
+    play data; and the run directory: no live process holds its lock, --resume needs an intact checkpoint there, and
     checkpoints there are only continued with --resume, by a run with the same `fingerprint` (only `volatile`
     settings may change) and not past them."""
     for name in positive:
@@ -724,15 +596,22 @@ def validate_driver(config: Any, run_dir: Path, fingerprint: str, volatile: Sequ
     holder = run_dir_holder(run_dir)
     require(holder is None, f"{run_dir} is in use by {holder}; wait for it to end or choose another --run-dir "
             f"(lock file {run_dir / LOCK_FILE})")
-    latest = checkpoint_meta(run_dir / "checkpoints")
-    if config.resume and latest is None:
+    from experiments import checkpoints
+
+    found = checkpoints.scan(run_dir / "checkpoints")
+    if config.resume and not found.steps:
         what = "does not exist" if not run_dir.exists() else "holds no checkpoint"
         raise ValueError(f"--resume: {run_dir} {what}, so there is nothing to resume; give the --run-dir of the run "
                          "to continue, or drop --resume to start a fresh run")
-    if latest is not None and not config.resume:
-        raise ValueError(f"{run_dir} already has checkpoints (newest: iteration {latest[0]}); pass --resume to "
+    if config.resume and found.intact is None:
+        raise ValueError(f"--resume: {run_dir} has no intact checkpoint to resume from: "
+                         f"{checkpoints.describe_damaged(found.damaged)} (nothing was changed)")
+    if found.steps and not config.resume:
+        raise ValueError(f"{run_dir} already has checkpoints (newest: iteration {found.steps[-1]}); pass --resume to "
                          "continue it, or choose another --run-dir (nothing was deleted)")
-    if latest is not None:
+    if found.intact is not None:
+        # The checkpoint the resume restores (Checkpointer.restore_train_state takes the same newest intact one).
+        latest = (found.intact.step, found.intact.meta)
         old = latest[1].get("fingerprint")
         require(old == fingerprint, f"--resume: {run_dir} was started with other settings (fingerprint {old} != "
                 f"{fingerprint}); only {', '.join(volatile)} may change on resume")
@@ -741,7 +620,7 @@ def validate_driver(config: Any, run_dir: Path, fingerprint: str, volatile: Sequ
 
 
 def check_dataset(flag: str, dataset: str | Path) -> None:
-    """`read_dataset` for a driver's checks: any problem with the file as one ValueError naming `flag`."""
+    """`read_dataset` for a driver's checks: any problem with the dataset as one ValueError naming `flag`."""
     try:
         read_dataset(dataset)
     except (ValueError, FileNotFoundError) as err:
@@ -945,8 +824,9 @@ def run_cli(main_fn, config_cls, validate_fn=None, args: list[str] | None = None
     """Parse `config_cls` with tyro, validate, run `main_fn(config)`.
 
     Any error in the flags or the config (unknown flag, bad value, bad goal name: everything raised before
-    a compile) prints one line `error: ...` on stderr and exits with status 2; errors during the run keep
-    their traceback.
+    a compile) prints one line `error: ...` on stderr and exits with status 2; a checkpoint that cannot be
+    written or read during the run (`CheckpointError`: disk full, read-only directory, damaged checkpoints)
+    prints one line `error: ...` and exits with status 1; other errors during the run keep their traceback.
     """
     import contextlib
     import io
@@ -983,5 +863,9 @@ def run_cli(main_fn, config_cls, validate_fn=None, args: list[str] | None = None
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
         raise SystemExit(2) from None
-    return main_fn(config)
+    try:
+        return main_fn(config)
+    except CheckpointError as err:
+        print(f"error: {' '.join(str(err).split())}", file=sys.stderr, flush=True)
+        raise SystemExit(1) from None
 

@@ -25,6 +25,12 @@ Writes `<out-dir>/compare_<tag>.md` (summary table), `.png` (success and step co
 +- one std over goals x seeds) and `.json` (every curve), each with the command and the commit, after every
 method (a run killed part-way keeps the methods it finished). Methods run in separate processes or on separate
 machines (same goals, seeds, budget, evaluation and data) are combined into one report by `--merge`.
+
+A run holds a lock on its report (`<out-dir>/.compare_<tag>.lock`, removed when it ends): a second run writing
+the same report fails in one line naming the first's pid, while runs of other tags share the out-dir freely (the
+kernel drops the lock of a killed process). Ctrl-C or SIGTERM end a run with one line saying which methods it
+finished and how to go on (exit status 130 / 143); there is no --resume: run the methods it did not finish (their
+report gets a name of its own) and `--merge` the two reports.
 """
 
 from __future__ import annotations
@@ -32,6 +38,8 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import os
+import sys
 import textwrap
 import time
 from collections.abc import Callable
@@ -223,6 +231,7 @@ def validate(config: CompareConfig) -> None:
             if not Path(path).is_file():
                 raise FileNotFoundError(f"--merge {path}: no such file")
         read_merge(config.merge)  # refuses files of different comparisons before anything is written
+        check_report_free(config)
         return
     valid = ", ".join(METHODS)
     bad = [m for m in config.methods if m not in METHODS]
@@ -254,8 +263,9 @@ def validate(config: CompareConfig) -> None:
     if any(METHODS[m].variant == "iril" for m in config.methods):
         req(config.rrf.iril_capacity >= config.rrf.num_rollouts,
             f"--iril-capacity ({config.rrf.iril_capacity}) must be >= --num-rollouts ({config.rrf.num_rollouts})")
-    if config.data.dataset and not Path(config.data.dataset).exists():
-        raise FileNotFoundError(f"--data.dataset {config.data.dataset} does not exist")
+    if config.data.dataset:
+        common.check_dataset("--data.dataset", config.data.dataset)
+    check_report_free(config)
 
 
 def output_stem(config: CompareConfig) -> str:
@@ -263,6 +273,119 @@ def output_stem(config: CompareConfig) -> str:
         return f"compare_{config.tag}"
     fields = {k: v for k, v in common.without_added_defaults(common.to_jsonable(config)).items() if k not in _VOLATILE}
     return f"compare_{common.config_hash(fields, length=8)}"
+
+
+# ------------------------------------------------------------------------------------------ report lock
+
+
+def report_lock_path(config: CompareConfig) -> Path:
+    """The lock file of the report a run writes: one per report, so runs of other tags share the out-dir."""
+    return Path(config.out_dir) / f".{output_stem(config)}.lock"
+
+
+def _holder_text(path: Path) -> str:
+    try:
+        text = " ".join(path.read_text().split())
+    except OSError:
+        text = ""
+    return text or "another process"
+
+
+def report_holder(config: CompareConfig) -> str | None:
+    """Who holds the lock of the report `config` writes ("process 123 on host h since ..."), or None when it is
+    free (as `common.run_dir_holder`: a shared flock for an instant, nothing changed)."""
+    import fcntl
+
+    path = report_lock_path(config)
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return _holder_text(path)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
+def _in_use(config: CompareConfig, holder: str) -> str:
+    stem = output_stem(config)
+    return (f"{Path(config.out_dir) / stem}.* is being written by {holder}; wait for it to end or choose another "
+            f"--tag or --out-dir (lock file {report_lock_path(config)})")
+
+
+def check_report_free(config: CompareConfig) -> None:
+    """ValueError (one line naming the other process) when a live run writes the report `config` would write."""
+    holder = report_holder(config)
+    common.require(holder is None, _in_use(config, holder))
+
+
+class ReportLock:
+    """An exclusive flock on `report_lock_path` held while a run writes its report; a context manager. Released,
+    the lock file is removed (while still locked: a run that opened it meanwhile finds it gone and retries on a new
+    file, so two runs never hold two files of one name); one left by a killed run blocks nothing."""
+
+    def __init__(self, config: CompareConfig, tries: int = 20):
+        import fcntl
+
+        path = report_lock_path(config)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        for attempt in range(tries):
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:  # held, or another process's probe for an instant
+                os.close(fd)
+                if attempt == tries - 1:
+                    raise common.RunDirInUse(_in_use(config, _holder_text(path))) from None
+                time.sleep(0.05)
+                continue
+            try:
+                same = os.fstat(fd).st_ino == os.stat(path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)  # removed by the run that held it, after we opened it: lock the new file
+        else:
+            raise common.RunDirInUse(_in_use(config, _holder_text(path)))
+        os.ftruncate(fd, 0)
+        os.write(fd, f"process {os.getpid()} on host {os.uname().nodename} since "
+                     f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')}\n".encode())
+        self._fd, self.path = fd, path
+
+    def release(self) -> None:
+        if self._fd is not None:
+            self.path.unlink(missing_ok=True)
+            os.close(self._fd)  # drops the flock
+            self._fd = None
+
+    def __enter__(self) -> ReportLock:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def interrupted_message(config: CompareConfig, finished: list[str], current: str | None) -> str:
+    """The line an interrupted run prints: the methods it finished (in its report) and how to go on."""
+    if config.merge:
+        return "interrupted while merging (the files merged are unchanged); run it again"
+    n = len(config.methods)
+    todo = [m for m in config.methods if m not in finished]
+    where = f"in method {current}" if current else "after its last method" if finished else "before the first method"
+    if not finished:
+        return (f"interrupted {where}, before any of the {n} methods finished (compare has no --resume); run it "
+                "again")
+    report = f"{Path(config.out_dir) / output_stem(config)}.json"
+    if not todo:
+        return f"interrupted {where}; all {n} methods finished, in {report}"
+    return (f"interrupted {where}; {len(finished)} of {n} methods finished ({', '.join(finished)}), in {report}; "
+            f"compare has no --resume: run the others (--methods {' '.join(todo)}) and --merge the two reports")
 
 
 # --------------------------------------------------------------------------------------------- runners
@@ -618,11 +741,29 @@ def plot(results: dict[str, dict], info: dict, path: Path) -> None:
 
 
 def main(config: CompareConfig, env: Any = None) -> dict:
-    """Runs the comparison; `env` replaces KitchenEnv(config.env) (any env of the same protocol; tests)."""
+    """Validate, lock the report (a second run writing it fails in one line naming this process) and run the
+    comparison (`_run`) or the merge; `env` replaces KitchenEnv(config.env) (any env of the same protocol; tests).
+    Ctrl-C or SIGTERM end it with one line on stderr, the methods finished and how to go on, and the shell's status
+    of the signal (130 for SIGINT, 143 for SIGTERM) instead of a traceback."""
     validate(config)
     common.git_commit()  # the commit of the code this process imported (read once)
-    if config.merge:
-        return merge(config)
+    try:
+        lock = ReportLock(config)
+    except common.RunDirInUse as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    finished, current = [], [None]
+    try:
+        with lock, common.sigterm_raises():
+            if config.merge:
+                return merge(config)
+            return _run(config, env, finished, current)
+    except KeyboardInterrupt as err:
+        common.interrupted_exit(err, interrupted_message(config, finished, current[0]))
+
+
+def _run(config: CompareConfig, env: Any, finished: list[str], current: list) -> dict:
+    """The comparison of `main`, its report locked; `finished` and `current[0]` follow the methods."""
     t_start = time.time()
     log = print
     common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
@@ -633,6 +774,7 @@ def main(config: CompareConfig, env: Any = None) -> dict:
     ctx = Context(config, env, goals, relay, play, log=log)
     results = {}
     for name in config.methods:
+        current[0] = name
         groups = [config.seeds] if config.batch_seeds else [(seed,) for seed in config.seeds]
         results[name] = aggregate([r for seeds in groups for r in run_method(name, ctx, seeds)])
         r = results[name]
@@ -640,6 +782,8 @@ def main(config: CompareConfig, env: Any = None) -> dict:
             f"({r['seconds']:.0f}s)")
         info = _info(config, names, version, play.num, t_start, done=len(results))
         paths, text = write_report(config, results, info)  # after every method: a killed run keeps what it finished
+        finished.append(name)
+    current[0] = None
     log(text)
     log(f"wrote {paths['md']}, {paths['png']} and {paths['json']}")
     return {"results": results, "info": info, "paths": paths}

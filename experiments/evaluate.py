@@ -13,7 +13,9 @@ experiments.rpl / compare / rpl_all, the goal and the data settings that make th
 --dataset override them. Each (noise level, seed) pair is `eval_rollouts` worlds with the policy means, scored
 as the training runs' evaluations (`experiments.imitation.evaluate_policy`). Use it to check that a policy
 trained in one engine works in the other (`--physics`), and how it copes with starts away from the fixed one
-(`--reset-noise`: uniform noise of that many radians on the arm joints at reset).
+(`--reset-noise`: uniform noise of that many radians on the arm joints at reset). Flags, the checkpoint and the
+--dataset file (read whole, as the training drivers read theirs) are checked before anything is evaluated or
+written: a problem is one line naming it.
 """
 
 from __future__ import annotations
@@ -85,16 +87,24 @@ def validate(config: EvaluateConfig) -> None:
     if config.checkpoint == NEAREST:
         req(bool(config.goal), "nearest neighbour needs --goal (comma-separated element names)")
         G.parse_goal(config.goal)
-        if config.dataset and not Path(config.dataset).exists():
-            raise FileNotFoundError(f"--dataset {config.dataset} does not exist")
     else:
-        if common.checkpoint_meta(config.checkpoint) is None:
+        found = common.checkpoint_meta(config.checkpoint, strict=True)  # a damaged one: one line naming it
+        if found is None:
             raise FileNotFoundError(f"{config.checkpoint}: neither a checkpoint nor a folder of checkpoints "
                                     f"(nor '{NEAREST}')")
-        _, meta = common.checkpoint_meta(config.checkpoint)
+        _, meta = found
         req(bool(config.goal or meta.get("goal")),
             f"{config.checkpoint} stores no goal (an imitation checkpoint?): pass --goal")
         G.parse_goal(config.goal or ",".join(meta["goal"]))
+    if config.dataset:  # read whole, as the training drivers check --data.dataset: one line naming the file
+        common.check_dataset("--dataset", config.dataset)
+    elif config.checkpoint != NEAREST and meta.get("config", {}).get("data", {}).get("dataset"):
+        stored = meta["config"]["data"]["dataset"]  # the run's own play data, read again for the goal state
+        try:
+            common.read_dataset(stored)
+        except (ValueError, FileNotFoundError) as err:
+            raise type(err)(f"{config.checkpoint}'s run read its play data from {stored} (its --data.dataset), "
+                            f"which fails now: {' '.join(str(err).split())}; pass --dataset to give the file") from None
     if config.out:
         req(not Path(config.out).is_dir(), f"--out {config.out} is a folder; give a .json file path")
 
@@ -110,7 +120,8 @@ def _replay_evaluator(env, num_rollouts: int, num_steps: int):
     def run(actions, key, goals):
         tiled = jax.tree.map(lambda x: jnp.repeat(x, num_rollouts, axis=0), goals)
         ro = BL.replay_rollout(env, actions, key, tiled, num_steps)
-        return score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, 1, num_rollouts, ro.solver_limit)
+        return score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, 1, num_rollouts, ro.solver_limit,
+                            ro.overflow_bits)
 
     return jax.jit(run)
 

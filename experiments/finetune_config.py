@@ -50,6 +50,8 @@ class FineTuneConfig(ExperimentConfig):
       ril_chunk_steps: RIL steps per jitted chunk.
       ril_checkpoint: initialise from this checkpoint (load_policy) instead of the cached RIL.
       ril: imitation settings (method must be "ril").
+      tensorboard: also write TensorBoard event files beside metrics.jsonl, its rows' numbers flushed as they
+        come, to watch a long run live (`tensorboard --logdir runs`; experiments/logging_tb.py).
     """
 
     iters_per_chunk: int = 1
@@ -62,3 +64,4 @@ class FineTuneConfig(ExperimentConfig):
     ril_steps: int = 200
     ril_chunk_steps: int = 100
     ril_checkpoint: str = ""
+    tensorboard: bool = False

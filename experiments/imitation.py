@@ -12,13 +12,19 @@ CPU by `rpl_jax.c_rollout.evaluate_c` in the same model stepped by C MuJoCo (`--
 elements done at the last step) and the step completion of 4 (mean +- std over all rollouts), beside
 the paper's numbers, with seeds, data version and the exact command. `--preset tiny|paper` picks the defaults (paper), other
 flags override them. A run directory that already holds a method's checkpoints is refused (nothing is
-deleted): choose another --run-dir.
+deleted): choose another --run-dir, or pass --resume to keep the methods trained there (by a run of the same
+settings) and train only the others; every method is evaluated again.
+
+A run holds a lock on its run directory (a second run into it fails in one line naming the first's pid; the kernel
+drops the lock of a killed process), and Ctrl-C or SIGTERM end it with one line saying where it stopped and how to
+go on (exit status 130 / 143).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -26,7 +32,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
+from experiments import common, logging_tb  # before any rpl_jax import: common sets XLA_FLAGS
 from rpl_jax import c_rollout
 from rpl_jax import goals as G
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
@@ -53,8 +59,9 @@ class DataConfig:
     """Play data and relay relabelling.
 
     Attributes:
-      dataset: a play-data .npz (rpl_jax.play_data) or D4RL .hdf5; empty: scripted play, generated once
-        into the cache.
+      dataset: a play-data .npz (rpl_jax.play_data), a D4RL kitchen .hdf5, or a Minari dataset: minari:ID (ID a
+        local dataset under $MINARI_DATASETS_PATH, default ~/.minari/datasets, e.g. minari:D4RL/kitchen/mixed-v2)
+        or its folder; empty: scripted play, generated once into the cache.
       num_demos: scripted demo slots to generate (the kept demos can be fewer).
       data_seed: seed of the scripted generator.
       cache_dir: cache folder for generated play data and trained RIL policies.
@@ -117,6 +124,9 @@ class ImitationConfig:
       ril: imitation hyperparameters (its `method` is set per entry of `methods`).
       policy: network shape.
       env: evaluation environment.
+      tensorboard: also write TensorBoard event files beside each method's metrics.jsonl (experiments/logging_tb.py).
+      resume: keep the methods whose checkpoints are in run_dir (an interrupted run of the same settings) instead
+        of refusing the run directory, and train only the others.
     """
 
     methods: tuple[str, ...] = METHODS
@@ -130,6 +140,8 @@ class ImitationConfig:
     progress: bool = True
     eval_physics: str = "auto"
     high_period: int = 0
+    tensorboard: bool = False
+    resume: bool = False
     data: DataConfig = DataConfig()
     ril: RILConfig = RILConfig()
     policy: PolicyConfig = PolicyConfig()
@@ -144,6 +156,30 @@ def eval_goal_names(goals: tuple[str, ...]) -> list[tuple[str, ...]]:
 def high_period(config: ImitationConfig) -> int:
     """The relay policies' evaluation period: --high-period, or W_l when it is 0."""
     return config.high_period or config.data.w_low
+
+
+# Settings that do not change a trained policy: a --resume may change these (and the evaluation's) and keeps the
+# methods trained before.
+_TRAINING_FIELDS = ("methods", "steps", "chunk_steps", "seed", "data", "ril", "policy")
+_VOLATILE_DATA = ("cache_dir",)
+
+
+def fingerprint(config: ImitationConfig) -> str:
+    """Hash of the settings that make the trained policies (methods, their order, steps, seed, data, imitation and
+    network settings): what a --resume must share with the run whose methods it keeps."""
+    fields = common.without_added_defaults(common.to_jsonable(config))
+    fields = {k: v for k, v in fields.items() if k in _TRAINING_FIELDS}
+    fields["data"] = {k: v for k, v in fields["data"].items() if k not in _VOLATILE_DATA}
+    return common.config_hash(fields)
+
+
+def method_checkpoints(config: ImitationConfig, method: str) -> Path:
+    return Path(config.run_dir) / method / "checkpoints"
+
+
+def trained_methods(config: ImitationConfig) -> list[str]:
+    """The methods of `config.methods` with a checkpoint folder holding checkpoints in run_dir."""
+    return [m for m in config.methods if any(method_checkpoints(config, m).glob("[0-9]" * 12))]
 
 
 def validate(config: ImitationConfig) -> None:
@@ -164,11 +200,30 @@ def validate(config: ImitationConfig) -> None:
     eval_goal_names(config.goals)
     if config.data.dataset:
         common.check_dataset("--data.dataset", config.data.dataset)
-    for method in config.methods:
-        ckpts = Path(config.run_dir) / method / "checkpoints"
-        if any(ckpts.glob("[0-9]" * 12)):
-            raise ValueError(f"{ckpts.parent} already holds a trained {method} policy; choose another --run-dir "
-                             "(nothing was deleted)")
+    run_dir = Path(config.run_dir)
+    holder = common.run_dir_holder(run_dir)
+    common.require(holder is None, f"{run_dir} is in use by {holder}; wait for it to end or choose another --run-dir "
+                   f"(lock file {run_dir / common.LOCK_FILE})")
+    trained = trained_methods(config)
+    if not config.resume:
+        if trained:
+            ckpts = method_checkpoints(config, trained[0])
+            raise ValueError(f"{ckpts.parent} already holds a trained {trained[0]} policy; pass --resume to keep it "
+                             "and train the other methods, or choose another --run-dir (nothing was deleted)")
+        return
+    if not trained:
+        what = "does not exist" if not run_dir.exists() else f"holds no trained {' / '.join(config.methods)} policy"
+        raise ValueError(f"--resume: {run_dir} {what}, so there is nothing to resume; give the --run-dir of the run "
+                         "to continue, or drop --resume to start a fresh run")
+    mine = fingerprint(config)
+    for method in trained:
+        ckpts = method_checkpoints(config, method)
+        found = common.checkpoint_meta(ckpts)
+        common.require(found is not None, f"--resume: {ckpts} holds no intact checkpoint (nothing was changed)")
+        old = found[1].get("fingerprint")
+        common.require(old == mine, f"--resume: {ckpts.parent} was trained with other settings (fingerprint {old} "
+                       f"!= {mine}); a resume must keep --methods, --steps, --chunk-steps, --seed and the data, "
+                       "imitation and network settings")
 
 
 def load_relay_data(data_config: DataConfig, capacity: int = 0, horizon: int | None = None, log=print):
@@ -211,8 +266,10 @@ def train_imitation(
     run_dir: str | Path | None = None,
     meta: dict | None = None,
     progress: bool = True,
+    tensorboard: bool = False,
 ) -> tuple[Any, dict[str, float]]:
-    """Train one imitation method in jitted chunks; log metrics.jsonl and a final checkpoint in run_dir.
+    """Train one imitation method in jitted chunks; log metrics.jsonl (and with `tensorboard` TensorBoard event
+    files beside it, `logging_tb.MetricsLog`) and a final checkpoint in run_dir.
 
     Returns:
       (params: HierarchicalParams for "ril", PolicyParams for the GCBC baselines, last chunk's metrics).
@@ -224,16 +281,19 @@ def train_imitation(
     metrics_path = Path(run_dir) / "metrics.jsonl" if run_dir is not None else None
     if metrics_path is not None and metrics_path.exists():
         metrics_path.unlink()
+    metrics_log = logging_tb.MetricsLog(metrics_path, "step", tensorboard) if metrics_path is not None else None
     done, last, t0 = 0, {}, time.time()
     while done < steps:
         n = min(chunk_steps, steps - done)
         state, metrics = chunk(state, relay, jax.random.fold_in(k_train, done), num_steps=n)
         done += n
         last = common.scalars(metrics)
-        if metrics_path is not None:
-            common.append_metrics(metrics_path, {"step": done, "time": time.time() - t0, **last})
+        if metrics_log is not None:
+            metrics_log.append({"step": done, "time": time.time() - t0, **last})
         bar.update(n, last)
     bar.close()
+    if metrics_log is not None:
+        metrics_log.close()
     if run_dir is not None:
         ckpt = common.Checkpointer(Path(run_dir) / "checkpoints", keep=1)
         ckpt.save(done, state.params, common.policy_meta(state.params, method=ril_config.method, **(meta or {})))
@@ -318,9 +378,63 @@ def format_table(results: dict[str, dict], info: dict) -> str:
     return "\n".join(lines)
 
 
+def remove_stale_temporaries(run_dir: str | Path) -> list[Path]:
+    """Remove the temporary files of atomic writes (`rpl_jax.files.atomic_open`: `.<name>.<random>.tmp`) that a run
+    killed mid-write left under `run_dir`, and return them. Called with the run directory's lock held, when no other
+    writer there can be alive (a file of a live writer in a run directory is never taken)."""
+    stale = [p for p in Path(run_dir).rglob(".*.tmp") if p.is_file()]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
+
+
+def kept_method(config: ImitationConfig, method: str) -> tuple[Any, dict[str, float], float]:
+    """(params, last training metrics, training seconds) of a method trained by an earlier run (--resume): its
+    checkpoint and the last row of its metrics.jsonl."""
+    params, _ = common.load_policy(method_checkpoints(config, method))
+    rows = common.read_metrics(Path(config.run_dir) / method / "metrics.jsonl")
+    last = {k: v for k, v in (rows[-1] if rows else {}).items() if k not in ("step", "time")}
+    return params, last, float(rows[-1].get("time", float("nan"))) if rows else float("nan")
+
+
+def interrupted_message(progress: dict) -> str:
+    """The line an interrupted run prints: the method it was in, the methods done, and how to go on."""
+    n, trained = progress["num_methods"], progress["trained"]
+    current = progress["current"]
+    where = (f"in the {progress['stage']} of {current} (method {progress['index'] + 1} of {n})" if current
+             else "before the first method")
+    if not trained:
+        return f"interrupted {where}, before any method was trained; start it again without --resume"
+    return (f"interrupted {where}; trained: {', '.join(trained)}; continue with --resume (keeps them, trains the "
+            "others)")
+
+
 def main(config: ImitationConfig) -> dict:
+    """Validate, lock the run directory (a second run into it fails in one line naming this process) and train
+    and evaluate the methods (`_run`). Ctrl-C or SIGTERM end it with one line on stderr, where it stopped and how
+    to go on, and the shell's status of the signal (130 for SIGINT, 143 for SIGTERM) instead of a traceback."""
     validate(config)
     common.git_commit()  # the commit of the code this process imported (read once)
+    run_dir = Path(config.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        lock = common.lock_run_dir(run_dir)
+    except common.RunDirInUse as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    progress = {"num_methods": len(config.methods), "trained": trained_methods(config), "current": None,
+                "index": None, "stage": None}
+    try:
+        with lock, common.sigterm_raises():
+            remove_stale_temporaries(run_dir)  # left by a run killed mid-write (kill -9: benchmarks/kill_trials.py)
+            return _run(config, progress)
+    except KeyboardInterrupt as err:
+        progress["trained"] = trained_methods(config)  # what a --resume finds (a save may have just committed)
+        common.interrupted_exit(err, interrupted_message(progress))
+
+
+def _run(config: ImitationConfig, progress: dict) -> dict:
+    """The methods of `main` in its locked run directory; `progress` follows the method and the stage."""
     common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
     goal_names = eval_goal_names(config.goals)
     relay, play, version, source = load_relay_data(config.data)
@@ -341,20 +455,30 @@ def main(config: ImitationConfig) -> dict:
         ril_config = dataclasses.replace(config.ril, method=method)
         k_train, k_eval = jax.random.split(jax.random.fold_in(key, i))
         run_dir = Path(config.run_dir) / method
+        progress.update(current=method, index=i, stage="training")
         t0 = time.time()
-        params, last = train_imitation(ril_config, config.policy, relay, k_train, config.steps,
-                                       config.chunk_steps, run_dir,
-                                       meta={"data_version": version, "seed": config.seed}, progress=config.progress)
+        if method in progress["trained"]:  # --resume: trained by the run this one continues
+            params, last, train_seconds = kept_method(config, method)
+            print(f"{method}: kept the policy trained before ({method_checkpoints(config, method)})")
+        else:
+            params, last = train_imitation(ril_config, config.policy, relay, k_train, config.steps,
+                                           config.chunk_steps, run_dir,
+                                           meta={"data_version": version, "seed": config.seed,
+                                                 "fingerprint": fingerprint(config)},
+                                           progress=config.progress, tensorboard=config.tensorboard)
+            progress["trained"] = [*progress["trained"], method]
+            train_seconds = time.time() - t0
+        progress["stage"] = "evaluation"
         t1 = time.time()
         per_goal = evaluate_policy(env, params, k_eval, goals, config.eval_rollouts, eval_physics,
                                    high_period(config))
-        results[method] = summarize(per_goal) | {"final_train_metrics": last, "train_seconds": t1 - t0,
+        results[method] = summarize(per_goal) | {"final_train_metrics": last, "train_seconds": train_seconds,
                                                  "eval_seconds": time.time() - t1}
         per_goal_all[method] = {",".join(g): {k: float(v[j]) for k, v in per_goal.items() if v.ndim == 1}
                                 for j, g in enumerate(goal_names)}
         print(f"{method}: success {results[method]['success']:.1f} %, step completion "
               f"{results[method]['step_completion']:.2f} +- {results[method]['step_completion_std']:.2f} "
-              f"(train {t1 - t0:.0f}s, eval {time.time() - t1:.0f}s, compiles included)")
+              f"(train {train_seconds:.0f}s, eval {time.time() - t1:.0f}s, compiles included)")
         # Written after every method, so a run cut short keeps the methods it finished.
         report = {"paper": PAPER_TABLE1, "ours": results, "per_goal": per_goal_all, "info": info,
                   "config": common.to_jsonable(config)}

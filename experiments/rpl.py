@@ -1,6 +1,6 @@
 """Relay policy learning for one compound goal: RIL initialisation, then relay reinforcement fine-tuning.
 
-  python -m experiments.rpl --goal=microwave,kettle,light,slider                 # tiny CPU setting, minutes
+  python -m experiments.rpl --goal=microwave,kettle,light,slider                 # preset cpu: ~7 min on 2 cores
   python -m experiments.rpl --goal=microwave,kettle,light,slider --preset paper --variant dapg
   python -m experiments.rpl ... --resume                                         # continue a killed run
 
@@ -29,9 +29,11 @@ memoised per configuration within a process and kept in JAX's persistent compila
 
 The PRNG key lives in the checkpointed driver state and evaluation draws its keys from a separate
 stream, so `--resume` after a kill reproduces the uninterrupted run exactly (same compiled chunk, same
-keys; bit-for-bit on CPU). Presets give whole settings (`tiny`, the default, and `paper`); explicit
-flags override the preset's values. Flags, goals, the dataset file (read whole) and sizes are checked before
-anything is created or compiled, and an existing run directory with checkpoints is only ever continued
+keys; bit-for-bit on CPU). Presets give whole settings (`tiny`, a smoke run for the tests; `cpu`, the CLI's default,
+which learns on 2 CPU cores in ~7 minutes; `paper`); explicit flags override the preset's values. The run ends with a
+few summary lines (also in summary.json): what it reached, what to expect at its size, the paper-size command.
+Flags, goals, the dataset file (read whole) and sizes are checked before anything is created or compiled, and an
+existing run directory with checkpoints is only ever continued
 (`--resume`, which needs one), never overwritten. A run holds a lock on its run directory (a second run into it
 fails naming the first's pid; the kernel drops the lock of a killed process), and Ctrl-C or SIGTERM end it with
 one line saying where it stopped (exit status 130 / 143).
@@ -43,6 +45,7 @@ import dataclasses
 import functools
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -56,7 +59,7 @@ import jax.numpy as jnp
 import tyro
 from flax import struct
 
-from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
+from experiments import common, logging_tb  # before any rpl_jax import: common sets XLA_FLAGS
 from experiments.finetune_config import FineTuneConfig
 from experiments.imitation import DataConfig, load_relay_data, make_goals, resolve_eval_physics, train_imitation
 from rpl_jax import c_rollout
@@ -68,14 +71,15 @@ from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf, restored_state, rollout_k
 
 # Settings that do not change a run's result; a resumed run must agree on all the others.
 _VOLATILE = ("resume", "progress", "video", "stop_after", "keep_checkpoints", "iterations", "run_dir",
-             "physics_threads")
+             "physics_threads", "tensorboard")
 PHYSICS = ("auto", "mjx", "c")
 _VOLATILE_DATA = ("cache_dir",)
 
 
 @dataclasses.dataclass(frozen=True)
 class RPLConfig(FineTuneConfig):
-    """RPL on one compound goal. The defaults are the `tiny` preset (a CPU smoke run); the settings shared with
+    """RPL on one compound goal. The defaults are the `tiny` preset (a CPU smoke run; the CLI's default is the `cpu`
+    preset); the settings shared with
     experiments.rpl_all are in `FineTuneConfig` (iterations, checkpoints, seed, run_dir, RIL, data, policy, ...).
 
     Attributes:
@@ -107,6 +111,17 @@ class RPLConfig(FineTuneConfig):
 
 PRESETS: dict[str, RPLConfig] = {
     "tiny": RPLConfig(),
+    # The CLI's default (`CLI_PRESET`, the README's main job): a setting measured to learn on a 2-core CPU in under
+    # 10 minutes, play generation and RIL included (results/cpu_main_job). Against the paper: 200 demos (400), RIL
+    # 16,000 steps, 48 rollouts per iteration (100), 10 iterations, NPG step 0.1 and DAPG weight 0.01 (0.05, 1e-4),
+    # and three departures measured at the paper's size or at 3 goals x 2 seeds (results/README.md): the low level's
+    # subgoal reward paid at segment ends, its log-std starting at mjrl's floor (-3), and the high level proposing
+    # its mean subgoal in the training rollouts.
+    "cpu": RPLConfig(
+        iterations=10, iters_per_chunk=5, checkpoint_every=5, eval_every=5, eval_rollouts=30,
+        ril_steps=16_000, ril_chunk_steps=1_000, data=DataConfig(num_demos=200), env=KitchenConfig(),
+        rrf=RRFConfig(variant="dapg", num_rollouts=48, low_reward_timing="segment_end", finetune_log_std=-3.0,
+                      high_rollout="mean", npg=NPGConfig(delta=0.1, dapg_lambda0=0.01))),
     # The paper's Appendix A settings (100 rollouts of 280 steps per iteration, H = 30, gamma 0.995,
     # 400 demos). It does not give the number of iterations or the RIL training length: ours are guesses.
     "paper": RPLConfig(
@@ -114,6 +129,21 @@ PRESETS: dict[str, RPLConfig] = {
         ril_steps=20_000, ril_chunk_steps=1_000, data=DataConfig(num_demos=400), env=KitchenConfig(),
         rrf=RRFConfig(npg=NPGConfig(delta=0.05))),
 }
+CLI_PRESET = "cpu"  # `python -m experiments.rpl` without --preset; RPLConfig() itself is `tiny` (the tests' size)
+
+# What a run of each preset's size reaches, for the end-of-run summary (measured on goal (a), seed 0).
+EXPECTED = {
+    "tiny": "a smoke test of the pipeline (23 demos, 2 rollouts x 60 steps): 0 % success is expected; the CLI's "
+            "default (--preset cpu) is the smallest size that learns",
+    "cpu": "on this goal seed 0 (the default) went RIL 7 % -> 10 % (iteration 5) -> 70 % (10) in 6.9 min on 2 CPU "
+           "cores; seeds 1-3 (--seed) RIL 10 / 43 / 13 % -> 0 / 67 / 0 %: a seed whose RIL rarely completes the goal "
+           "in its sampled rollouts stays there (at the paper's size too), and the policy means' success swings by "
+           "tens of points between checkpoints",
+    "paper": "on a GPU DAPG-RPL reached 42 % at iteration 10 (MJX, the paper's per-step subgoal reward); with "
+             "--low-reward-timing segment_end --finetune-log-std -3 DAPG-RPL 86 % at 40 and IRIL-RPL 92 % from "
+             "150 on (C MuJoCo; results/README.md)",
+}
+PAPER_FLAGS = "--preset paper --variant dapg --low-reward-timing segment_end --finetune-log-std -3"
 
 
 @struct.dataclass
@@ -444,6 +474,7 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
         metrics_path.unlink(missing_ok=True)
     else:
         common.truncate_metrics(metrics_path, start, key="iteration")
+    metrics_log = logging_tb.MetricsLog(metrics_path, "iteration", tensorboard=config.tensorboard)
     meta = {"goal": list(goal_names), "variant": config.rrf.variant, "physics": physics,
             "fingerprint": fingerprint(config),
             "data_version": version, "ril_init": ril_source, "config": common.to_jsonable(config)}
@@ -461,7 +492,7 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
     bar = common.Progress(config.iterations, desc=f"rpl {config.rrf.variant}", initial=start,
                           disable=not config.progress)
     if config.evaluate and config.eval_every and start == 0:
-        common.append_metrics(metrics_path, {"iteration": 0, **common.scalars(evaluate(ril_params, 0)[0])})
+        metrics_log.append({"iteration": 0, **common.scalars(evaluate(ril_params, 0)[0])})
     it, stopped, last = start, False, {}
     try:
         while it < config.iterations:
@@ -474,7 +505,7 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
             if config.evaluate and config.eval_every and it % config.eval_every == 0 and it < config.iterations:
                 rows[-1].update(common.scalars(evaluate(state.rrf.params, it)[0]))
             for row in rows:
-                common.append_metrics(metrics_path, row)
+                metrics_log.append(row)
             last = rows[-1]
             bar.update(config.iters_per_chunk, last)
             if it % config.checkpoint_every == 0 or it == config.iterations:
@@ -489,6 +520,7 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
     if not last and start > 0:  # a resume at the final checkpoint: no iteration trained here
         last = last_train_metrics(run_dir, start)
     if stopped:
+        metrics_log.close()
         log(f"stopped after iteration {it} (--stop-after {config.stop_after}); continue with --resume")
         return {"stopped_at": it}
 
@@ -501,12 +533,14 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
         if rows and rows[-1].get("iteration") == config.iterations:
             rows[-1].update(final)
             common.atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
+            metrics_log.add_scalars({"iteration": config.iterations, **final})
         else:
-            common.append_metrics(metrics_path, {"iteration": config.iterations, **final})
+            metrics_log.append({"iteration": config.iterations, **final})
         log(f"final evaluation ({config.eval_rollouts} rollouts): success {final['eval/mean_success']:.3f}, "
             f"step completion {final['eval/mean_step_completion']:.2f} of {len(goal_names)}")
     else:
         final = {}
+    metrics_log.close()
     curve = common.plot_curves(
         common.read_metrics(metrics_path),
         ["rrf/success", "rrf/step_completion", "eval/mean_success", "eval/mean_step_completion", "npg/kl"],
@@ -517,13 +551,56 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
                "last_train_metrics": last, "learning_curve": str(run_dir / "learning_curve.png") if curve else None,
                "video": video, "play_data": source, "num_demos": play.num, "seconds": time.time() - t_start,
                "jax_backend": jax.default_backend()}
+    lines = summary_lines(config, common.read_metrics(metrics_path) if config.evaluate else [], summary["seconds"])
+    summary["summary"] = lines
     common.write_json(run_dir / "summary.json", summary)
     log(f"wrote {run_dir}/summary.json")
+    for line in lines:
+        log(line)
     return summary
 
 
+def preset_of(config: RPLConfig) -> str | None:
+    """The preset whose sizes (demos, RIL steps, rollouts x steps per iteration, iterations) the run has, else
+    None."""
+    def size(c: RPLConfig):
+        return c.data.num_demos, c.ril_steps, c.rrf.num_rollouts, c.rrf.num_steps, c.iterations
+
+    return next((name for name, p in PRESETS.items() if size(p) == size(config)), None)
+
+
+def summary_lines(config: RPLConfig, rows: list[dict], seconds: float) -> list[str]:
+    """The few lines a run ends with: what it reached (the evaluations' success from RIL on), what to expect at its
+    size, and the command of the paper's size."""
+    goal = G.parse_goal(config.goal)
+    preset = preset_of(config)
+    size = f"preset {preset}'s size" if preset else "custom size"
+    lines = [f"summary: {config.rrf.variant}-RPL on {', '.join(goal)}, {config.iterations} iterations of "
+             f"{config.rrf.num_rollouts} rollouts x {config.rrf.num_steps} steps ({size}), {seconds / 60:.1f} min"]
+    evals = [(int(r["iteration"]), r["eval/mean_success"], r.get("eval/mean_step_completion", float("nan")))
+             for r in rows if "eval/mean_success" in r]
+    if evals:
+        (i0, s0, c0), (_, s1, c1) = evals[0], evals[-1]
+        start = f"RIL {100 * s0:.0f} % -> " if i0 == 0 else ""
+        curve = "/".join(str(i) for i, _, _ in evals)
+        lines.append(f"  success (policy means, {config.eval_rollouts} rollouts): {start}{100 * s1:.0f} % after "
+                     f"{config.iterations} iterations; step completion {c0:.2f} -> {c1:.2f} of {len(goal)}"
+                     + (f"; at iterations {curve}: {', '.join(f'{100 * s:.0f}' for _, s, _ in evals)} %"
+                        if len(evals) > 2 else ""))
+    expected = EXPECTED.get(preset) if preset else None
+    if expected is None:
+        expected = f"at --preset cpu's size: {EXPECTED['cpu']}"
+    elif preset == "cpu" and (config.rrf.variant, goal) != (PRESETS["cpu"].rrf.variant, G.PAPER_GOAL_A):
+        expected += f" (measured with {PRESETS['cpu'].rrf.variant} on {', '.join(G.PAPER_GOAL_A)})"
+    lines.append(f"  expect at this size: {expected}")
+    if preset != "paper":
+        lines.append(f"  the paper's size (100 rollouts x 280 steps per iteration, 400 demos, 300 iterations; a GPU): "
+                     f"python -m experiments.rpl --goal={shlex.quote(config.goal)} {PAPER_FLAGS}")
+    return lines
+
+
 def cli(args: list[str] | None = None):
-    return common.run_preset_cli(main, RPLConfig, validate, PRESETS, "tiny", "RPL on one compound goal", args)
+    return common.run_preset_cli(main, RPLConfig, validate, PRESETS, CLI_PRESET, "RPL on one compound goal", args)
 
 
 if __name__ == "__main__":

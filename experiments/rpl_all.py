@@ -17,11 +17,16 @@
 4. Evaluation with the policy means: RIL, each fine-tuned teacher on its own goal, and the student, per goal;
    `<run-dir>/all_goals.md` and `.json` (and a copy in `--out-dir`, default results/), with iterations,
    wall-clock and the command.
+
+Like experiments.rpl, a run holds a lock on its run directory (a second run into it fails in one line naming the
+first's pid; the kernel drops the lock of a killed process), and Ctrl-C or SIGTERM end it with one line saying where
+it stopped and that --resume continues it (exit status 130 / 143).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -31,9 +36,9 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from experiments import common
+from experiments import common, logging_tb
 from experiments.finetune_config import FineTuneConfig
-from experiments.imitation import DataConfig, load_relay_data, make_goals
+from experiments.imitation import DataConfig, load_relay_data, make_goals, remove_stale_temporaries
 from experiments.rpl import DriverState, make_chunk, restore_driver, ril_initialisation
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
@@ -43,7 +48,7 @@ from rpl_jax.npg import NPGConfig
 from rpl_jax.rollout import hierarchical_rollout
 from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf, stored_state
 
-_VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir")
+_VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir", "tensorboard")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,7 +84,7 @@ class RPLAllConfig(FineTuneConfig):
 PRESETS: dict[str, RPLAllConfig] = {
     "tiny": RPLAllConfig(),
     "paper": RPLAllConfig(
-        num_goals=0, iterations=200, iters_per_chunk=5, checkpoint_every=10, eval_rollouts=100,
+        num_goals=0, iterations=300, iters_per_chunk=5, checkpoint_every=10, eval_rollouts=100,
         distill_rollouts=100, out_dir="results", ril_steps=20_000, ril_chunk_steps=1_000,
         data=DataConfig(num_demos=400), env=KitchenConfig(), rrf=RRFConfig(npg=NPGConfig(delta=0.05)),
         distill=DistillConfig()),
@@ -196,13 +201,37 @@ def format_table(rows: list[dict], info: dict) -> str:
 
 
 def main(config: RPLAllConfig, env: Any = None) -> dict:
-    """Runs the pipeline; `env` replaces KitchenEnv(config.env) (any env of the same protocol; tests)."""
+    """Validate, lock the run directory (a second run into it fails in one line naming this process, as in
+    experiments.rpl) and run the pipeline (`_run`); `env` replaces KitchenEnv(config.env) (any env of the same
+    protocol; tests). Ctrl-C or SIGTERM end it with one line on stderr, where it stopped and how to go on, and the
+    shell's status of the signal (130 for SIGINT, 143 for SIGTERM) instead of a traceback."""
     validate(config)
     common.git_commit()  # the commit of the code this process imported (read once)
-    t_start = time.time()
-    names = goal_names(config)
     run_dir = run_directory(config)
     run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        lock = common.lock_run_dir(run_dir)
+    except common.RunDirInUse as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    done = {"iteration": None, "stage": "setup"}  # how far it got, for the interruption's message
+    try:
+        with lock, common.sigterm_raises():
+            remove_stale_temporaries(run_dir)  # left by a run killed mid-write (kill -9: benchmarks/kill_trials.py)
+            return _run(config, run_dir, done, env)
+    except KeyboardInterrupt as err:
+        latest = common.checkpoint_meta(run_dir / "checkpoints")
+        message = common.interrupted_message(done["iteration"], latest[0] if latest else None)
+        if done["stage"] in ("distillation", "evaluation"):  # past fine-tuning: a resume redoes only this part
+            message = message.replace("interrupted after iteration", f"interrupted in the {done['stage']} after "
+                                      "iteration", 1)
+        common.interrupted_exit(err, message)
+
+
+def _run(config: RPLAllConfig, run_dir: Path, done: dict, env: Any = None) -> dict:
+    """The pipeline of `main` in a locked `run_dir`; `done` follows the iterations done and the stage."""
+    t_start = time.time()
+    names = goal_names(config)
     common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
     log = print
     relay, play, version, source = load_relay_data(config.data, log=log)
@@ -224,7 +253,9 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
     if config.resume and ckpt.latest_step() is not None:
         start, state = restore_driver(ckpt, state, config.rrf)
         log(f"resumed {run_dir} at iteration {start}")
+    done.update(iteration=start, stage="fine-tuning")
     common.truncate_metrics(metrics_path, start, key="iteration")
+    metrics_log = logging_tb.MetricsLog(metrics_path, "iteration", tensorboard=config.tensorboard)
     state = state.replace(rrf=MG.shard_goals(state.rrf, mesh)[0])
     meta = {"kind": "goal_batched_rrf", "goals": [list(g) for g in names], "variant": config.rrf.variant,
             "fingerprint": fingerprint(config), "data_version": version, "ril_init": ril_source,
@@ -235,31 +266,37 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
     chunk = jax.jit(make_chunk(iteration, config.iters_per_chunk), donate_argnums=0)
     bar = common.Progress(config.iterations, desc=f"rpl_all {config.rrf.variant} x{k}", initial=start,
                           disable=not config.progress)
-    it, t_ft, chunk_times = start, time.time(), []
-    while it < config.iterations:
-        t0 = time.time()
-        state, metrics = chunk(state)
-        host = jax.device_get(metrics)
-        chunk_times.append((time.time() - t0) / config.iters_per_chunk)
-        for i in range(config.iters_per_chunk):
-            row = {"iteration": it + i + 1}
-            for name in ("rrf/success", "rrf/step_completion", "npg/kl"):
-                row[name] = [float(x) for x in np.asarray(host[name][i])[valid]]
-            common.append_metrics(metrics_path, row)
-        it += config.iters_per_chunk
-        bar.update(config.iters_per_chunk, {"success": float(np.mean(row["rrf/success"])),
-                                            "step_completion": float(np.mean(row["rrf/step_completion"]))})
-        if it % config.checkpoint_every == 0 or it == config.iterations:
-            ckpt.save(it, ril_params, {**meta, "iteration": it},
-                      train_state=jax.device_get(state.replace(rrf=stored_state(state.rrf, config.rrf))))
-        if config.stop_after and it - start >= config.stop_after and it < config.iterations:
-            bar.close()
-            ckpt.close()
-            log(f"stopped after iteration {it} (--stop-after {config.stop_after}); continue with --resume")
-            return {"stopped_at": it}
-    bar.close()
-    ckpt.close()
+    it, t_ft, chunk_times, stopped = start, time.time(), [], False
+    try:
+        while it < config.iterations:
+            t0 = time.time()
+            state, metrics = chunk(state)
+            host = jax.device_get(metrics)
+            chunk_times.append((time.time() - t0) / config.iters_per_chunk)
+            for i in range(config.iters_per_chunk):
+                row = {"iteration": it + i + 1}
+                for name in ("rrf/success", "rrf/step_completion", "npg/kl"):
+                    row[name] = [float(x) for x in np.asarray(host[name][i])[valid]]
+                metrics_log.append(row)
+            it += config.iters_per_chunk
+            done["iteration"] = it
+            bar.update(config.iters_per_chunk, {"success": float(np.mean(row["rrf/success"])),
+                                                "step_completion": float(np.mean(row["rrf/step_completion"]))})
+            if it % config.checkpoint_every == 0 or it == config.iterations:
+                ckpt.save(it, ril_params, {**meta, "iteration": it},
+                          train_state=jax.device_get(state.replace(rrf=stored_state(state.rrf, config.rrf))))
+            if config.stop_after and it - start >= config.stop_after and it < config.iterations:
+                stopped = True
+                break
+    finally:  # an interruption too: the bar's line ends before the message, the manager's threads stop
+        bar.close()
+        ckpt.close()
+        metrics_log.close()
+    if stopped:
+        log(f"stopped after iteration {it} (--stop-after {config.stop_after}); continue with --resume")
+        return {"stopped_at": it}
     finetune_seconds = time.time() - t_ft
+    done["stage"] = "distillation"
 
     teachers = MG.index_tree(jax.device_get(state.rrf.params), slice(0, k))
     t_d = time.time()
@@ -271,6 +308,7 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
                                                                       data_version=version))
     student_ckpt.close()
 
+    done["stage"] = "evaluation"
     evaluate = make_goal_evaluator(env, config.eval_rollouts, config.rrf.num_steps, config.rrf.high_period)
     k_eval = jax.random.fold_in(root, 4)
     ev_ril = jax.device_get(evaluate(broadcast_params(ril_params, k), goals, k_eval))

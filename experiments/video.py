@@ -12,7 +12,7 @@ import dataclasses
 import json
 import subprocess
 import sys
-import tempfile
+import io
 from pathlib import Path
 from typing import Any
 
@@ -29,18 +29,27 @@ def save_video(qpos: np.ndarray, path: str | Path, backend: str, model_config: A
     process, to `path` with suffix .mp4 if imageio-ffmpeg is installed, else .gif. Returns the file written."""
     path = Path(path).absolute()  # the child runs in the repository root
     path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory() as tmp:
-        qfile = Path(tmp) / "qpos.npy"
-        np.save(qfile, np.asarray(qpos, np.float64))
-        cfg = json.dumps(dataclasses.asdict(model_config) if model_config is not None else {})
-        cmd = [sys.executable, "-m", "experiments.video", str(qfile), str(path), cfg, str(fps),
-               str(size[0]), str(size[1])]
-        proc = subprocess.run(cmd, env=gl_env(backend), capture_output=True, text=True, timeout=1200,
-                              cwd=Path(__file__).resolve().parent.parent)
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(qpos, np.float64))  # through stdin: no temporary file to outlive a killed run
+    cfg = json.dumps(dataclasses.asdict(model_config) if model_config is not None else {})
+    cmd = [sys.executable, "-m", "experiments.video", "-", str(path), cfg, str(fps), str(size[0]), str(size[1])]
+    proc = subprocess.run(cmd, env=gl_env(backend), input=buf.getvalue(), capture_output=True, timeout=1200,
+                          cwd=Path(__file__).resolve().parent.parent, preexec_fn=_die_with_parent)
+    proc.stdout, proc.stderr = proc.stdout.decode(errors="replace"), proc.stderr.decode(errors="replace")
     if proc.returncode != 0:
         last = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"])[-1]
         raise RuntimeError(f"rendering with MUJOCO_GL={backend} failed: {last[-300:]}")
     return Path(proc.stdout.strip().splitlines()[-1])
+
+
+def _die_with_parent() -> None:
+    """In the render child, before exec: be killed when the driver dies (Linux prctl PR_SET_PDEATHSIG), so that a
+    driver killed with -9 leaves no child writing into its run directory. Elsewhere a no-op."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG = 1
 
 
 def free_camera(mujoco, lookat, distance: float, azimuth: float, elevation: float):
@@ -80,7 +89,7 @@ def main(qfile: str, out: str, cfg_json: str, fps: str, width: str, height: str)
     fields = json.loads(cfg_json)
     config = KitchenModelConfig(**fields) if fields else KitchenModelConfig()
     model = build_model(config, render=True)
-    qpos = np.load(qfile)
+    qpos = np.load(io.BytesIO(sys.stdin.buffer.read()) if qfile == "-" else qfile)
     camera = free_camera(mujoco, **_CAMERA)  # FrankaKitchen-v1's default view
     frames = render_frames(mujoco, model, qpos, camera, int(width), int(height))
     out_path = Path(out)
@@ -99,4 +108,4 @@ if __name__ == "__main__":
     if len(sys.argv) == 7:
         main(*sys.argv[1:])
     else:
-        raise SystemExit("usage: python -m experiments.video QPOS.npy OUT CONFIG_JSON FPS WIDTH HEIGHT")
+        raise SystemExit("usage: python -m experiments.video QPOS.npy|- OUT CONFIG_JSON FPS WIDTH HEIGHT")

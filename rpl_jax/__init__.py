@@ -33,7 +33,7 @@ _EXPORTS = {
     "value": ("ValueConfig", "ValueState", "make_value"),
 }
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
-_SUBMODULES = ("baselines",)  # re-exported as modules
+_SUBMODULES = ("baselines", "pg")  # re-exported as modules
 
 __all__ = [*_SUBMODULES, *_MODULE_OF]
 

@@ -38,7 +38,7 @@ import numpy as np
 from rpl_jax import goals as G
 from rpl_jax.kitchen_c import CKitchen
 from rpl_jax.networks import HierarchicalParams, PolicyParams, policy_apply
-from rpl_jax.rollout import Rollout, _hierarchical_act, _valid_mask, score_worlds
+from rpl_jax.rollout import Rollout, relay_act_fn, score_worlds, valid_mask
 
 # act(params, states [B, S], goals [B, G], t [], subgoals [B, G]) -> (actions [B, A], subgoals [B, G])
 ActFn = Callable[..., tuple[jax.Array, jax.Array]]
@@ -180,7 +180,7 @@ def sample_step(high_period: int = 30, act_of: Callable | None = None,
         (actions [B, A], subgoals [B, G], log_probs [B], high_log_probs [B]).
     """
     def sample(params, key, states, goals, t, subgoals):
-        one = act_of(params) if act_of is not None else _hierarchical_act(params, high_period, False, high_mean)
+        one = act_of(params) if act_of is not None else relay_act_fn(params, high_period, False, high_mean)
         act = jax.vmap(one, in_axes=(0, 0, 0, None, 0))
         return act(jax.random.split(key, states.shape[0]), states, goals, t, subgoals)
 
@@ -278,7 +278,7 @@ def hierarchical_rollout_c(
         high_steps=(jnp.arange(num_steps) % max(high_period, 1) == 0).astype(jnp.float32) * (high_period > 0),
         rewards=reward[1:] * (1.0 - first_bad),
         dones=dones,
-        valid=_valid_mask(dones),
+        valid=valid_mask(dones),
         success=success[1:],
         step_completion=completion[1:],
         invalid=invalid,

@@ -126,6 +126,18 @@ def check_engines(config) -> None:
             check_engines(getattr(config, f.name))
 
 
+def warp_graph_mode(name: str):
+    """`KitchenModelConfig.warp_graph_mode` ("warp", "jax", "none", "warp_staged", "warp_staged_ex") -> warp's
+    `JaxCallableGraphMode` member, for `mjx.put_model(..., graph_mode=)`. On a CPU device MJX needs "jax"
+    (no CUDA graphs), whatever is asked."""
+    import jax
+    import warp
+
+    if jax.default_backend() == "cpu":
+        name = "jax"
+    return getattr(warp.JaxCallableGraphMode, name.upper())
+
+
 def quiet_warp_model(mx):
     """An `mjx.Model` of the Warp engine with MuJoCo Warp's console overflow warnings off (`opt.warn_overflow = 0`;
     fixed at trace time). The conditions are still flagged in each world's overflow bitmask, which the env reads."""

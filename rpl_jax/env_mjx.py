@@ -89,8 +89,8 @@ class State:
       obs: {"state": [S] noisy observed qpos, "goal": [S] the goal state given to policies (not used to judge)}.
       reward: [] float32.
       done: [] float32 0/1 (episode over: time limit or invalid physics).
-      metrics: {"success", "step_completion", "invalid", "overflow", "solver_limit", "element/<name>"} float32
-        scalars.
+      metrics: {"success", "step_completion", "invalid", "overflow", "overflow_bits", "solver_limit",
+        "element/<name>"} float32 scalars ("overflow_bits": the OR of Warp's capacity bits so far, as a float).
       info: {"rng", "step" (int32), "last_robot_qpos" [9], "goal_elements" [7], "truncation"}.
     """
 
@@ -132,7 +132,8 @@ class KitchenEnv:
         self.engine = E.resolve_model_engine(model_cfg)
         self.mj_model = kitchen_model.build_model(model_cfg)
         if self.engine == "warp":
-            self.mjx_model = E.quiet_warp_model(mjx.put_model(self.mj_model, impl="warp"))
+            self.mjx_model = E.quiet_warp_model(
+                mjx.put_model(self.mj_model, impl="warp", graph_mode=E.warp_graph_mode(model_cfg.warp_graph_mode)))
             self.naconmax = model_cfg.contacts_per_world * model_cfg.max_worlds
             self.njmax = model_cfg.constraints_per_world
             data0 = mjx.make_data(self.mj_model, impl="warp", naconmax=self.naconmax, njmax=self.njmax)
@@ -198,7 +199,7 @@ class KitchenEnv:
         rng, k_obs = jax.random.split(rng)
         obs_state, robot = self._observe(k_obs, data.qpos)
         reward, metrics = self.reward_and_metrics(data.qpos, goal)
-        for name in ("invalid", "overflow", "solver_limit"):
+        for name in ("invalid", "overflow", "overflow_bits", "solver_limit"):
             metrics[name] = jnp.zeros((), jnp.float32)
         info = {
             "rng": rng,
@@ -242,6 +243,9 @@ class KitchenEnv:
         invalid = jnp.maximum(state.metrics["invalid"], 1.0 - ok.astype(jnp.float32))
         metrics["invalid"] = invalid
         metrics["overflow"] = jnp.maximum(state.metrics["overflow"], overflow.astype(jnp.float32))
+        # The bits (< 2^11) are exact in float32; kept so that a driver can say what ran out (capacity_message).
+        bits = state.metrics["overflow_bits"].astype(jnp.int32) | (flags & E.CAPACITY_BITS)
+        metrics["overflow_bits"] = bits.astype(jnp.float32)
         metrics["solver_limit"] = ((flags & (E.ITERATIONS | E.LS_ITERATIONS)) != 0).astype(jnp.float32)
         step = state.info["step"] + 1
         truncation = (step >= self.config.episode_length).astype(jnp.float32)

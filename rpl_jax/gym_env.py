@@ -16,7 +16,6 @@ closely but not exactly (tests/test_gym_env.py; BENCHMARKS.md, "Parity").
 from __future__ import annotations
 
 import functools
-import xml.etree.ElementTree as ET
 from typing import Any
 
 import gymnasium
@@ -27,7 +26,6 @@ from gymnasium import spaces
 from gymnasium.vector.utils import batch_space
 
 from rpl_jax import goals as G
-from rpl_jax import kitchen_model
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 
 ENV_ID = "rpl_jax/FrankaKitchenMJX-v0"
@@ -37,12 +35,6 @@ _NO_LIMIT = 2**31 - 1  # KitchenConfig.episode_length here: the time limit is an
 OBS_SIZE = 59  # robot qpos 9 + robot qvel 9 + object qpos 21 + object qvel 20
 
 _AutoresetMode = getattr(gymnasium.vector, "AutoresetMode", None)  # gymnasium >= 1.1
-
-
-def _vel_noise_amp() -> np.ndarray:
-    """[29] observation-noise amplitudes of every dof's velocity (franka_config.xml's vel_noise_amp)."""
-    root = ET.parse(kitchen_model.assets_dir() / kitchen_model._ROBOT_CONFIG_XML).getroot()
-    return np.asarray([float(root.find(f"qpos{i}").get("vel_noise_amp")) for i in range(29)], np.float64)
 
 
 _VALID = ", ".join(map(repr, TASKS))
@@ -83,8 +75,6 @@ def _programs(config: KitchenConfig, terminate_on_tasks_completed: bool, remove_
     "observation" [N, 59], "qpos" [N, 30] (true qpos, for achieved_goal), "reward" [N], "terminated" [N],
     "truncated" [N], "invalid" [N], "step_done" [N, 7] (tasks completed this step), "remaining", "episode"."""
     env = KitchenEnv(config)
-    amp = _vel_noise_amp()
-    vel_noise = np.concatenate([config.robot_noise_ratio * amp[:9], config.object_noise_ratio * amp[9:]])
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
 
     def advance(carry, actions, reset_mask, step_mask, reset_keys, max_steps):
@@ -113,7 +103,7 @@ def _programs(config: KitchenConfig, terminate_on_tasks_completed: bool, remove_
         # FrankaKitchen-v1's observation: the noisy robot qpos that the controller also reads (KitchenEnv's),
         # noisy velocities (observation only), the noisy object qpos (KitchenEnv's).
         u = jax.random.uniform(k_noise, qvel.shape, minval=-1.0, maxval=1.0)
-        noisy_qvel = qvel + jnp.asarray(vel_noise, qvel.dtype) * u
+        noisy_qvel = env.rules.observe_velocity(qvel, u)
         seen = state.obs["state"]
         obs = jnp.concatenate([seen[:, :9], noisy_qvel[:, :9], seen[:, 9:], noisy_qvel[:, 9:]], axis=-1)
         out = {"observation": obs, "qpos": qpos, "reward": step_done.sum(-1).astype(jnp.float32),

@@ -60,6 +60,8 @@ ASSETS_ENV_VAR = "RPL_KITCHEN_ASSETS"
 _SCENE_XML = "kitchen_assets/kitchen_env_model.xml"
 _ROBOT_CONFIG_XML = "franka_assets/franka_config.xml"
 
+WARP_GRAPH_MODES = ("warp", "jax", "none", "warp_staged", "warp_staged_ex")  # warp.JaxCallableGraphMode, lower-case
+
 SUPPORT, INTERACT, KETTLE, ARM = 1, 2, 4, 8
 
 # Arm self-collision (bit ARM): folding the arm drives link 5/6 and the hand into the base, which the stock model
@@ -110,6 +112,10 @@ class KitchenModelConfig:
       contacts_per_world: Warp engine: contact slots per world (naconmax = contacts_per_world x max_worlds, one
         pool shared by all worlds: a busy world may use a quiet world's slots).
       constraints_per_world: Warp engine: constraint rows per world (njmax; a strict per-world limit).
+      warp_graph_mode: Warp engine: who captures each `mjx.step`'s kernels as a CUDA graph (`WARP_GRAPH_MODES`):
+        "warp" (MJX's default on a GPU: Warp captures and replays per call), "jax" (XLA captures, so the step can
+        sit inside a larger XLA command buffer), "none" (plain launches), "warp_staged" / "warp_staged_ex" (Warp
+        captures with staging buffers). Speed only; the physics is the same.
     """
 
     scene: str = "edited"
@@ -125,6 +131,7 @@ class KitchenModelConfig:
     max_worlds: int = 2048
     contacts_per_world: int = 64
     constraints_per_world: int = 512
+    warp_graph_mode: str = "warp"
 
     def __post_init__(self):
         from rpl_jax.engine import ENGINES
@@ -139,6 +146,8 @@ class KitchenModelConfig:
             raise ValueError(f"cone must be one of ['pyramidal', 'elliptic'], got {self.cone!r}")
         if self.max_condim is not None and self.max_condim not in (1, 3, 4, 6):
             raise ValueError(f"max_condim must be one of [None, 1, 3, 4, 6], got {self.max_condim!r}")
+        if self.warp_graph_mode not in WARP_GRAPH_MODES:
+            raise ValueError(f"warp_graph_mode must be one of {list(WARP_GRAPH_MODES)}, got {self.warp_graph_mode!r}")
         for name in ("max_worlds", "contacts_per_world", "constraints_per_world"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -203,6 +212,14 @@ def pos_noise_amp_all() -> np.ndarray:
 
     root = ET.parse(assets_dir() / _ROBOT_CONFIG_XML).getroot()
     return np.asarray([float(root.find(f"qpos{i}").get("pos_noise_amp")) for i in range(29)], np.float64)
+
+
+def vel_noise_amp_all() -> np.ndarray:
+    """Velocity observation-noise amplitudes [29] of every dof (franka_config.xml's vel_noise_amp)."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(assets_dir() / _ROBOT_CONFIG_XML).getroot()
+    return np.asarray([float(root.find(f"qpos{i}").get("vel_noise_amp")) for i in range(29)], np.float64)
 
 
 def robot_pos_noise_amp() -> np.ndarray:

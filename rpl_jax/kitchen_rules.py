@@ -36,6 +36,9 @@ class Rules:
         self.robot_noise = xp.asarray(robot_noise_ratio * amp[:9], dtype)
         # The reference indexes the object amplitudes one entry early (robot_pos_noise_amp[8:]); kept for parity.
         self.object_noise = xp.asarray(object_noise_ratio * amp[8:8 + nq - 9], dtype)
+        vamp = kitchen_model.vel_noise_amp_all()
+        self.vel_noise = xp.asarray(np.concatenate([robot_noise_ratio * vamp[:9], object_noise_ratio * vamp[9:]]),
+                                    dtype)
 
     def control(self, last_robot_qpos, action):
         """[9] observed robot qpos, [9] action -> [9] position-actuator targets: a in [-1, 1] -> joint velocity 2a
@@ -50,6 +53,12 @@ class Rules:
         robot = qpos[:9] + self.robot_noise * u_robot
         objects = qpos[9:] + self.object_noise * u_objects
         return self.xp.concatenate([robot, objects]), robot
+
+    def observe_velocity(self, qvel, u):
+        """True qvel [..., 29] and uniform draws in [-1, 1] of its shape -> the observed velocities (FrankaKitchen-v1's
+        observation: robot ratio x vel_noise_amp for the 9 robot dofs, object ratio x vel_noise_amp for the rest).
+        Only the Gymnasium env's observation shows velocities; the policies here read qpos."""
+        return qvel + self.vel_noise * u
 
     def start_qpos(self, init_qpos, reset_noise: float, u_arm=None):
         """The start: `init_qpos` with the 7 arm joints moved by reset_noise x u_arm (u_arm in [-1, 1]^7; none

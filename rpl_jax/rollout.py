@@ -50,6 +50,8 @@ class Rollout:
       high_log_probs: [T, B] log pi_h(subgoal_t | s_t, goal) at high steps, 0 elsewhere.
       solver_limit: [T, B] env metrics["solver_limit"] after each action (the kitchen on MJX's Warp engine: 1
         where the physics solver stopped at its iteration limit), or None where the env does not report it.
+      overflow_bits: [T, B] env metrics["overflow_bits"] after each action (the OR so far of MuJoCo Warp's capacity
+        bits, `engine.CAPACITY_BITS`, as float32; 0 where the env does not report it), or None.
     """
 
     states: jax.Array
@@ -67,6 +69,7 @@ class Rollout:
     log_probs: jax.Array
     high_log_probs: jax.Array
     solver_limit: jax.Array | None = None
+    overflow_bits: jax.Array | None = None
 
 
 # act(key, state [S], goal [G], t [], subgoal [G]) -> (action [A], subgoal [G], log_prob [], high_log_prob [])
@@ -117,6 +120,7 @@ def _scan(env: Any, act: _ActFn, key: jax.Array, goal: Goal, num_steps: int, rec
             "dones": env_state.done,
             # The kitchen on MJX's Warp engine: 1 where the solver stopped at its iteration limit.
             "solver_limit": env_state.metrics.get("solver_limit", jnp.zeros_like(env_state.done)),
+            "overflow_bits": env_state.metrics.get("overflow_bits", jnp.zeros_like(env_state.done)),
         }
         if record:
             out.update(states=obs_state, actions=action, subgoals=subgoal, rewards=env_state.reward,
@@ -131,10 +135,13 @@ def _scan(env: Any, act: _ActFn, key: jax.Array, goal: Goal, num_steps: int, rec
     return out, final.obs["state"], env_state.metrics["step_completion"].astype(jnp.float32)
 
 
-def _valid_mask(dones: jax.Array) -> jax.Array:
+def valid_mask(dones: jax.Array) -> jax.Array:
     """[T, B] dones -> [T, B] 1 up to and including the first done."""
     before = jnp.cumsum(dones, axis=0) - dones
     return (before < 0.5).astype(jnp.float32)
+
+
+_valid_mask = valid_mask  # the module's own spelling
 
 
 def _to_rollout(out: dict, final_state: jax.Array, goal: Goal, init_completion: jax.Array,
@@ -155,7 +162,39 @@ def _to_rollout(out: dict, final_state: jax.Array, goal: Goal, init_completion: 
         log_probs=out["log_probs"],
         high_log_probs=out["high_log_probs"],
         solver_limit=out["solver_limit"],
+        overflow_bits=out["overflow_bits"],
     )
+
+
+ActFn = _ActFn
+
+
+def relay_act_fn(params: HierarchicalParams, high_period: int, deterministic: bool = False,
+                 high_mean: bool = False) -> ActFn:
+    """One world's act of the relay policy in this module's act protocol (the one `hierarchical_rollout` steps):
+    a new subgoal at t % high_period == 0, the low level acting on the subgoal in force."""
+    return _hierarchical_act(params, high_period, deterministic, high_mean)
+
+
+def flat_act_fn(params: PolicyParams, deterministic: bool = False) -> ActFn:
+    """One world's act of a flat goal-conditioned policy (the one `flat_rollout` steps); its subgoal is the goal."""
+    return _flat_act(params, deterministic)
+
+
+def act_rollout(env: Any, act: ActFn, key: jax.Array, goal: Goal, num_steps: int, high_steps: jax.Array) -> Rollout:
+    """B rollouts of any act function (key, state [S], goal [G], t [], carried subgoal [G]) -> (action [A],
+    subgoal [G], log_prob [], high_log_prob []), e.g. HIRO's relative goals or an open-loop replay.
+
+    Args:
+      env: env (static).
+      act: the act function (static).
+      key: PRNG key (reset and the act's draws).
+      goal: `Goal` with a leading [B] axis.
+      num_steps: T (static).
+      high_steps: [T] float32 `Rollout.high_steps` (1 where the act's high level decides).
+    """
+    out, final, init_completion = _scan(env, act, key, goal, num_steps, record=True)
+    return _to_rollout(out, final, goal, init_completion, high_steps)
 
 
 def hierarchical_rollout(
@@ -251,7 +290,9 @@ def evaluate(
       step), "eval/step_completion_std", "eval/invalid"; over all K R worlds, scalars:
       "eval/mean_success", "eval/mean_success_ever", "eval/mean_step_completion",
       "eval/std_step_completion", "eval/mean_invalid", and "eval/solver_limit" (fraction of world-steps at which
-      the physics solver stopped at its iteration limit; 0 where the env does not report it).
+      the physics solver stopped at its iteration limit; 0 where the env does not report it), "eval/overflow"
+      (fraction of worlds that ran out of a MuJoCo Warp capacity; such a world is also invalid) and
+      "eval/overflow_bits" (the OR of their capacity bits, float32; `engine.capacity_message` says what ran out).
     """
     chex.assert_rank(goals.state, 2)
     k = goals.state.shape[0]
@@ -267,14 +308,15 @@ def evaluate(
         act = _flat_act(params, deterministic)
     out, _, _ = _scan(env, act, key, tiled, num_steps, record=False)
     return score_worlds(out["success"], _valid_mask(out["dones"]), out["step_completion"], out["invalid"], k,
-                        num_rollouts, out["solver_limit"])
+                        num_rollouts, out["solver_limit"], out["overflow_bits"])
 
 
 def score_worlds(success: jax.Array, valid: jax.Array, step_completion: jax.Array, invalid: jax.Array,
-                 num_goals: int, num_rollouts: int, solver_limit: jax.Array | None = None) -> dict[str, jax.Array]:
+                 num_goals: int, num_rollouts: int, solver_limit: jax.Array | None = None,
+                 overflow_bits: jax.Array | None = None) -> dict[str, jax.Array]:
     """`evaluate`'s metrics from per-step [T, K R] success, valid mask, step completion and invalid flags
-    (world i evaluates goal i // R), and optionally the [T, K R] solver-limit flags: per goal [K] and over all
-    worlds (scalars); see `evaluate`."""
+    (world i evaluates goal i // R), and optionally the [T, K R] solver-limit flags and cumulative overflow bits:
+    per goal [K] and over all worlds (scalars); see `evaluate`."""
     per_world = {
         "success": success[-1],
         # After a done the kitchen's metrics are those of a frozen or timed-out world: do not count them.
@@ -290,4 +332,8 @@ def score_worlds(success: jax.Array, valid: jax.Array, step_completion: jax.Arra
     metrics["eval/std_step_completion"] = jnp.std(per_world["step_completion"])
     metrics["eval/solver_limit"] = (jnp.zeros((), jnp.float32) if solver_limit is None
                                     else jnp.mean(solver_limit).astype(jnp.float32))
+    bits = (jnp.zeros(success.shape[1:], jnp.int32) if overflow_bits is None
+            else overflow_bits[-1].astype(jnp.int32))
+    metrics["eval/overflow"] = jnp.mean((bits != 0).astype(jnp.float32))
+    metrics["eval/overflow_bits"] = jnp.bitwise_or.reduce(bits).astype(jnp.float32)
     return metrics

@@ -4,11 +4,13 @@ One `train_iteration` for one compound goal:
 
 1. B x T on-policy rollouts of the relay policy (`rollout.hierarchical_rollout`, subgoal every H steps).
 2. IRIL only: the rollouts are relay-relabelled by appending them to the RelayData ring buffer
-   (Algorithm 1 line 5, before the update, so this iteration's DAPG term already sees them).
-3. Low level (Eq. 2): reward r_l(s_{t+1}, subgoal_t) on the commanded subgoal, GAE, whitened advantages,
-   an NPG step; for DAPG/IRIL plus lambda_l E_{D_l}[grad log pi_l] on `sample_low` draws; value refit.
-4. High level (Eq. 3, finetune="both"): one decision per H-step segment, reward from progress on the
+   (Algorithm 1 line 5, before the update, so this iteration's DAPG term already sees them; `append_iril_rollouts`).
+3. Low level (Eq. 2, `update_low`): reward r_l(s_{t+1}, subgoal_t) on the commanded subgoal, GAE, whitened
+   advantages, an NPG step; for DAPG/IRIL plus lambda_l E_{D_l}[grad log pi_l] on `sample_low` draws; value refit.
+4. High level (Eq. 3, finetune="both", `update_high`): one decision per H-step segment, reward from progress on the
    compound goal, its own GAE, NPG (+ DAPG on `sample_high` draws) and value refit.
+
+Steps 3 and 4 are `pg.level_update` on `pg.segment_batch` and `pg.decision_batch`, the update every baseline uses.
 
 Low-level horizon. Each H-step segment is one low-level episode: the low level is asked to reach the
 segment's subgoal within H steps, and what happens after the high level switches to another subgoal is not
@@ -25,49 +27,60 @@ T-step episode is terminal for both levels (a fixed-horizon task; the values see
 Rewards are computed on observed states (what the policy sees; the kitchen's observation noise is < 1e-3
 on the robot), the env's own reward is used only by high_reward="env".
 
+PRNG keys of an iteration key K: the rollout draws from `rollout_key(K)` = split(K)[0]; the update splits
+split(K)[1] into (low, high) level keys, and each level's key into (demo batch, value refit).
+
 `make_rrf(env, config, goal)` returns pure `init`, `train_iteration` and `update` (steps 2-4 on a given `Rollout`,
-e.g. one stepped by C MuJoCo on a CPU: `c_rollout.hierarchical_rollout_c`); nothing is jitted here. The goal is
-part of `RRFState`, so `jax.vmap(train_iteration)` over stacked states trains K goals at once.
+e.g. one stepped by C MuJoCo on a CPU: `c_rollout.hierarchical_rollout_c`), which bind `config` (and `env`) to the
+module's named functions `init_state`, `train_iteration` and `update`; nothing is jitted here. The goal is part of
+`RRFState`, so `jax.vmap(train_iteration)` over stacked states trains K goals at once.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rpl_jax.goals import ELEMENT_INDICES, ELEMENTS, Goal
-from rpl_jax.networks import HierarchicalParams, PolicyParams, clamp_log_std, policy_apply, set_log_std
-from rpl_jax.npg import NPGConfig, gae, npg_update
+from rpl_jax.goals import Goal
+from rpl_jax.networks import HierarchicalParams, PolicyParams, set_log_std
+from rpl_jax.npg import NPGConfig
+from rpl_jax.pg import (
+    HIGH_REWARDS,
+    LOW_REWARD_TIMINGS,
+    LOW_REWARDS,
+    Functions,
+    batch_goal,
+    check_choice,
+    check_sizes,
+    decision_batch,
+    demo_batch,
+    episode_metrics,
+    goal_reward,
+    high_level_metrics,
+    level_update,
+    low_reward,
+    mean_return,
+    mean_reward,
+    mean_segment_return,
+    rollout_key,
+    segment_batch,
+    segment_layout,
+    segment_rewards,
+)
 from rpl_jax.relabel import RelayData, append_rollouts, make_relay_data, relay_tables, sample_high, sample_low
 from rpl_jax.rollout import Rollout, hierarchical_rollout
 from rpl_jax.value import ValueConfig, ValueState, make_value
 
 VARIANTS = ("npg", "dapg", "iril")
 FINETUNE = ("low", "both")
-LOW_REWARDS = ("sparse", "euclidean", "elementwise")
-LOW_REWARD_TIMINGS = ("step", "segment_end")
 HIGH_ROLLOUTS = ("sample", "mean")
-HIGH_REWARDS = ("progress", "env")
-
-
-def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
-
-
-def _check_sizes(config, names: tuple[str, ...]) -> None:
-    """`names` of config must be >= 1 and its eps > 0 (the fine-tuning configs' shared checks)."""
-    for name in names:
-        if getattr(config, name) < 1:
-            raise ValueError(f"{name} must be >= 1, got {getattr(config, name)}")
-    if config.eps <= 0:
-        raise ValueError(f"eps must be > 0, got {config.eps}")
+# The method interface of `pg` (init, train_iteration, update), under RRF's name.
+RRFFunctions = Functions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,9 +96,10 @@ class RRFConfig:
         excluded (Appendix B).
       low_reward_timing: "step" pays `low_reward` at every step of a segment (the paper's reading); "segment_end"
         only at the segment's last step, i.e. for where the low level is when the high level commands the next
-        subgoal. On the play data, per-step sparse reward pays a low level that parks the arm at the subgoal's
-        arm pose without touching anything twice what the demos' own behaviour earns; paid at the segment's end
-        it ranks the demos first (`benchmarks/reward_alignment.py`, BENCHMARKS.md).
+        subgoal. On the play data, the per-step sparse reward pays a low level that parks the arm at the subgoal's
+        arm pose without touching anything more than the demos' own behaviour earns; paid at the segment's end it
+        ranks the demos first (`benchmarks/reward_alignment.py`; BENCHMARKS.md, "What the low level's subgoal
+        reward pays for").
       high_reward: "progress" the per-step increase of the env's step completion of the compound goal
         (sums to final minus initial completion), or "env" the env's own reward. The paper does not
         specify r_h.
@@ -105,10 +119,11 @@ class RRFConfig:
       w_high: W_h of the high-level samples; None uses the RelayData's own.
       finetune_log_std: set the log-std parameter of the fine-tuned level(s) to this at `init` (floored at the
         policy's min_log_std); None keeps the imitation policy's. NPG moves the means far more than the
-        log-std, so this sets the exploration noise of the whole run (BENCHMARKS.md, 2026-12-13).
+        log-std, so this sets the exploration noise of the whole run.
       high_rollout: how the high level acts in the training rollouts: "sample" (on-policy, as the paper) or
         "mean" (finetune="low" only): its subgoal draws are noise the low level's gradient never uses, and they
-        cut RIL's success from 24 % to 5 % in C MuJoCo (`benchmarks/exploration_gap.py`, BENCHMARKS.md 2026-12-18).
+        cost most of the relay policy's success in the training rollouts (`benchmarks/exploration_gap.py`;
+        BENCHMARKS.md, "The exploration gap").
     """
 
     variant: str = "npg"
@@ -120,7 +135,7 @@ class RRFConfig:
     num_rollouts: int = 100
     num_steps: int = 280
     high_period: int = 30
-    npg: NPGConfig = NPGConfig()
+    npg: NPGConfig = NPGConfig()  # noqa: RUF009 (frozen)
     npg_high: NPGConfig | None = None
     low_value: ValueConfig | None = None
     high_value: ValueConfig | None = None
@@ -132,15 +147,15 @@ class RRFConfig:
     high_rollout: str = "sample"
 
     def __post_init__(self):
-        _check_choice("variant", self.variant, VARIANTS)
-        _check_choice("finetune", self.finetune, FINETUNE)
-        _check_choice("low_reward", self.low_reward, LOW_REWARDS)
-        _check_choice("low_reward_timing", self.low_reward_timing, LOW_REWARD_TIMINGS)
-        _check_choice("high_reward", self.high_reward, HIGH_REWARDS)
-        _check_choice("high_rollout", self.high_rollout, HIGH_ROLLOUTS)
+        check_choice("variant", self.variant, VARIANTS)
+        check_choice("finetune", self.finetune, FINETUNE)
+        check_choice("low_reward", self.low_reward, LOW_REWARDS)
+        check_choice("low_reward_timing", self.low_reward_timing, LOW_REWARD_TIMINGS)
+        check_choice("high_reward", self.high_reward, HIGH_REWARDS)
+        check_choice("high_rollout", self.high_rollout, HIGH_ROLLOUTS)
         if self.high_rollout == "mean" and self.finetune != "low":
             raise ValueError('high_rollout="mean" needs finetune="low": the high level\'s gradient needs its samples')
-        _check_sizes(self, ("num_rollouts", "num_steps", "high_period", "demo_batch_size"))
+        check_sizes(self, ("num_rollouts", "num_steps", "high_period", "demo_batch_size"))
         if self.variant == "iril" and self.iril_capacity < self.num_rollouts:
             raise ValueError(
                 f"iril_capacity ({self.iril_capacity}) must be >= num_rollouts ({self.num_rollouts})"
@@ -154,6 +169,21 @@ class RRFConfig:
     def num_decisions(self) -> int:
         """J = ceil(T / H), high-level decisions per episode."""
         return math.ceil(self.num_steps / self.high_period)
+
+    @property
+    def high_npg_config(self) -> NPGConfig:
+        """The high level's NPG settings (`npg_high`, else `npg`)."""
+        return self.npg if self.npg_high is None else self.npg_high
+
+    @property
+    def low_value_config(self) -> ValueConfig:
+        """The low level's value baseline (`low_value`, else ValueConfig(time_scale=H))."""
+        return self.low_value or ValueConfig(time_scale=float(self.high_period))
+
+    @property
+    def high_value_config(self) -> ValueConfig:
+        """The high level's value baseline (`high_value`, else ValueConfig(time_scale=T))."""
+        return self.high_value or ValueConfig(time_scale=float(self.num_steps))
 
 
 @struct.dataclass
@@ -209,75 +239,6 @@ def restored_state(stored: RRFState, fresh: RRFState, config: RRFConfig) -> RRFS
     return stored
 
 
-class RRFFunctions(NamedTuple):
-    """Pure functions returned by `make_rrf`."""
-
-    init: Any
-    train_iteration: Any
-    update: Any
-
-
-def _apply(params: PolicyParams, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """NPG's apply_fn: obs [M, S + G] = concat(state, goal) -> (mean [M, A], log_std [M, A])."""
-    s = params.config.obs_dim
-    return policy_apply(params, obs[..., :s], obs[..., s:])
-
-
-def low_reward(kind: str, eps: float, next_state: jax.Array, subgoal: jax.Array) -> jax.Array:
-    """Low-level reward of Appendix B on the state reached: [..., S], [..., S] -> [...].
-
-    Args:
-      kind: "sparse", "euclidean" or "elementwise".
-      eps: threshold.
-      next_state: s_{t+1}, the state the action led to.
-      subgoal: the commanded subgoal g.
-    """
-    if kind == "sparse":
-        return (jnp.linalg.norm(next_state - subgoal, axis=-1) < eps).astype(jnp.float32)
-    if kind == "euclidean":
-        return -jnp.linalg.norm(next_state - subgoal, axis=-1)
-    if kind == "elementwise":
-        dists = [
-            jnp.linalg.norm(next_state[..., list(ELEMENT_INDICES[e])] - subgoal[..., list(ELEMENT_INDICES[e])],
-                            axis=-1)
-            for e in ELEMENTS
-        ]
-        return jnp.sum((jnp.stack(dists, axis=-1) < eps).astype(jnp.float32), axis=-1)
-    raise ValueError(f"low_reward must be one of {list(LOW_REWARDS)}, got {kind!r}")
-
-
-def segment_rewards(kind: str, timing: str, eps: float, next_states: jax.Array, subgoals: jax.Array, ok: jax.Array,
-                    seg_last: jax.Array) -> jax.Array:
-    """The low level's reward per step of a rollout, [T, B]: `low_reward` on (s_{t+1}, commanded subgoal) where the
-    step counts (`ok`: valid and not diverged), and with timing "segment_end" only at segment ends (`seg_last` [T]).
-
-    Args:
-      kind, timing: `RRFConfig.low_reward`, `RRFConfig.low_reward_timing`.
-      eps: threshold.
-      next_states, subgoals: [T, B, S].
-      ok: [T, B] 1 where the step counts.
-      seg_last: [T] 1 at each segment's last step (`_segment_layout`).
-    """
-    rewards = low_reward(kind, eps, next_states, subgoals) * ok
-    if timing == "segment_end":
-        return rewards * seg_last[:, None]
-    if timing == "step":
-        return rewards
-    raise ValueError(f"low_reward_timing must be one of {list(LOW_REWARD_TIMINGS)}, got {timing!r}")
-
-
-def _segment_layout(num_steps: int, high_period: int) -> tuple[jax.Array, jax.Array]:
-    """Per step t: (1 at a segment's last step [T], steps left in the segment incl. t [T])."""
-    t = jnp.arange(num_steps)
-    seg_end = jnp.minimum((t // high_period + 1) * high_period, num_steps)
-    last = (t + 1 == seg_end).astype(jnp.float32)
-    return last, (seg_end - t).astype(jnp.float32)
-
-
-def _prefix(metrics: dict[str, jax.Array], old: str, new: str) -> dict[str, jax.Array]:
-    return {new + k[len(old):] if k.startswith(old) else k: v for k, v in metrics.items()}
-
-
 def with_log_std(params: HierarchicalParams, log_std: float, both: bool) -> HierarchicalParams:
     """`params` with the log-std parameter of the low level (and the high level if `both`) set to `log_std`."""
     params = params.replace(low=set_log_std(params.low, log_std))
@@ -295,13 +256,146 @@ def _with_capacity(data: RelayData, capacity: int, horizon: int) -> RelayData:
     )
 
 
-def rollout_key(key: jax.Array) -> jax.Array:
-    """The rollout's key of an RRF iteration key (the first of its two-way split; `update` draws from the
-    second)."""
-    return jax.random.split(key)[0]
+# ---------------------------------------------------------------------------------------------------------
+# The iteration's steps, as pure functions of the config
 
 
-def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> RRFFunctions:
+def init_state(config: RRFConfig, key: jax.Array, ril_params: HierarchicalParams, relay_data: RelayData | None,
+               goal: Goal | None) -> RRFState:
+    """The fine-tuning state at iteration 0 (`make_rrf`'s init with the goal resolved): the imitation policy (its
+    fine-tuned levels' log-std reset by `finetune_log_std`), fresh value baselines from split(key) (low, high),
+    the relay data the variant needs (none for NPG-RPL; IRIL's with `iril_capacity` rollout slots of T + 1 steps)."""
+    if goal is None:
+        raise ValueError("no goal: pass one to make_rrf or to init")
+    if config.uses_demos and relay_data is None:
+        raise ValueError(f"variant {config.variant!r} needs relay_data for its demo term")
+    if config.variant == "iril":
+        relay_data = _with_capacity(relay_data, config.iril_capacity, config.num_steps + 1)
+    elif config.variant == "npg":
+        relay_data = None
+    both = config.finetune == "both"
+    if config.finetune_log_std is not None:
+        ril_params = with_log_std(ril_params, config.finetune_log_std, both)
+    k_low, k_high = jax.random.split(key)
+    low_in = ril_params.low.config.obs_dim + ril_params.low.config.goal_dim
+    high_in = ril_params.high.config.obs_dim + ril_params.high.config.goal_dim
+    return RRFState(
+        params=ril_params,
+        value_low=make_value(config.low_value_config).init(k_low, low_in),
+        value_high=make_value(config.high_value_config).init(k_high, high_in) if both else None,
+        relay_data=relay_data,
+        goal=goal,
+        iteration=jnp.zeros((), jnp.int32),
+    )
+
+
+def sample_demos(config: RRFConfig, key: jax.Array, data: RelayData, level: str) -> dict[str, jax.Array]:
+    """DAPG's demo batch of `level` ("low": `sample_low` (s, a, subgoal) tuples; "high": `sample_high` (s, subgoal,
+    goal) tuples), `demo_batch_size` draws as `pg.demo_batch`."""
+    if level == "low":
+        rb = sample_low(key, data, config.demo_batch_size, window=config.w_low)
+    else:
+        rb = sample_high(key, data, config.demo_batch_size, window=config.w_high, low_window=config.w_low)
+    return demo_batch(rb)
+
+
+def append_iril_rollouts(data: RelayData, ro: Rollout) -> RelayData:
+    """IRIL's relabelling step: the B rollouts of T steps into the ring buffer of `data`. A world whose physics
+    diverged at step t keeps s_0..s_t (its length); later states are frozen copies."""
+    t_len = ro.actions.shape[0]
+    lengths = (t_len + 1 - jnp.sum(ro.invalid, axis=0)).astype(jnp.int32)
+    actions = jnp.concatenate([ro.actions, jnp.zeros_like(ro.actions[:1])], axis=0)
+    return append_rollouts(data, ro.states, actions, lengths)
+
+
+def update_low(config: RRFConfig, state: RRFState, ro: Rollout, data: RelayData | None,
+               key: jax.Array) -> tuple[PolicyParams, ValueState, dict[str, jax.Array]]:
+    """Eq. 2: the low level's step on its segment episodes (module docstring), key split into (demo, value).
+
+    Returns:
+      (low-level params, value_low, metrics "rrf/low_reward" (mean per valid step), "rrf/low_return" (per
+      segment), "npg/*", "value/*").
+    """
+    k_demo, k_value = jax.random.split(key)
+    seg_last = segment_layout(config.num_steps, config.high_period).last
+    ok = ro.valid * (1.0 - ro.invalid)  # a diverged step's "next state" is the frozen old one
+    rewards = segment_rewards(config.low_reward, config.low_reward_timing, config.eps, ro.states[1:], ro.subgoals,
+                              ok, seg_last)
+    batch = segment_batch(ro, ro.subgoals, rewards, config.high_period)
+    demos = sample_demos(config, k_demo, data, "low") if config.uses_demos else None
+    low, value_low, metrics = level_update(config.npg, make_value(config.low_value_config), state.params.low,
+                                           state.value_low, batch, k_value, state.iteration, demos=demos)
+    return low, value_low, {
+        "rrf/low_reward": mean_reward(rewards, ro.valid),
+        "rrf/low_return": mean_segment_return(rewards, ro.valid, seg_last),
+        **metrics,
+    }
+
+
+def update_high(config: RRFConfig, state: RRFState, ro: Rollout, data: RelayData | None,
+                key: jax.Array) -> tuple[PolicyParams, ValueState, dict[str, jax.Array]]:
+    """Eq. 3: the high level's step on its semi-MDP of decisions (module docstring), key split into (demo, value).
+
+    Returns:
+      (high-level params, value_high, metrics "rrf/high_return" (per episode), "npg_high/*", "value_high/*").
+    """
+    k_demo, k_value = jax.random.split(key)
+    gamma = config.high_npg_config.gamma
+    rewards = goal_reward(config.high_reward, config.eps, ro) * ro.valid
+    batch = decision_batch(ro, state.goal.state, rewards, config.high_period, gamma)
+    demos = sample_demos(config, k_demo, data, "high") if config.uses_demos else None
+    high, value_high, metrics = level_update(config.high_npg_config, make_value(config.high_value_config),
+                                             state.params.high, state.value_high, batch, k_value, state.iteration,
+                                             gamma=gamma**config.high_period, demos=demos)
+    return high, value_high, {"rrf/high_return": mean_return(batch.rewards, batch.valid),
+                              **high_level_metrics(metrics)}
+
+
+def update(config: RRFConfig, state: RRFState, ro: Rollout, key: jax.Array) -> tuple[RRFState, dict[str, jax.Array]]:
+    """Steps 2-4 of the module docstring on a `Rollout` of B x T steps made with `rollout_key(key)`.
+
+    Returns:
+      (state one iteration on, metrics: `pg.episode_metrics` as "rrf/*", "rrf/iteration", `update_low`'s,
+      `update_high`'s with finetune="both", "rrf/buffer_rollouts" for IRIL).
+    """
+    k_low, k_high = jax.random.split(jax.random.split(key)[1])  # [0] was the rollout's (rollout_key)
+    data = state.relay_data
+    metrics: dict[str, jax.Array] = {}
+    if config.variant == "iril":
+        data = append_iril_rollouts(data, ro)
+        metrics["rrf/buffer_rollouts"] = data.num_rollouts.astype(jnp.float32)
+
+    low, value_low, low_metrics = update_low(config, state, ro, data, k_low)
+    metrics.update(low_metrics)
+    params = state.params.replace(low=low)
+    value_high = state.value_high
+    if config.finetune == "both":
+        high, value_high, high_metrics = update_high(config, state, ro, data, k_high)
+        metrics.update(high_metrics)
+        params = params.replace(high=high)
+
+    metrics.update(episode_metrics(ro, "rrf"))
+    metrics["rrf/iteration"] = state.iteration.astype(jnp.float32)
+    new_state = state.replace(
+        params=params,
+        value_low=value_low,
+        value_high=value_high,
+        relay_data=data,
+        iteration=state.iteration + 1,
+    )
+    return new_state, metrics
+
+
+def train_iteration(env: Any, config: RRFConfig, state: RRFState,
+                    key: jax.Array) -> tuple[RRFState, dict[str, jax.Array]]:
+    """Step 1 (B relay rollouts of T steps on the state's goal, from `rollout_key(key)`), then `update`."""
+    ro = hierarchical_rollout(env, state.params, rollout_key(key), batch_goal(state.goal, config.num_rollouts),
+                              config.num_steps, config.high_period, deterministic=False,
+                              high_mean=config.high_rollout == "mean")
+    return update(config, state, ro, key)
+
+
+def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> Functions:
     """Builds RRF for `env` (reset/step/State protocol of `rollout`) and `config`.
 
     Args:
@@ -310,185 +404,39 @@ def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> RRFFuncti
       goal: default `Goal` (state [S], elements [7]) for `init`; it then lives in `RRFState.goal`.
 
     Returns:
-      RRFFunctions with
+      RRFFunctions (`pg.Functions`) with
         init(key, ril_params, relay_data=None, goal=None) -> RRFState: relay_data is required for
           dapg/iril (IRIL rebuilds it with `iril_capacity` rollout slots of T + 1 steps; rollout slots it
           already had are dropped if it has to be rebuilt); goal defaults to make_rrf's.
         train_iteration(state, key) -> (state, metrics): one fine-tuning iteration, see the module
           docstring. Metrics (scalars): "rrf/success" (compound goal done at the episode's last step),
           "rrf/success_ever", "rrf/step_completion" (final), "rrf/low_reward" (mean per valid step),
-          "rrf/low_return" (mean per segment), "rrf/env_return", "rrf/invalid", "rrf/iteration",
-          "npg/*" and "value/*" of the low level, "npg_high/*", "value_high/*", "rrf/high_return" with
-          finetune="both", "rrf/buffer_rollouts" for IRIL.
+          "rrf/low_return" (mean per segment), "rrf/env_return", "rrf/invalid", "rrf/episodes_done_early",
+          "rrf/iteration", "npg/*" and "value/*" of the low level, "npg_high/*", "value_high/*",
+          "rrf/high_return" with finetune="both", "rrf/buffer_rollouts" for IRIL.
         update(state, rollout, key) -> (state, metrics): steps 2-4 of the module docstring on a `Rollout` of
           B x T steps made elsewhere with `rollout_key(key)`; key is the whole iteration key, as
           train_iteration's, which is the MJX rollout followed by update (the C MuJoCo rollout of
           `c_rollout.hierarchical_rollout_c` feeds it on a CPU).
     """
     default_goal = goal
-    b, t_len, h = config.num_rollouts, config.num_steps, config.high_period
-    j_len = config.num_decisions
-    npg_high_config = config.npg if config.npg_high is None else config.npg_high
-    value_low_fns = make_value(config.low_value or ValueConfig(time_scale=float(h)))
-    value_high_fns = make_value(config.high_value or ValueConfig(time_scale=float(t_len)))
-    both = config.finetune == "both"
-    seg_last, seg_to_go = _segment_layout(t_len, h)
 
-    def init(
-        key: jax.Array,
-        ril_params: HierarchicalParams,
-        relay_data: RelayData | None = None,
-        goal: Goal | None = None,
-    ) -> RRFState:
-        g = default_goal if goal is None else goal
-        if g is None:
-            raise ValueError("no goal: pass one to make_rrf or to init")
-        if config.uses_demos and relay_data is None:
-            raise ValueError(f"variant {config.variant!r} needs relay_data for its demo term")
-        if config.variant == "iril":
-            relay_data = _with_capacity(relay_data, config.iril_capacity, t_len + 1)
-        elif config.variant == "npg":
-            relay_data = None
-        if config.finetune_log_std is not None:
-            ril_params = with_log_std(ril_params, config.finetune_log_std, both)
-        k_low, k_high = jax.random.split(key)
-        low_in = ril_params.low.config.obs_dim + ril_params.low.config.goal_dim
-        high_in = ril_params.high.config.obs_dim + ril_params.high.config.goal_dim
-        return RRFState(
-            params=ril_params,
-            value_low=value_low_fns.init(k_low, low_in),
-            value_high=value_high_fns.init(k_high, high_in) if both else None,
-            relay_data=relay_data,
-            goal=g,
-            iteration=jnp.zeros((), jnp.int32),
-        )
+    def init_fn(key: jax.Array, ril_params: HierarchicalParams, relay_data: RelayData | None = None,
+                goal: Goal | None = None) -> RRFState:
+        return init_state(config, key, ril_params, relay_data, default_goal if goal is None else goal)
 
-    def demo_batch(key: jax.Array, data: RelayData, level: str) -> dict[str, jax.Array]:
-        if level == "low":
-            rb = sample_low(key, data, config.demo_batch_size, window=config.w_low)
-        else:
-            rb = sample_high(key, data, config.demo_batch_size, window=config.w_high, low_window=config.w_low)
-        return {"obs": jnp.concatenate([rb.state, rb.goal], axis=-1), "actions": rb.target}
+    def train_iteration_fn(state: RRFState, key: jax.Array) -> tuple[RRFState, dict[str, jax.Array]]:
+        return train_iteration(env, config, state, key)
 
-    def update_low(state: RRFState, ro: Rollout, data: RelayData | None, key: jax.Array):
-        k_demo, k_value = jax.random.split(key)
-        ok = ro.valid * (1.0 - ro.invalid)  # a diverged step's "next state" is the frozen old one
-        rewards = segment_rewards(config.low_reward, config.low_reward_timing, config.eps, ro.states[1:],
-                                  ro.subgoals, ok, seg_last)
-        obs = jnp.concatenate([ro.states[:-1], ro.subgoals], axis=-1)  # [T, B, S + G]
-        to_go = jnp.broadcast_to(seg_to_go[:, None], (t_len, b))
-        values = value_low_fns.predict(state.value_low.params, obs, to_go)
-        # Segment ends are terminal for the low level (module docstring), so values[T] is never used.
-        values = jnp.concatenate([values, jnp.zeros((1, b), jnp.float32)], axis=0)
-        dones = jnp.maximum(seg_last[:, None], ro.dones)
-        adv, returns = gae(rewards, values, dones, config.npg.gamma, config.npg.gae_lambda)
-        flat = functools.partial(jnp.reshape, shape=(t_len * b, -1))
-        batch = {
-            "obs": flat(obs),
-            "actions": flat(ro.actions),
-            "advantages": adv.reshape(-1),
-            "mask": ro.valid.reshape(-1),
-        }
-        demos = demo_batch(k_demo, data, "low") if config.uses_demos else None
-        low, npg_metrics = npg_update(config.npg, _apply, state.params.low, batch, state.iteration, demos)
-        value_state, value_metrics = value_low_fns.fit(
-            state.value_low, k_value, batch["obs"], to_go.reshape(-1), returns.reshape(-1), batch["mask"]
-        )
-        n_segments = jnp.maximum(jnp.sum(ro.valid * seg_last[:, None]), 1.0)
-        metrics = {
-            "rrf/low_reward": jnp.sum(rewards * ro.valid) / jnp.maximum(jnp.sum(ro.valid), 1.0),
-            "rrf/low_return": jnp.sum(rewards * ro.valid) / n_segments,
-            **npg_metrics,
-            **value_metrics,
-        }
-        return clamp_log_std(low), value_state, metrics
+    def update_fn(state: RRFState, ro: Rollout, key: jax.Array) -> tuple[RRFState, dict[str, jax.Array]]:
+        return update(config, state, ro, key)
 
-    def high_rewards(ro: Rollout) -> jax.Array:
-        """[T, B] per-step r_h."""
-        if config.high_reward == "env":
-            return ro.rewards
-        previous = jnp.concatenate([ro.initial_completion[None], ro.step_completion[:-1]], axis=0)
-        return ro.step_completion - previous
+    return Functions(init=init_fn, train_iteration=train_iteration_fn, update=update_fn)
 
-    def update_high(state: RRFState, ro: Rollout, data: RelayData | None, key: jax.Array):
-        k_demo, k_value = jax.random.split(key)
-        gamma = npg_high_config.gamma
-        starts = jnp.arange(j_len) * h  # [J]
-        pad = j_len * h - t_len
-        # Segment-wise discounted reward sums of the semi-MDP (module docstring).
-        r = jnp.pad(high_rewards(ro) * ro.valid, ((0, pad), (0, 0))).reshape(j_len, h, b)
-        discount = gamma ** jnp.arange(h, dtype=jnp.float32)
-        rewards = jnp.einsum("jkb,k->jb", r, discount)
-        seg_dones = jnp.pad(ro.dones, ((0, pad), (0, 0))).reshape(j_len, h, b).max(axis=1)
-        dones = seg_dones.at[-1].set(1.0)
-        valid = ro.valid[starts]
-        goal_b = jnp.broadcast_to(state.goal.state, (j_len, b, state.goal.state.shape[-1]))
-        obs = jnp.concatenate([ro.states[starts], goal_b], axis=-1)  # [J, B, S + G]
-        to_go = jnp.broadcast_to((t_len - starts).astype(jnp.float32)[:, None], (j_len, b))
-        values = value_high_fns.predict(state.value_high.params, obs, to_go)
-        values = jnp.concatenate([values, jnp.zeros((1, b), jnp.float32)], axis=0)
-        adv, returns = gae(rewards, values, dones, gamma**h, npg_high_config.gae_lambda)
-        batch = {
-            "obs": obs.reshape(j_len * b, -1),
-            "actions": ro.subgoals[starts].reshape(j_len * b, -1),
-            "advantages": adv.reshape(-1),
-            "mask": valid.reshape(-1),
-        }
-        demos = demo_batch(k_demo, data, "high") if config.uses_demos else None
-        high, npg_metrics = npg_update(npg_high_config, _apply, state.params.high, batch, state.iteration, demos)
-        value_state, value_metrics = value_high_fns.fit(
-            state.value_high, k_value, batch["obs"], to_go.reshape(-1), returns.reshape(-1), batch["mask"]
-        )
-        metrics = {
-            "rrf/high_return": jnp.mean(jnp.sum(rewards * valid, axis=0)),
-            **_prefix(npg_metrics, "npg/", "npg_high/"),
-            **_prefix(value_metrics, "value/", "value_high/"),
-        }
-        return clamp_log_std(high), value_state, metrics
 
-    def update(state: RRFState, ro: Rollout, key: jax.Array) -> tuple[RRFState, dict[str, jax.Array]]:
-        k_low, k_high = jax.random.split(jax.random.split(key)[1])  # [0] was the rollout's (rollout_key)
-        data = state.relay_data
-        metrics: dict[str, jax.Array] = {}
-        if config.variant == "iril":
-            # A world whose physics diverged at step t keeps s_0..s_t; later states are frozen copies.
-            lengths = (t_len + 1 - jnp.sum(ro.invalid, axis=0)).astype(jnp.int32)
-            actions = jnp.concatenate([ro.actions, jnp.zeros_like(ro.actions[:1])], axis=0)
-            data = append_rollouts(data, ro.states, actions, lengths)
-            metrics["rrf/buffer_rollouts"] = data.num_rollouts.astype(jnp.float32)
-
-        low, value_low, low_metrics = update_low(state, ro, data, k_low)
-        metrics.update(low_metrics)
-        params = state.params.replace(low=low)
-        value_high = state.value_high
-        if both:
-            high, value_high, high_metrics = update_high(state, ro, data, k_high)
-            metrics.update(high_metrics)
-            params = params.replace(high=high)
-
-        final_valid = ro.valid[-1]
-        metrics.update({
-            "rrf/success": jnp.mean(ro.success[-1]),
-            "rrf/success_ever": jnp.mean(jnp.max(ro.success * ro.valid, axis=0)),
-            "rrf/step_completion": jnp.mean(ro.step_completion[-1]),
-            "rrf/env_return": jnp.mean(jnp.sum(ro.rewards * ro.valid, axis=0)),
-            "rrf/invalid": jnp.mean(ro.invalid[-1]),
-            "rrf/episodes_done_early": 1.0 - jnp.mean(final_valid),
-            "rrf/iteration": state.iteration.astype(jnp.float32),
-        })
-        new_state = state.replace(
-            params=params,
-            value_low=value_low,
-            value_high=value_high,
-            relay_data=data,
-            iteration=state.iteration + 1,
-        )
-        return new_state, metrics
-
-    def train_iteration(state: RRFState, key: jax.Array) -> tuple[RRFState, dict[str, jax.Array]]:
-        goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), state.goal)
-        ro = hierarchical_rollout(env, state.params, rollout_key(key), goals, t_len, h, deterministic=False,
-                                  high_mean=config.high_rollout == "mean")
-        return update(state, ro, key)
-
-    return RRFFunctions(init=init, train_iteration=train_iteration, update=update)
+__all__ = [
+    "FINETUNE", "HIGH_REWARDS", "HIGH_ROLLOUTS", "LOW_REWARDS", "LOW_REWARD_TIMINGS", "VARIANTS", "RRFConfig",
+    "RRFFunctions", "RRFState", "append_iril_rollouts", "init_state", "low_reward", "make_rrf", "restored_state",
+    "rollout_key", "sample_demos", "segment_rewards", "stored_state", "train_iteration", "update", "update_high",
+    "update_low", "with_log_std",
+]

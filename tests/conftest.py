@@ -39,12 +39,13 @@ def pytest_configure(config):
 # on 2026-12-22 placed by their own timings), heaviest first. With `--dist loadfile --no-loadscope-reorder` (pyproject.toml) the workers take files in this order, so
 # the last file to start is a short one; xdist's own order (most tests first) left test_scripted_mjx.py's single
 # 150 s test to start last on one worker while the other sat idle. Unlisted files keep their place after these.
-_HEAVY_FILES = ("test_experiments.py", "test_env.py", "test_cli_robustness.py", "test_scripted_mjx.py",
+_HEAVY_FILES = ("test_experiments.py", "test_env.py", "test_cli_robustness.py", "test_driver_robustness.py",
+                "test_scripted_mjx.py", "test_kill_trials.py",
                 "test_compare.py", "test_rrf.py", "test_engine.py", "test_gym_env.py", "test_rpl_all.py",
-                "test_env_throughput.py",
+                "test_brax.py", "test_checkpoints.py", "test_env_throughput.py",
                 "test_repeatability.py", "test_scripted.py", "test_scripted_stock.py", "test_blas_pin.py",
                 "test_plot_runs.py", "test_multigoal.py", "test_baselines.py", "test_c_rollout.py",
-                "test_render_play.py")
+                "test_render_play.py", "test_tensorboard.py")
 
 
 def pytest_collection_modifyitems(session, config, items):

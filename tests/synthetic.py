@@ -38,11 +38,12 @@ def synthetic_play_data(path: Path, num: int = 4, horizon: int = 80, seed: int =
 
 
 def tiny_rpl_work(root: Path, steps: int, *extra: str) -> dict:
-    """A play-data file in `root` and the tiny `experiments.rpl` flags the driver tests share (40-step episodes,
-    a short RIL, 2 iterations, 2 evaluation rollouts) plus `extra`: {"root", "dataset", "cache", "base"}."""
+    """A play-data file in `root` and the tiny `experiments.rpl` flags the driver tests share (`--preset tiny`, the
+    CLI's default being `cpu`; 40-step episodes, a short RIL, 2 iterations, 2 evaluation rollouts) plus `extra`:
+    {"root", "dataset", "cache", "base"}."""
     dataset = synthetic_play_data(root / "play.npz")
     cache = root / "cache"
-    base = ["--goal=microwave,kettle,light,slider", f"--data.dataset={dataset}", f"--data.cache-dir={cache}",
-            f"--num-steps={steps}", f"--env.episode-length={steps}", "--ril-steps=20", "--ril-chunk-steps=20",
-            "--iterations=2", "--eval-rollouts=2", "--seed=3", "--no-progress", *extra]
+    base = ["--preset=tiny", "--goal=microwave,kettle,light,slider", f"--data.dataset={dataset}",
+            f"--data.cache-dir={cache}", f"--num-steps={steps}", f"--env.episode-length={steps}", "--ril-steps=20",
+            "--ril-chunk-steps=20", "--iterations=2", "--eval-rollouts=2", "--seed=3", "--no-progress", *extra]
     return {"root": root, "dataset": dataset, "cache": cache, "base": base}

@@ -1,4 +1,4 @@
-"""Tests of the fine-tuning baselines (rpl_jax.baselines) on the 30-D point-mass `ToyKitchen` of test_rollout.
+"""Tests of the fine-tuning baselines (the rpl_jax.baselines package) on the 30-D point-mass `ToyKitchen` of test_rollout.
 
 Compiles dominate (~15-35 s each on 2 CPU cores), so each baseline's iteration is compiled once, in a module
 fixture that also runs its toy learning problem:
@@ -33,7 +33,6 @@ from rpl_jax.networks import (
 from rpl_jax.npg import NPGConfig
 from rpl_jax.relabel import make_relay_data
 from rpl_jax.ril import RILConfig
-from rpl_jax.rollout import Rollout
 from rpl_jax.value import ValueConfig
 
 B, T = 16, 60
@@ -60,49 +59,16 @@ def env():
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Shared pieces (no env compile)
+# The shared pieces are `pg`'s (tested in test_pg.py); the baselines re-export them, one copy.
 
 
-def _hand_rollout():
-    """T = 3, B = 2 Rollout with known states, completions and env rewards."""
-    states = np.zeros((4, 2, S), np.float32)
-    states[1:, 0, 0] = [0.1, 0.2, 1.0]  # world 0 moves away along entry 0
-    goals = np.zeros((2, S), np.float32)
-    z = np.zeros((3, 2), np.float32)
-    return Rollout(
-        states=jnp.asarray(states), goals=jnp.asarray(goals), actions=jnp.zeros((3, 2, 9)),
-        subgoals=jnp.zeros((3, 2, S)), high_steps=jnp.zeros(3), rewards=jnp.asarray([[0, 1], [1, 1], [0, 0.5]]),
-        dones=jnp.asarray(z), valid=jnp.ones((3, 2)), success=jnp.asarray(z),
-        step_completion=jnp.asarray([[1, 0], [2, 0], [1, 3]], jnp.float32), invalid=jnp.asarray(z),
-        initial_completion=jnp.asarray([0.0, 1.0]), log_probs=jnp.asarray(z), high_log_probs=jnp.asarray(z))
+def test_shared_pieces_are_pgs():
+    from rpl_jax import pg
 
-
-def test_goal_reward_hand_computed():
-    ro = _hand_rollout()
-    np.testing.assert_allclose(BL.goal_reward("progress", 0.3, ro), [[1, -1], [1, 0], [-1, 3]])
-    np.testing.assert_allclose(BL.goal_reward("env", 0.3, ro), ro.rewards)
-    np.testing.assert_allclose(BL.goal_reward("euclidean", 0.3, ro), [[-0.1, 0], [-0.2, 0], [-1.0, 0]], rtol=1e-6)
-    np.testing.assert_allclose(BL.goal_reward("sparse", 0.3, ro), [[1, 1], [1, 1], [0, 1]])
-    np.testing.assert_allclose(BL.goal_reward("elementwise", 0.3, ro), 7.0)  # entry 0 is the arm: not counted
-    with pytest.raises(ValueError, match=re.escape("reward must be one of ['sparse', 'euclidean', 'elementwise', "
-                                                   "'progress', 'env'], got 'dense'")):
-        BL.goal_reward("dense", 0.3, ro)
-    m = BL.episode_metrics(ro, "x")
-    assert set(m) == {f"x/{k}" for k in EPISODE_KEYS}
-    np.testing.assert_allclose(m["x/step_completion"], 2.0)
-    np.testing.assert_allclose(m["x/env_return"], (1 + 2.5) / 2)
-
-
-def test_semi_mdp_rewards_hand_computed():
-    # T = 5, H = 2: decisions at 0, 2, 4; the last one has a single step.
-    rewards = jnp.asarray([[1.0], [2.0], [3.0], [4.0], [5.0]])
-    dones = jnp.asarray([[0.0], [0.0], [1.0], [1.0], [1.0]])
-    valid = jnp.asarray([[1.0], [1.0], [1.0], [0.0], [0.0]])
-    r, d, v, starts = BL.semi_mdp_rewards(rewards, dones, valid, 2, 0.5)
-    np.testing.assert_array_equal(starts, [0, 2, 4])
-    np.testing.assert_allclose(r[:, 0], [1 + 0.5 * 2, 3 + 0.5 * 4, 5])
-    np.testing.assert_array_equal(d[:, 0], [0, 1, 1])
-    np.testing.assert_array_equal(v[:, 0], [1, 1, 0])
+    for name in ("goal_reward", "episode_metrics", "semi_mdp_rewards", "level_update", "rollout_key", "Functions",
+                 "GOAL_REWARDS"):
+        assert getattr(BL, name) is getattr(pg, name), name
+    assert set(BL.__all__) <= set(dir(BL))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -385,31 +351,6 @@ def test_pretrain_low_high_level_learns_to_command_the_goal(ptl_run):
     e0, e1 = first_last(history, "hrl/success_ever")
     assert r1 > r0 + 10.0, (r0, r1)  # ~ -107 -> ~ -86
     assert e1 > e0 + 0.2, (e0, e1)  # ~ 0.06 -> ~ 0.4
-
-
-@pytest.mark.slow
-def test_pretrain_low_high_update_is_rrfs(env, ptl_run):
-    """With absolute goals the high-level update is RRF's finetune="both" one (here with the low level's NPG
-    step size 0, which leaves it unchanged): one iteration from the same state and key gives the same high level."""
-    from rpl_jax.rrf import RRFConfig, make_rrf
-
-    _, state0, *_ = ptl_run
-    config = RRFConfig(finetune="both", low_reward="euclidean", high_reward="progress", num_rollouts=B,
-                       num_steps=T, high_period=10, npg=NPGConfig(delta=0.0), npg_high=PTL.npg,
-                       high_value=PTL.high_value, low_value=ValueConfig(hidden_sizes=(8,)))
-    init, train_iteration, _ = make_rrf(env, config, GOAL_A)
-    rrf_state = init(jax.random.PRNGKey(1), state0.params)
-    ours_init, ours_iteration, _ = BL.make_hrl(env, dataclasses.replace(PTL, high_reward="progress"), GOAL_A)
-    ours = ours_init(jax.random.PRNGKey(1), state0.params)
-    chex.assert_trees_all_equal(ours.value_high, rrf_state.value_high)
-    key = jax.random.PRNGKey(4)
-    a, ma = jax.jit(train_iteration)(rrf_state, key)
-    b, mb = jax.jit(ours_iteration)(ours, key)
-    chex.assert_trees_all_equal(a.params.low, state0.params.low)
-    chex.assert_trees_all_close(b.params.high, a.params.high, rtol=1e-4, atol=1e-5)
-    chex.assert_trees_all_close(b.value_high, a.value_high, rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(mb["hrl/high_return"], ma["rrf/high_return"], rtol=1e-5)
-    np.testing.assert_allclose(mb["npg_high/kl"], ma["npg_high/kl"], rtol=1e-3)
 
 
 def test_hrl_config_and_init_errors(env):

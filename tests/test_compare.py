@@ -101,8 +101,15 @@ def test_a_run_killed_part_way_keeps_the_methods_it_finished(tmp_path, monkeypat
         return run_method(name, *a, **k)
 
     monkeypatch.setattr(compare, "run_method", killed_at_the_second)
-    with pytest.raises(KeyboardInterrupt):
+
+    def interrupted_exit(err, message):  # in place of printing the line and os._exit(130): the test goes on
+        raise SystemExit(message)
+
+    monkeypatch.setattr(compare.common, "interrupted_exit", interrupted_exit)
+    with pytest.raises(SystemExit) as stopped:
         compare.main(_config(tmp_path, methods=("nearest", "rpl_npg"), seeds=(0,)), env=ToyKitchen())
+    assert str(stopped.value).startswith("interrupted in method rpl_npg; 1 of 2 methods finished (nearest)")
+    assert not (tmp_path / "results" / ".compare_smoke.lock").exists()
     text = (tmp_path / "results" / "compare_smoke.md").read_text()
     assert text.startswith("# RPL vs baselines: 1 of 2 methods, 2 goals, 1 seed\n")
     assert "(`nearest`)" in text and "(`rpl_npg`)" not in text

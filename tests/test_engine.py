@@ -50,7 +50,8 @@ def test_warp_without_warp_names_the_install(monkeypatch):
 def test_model_config_validation():
     for bad, match in ((dict(engine="cuda"), "engine must be one of"), (dict(scene="full"), "scene must be one of"),
                        (dict(max_worlds=0), "max_worlds must be >= 1"),
-                       (dict(contacts_per_world=0), "contacts_per_world must be >= 1")):
+                       (dict(contacts_per_world=0), "contacts_per_world must be >= 1"),
+                       (dict(warp_graph_mode="graph"), r"warp_graph_mode must be one of \['warp', 'jax', 'none'")):
         with pytest.raises(ValueError, match=match):
             KMC(**bad)
 
@@ -113,8 +114,36 @@ def test_overflow_marks_world_invalid_and_frozen(jax_env):
     assert float(s2.metrics["overflow"]) == 1.0 and float(s2.metrics["invalid"]) == 1.0 and float(s2.done) == 1.0
     np.testing.assert_array_equal(np.asarray(s2.data.qpos), np.asarray(s1.data.qpos))  # frozen
     np.testing.assert_array_equal(np.asarray(s2.data.qvel), np.asarray(s1.data.qvel))
-    s3 = step(s2, action, 0)
+    assert int(s1.metrics["overflow_bits"]) == 0  # the iteration bit is not a capacity bit
+    assert int(s2.metrics["overflow_bits"]) == E.NARROWPHASE
+    s3 = step(s2, action, E.NEFC)
     assert float(s3.metrics["overflow"]) == 1.0 and float(s3.metrics["invalid"]) == 1.0  # sticky
+    assert int(s3.metrics["overflow_bits"]) == E.NARROWPHASE | E.NEFC  # OR-ed over the episode
+
+
+def test_overflow_bits_reach_the_evaluation_and_the_progress_line(capsys):
+    """score_worlds reports the fraction of overflowed worlds and the OR of their bits; the host's scalars OR the
+    bits (not average them), and the progress bar prints one line per new kind of overflow, naming the setting."""
+    from experiments import common
+    from rpl_jax.rollout import score_worlds
+
+    t, k, r = 3, 2, 2
+    ones = jnp.ones((t, k * r))
+    bits = jnp.zeros((t, k * r)).at[-1, 1].set(E.NARROWPHASE).at[-1, 3].set(E.NEFC)
+    m = score_worlds(ones, ones, ones, ones * 0, k, r, None, bits)
+    assert float(m["eval/overflow"]) == 0.5 and int(m["eval/overflow_bits"]) == E.NARROWPHASE | E.NEFC
+    assert float(score_worlds(ones, ones, ones, ones * 0, k, r)["eval/overflow"]) == 0.0
+    host = common.scalars({"a/overflow_bits": jnp.asarray([E.NEFC, E.NARROWPHASE, 0.0]), "b": jnp.asarray([1.0, 2.0])})
+    assert host == {"a/overflow_bits": float(E.NEFC | E.NARROWPHASE), "b": 1.5}
+    bar = common.Progress(3, "t")
+    bar.update(1, {"eval/overflow_bits": float(E.NARROWPHASE)})
+    bar.update(1, {"eval/overflow_bits": float(E.NARROWPHASE)})  # said once
+    bar.update(1, {"eval/overflow_bits": float(E.NARROWPHASE | E.NEFC)})  # the new bit only
+    bar.close()
+    lines = [x for x in capsys.readouterr().err.splitlines() if x.startswith("warning:")]
+    assert len(lines) == 2, lines
+    assert "contacts (naconmax)" in lines[0] and "contacts_per_world" in lines[0]
+    assert "constraint rows" in lines[1] and "contacts (naconmax)" not in lines[1]
 
 
 def test_too_many_worlds_for_the_warp_pool_is_one_line(jax_env):

@@ -272,7 +272,10 @@ def test_fingerprint_leaves_out_fields_added_at_their_old_value():
     fields = common.to_jsonable(base)
     slim = common.without_added_defaults(fields)
     assert "reset_noise" in fields["env"] and "reset_noise" not in slim["env"]
-    assert {k: v for k, v in slim["env"].items()} == {k: v for k, v in fields["env"].items() if k != "reset_noise"}
+    assert {k: v for k, v in slim["env"].items() if k != "model"} == {
+        k: v for k, v in fields["env"].items() if k not in ("reset_noise", "model")}
+    added = {k.rpartition(".")[2] for k in common.ADDED_FIELDS if k.startswith("env.model.")}
+    assert slim["env"]["model"] == {k: v for k, v in fields["env"]["model"].items() if k not in added}
     noisy = dataclasses.replace(base, env=dataclasses.replace(base.env, reset_noise=0.1))
     assert "reset_noise" in common.without_added_defaults(common.to_jsonable(noisy))["env"]
     assert rpl.fingerprint(noisy) != rpl.fingerprint(base)
@@ -306,7 +309,7 @@ def test_importing_common_sets_xla_defaults_the_users_flags_win():
 def test_help_works():
     proc, _ = run_cli_subprocess("experiments.rpl", ["--help"])
     assert proc.returncode == 0, proc.stderr
-    for flag in ("--goal", "--variant", "--resume", "--stop-after", "--num-rollouts", "--data.dataset", "tiny|paper"):
+    for flag in ("--goal", "--variant", "--resume", "--stop-after", "--num-rollouts", "--data.dataset", "tiny|cpu|paper"):
         assert flag in proc.stdout, flag
 
 
@@ -356,6 +359,9 @@ def test_checkpoint_from_another_machine_loads_here(tmp_path):
     for f in files:  # what the GPU machine wrote
         f.write_text(re.sub(r'device_str\\": \\"[^\\"]*\\"', r'device_str\\": \\"cuda:0\\"', f.read_text()))
     assert all("cuda:0" in f.read_text() for f in files)
+    from experiments import checkpoints
+
+    checkpoints.write_checksums(tmp_path / "run" / f"{7:012d}")  # the GPU machine's SHA256SUMS, of its _sharding
     loaded, _ = common.load_policy(tmp_path / "run")
     assert tree_leaves_equal(loaded, hier)
     step, restored, _ = common.Checkpointer(tmp_path / "run").restore_train_state(state)
@@ -927,3 +933,29 @@ def test_stock_scene_play_is_made_in_c_on_the_stock_model(tmp_path, monkeypatch)
                                                 scene="stock")
     assert calls == [("c", False, "stock")]
     assert path.endswith("-stock-seed0-num1.npz") and path != str(common.play_data_cache_path(1, 0, tmp_path, "c"))
+
+
+def test_render_child_dies_with_its_driver(tmp_path):
+    """The render child is started with `video._die_with_parent`: a driver killed with -9 takes it along."""
+    import signal
+    import time
+
+    code = ("import subprocess, sys, time\nfrom experiments import video\n"
+            "p = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'], "
+            "preexec_fn=video._die_with_parent)\nprint(p.pid, flush=True)\ntime.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                              cwd=Path(__file__).resolve().parents[1])
+    child = int(parent.stdout.readline())
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    for _ in range(100):
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        if Path(f"/proc/{child}/stat").exists() and Path(f"/proc/{child}/stat").read_text().split()[2] == "Z":
+            break  # exited, not yet reaped by init
+        time.sleep(0.1)
+    else:
+        os.kill(child, signal.SIGKILL)
+        raise AssertionError("the render child outlived its killed parent")

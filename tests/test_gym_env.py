@@ -126,3 +126,17 @@ def test_bad_task_name():
     assert "'toaster'" in str(err.value) and "\n" not in str(err.value)
     with pytest.raises(ValueError, match="valid tasks"):
         gym_env.parse_tasks([])
+
+
+def test_velocity_noise_is_the_references(reference):
+    """The observation's velocity noise amplitudes (kitchen_rules.Rules.vel_noise, the one copy) are
+    FrankaKitchen-v1's: robot ratio x vel_noise_amp[:9], object ratio x vel_noise_amp[9:]."""
+    from rpl_jax.kitchen_rules import Rules
+
+    ref = reference.unwrapped
+    amp = ref.robot_env.robot_vel_noise_amp
+    rules = Rules(np, 30, 0.01, 0.0005)
+    np.testing.assert_allclose(rules.vel_noise, np.concatenate([0.01 * amp[:9], 0.0005 * amp[9:]]))
+    assert rules.vel_noise[:9].max() > 0  # a real amplitude, not zeros
+    qvel, u = np.zeros(29), np.ones(29)
+    np.testing.assert_allclose(rules.observe_velocity(qvel, u), rules.vel_noise)

@@ -1,6 +1,6 @@
 """PlayData format, save/load round trip, D4RL/Minari loaders and their error messages."""
 
-import importlib.util
+import sys
 
 import h5py
 import numpy as np
@@ -113,10 +113,15 @@ def test_d4rl_errors(tmp_path):
         P.load_d4rl_hdf5(tmp_path / "f.hdf5")
 
 
-@pytest.mark.skipif(importlib.util.find_spec("minari") is not None, reason="minari installed")
-def test_minari_missing_gives_import_error():
-    with pytest.raises(ImportError, match="minari"):
-        P.load_minari("D4RL/kitchen/mixed-v2")
+def test_minari_missing_is_one_valueerror(tmp_path, monkeypatch):
+    # Without the minari package (as if not installed): one ValueError naming it, for the drivers' one-line errors.
+    data = tmp_path / "D4RL" / "kitchen" / "mixed-v2" / "data"
+    data.mkdir(parents=True)
+    (data / "metadata.json").write_text("{}")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    monkeypatch.setitem(sys.modules, "minari", None)
+    with pytest.raises(ValueError, match="needs the minari package"):
+        P.load_minari("minari:D4RL/kitchen/mixed-v2")
 
 
 def test_save_makes_folders_and_keeps_old_file_on_failure(tmp_path, monkeypatch):

@@ -23,9 +23,10 @@ from test_rollout import _P, GOAL_A, GOAL_B, S, ToyKitchen
 from rpl_jax import goals as G
 from rpl_jax.networks import PolicyConfig, init_hierarchical
 from rpl_jax.npg import NPGConfig, gae
+from rpl_jax.pg import low_reward, segment_layout, segment_rewards
 from rpl_jax.relabel import make_relay_data
 from rpl_jax.rollout import hierarchical_rollout
-from rpl_jax.rrf import RRFConfig, RRFState, _segment_layout, low_reward, make_rrf, rollout_key, segment_rewards
+from rpl_jax.rrf import RRFConfig, RRFState, make_rrf, rollout_key
 from rpl_jax.value import ValueConfig
 
 POLICY = PolicyConfig(hidden=(32, 32), init_log_std=-1.0)
@@ -320,7 +321,7 @@ def test_iril_buffer_grows_by_num_rollouts_up_to_capacity(env):
 def test_segment_rewards_step_and_segment_end():
     # T = 6 steps in segments of 3, B = 2 worlds: world 0 is at its subgoal at every step, world 1 never is.
     t_len, b = 6, 2
-    seg_last, _ = _segment_layout(t_len, 3)
+    seg_last, _ = segment_layout(t_len, 3)
     next_states = np.zeros((t_len, b, S), np.float32)
     subgoals = np.zeros((t_len, b, S), np.float32)
     subgoals[:, 1, 0] = 1.0
@@ -380,12 +381,12 @@ def test_low_reward_hand_computed():
 
 
 def test_segment_layout_and_no_bootstrap_across_segments():
-    last, to_go = map(np.asarray, _segment_layout(70, 30))  # 30 + 30 + 10
+    last, to_go = map(np.asarray, segment_layout(70, 30))  # 30 + 30 + 10
     np.testing.assert_array_equal(np.flatnonzero(last), [29, 59, 69])
     np.testing.assert_array_equal(to_go[[0, 1, 29, 30, 59, 60, 69]], [30, 29, 1, 30, 1, 10, 1])
     np.testing.assert_array_equal(to_go, np.concatenate([np.arange(30, 0, -1)] * 2 + [np.arange(10, 0, -1)]))
-    np.testing.assert_array_equal(np.asarray(_segment_layout(60, 30)[0]).nonzero()[0], [29, 59])
-    np.testing.assert_array_equal(np.asarray(_segment_layout(5, 30)[1]), [5, 4, 3, 2, 1])
+    np.testing.assert_array_equal(np.asarray(segment_layout(60, 30)[0]).nonzero()[0], [29, 59])
+    np.testing.assert_array_equal(np.asarray(segment_layout(5, 30)[1]), [5, 4, 3, 2, 1])
 
     # GAE with the segment ends as dones, as update_low calls it: segment 1's advantages and returns do not
     # depend on anything in segment 2 (rewards or values), and its last step is r - V, nothing bootstrapped.
