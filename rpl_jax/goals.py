@@ -90,8 +90,14 @@ def parse_element(name: str) -> str:
 
 
 def target_state() -> np.ndarray:
-    """[S] the reference initial state with every element at its `ELEMENT_GOALS` target (the success test's values)."""
-    return np.asarray(make_goal(ELEMENTS).state)
+    """[S] the reference initial state with every element at its `ELEMENT_GOALS` target (the success test's values).
+
+    Built in NumPy (not from `make_goal`'s jnp arrays) so that it stays a host constant when called under jit.
+    """
+    state = np.array(INIT_QPOS, np.float32)
+    for n in ELEMENTS:
+        state[list(ELEMENT_INDICES[n])] = ELEMENT_GOALS[n]
+    return state
 
 
 def parse_goal(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:

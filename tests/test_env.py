@@ -215,6 +215,17 @@ def test_success_is_judged_on_the_element_targets_not_the_goal_state():
     assert float(env.reward_and_metrics(qpos, other)[1]["step_completion"]) == 4.0
 
 
+def test_every_reward_traces_under_jit_with_the_goal_made_inside():
+    # make_goal's arrays are traced under jit; the euclidean reward's target must stay a host constant.
+    env = KitchenEnv.__new__(KitchenEnv)
+    qpos = jnp.asarray(G.target_state())
+    for reward in ("sparse", "elementwise", "euclidean"):
+        env.config = KitchenConfig(reward=reward)
+        jitted = jax.jit(lambda q: env.reward_and_metrics(q, G.make_goal("microwave,kettle"))[0])
+        assert float(jitted(qpos)) == pytest.approx(float(env.reward_and_metrics(qpos, G.make_goal("microwave,kettle"))[0]))
+    assert G.target_state().dtype == np.float32 and G.target_state().shape == (30,)
+
+
 def test_play_goal_is_the_mean_final_state_of_the_demos_that_did_it():
     rng = np.random.default_rng(0)
     n, t = 6, 12
