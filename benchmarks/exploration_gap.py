@@ -26,7 +26,8 @@ import numpy as np
 
 from experiments import common
 from experiments import compare as C
-from experiments.imitation import evaluate_act_c, load_relay_data, make_goals
+from experiments.datasets import load_relay_data, make_goals
+from experiments.evaluation import evaluate_act_c
 from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenEnv
 from rpl_jax.networks import hierarchical_act, policy_apply

@@ -3,8 +3,9 @@
     python -m benchmarks.parity [--demos 16]
 
 Settings span model (the edited scene, the stock scene) x timestep (0.008, 0.004, 0.002) x solver iterations.
-`--demos N` also replays N scripted play demos (made on the edited model, `scripted.generate_play_data`) open loop
-under each setting and reports the fraction of their elements done at the end (observation noise as the env's).
+`--demos N` also replays N scripted play demos (`scripted.generate_play_data`, made on the edited model, or with
+`--demo-scene stock` on the stock one) open loop under each setting and reports the fraction of their elements done
+at the end (observation noise as the env's).
 
 Feeds the same action sequences (smooth random actions of several seeds, and closed-loop scripted pushes into the
 microwave handle, the slide door and the kettle, recorded on the stock model) to FrankaKitchen-v1 and to our model
@@ -66,15 +67,21 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--settings", default=";".join(SETTINGS), help="semicolon-separated labels of SETTINGS")
     p.add_argument("--demos", type=int, default=0, help="also replay this many scripted demos under each setting")
+    p.add_argument("--demo-scene", default="edited", choices=("edited", "stock"),
+                   help="the model the demos are made on (scripted.SCENES)")
+    p.add_argument("--no-sequences", action="store_true", help="skip the free-motion and push sequences")
     args = p.parse_args()
     labels = args.settings.split(";")
     bad = [x for x in labels if x not in SETTINGS]
     if bad:
         raise SystemExit(f"unknown setting(s) {bad}; valid: {list(SETTINGS)}")
     settings = {k: SETTINGS[k] for k in labels}
-    ref = kitchen_c.make_reference_env()
-    sequences = {f"random seed {s}": kitchen_c.smooth_random_actions(s, 100, scale=0.3) for s in range(10)}
-    sequences.update({f"push {n}": kitchen_c.scripted_contact_actions(n, 150) for n in ("microwave", "slide", "kettle")})
+    sequences = {} if args.no_sequences else {
+        f"random seed {s}": kitchen_c.smooth_random_actions(s, 100, scale=0.3) for s in range(10)}
+    if not args.no_sequences:
+        sequences.update({f"push {n}": kitchen_c.scripted_contact_actions(n, 150)
+                          for n in ("microwave", "slide", "kettle")})
+    ref = kitchen_c.make_reference_env() if sequences else None
     refs = {k: kitchen_c.reference_rollout(ref, a) for k, a in sequences.items()}
     print("| sequence | " + " | ".join(settings) + " |")
     print("|---|" + "---|" * len(settings))
@@ -89,9 +96,10 @@ def main():
     if args.demos > 0:
         from rpl_jax import scripted
 
-        data, _ = scripted.generate_play_data(args.demos, 0, max_tries=3)
+        data, _ = scripted.generate_play_data(args.demos, 0, max_tries=3, scene=args.demo_scene)
         cells = [f"{demo_elements(model, data):.3f}" for model in models.values()]
-        print(f"| {data.num} scripted demos: elements done, open loop | " + " | ".join(cells) + " |", flush=True)
+        print(f"| {data.num} scripted demos made on the {args.demo_scene} model: elements done, open loop | "
+              + " | ".join(cells) + " |", flush=True)
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ import numpy as np
 
 from experiments import common
 from experiments import compare as C
-from experiments.imitation import load_relay_data, make_goals
+from experiments.datasets import load_relay_data, make_goals
 from rpl_jax.env_mjx import KitchenEnv
 
 PASSES = 2

@@ -58,6 +58,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.configs import from_jsonable, to_jsonable
+
 from rpl_jax.networks import HierarchicalParams, PolicyConfig, PolicyParams, init_hierarchical, init_policy
 
 _POLICY_KINDS = ("hierarchical", "flat")
@@ -243,7 +245,6 @@ def policy_kind(params: Any) -> str:
 
 def policy_meta(params: Any, **extra: Any) -> dict:
     """The JSON that rebuilds `params`' structure: kind and the (low-level / flat) PolicyConfig."""
-    from experiments.common import to_jsonable
 
     config = params.low.config if isinstance(params, HierarchicalParams) else params.config
     return {"kind": policy_kind(params), "policy_config": to_jsonable(config), **to_jsonable(extra)}
@@ -251,7 +252,6 @@ def policy_meta(params: Any, **extra: Any) -> dict:
 
 def policy_template(meta: Mapping[str, Any]) -> Any:
     """Abstract (shape-only) policy pytree described by a checkpoint's meta JSON."""
-    from experiments.common import from_jsonable
 
     kind = meta.get("kind")
     if kind not in _POLICY_KINDS:
@@ -595,8 +595,7 @@ class Checkpointer:
     def save(self, step: int, policy: Any, meta: Mapping[str, Any], train_state: Any = None) -> None:
         """Write checkpoint `step`: the policy, its meta JSON, optionally the full training state, and SHA256SUMS.
         A failure of the file system raises CheckpointWriteError once this step's partial files are removed."""
-        from experiments.common import to_jsonable
-
+    
         ocp = _ocp()
         step = int(step)
         items = {"policy": ocp.args.StandardSave(policy), "meta": ocp.args.JsonSave(to_jsonable(meta))}

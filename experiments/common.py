@@ -1,33 +1,25 @@
-"""Host-side plumbing shared by the experiment CLIs: checkpoints, logs, plots, videos, the play-data cache.
+"""Host-side plumbing shared by the experiment CLIs: files, metrics logs, progress, plots, the run-directory lock,
+interrupts, size limits and the CLI parsing; everything here touches files or the process, `rpl_jax` stays pure.
 
-Everything here touches files; `rpl_jax` stays pure computation.
+The drivers' names for code that lives in its own module are re-exported here: checkpoints
+(experiments.checkpoints: layout, SHA256SUMS, damaged ones, failed writes), configs as JSON and fingerprints
+(experiments.configs), videos (experiments.video). The data and the play cache are experiments.datasets.
 
-Checkpoints live in experiments.checkpoints (layout, SHA256SUMS, damaged ones, failed writes); the names the
-drivers use (`Checkpointer`, `load_policy`, `checkpoint_meta`, `policy_meta`, ...) are re-exported here.
+Files (JSON, Markdown, PNG) are written to a temporary name and renamed (rpl_jax.files), so a reader never sees
+half a file. `metrics.jsonl` rows are appended and flushed one line at a time. Importing this module sets the
+XLA flags of experiments.xla_flags (CPU fusion emitters off; deterministic GPU ops, so that a run on MJX's JAX
+engine repeats bit for bit). `enable_compilation_cache` turns on JAX's persistent compilation cache, so that a
+resumed or repeated run loads its compiled programs instead of recompiling.
 
-Other files (JSON, Markdown, PNG, play-data cache) are written to a temporary name and renamed (rpl_jax.files),
-so a reader never sees half a file. `metrics.jsonl` rows are appended and flushed one line at a time.
-
-Importing this module (every experiment does, before anything runs on a device) sets two XLA flags, each
-unless XLA_FLAGS already names it: `--xla_cpu_use_fusion_emitters=false` (~100x faster MJX kinematics on CPU; no
-effect on GPU) and `--xla_gpu_deterministic_ops=true`, so that a GPU run repeats bit for bit: with XLA's defaults
-two passes of the same imitation and NPG iteration in one process evaluated 2.5 and 6.3 % success (2 seeds), and two
-processes trained different imitations; with it every pass and process agreed, on an H100 and an H200 alike
-(results/repeatability_gpu, BENCHMARKS). `XLA_FLAGS=--xla_gpu_deterministic_ops=false` turns it off.
-`enable_compilation_cache` turns on JAX's persistent compilation cache, so that a resumed or repeated run loads
-its compiled programs instead of recompiling.
-
-Videos (`save_video`, re-exported from experiments.video) are rendered in a child process with the first of
-MUJOCO_GL = egl, osmesa, glfw that a probe finds working: MuJoCo fixes its GL backend at import, and a
-broken GL stack can abort a process, which must not take a training run with it.
+Videos (`save_video`) are rendered in a child process with the first of MUJOCO_GL = egl, osmesa, glfw that a probe
+finds working: MuJoCo fixes its GL backend at import, and a broken GL stack can abort a process, which must not
+take a training run with it.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import functools
-import hashlib
 import json
 import os
 import signal
@@ -36,32 +28,12 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 
-def _jaxlib_has_fusion_emitter_flag() -> bool:
-    """jaxlib 0.11 dropped --xla_cpu_use_fusion_emitters and aborts on unknown XLA flags (the GPU image has it)."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        major, minor = (int(x) for x in version("jaxlib").split(".")[:2])
-    except (PackageNotFoundError, ValueError):
-        return False
-    return (major, minor) < (0, 11)
-
-
-def _default_xla_flag(flag: str) -> None:
-    """Appends `--name=value` to XLA_FLAGS unless XLA_FLAGS names the flag already (the user's choice wins).
-    XLA reads the flags when its backend starts (first device use), so this must run before any computation."""
-    if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
-
-
-if _jaxlib_has_fusion_emitter_flag():
-    _default_xla_flag("--xla_cpu_use_fusion_emitters=false")
-_default_xla_flag("--xla_gpu_deterministic_ops=true")
+from experiments import xla_flags  # noqa: F401,E402 (sets XLA_FLAGS before jax's backend starts)
 
 import jax
 import jax.numpy as jnp
@@ -88,10 +60,10 @@ from experiments.checkpoints import (  # noqa: F401 (re-exported: the drivers' n
 )
 from experiments.gl import GL_BACKENDS, find_gl_backend  # noqa: F401 (re-exported)
 from experiments.video import free_camera, render_frames, save_video  # noqa: F401 (re-exported)
-from rpl_jax.files import atomic_open, atomic_write_bytes  # noqa: F401 (atomic_write_bytes re-exported)
-
-DEFAULT_CACHE = Path(os.environ.get("RPL_CACHE", Path.home() / ".cache" / "rpl_jax"))
-
+from experiments.configs import (  # noqa: F401 (re-exported: the drivers' names)
+    ADDED_FIELDS, config_hash, from_jsonable, to_jsonable, without_added_defaults)
+from experiments.datasets import check_dataset
+from rpl_jax.files import atomic_open, atomic_write_bytes, remove_stale_temporaries  # noqa: F401 (atomic_write_bytes re-exported)
 
 # ----------------------------------------------------------------------------------------------- files
 
@@ -102,76 +74,6 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 def write_json(path: str | Path, obj: Any) -> None:
     atomic_write_text(path, json.dumps(to_jsonable(obj), indent=1, sort_keys=False) + "\n")
-
-
-def to_jsonable(obj: Any) -> Any:
-    """Dataclasses, numpy/jax scalars and arrays, tuples and paths -> plain JSON types."""
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, Mapping):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, (np.ndarray, jax.Array)):
-        arr = np.asarray(obj)
-        return arr.item() if arr.ndim == 0 else arr.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
-
-
-def from_jsonable(cls: type, stored: Mapping[str, Any]) -> Any:
-    """A frozen config dataclass rebuilt from its `to_jsonable` form (a run's stored config): nested configs
-    rebuilt in turn, lists back to tuples where the field's default is one; fields `cls` no longer has are
-    dropped and fields the stored form lacks (added after it was written) keep their defaults."""
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name not in stored:
-            continue
-        default = f.default if f.default is not dataclasses.MISSING else (
-            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
-        value = stored[f.name]
-        if dataclasses.is_dataclass(default) and isinstance(value, Mapping):
-            value = from_jsonable(type(default), value)
-        elif isinstance(default, tuple) and isinstance(value, list):
-            value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
-        kwargs[f.name] = value
-    return cls(**kwargs)
-
-
-def config_hash(*objs: Any, length: int = 12) -> str:
-    """A short stable hash of configs (dataclasses or JSON-able values), for cache keys."""
-    text = json.dumps([to_jsonable(o) for o in objs], sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:length]
-
-
-# Config fields added after runs with --resume existed, with the value that reproduces the older behaviour. A
-# fingerprint leaves such a field out while it has that value, so an older run keeps its fingerprint and resumes.
-ADDED_FIELDS: dict[str, Any] = {
-    "env.reset_noise": 0.0, "rrf.high_rollout": "sample", "flat_log_std": None,
-    # The engines and the stock scene (before them: the edited scene on MJX's JAX engine, no Warp buffers).
-    "data.scene": "edited", "env.model.scene": "edited", "env.model.engine": "auto", "env.model.max_worlds": 2048,
-    "env.model.contacts_per_world": 64, "env.model.constraints_per_world": 512, "env.model.warp_graph_mode": "warp",
-}
-
-
-def without_added_defaults(fields: dict) -> dict:
-    """`fields` (a config as JSON) without the `ADDED_FIELDS` entries that hold their old-behaviour value."""
-    out = dict(fields)
-    for dotted, old in ADDED_FIELDS.items():
-        head, _, name = dotted.rpartition(".")
-        parent = out
-        for part in head.split(".") if head else []:
-            if not isinstance(parent.get(part), dict):
-                parent = None
-                break
-            parent[part] = dict(parent[part])  # copy on the way down: the caller's dict stays as it was
-            parent = parent[part]
-        if parent is not None and name in parent and parent[name] == old:
-            del parent[name]
-    return out
 
 
 def command_line() -> str:
@@ -377,107 +279,6 @@ def make_evaluator(env: Any, num_rollouts: int, num_steps: int, high_period: int
 # ------------------------------------------------------------------------------------------- play data
 
 
-PLAY_PHYSICS = ("auto", "c", "mjx")
-
-
-def resolve_play_physics(physics: str) -> str:
-    """"auto" -> "mjx" on an accelerator (closed loop in the training physics), "c" on a CPU (MJX is too slow there)."""
-    if physics not in PLAY_PHYSICS:
-        raise ValueError(f"play-data physics must be one of {list(PLAY_PHYSICS)}, got {physics!r}")
-    if physics == "auto":
-        return "c" if jax.default_backend() == "cpu" else "mjx"
-    return physics
-
-
-def play_data_cache_path(num: int, seed: int, cache_dir: str | Path = DEFAULT_CACHE, physics: str = "c",
-                         scene: str = "edited") -> Path:
-    from rpl_jax import scripted
-
-    tag = ("" if physics == "c" else f"-{physics}") + ("" if scene == "edited" else f"-{scene}")
-    return Path(cache_dir) / "play_data" / f"{scripted.GENERATOR_VERSION}{tag}-seed{seed}-num{num}.npz"
-
-
-def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
-                               cache_dir: str | Path = DEFAULT_CACHE, log=print, physics: str = "c",
-                               scene: str = "edited"):
-    """The play data of a run: `dataset` if given (see `read_dataset`: a play-data .npz, a D4RL .hdf5 or a Minari
-    dataset), else
-    scripted play generated once into the cache (keyed by generator version, physics, scene, seed and num) and
-    reused. `physics` ("c", "mjx" or "auto", see `resolve_play_physics`) says where generated play is made, `scene`
-    on which model ("stock": FrankaKitchen-v1's own, always in C MuJoCo).
-
-    Returns:
-      (PlayData, source: the path it was read from).
-    """
-    from rpl_jax import play_data
-
-    if dataset:
-        return read_dataset(dataset), str(dataset)
-    physics = "c" if scene == "stock" else resolve_play_physics(physics)
-    path = play_data_cache_path(num, seed, cache_dir, physics, scene)
-    if path.exists():
-        return play_data.load_play_data(path), str(path)
-    t0 = time.time()
-    from experiments.make_play_data import generate  # the CLI's own pipeline: mjx play is also replay-gated
-
-    data, report = generate(num, seed, physics, verify_mjx=physics == "mjx", log=log, scene=scene)
-    play_data.save_play_data(path, data)  # atomic: a parallel run sees the whole file or none
-    log(f"generated {data.num} scripted demos in {physics} ({report['kept']}/{report['generated']} kept"
-        + (f", {report['mjx_kept']} after the KitchenEnv replay gate" if "mjx_kept" in report else "")
-        + f") in {time.time() - t0:.1f}s -> {path}")
-    return data, str(path)
-
-
-def read_dataset(dataset: str | Path):
-    """The PlayData of a dataset, read and validated whole: "minari:ID" (a local Minari dataset, under
-    $MINARI_DATASETS_PATH or ~/.minari/datasets) or a Minari dataset's folder (`play_data.load_minari`), a .hdf5 /
-    .h5 file (D4RL kitchen), any other file an rpl_jax.play_data .npz. Anything missing, unreadable or malformed
-    raises one ValueError (FileNotFoundError if missing) naming the dataset and what was expected, and creates
-    nothing: the drivers call this in their checks, before they create a run directory, and the read is memoised
-    per version of the file (a Minari dataset: of its metadata.json, which minari rewrites on every change), so
-    that the run itself does not read it again."""
-    from rpl_jax import play_data
-
-    if play_data.is_minari_name(dataset):
-        data = play_data.minari_data_path(dataset)
-        stat = (data / "metadata.json").stat()
-        return _read_dataset("minari", str(data.resolve()), str(dataset), stat.st_mtime_ns, stat.st_size)
-    path = Path(dataset)
-    if not path.exists():
-        raise FileNotFoundError(f"dataset {path} does not exist"
-                                + (f" (a Minari dataset id is written {play_data.MINARI_PREFIX}{path})"
-                                   if play_data.is_minari_id(str(path)) else ""))
-    if not path.is_file():
-        raise ValueError(f"dataset {path} is not a file; expected a play-data .npz (rpl_jax.play_data), a D4RL "
-                         f".hdf5, or a Minari dataset ({play_data.MINARI_PREFIX}ID or a folder holding "
-                         "data/metadata.json)")
-    stat = path.stat()
-    kind = "d4rl" if path.suffix in (".hdf5", ".h5") else "npz"
-    return _read_dataset(kind, str(path.resolve()), str(path), stat.st_mtime_ns, stat.st_size)
-
-
-@functools.lru_cache(maxsize=2)
-def _read_dataset(kind: str, resolved: str, shown: str, mtime_ns: int, size: int):
-    """`read_dataset` of one version (path, mtime, size) of a file ("npz", "d4rl") or Minari dataset ("minari");
-    `shown` is the name the messages use."""
-    del resolved, mtime_ns, size  # the cache key
-    from rpl_jax import play_data
-
-    if kind == "minari":
-        return play_data.load_minari(shown)
-    if kind == "d4rl":
-        return play_data.load_d4rl_hdf5(shown)
-    return play_data.load_play_data(shown)
-
-
-def play_data_version(data) -> str:
-    """A short identifier of a dataset's contents (generator, seed, N, and a digest of the arrays)."""
-    digest = hashlib.sha256()
-    for arr in (data.states, data.actions, data.lengths):
-        digest.update(np.ascontiguousarray(arr).tobytes())
-    return f"{data.generator}-seed{data.seed}-n{data.num}-{digest.hexdigest()[:10]}"
-
-
 # --------------------------------------------------------------------------------------------- videos
 
 
@@ -619,14 +420,6 @@ def validate_driver(config: Any, run_dir: Path, fingerprint: str, volatile: Sequ
                 f"--iterations {config.iterations}")
 
 
-def check_dataset(flag: str, dataset: str | Path) -> None:
-    """`read_dataset` for a driver's checks: any problem with the dataset as one ValueError naming `flag`."""
-    try:
-        read_dataset(dataset)
-    except (ValueError, FileNotFoundError) as err:
-        raise type(err)(f"{flag} {err}" if str(err).startswith("dataset ") else f"{flag}: {err}") from None
-
-
 # --------------------------------------------------------------------------------------- size limits
 
 MAX_ITERATIONS = 10**7  # ~4 months at the paper setting's ~1 s per iteration on a GPU: a typo, not a plan
@@ -749,6 +542,29 @@ def lock_run_dir(run_dir: str | Path, tries: int = 20) -> RunLock:
     os.write(fd, f"process {os.getpid()} on host {socket.gethostname()} since "
                  f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')}\n".encode())
     return RunLock(fd)
+
+
+def run_locked(run_dir: str | Path, body: Callable[[], Any], interrupted: Callable[[], str]) -> Any:
+    """`body()` with `run_dir` (created if missing) locked for this process: the drivers' one way in.
+
+    A second process into a locked run directory gets one line naming the holder and exit status 2. Under the
+    lock, the temporaries of atomic writes that a killed run left are removed (no writer can be alive there).
+    Ctrl-C or SIGTERM end it with one line on stderr, `interrupted()` (where it stopped, how to go on), and the
+    shell's status of the signal (130 / 143) instead of a traceback.
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        lock = lock_run_dir(run_dir)
+    except RunDirInUse as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    try:
+        with lock, sigterm_raises():
+            remove_stale_temporaries(run_dir)  # left by a run killed mid-write (benchmarks/kill_trials.py)
+            return body()
+    except KeyboardInterrupt as err:
+        interrupted_exit(err, interrupted())
 
 
 # ----------------------------------------------------------------------------------------- interrupts

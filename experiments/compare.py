@@ -11,7 +11,7 @@ Every method gets the same env, play data, goals, seeds, fine-tuning budget (`--
 rollouts of `--num-steps` steps per goal, the RRF flags being the shared settings) and evaluation: the policy means
 (open-loop replay for nearest neighbour) on `--eval-rollouts` worlds per goal every `--eval-every` iterations, with
 the same evaluation keys for every method. Per (method, seed) the imitation initialisation is trained once
-(`experiments.imitation.train_imitation`, or `baselines.make_oracle_ril`) and shared by the goals, which are
+(`experiments.training.train_imitation`, or `baselines.make_oracle_ril`) and shared by the goals, which are
 fine-tuned at once (`multigoal.make_goal_batched`, one jitted chunk of `--eval-every` iterations).
 
 Methods (`METHODS`): the RPL variants (rpl_npg, rpl_dapg, rpl_iril); flat fine-tuning (bc_npg, gcbc_npg,
@@ -53,9 +53,10 @@ import tyro
 
 from experiments import common  # sets XLA's CPU flags; importing jax starts no backend yet
 from experiments.finetune_config import ExperimentConfig
-from experiments.imitation import DataConfig, evaluate_act_c, load_relay_data, make_goals, train_imitation
-from experiments.rpl import make_host_chunk
-from experiments.rpl_all import DriverState, make_chunk
+from experiments.datasets import DataConfig, load_relay_data, make_goals
+from experiments.evaluation import evaluate_act_c
+from experiments.training import train_imitation
+from rpl_jax.train import DriverState, make_chunk, make_host_chunk
 from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
 from rpl_jax import goals as G
@@ -558,7 +559,7 @@ def make_goal_eval(rollout: Callable, num_rollouts: int) -> Callable:
 
 def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
     """`make_goal_eval` in C MuJoCo: (policies [K], goals [K], key) -> the same metrics [K] as numpy, member k
-    evaluated by `imitation.evaluate_act_c` with the k-th of split(key, K) (so the seeds differ from MJX's)."""
+    evaluated by `evaluation.evaluate_act_c` with the k-th of split(key, K) (so the seeds differ from MJX's)."""
     def evaluate(policies, goals, key):
         keys = jax.random.split(key, goals.state.shape[0])
         rows = [evaluate_act_c(env, act, jax.device_get(MG.index_tree(policies, i)), k_i,

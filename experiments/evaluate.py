@@ -11,7 +11,7 @@ seeds and noise: the reference a fine-tuned policy from perturbed starts is meas
 The checkpoint (a run's checkpoint folder, or one `{step:012d}/` checkpoint) holds the policy and, for runs of
 experiments.rpl / compare / rpl_all, the goal and the data settings that make the goal state; --goal and
 --dataset override them. Each (noise level, seed) pair is `eval_rollouts` worlds with the policy means, scored
-as the training runs' evaluations (`experiments.imitation.evaluate_policy`). Use it to check that a policy
+as the training runs' evaluations (`experiments.evaluation.evaluate_policy`). Use it to check that a policy
 trained in one engine works in the other (`--physics`), and how it copes with starts away from the fixed one
 (`--reset-noise`: uniform noise of that many radians on the arm joints at reset). Flags, the checkpoint and the
 --dataset file (read whole, as the training drivers read theirs) are checked before anything is evaluated or
@@ -31,8 +31,9 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
-from experiments.imitation import DataConfig, evaluate_act_c, evaluate_policy, make_goals, resolve_eval_physics
+from experiments import common, datasets  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
+from experiments.datasets import DataConfig, make_goals
+from experiments.evaluation import PHYSICS, Physics, evaluate_act_c, evaluate_policy, resolve_eval_physics
 from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
 from rpl_jax import goals as G
@@ -40,7 +41,6 @@ from rpl_jax.relabel import make_relay_data
 from rpl_jax.rollout import score_worlds
 from rpl_jax.env_mjx import KitchenConfig
 
-PHYSICS = ("auto", "mjx", "c")
 NEAREST = "nearest"
 
 
@@ -65,7 +65,7 @@ class EvaluateConfig:
     checkpoint: Annotated[str, tyro.conf.Positional]
     goal: str = ""
     dataset: str = ""
-    physics: str = "auto"
+    physics: Physics = "auto"
     eval_rollouts: int = 100
     seeds: int = 3
     seed: int = 0
@@ -97,11 +97,11 @@ def validate(config: EvaluateConfig) -> None:
             f"{config.checkpoint} stores no goal (an imitation checkpoint?): pass --goal")
         G.parse_goal(config.goal or ",".join(meta["goal"]))
     if config.dataset:  # read whole, as the training drivers check --data.dataset: one line naming the file
-        common.check_dataset("--dataset", config.dataset)
+        datasets.check_dataset("--dataset", config.dataset)
     elif config.checkpoint != NEAREST and meta.get("config", {}).get("data", {}).get("dataset"):
         stored = meta["config"]["data"]["dataset"]  # the run's own play data, read again for the goal state
         try:
-            common.read_dataset(stored)
+            datasets.read_dataset(stored)
         except (ValueError, FileNotFoundError) as err:
             raise type(err)(f"{config.checkpoint}'s run read its play data from {stored} (its --data.dataset), "
                             f"which fails now: {' '.join(str(err).split())}; pass --dataset to give the file") from None
@@ -127,7 +127,7 @@ def _replay_evaluator(env, num_rollouts: int, num_steps: int):
 
 
 def evaluate_nearest(env, actions, key, goals: G.Goal, num_rollouts: int, physics: str) -> dict[str, np.ndarray]:
-    """`imitation.evaluate_policy` for open-loop replay of `actions` [T', A] (one goal; the same key use)."""
+    """`evaluation.evaluate_policy` for open-loop replay of `actions` [T', A] (one goal; the same key use)."""
     if physics == "c":
         return evaluate_act_c(env, c_rollout.replay_act, np.asarray(actions), key, goals, num_rollouts)
     metrics = _replay_evaluator(env, num_rollouts, env.config.episode_length)(actions, key, goals)
@@ -147,7 +147,7 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
     if config.dataset:
         data = dataclasses.replace(data, dataset=config.dataset)
     goal_names = G.parse_goal(config.goal or ",".join(meta["goal"]))
-    play, source = common.load_or_generate_play_data(data.dataset or None, data.num_demos, data.data_seed,
+    play, source = datasets.load_or_generate_play_data(data.dataset or None, data.num_demos, data.data_seed,
                                                      data.cache_dir, physics=data.physics, scene=data.scene)
     goals = make_goals([goal_names], play, data.goal_state)
     if nearest:

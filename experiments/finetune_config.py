@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from experiments.imitation import DataConfig
+from experiments.datasets import DataConfig
 from rpl_jax.networks import PolicyConfig
 from rpl_jax.ril import RILConfig
 

@@ -23,8 +23,6 @@ go on (exit status 130 / 143).
 from __future__ import annotations
 
 import dataclasses
-import functools
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -32,13 +30,15 @@ from typing import Any
 import jax
 import numpy as np
 
-from experiments import common, logging_tb  # before any rpl_jax import: common sets XLA_FLAGS
-from rpl_jax import c_rollout
+from experiments import common, datasets  # before any rpl_jax import: common sets XLA_FLAGS
+from experiments.datasets import DataConfig, load_relay_data, make_goals
+from experiments.evaluation import PHYSICS as EVAL_PHYSICS
+from experiments.evaluation import Physics, evaluate_policy, resolve_eval_physics
+from experiments.training import train_imitation
 from rpl_jax import goals as G
-from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
+from rpl_jax.env_mjx import KitchenConfig
 from rpl_jax.networks import PolicyConfig
-from rpl_jax.relabel import make_relay_data
-from rpl_jax.ril import RILConfig, make_ril
+from rpl_jax.ril import RILConfig
 
 PAPER_TABLE1 = {
     "ril": {"success": 21.7, "step_completion": 2.4, "step_completion_std": 1.13},
@@ -46,58 +46,10 @@ PAPER_TABLE1 = {
     "gcbc": {"success": 7.6, "step_completion": 1.78, "step_completion_std": 1.0},
 }
 METHODS = ("ril", "gcbc_relabel", "gcbc")
-GOAL_STATES = ("play", "init")
-EVAL_PHYSICS = ("auto", "mjx", "c")
 PHYSICS_NAMES = {"mjx": "KitchenEnv (MJX)", "c": "C MuJoCo (the same MjModel, `c_rollout.evaluate_c`)"}
 GOAL_STATE_NAMES = {"play": "mean final state of the play demos of each goal (`goals.play_goal`)",
                     "init": "initial state with the goal elements at their targets (`goals.make_goal`)"}
 METHOD_NAMES = {"ril": "RIL (ours)", "gcbc_relabel": "GCBC relabeling", "gcbc": "GCBC no relabeling"}
-
-
-@dataclasses.dataclass(frozen=True)
-class DataConfig:
-    """Play data and relay relabelling.
-
-    Attributes:
-      dataset: a play-data .npz (rpl_jax.play_data), a D4RL kitchen .hdf5, or a Minari dataset: minari:ID (ID a
-        local dataset under $MINARI_DATASETS_PATH, default ~/.minari/datasets, e.g. minari:D4RL/kitchen/mixed-v2)
-        or its folder; empty: scripted play, generated once into the cache.
-      num_demos: scripted demo slots to generate (the kept demos can be fewer).
-      data_seed: seed of the scripted generator.
-      cache_dir: cache folder for generated play data and trained RIL policies.
-      w_low: W_l, low-level relabelling window (30 in the paper).
-      w_high: W_h, high-level window (260 in the paper).
-      goal_state: the goal state handed to the policies for a compound goal: "play" is the mean final state of
-        the play demos that did it (`goals.play_goal`; the initial-state goal for one no demo did), "init" the
-        initial state with the goal's elements at their targets (`goals.make_goal`). Success is judged on the
-        element targets either way; "play" is what relabelled training goals look like (RIL's step completion
-        0.87 -> 2.19 of 4 in a CPU measurement, `goals` module docstring).
-      physics: where generated play is made: "mjx" runs the controller closed loop in KitchenEnv (the training
-        physics; 96 % of demos pass the KitchenEnv replay gate, ~3.5 minutes for 400 on one GPU), "c" in C MuJoCo
-        (minutes on a CPU, where MJX is too slow; ~70 % of those demos also complete in KitchenEnv), "auto" picks
-        "mjx" when JAX runs on a GPU or TPU and "c" otherwise.
-      scene: the model generated play is made on: "edited" (the package's edited kitchen) or "stock"
-        (FrankaKitchen-v1's own model and physics, in C MuJoCo whatever `physics` says: demos that replay in the
-        stock env; use it with `--env.model.scene stock`).
-    """
-
-    dataset: str = ""
-    num_demos: int = 400
-    data_seed: int = 0
-    cache_dir: str = str(common.DEFAULT_CACHE)
-    w_low: int = 30
-    w_high: int = 260
-    physics: str = "auto"
-    goal_state: str = "play"
-    scene: str = "edited"
-
-    def __post_init__(self):
-        if self.physics not in common.PLAY_PHYSICS:
-            raise ValueError(f"--data.physics must be one of {list(common.PLAY_PHYSICS)}, got {self.physics!r}")
-        if self.scene not in ("edited", "stock"):
-            raise ValueError(f"--data.scene must be one of ['edited', 'stock'], got {self.scene!r}")
-        if self.goal_state not in GOAL_STATES:
-            raise ValueError(f"--data.goal-state must be one of {list(GOAL_STATES)}, got {self.goal_state!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,7 +90,7 @@ class ImitationConfig:
     run_dir: str = "runs/imitation"
     out_dir: str = "results"
     progress: bool = True
-    eval_physics: str = "auto"
+    eval_physics: Physics = "auto"
     high_period: int = 0
     tensorboard: bool = False
     resume: bool = False
@@ -199,7 +151,7 @@ def validate(config: ImitationConfig) -> None:
                    f"need 1 <= w_low <= w_high, got {config.data.w_low}, {config.data.w_high}")
     eval_goal_names(config.goals)
     if config.data.dataset:
-        common.check_dataset("--data.dataset", config.data.dataset)
+        datasets.check_dataset("--data.dataset", config.data.dataset)
     run_dir = Path(config.run_dir)
     holder = common.run_dir_holder(run_dir)
     common.require(holder is None, f"{run_dir} is in use by {holder}; wait for it to end or choose another --run-dir "
@@ -224,116 +176,6 @@ def validate(config: ImitationConfig) -> None:
         common.require(old == mine, f"--resume: {ckpts.parent} was trained with other settings (fingerprint {old} "
                        f"!= {mine}); a resume must keep --methods, --steps, --chunk-steps, --seed and the data, "
                        "imitation and network settings")
-
-
-def load_relay_data(data_config: DataConfig, capacity: int = 0, horizon: int | None = None, log=print):
-    """(RelayData on device, PlayData, data version string) for a DataConfig."""
-    play, source = common.load_or_generate_play_data(
-        data_config.dataset or None, data_config.num_demos, data_config.data_seed, data_config.cache_dir, log=log,
-        physics=data_config.physics, scene=data_config.scene)
-    relay = make_relay_data(play.states, play.actions, play.lengths, w_low=data_config.w_low,
-                            w_high=data_config.w_high, capacity=capacity, horizon=horizon)
-    return relay, play, common.play_data_version(play), source
-
-
-def make_goals(goal_names: list[tuple[str, ...]], play, goal_state: str = "play", log=print) -> G.Goal:
-    """[K] stacked `Goal`s for the policies: `DataConfig.goal_state` "play" (`goals.play_goal` on the play data,
-    falling back to `goals.make_goal` for a compound goal that no demo did, with one log line) or "init"."""
-    out = []
-    for names in goal_names:
-        goal = G.play_goal(names, play.states, play.lengths, play.sequences) if goal_state == "play" else None
-        if goal is None and goal_state == "play":
-            log(f"goal {','.join(names)}: no play demo did it; its goal state is the initial state with the "
-                "elements at their targets")
-        out.append(G.make_goal(names) if goal is None else goal)
-    return G.stack_goals(out)
-
-
-@functools.lru_cache(maxsize=8)
-def _compiled_ril(ril_config: RILConfig, policy_config: PolicyConfig):
-    """Jitted (init, train chunk) of `make_ril`, memoised so that runs in one process share them."""
-    init, train_chunk = make_ril(ril_config, policy_config)
-    return jax.jit(init), jax.jit(train_chunk, static_argnames="num_steps", donate_argnums=0)
-
-
-def train_imitation(
-    ril_config: RILConfig,
-    policy_config: PolicyConfig,
-    relay,
-    key: jax.Array,
-    steps: int,
-    chunk_steps: int,
-    run_dir: str | Path | None = None,
-    meta: dict | None = None,
-    progress: bool = True,
-    tensorboard: bool = False,
-) -> tuple[Any, dict[str, float]]:
-    """Train one imitation method in jitted chunks; log metrics.jsonl (and with `tensorboard` TensorBoard event
-    files beside it, `logging_tb.MetricsLog`) and a final checkpoint in run_dir.
-
-    Returns:
-      (params: HierarchicalParams for "ril", PolicyParams for the GCBC baselines, last chunk's metrics).
-    """
-    init, chunk = _compiled_ril(ril_config.decaying_over(steps), policy_config)
-    k_init, k_train = jax.random.split(key)
-    state = init(k_init, relay)
-    bar = common.Progress(steps, desc=ril_config.method, disable=not progress)
-    metrics_path = Path(run_dir) / "metrics.jsonl" if run_dir is not None else None
-    if metrics_path is not None and metrics_path.exists():
-        metrics_path.unlink()
-    metrics_log = logging_tb.MetricsLog(metrics_path, "step", tensorboard) if metrics_path is not None else None
-    done, last, t0 = 0, {}, time.time()
-    while done < steps:
-        n = min(chunk_steps, steps - done)
-        state, metrics = chunk(state, relay, jax.random.fold_in(k_train, done), num_steps=n)
-        done += n
-        last = common.scalars(metrics)
-        if metrics_log is not None:
-            metrics_log.append({"step": done, "time": time.time() - t0, **last})
-        bar.update(n, last)
-    bar.close()
-    if metrics_log is not None:
-        metrics_log.close()
-    if run_dir is not None:
-        ckpt = common.Checkpointer(Path(run_dir) / "checkpoints", keep=1)
-        ckpt.save(done, state.params, common.policy_meta(state.params, method=ril_config.method, **(meta or {})))
-        ckpt.close()
-    return state.params, last
-
-
-def resolve_eval_physics(physics: str) -> str:
-    """"auto" -> "mjx" on an accelerator, "c" on a CPU."""
-    if physics != "auto":
-        return physics
-    return "c" if jax.default_backend() == "cpu" else "mjx"
-
-
-@functools.lru_cache(maxsize=4)
-def _compiled_c_step(hierarchical: bool, high_period: int = 30):
-    """Jitted `c_rollout.policy_step` of one policy kind, shared by every policy of that kind in the process."""
-    return jax.jit(c_rollout.policy_step(hierarchical, high_period))
-
-
-def evaluate_act_c(env: KitchenEnv, act, policy: Any, key: jax.Array, goals: G.Goal,
-                   num_rollouts: int) -> dict[str, np.ndarray]:
-    """`c_rollout.evaluate_c` of `act` (a policy step or `c_rollout.replay_act`) in the env's MjModel with its
-    episode length, noise, start perturbation and scorer, seeded from `key` as every C evaluation of the drivers
-    is."""
-    seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
-    return c_rollout.evaluate_c(act, policy, env, goals, num_rollouts, env.config.episode_length, seed=seed)
-
-
-def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,
-                    num_rollouts: int, physics: str = "mjx", high_period: int = 30) -> dict[str, np.ndarray]:
-    """`rollout.evaluate`'s metrics over the [K] stacked `goals` (policy means, the env's episode length) on the
-    host: "eval/..." arrays. physics "mjx": KitchenEnv (`common.make_evaluator`); "c": `c_rollout.evaluate_c`
-    on env.mj_model with the env's observation noise, seeded from `key`. high_period: a relay policy's H."""
-    hierarchical = common.policy_kind(params) == "hierarchical"
-    if physics == "c":
-        return evaluate_act_c(env, _compiled_c_step(hierarchical, high_period), params, key, goals, num_rollouts)
-    fn = common.make_evaluator(env, num_rollouts, env.config.episode_length, high_period, hierarchical)
-    metrics, _ = fn(params, key, goals)
-    return {k: np.asarray(v, np.float64) for k, v in jax.device_get(metrics).items()}
 
 
 def summarize(ev: dict[str, np.ndarray]) -> dict[str, float]:
@@ -378,16 +220,6 @@ def format_table(results: dict[str, dict], info: dict) -> str:
     return "\n".join(lines)
 
 
-def remove_stale_temporaries(run_dir: str | Path) -> list[Path]:
-    """Remove the temporary files of atomic writes (`rpl_jax.files.atomic_open`: `.<name>.<random>.tmp`) that a run
-    killed mid-write left under `run_dir`, and return them. Called with the run directory's lock held, when no other
-    writer there can be alive (a file of a live writer in a run directory is never taken)."""
-    stale = [p for p in Path(run_dir).rglob(".*.tmp") if p.is_file()]
-    for p in stale:
-        p.unlink(missing_ok=True)
-    return stale
-
-
 def kept_method(config: ImitationConfig, method: str) -> tuple[Any, dict[str, float], float]:
     """(params, last training metrics, training seconds) of a method trained by an earlier run (--resume): its
     checkpoint and the last row of its metrics.jsonl."""
@@ -415,22 +247,14 @@ def main(config: ImitationConfig) -> dict:
     to go on, and the shell's status of the signal (130 for SIGINT, 143 for SIGTERM) instead of a traceback."""
     validate(config)
     common.git_commit()  # the commit of the code this process imported (read once)
-    run_dir = Path(config.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    try:
-        lock = common.lock_run_dir(run_dir)
-    except common.RunDirInUse as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
     progress = {"num_methods": len(config.methods), "trained": trained_methods(config), "current": None,
                 "index": None, "stage": None}
-    try:
-        with lock, common.sigterm_raises():
-            remove_stale_temporaries(run_dir)  # left by a run killed mid-write (kill -9: benchmarks/kill_trials.py)
-            return _run(config, progress)
-    except KeyboardInterrupt as err:
+
+    def message() -> str:
         progress["trained"] = trained_methods(config)  # what a --resume finds (a save may have just committed)
-        common.interrupted_exit(err, interrupted_message(progress))
+        return interrupted_message(progress)
+
+    return common.run_locked(Path(config.run_dir), lambda: _run(config, progress), message)
 
 
 def _run(config: ImitationConfig, progress: dict) -> dict:

@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from pathlib import Path
 
-import jax
 import tyro
 
-from experiments import common  # sets XLA_FLAGS before a backend starts
+from experiments import datasets  # sets XLA_FLAGS before a backend starts
 from rpl_jax import play_data, scripted
+from rpl_jax.play_generation import gate_in_mjx, generate, kitchen_env
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,43 +60,6 @@ class Config:
 
 PHYSICS = ("c", "mjx")
 FORMATS = ("npz", "minari")
-
-
-def _kitchen_env():
-    from rpl_jax.env_mjx import KitchenEnv  # imported only when MJX is asked for
-
-    return KitchenEnv()
-
-
-def gate_in_mjx(env, data: play_data.PlayData, seed: int, report: dict) -> tuple[play_data.PlayData, dict]:
-    """Keep the demos whose actions, replayed open loop in KitchenEnv with fresh observation noise (seed + 1),
-    complete their sequence; add the gate's counts and time to `report`."""
-    t0 = time.time()
-    gated, kept = scripted.mjx_gated(jax.jit(scripted.mjx_replay(env)), data, seed=seed + 1)
-    report["mjx_kept"] = int(kept.sum())
-    report["mjx_kept_fraction"] = float(kept.mean())
-    report["mjx_kept_per_sequence"] = {",".join(q): int(sum(k for k, s in zip(kept, data.sequences) if s == q))
-                                       for q in sorted(set(data.sequences))}
-    report["mjx_seconds"] = time.time() - t0
-    return gated, report
-
-
-def generate(num: int, seed: int, physics: str = "c", verify_mjx: bool = False, max_tries: int = 3,
-             log=None, scene: str = "edited") -> tuple[play_data.PlayData, dict]:
-    """Scripted play made in C MuJoCo ("c", on the `scene` model) or closed loop in KitchenEnv ("mjx"), then
-    optionally gated in KitchenEnv (`gate_in_mjx`). Returns (data, report); one KitchenEnv serves generation and
-    gate."""
-    env = _kitchen_env() if physics == "mjx" or verify_mjx else None
-    if physics == "mjx":
-        from rpl_jax import scripted_mjx
-
-        fns = scripted_mjx.BatchFns(*map(jax.jit, scripted_mjx.batch_fns(env)))
-        data, report = scripted_mjx.generate_play_data_mjx(env, fns, num, seed, max_tries=max_tries, log=log or print)
-    else:
-        data, report = scripted.generate_play_data(num, seed, max_tries=max_tries, log=log, scene=scene)
-    if verify_mjx:
-        data, report = gate_in_mjx(env, data, seed, report)
-    return data, report
 
 
 def check_out(out: str, fmt: str) -> str:
@@ -144,14 +106,14 @@ def main(cfg: Config) -> dict:
     out = check_out(cfg.out, cfg.format)
     if cfg.from_data is not None:
         try:
-            data = common.read_dataset(cfg.from_data)
+            data = datasets.read_dataset(cfg.from_data)
         except (ValueError, FileNotFoundError) as err:
             raise SystemExit(f"--from-data {err}" if str(err).startswith("dataset ") else f"--from-data: {err}") \
                 from None
         report = {"from_data": cfg.from_data, "generated": data.num, "kept": data.num, "kept_fraction": 1.0,
                   "seconds": 0.0}
         if cfg.verify_mjx:
-            data, report = gate_in_mjx(_kitchen_env(), data, cfg.seed, report)
+            data, report = gate_in_mjx(kitchen_env(), data, cfg.seed, report)
     else:
         data, report = generate(cfg.num, cfg.seed, cfg.physics, cfg.verify_mjx, cfg.max_tries, log=print,
                                 scene=cfg.scene)

@@ -42,37 +42,31 @@ one line saying where it stopped (exit status 130 / 143).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
-import os
 import shlex
-import shutil
 import subprocess
-import sys
 import time
-import uuid
 from pathlib import Path
 from typing import Annotated, Any
 
 import jax
-import jax.numpy as jnp
 import tyro
-from flax import struct
 
 from experiments import common, logging_tb  # before any rpl_jax import: common sets XLA_FLAGS
 from experiments.finetune_config import FineTuneConfig
-from experiments.imitation import DataConfig, load_relay_data, make_goals, resolve_eval_physics, train_imitation
+from experiments.datasets import DataConfig, load_relay_data, make_goals
+from experiments.evaluation import PHYSICS, Physics, resolve_eval_physics
+from experiments.training import compiled_rrf, host_rrf, restore_driver, ril_initialisation
 from rpl_jax import c_rollout
 from rpl_jax import goals as G
-from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.npg import NPGConfig
-from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf, restored_state, rollout_key, stored_state
+from rpl_jax.rrf import VARIANTS, RRFConfig, stored_state
+from rpl_jax.train import DriverState
 
 # Settings that do not change a run's result; a resumed run must agree on all the others.
 _VOLATILE = ("resume", "progress", "video", "stop_after", "keep_checkpoints", "iterations", "run_dir",
              "physics_threads", "tensorboard")
-PHYSICS = ("auto", "mjx", "c")
 _VOLATILE_DATA = ("cache_dir",)
 
 
@@ -102,7 +96,7 @@ class RPLConfig(FineTuneConfig):
     eval_every: int = 0
     evaluate: bool = True
     video: bool = True
-    physics: str = "auto"
+    physics: Physics = "auto"
     physics_threads: int = 0
     env: KitchenConfig = KitchenConfig(episode_length=60)  # noqa: RUF009 (frozen)
     rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(  # noqa: RUF009
@@ -144,14 +138,6 @@ EXPECTED = {
              "150 on (C MuJoCo; results/README.md)",
 }
 PAPER_FLAGS = "--preset paper --variant dapg --low-reward-timing segment_end --finetune-log-std -3"
-
-
-@struct.dataclass
-class DriverState:
-    """What a checkpoint holds for --resume: the RRF state and the training PRNG key."""
-
-    rrf: Any
-    key: jax.Array
 
 
 def goal_slug(goal: tuple[str, ...]) -> str:
@@ -207,124 +193,6 @@ def validate(config: RPLConfig) -> None:
 # ------------------------------------------------------------------------------------------ pipeline
 
 
-def ril_initialisation(config: RPLConfig, relay, version: str, log=print):
-    """The RIL policy to fine-tune: --ril-checkpoint, else the cache entry for (data, settings), else train
-    it into the cache. Returns (HierarchicalParams, where it came from)."""
-    if config.ril_checkpoint:
-        params, _ = common.load_policy(config.ril_checkpoint)
-        return params, config.ril_checkpoint
-    key = common.config_hash(config.ril, config.policy, config.data.w_low, config.data.w_high, config.ril_steps,
-                             config.ril_chunk_steps, config.seed)
-    cache = Path(config.data.cache_dir) / "ril" / f"{version}-{key}"
-    if common.checkpoint_meta(cache / "checkpoints") is not None:
-        params, _ = common.load_policy(cache / "checkpoints")
-        log(f"RIL initialisation from the cache: {cache}")
-        return params, str(cache)
-    t0 = time.time()
-    # Train into a folder of this process's own and move it into place when done: runs started together (the
-    # variants side by side on one card) all miss the cache, and orbax writers sharing one folder collide.
-    staging = cache.parent / f".{cache.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
-    params, last = train_imitation(config.ril, config.policy, relay, jax.random.PRNGKey(config.seed),
-                                   config.ril_steps, config.ril_chunk_steps, run_dir=staging,
-                                   meta={"data_version": version, "seed": config.seed}, progress=config.progress)
-    log(f"RIL trained ({config.ril_steps} steps, {time.time() - t0:.0f}s; low nll "
-        f"{last.get('ril/low_nll', float('nan')):.3f}, high nll {last.get('ril/high_nll', float('nan')):.3f}) "
-        f"-> {cache}")
-    if not _publish(staging, cache):
-        log(f"another run cached the same RIL first; kept {cache}, this run fine-tunes its own (same data, "
-            "settings and seed)")
-    return params, str(cache)
-
-
-def _publish(staging: Path, cache: Path) -> bool:
-    """Move a finished cache entry into place (rename: atomic, never half there). False if another process's
-    complete entry is already there (ours is dropped); a stale incomplete one is replaced."""
-    for _ in range(2):
-        try:
-            os.rename(staging, cache)
-            return True
-        except OSError:
-            if common.checkpoint_meta(cache / "checkpoints") is not None:
-                shutil.rmtree(staging, ignore_errors=True)
-                return False
-            shutil.rmtree(cache, ignore_errors=True)  # left by a killed run: no complete checkpoint inside
-    raise OSError(f"could not move the RIL cache entry {staging} to {cache}")
-
-
-@functools.lru_cache(maxsize=4)
-def compiled_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int):
-    """(init, jitted chunk of `iters_per_chunk` iterations) for an env and RRFConfig, memoised so that runs in
-    one process share the traced and compiled program (the goal is part of the state, not of the program)."""
-    init, train_iteration, _ = make_rrf(env, rrf_config)
-    return init, jax.jit(make_chunk(train_iteration, iters_per_chunk), donate_argnums=0)
-
-
-@functools.lru_cache(maxsize=4)
-def host_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int, num_threads: int = 0):
-    """(init, chunk) as `compiled_rrf`'s, with each iteration's rollout stepped by C MuJoCo on the host and its
-    update (`make_rrf(...).update`) jitted (`make_host_chunk`): only the physics engine differs from the MJX chunk."""
-    init, _, update = make_rrf(env, rrf_config)
-    return init, make_host_chunk(env, update, iters_per_chunk, rrf_config.num_rollouts, rrf_config.num_steps,
-                                 rrf_config.high_period, num_threads=num_threads,
-                                 high_mean=rrf_config.high_rollout == "mean")
-
-
-def make_host_chunk(env: KitchenEnv, update, num_iterations: int, num_rollouts: int, num_steps: int,
-                    high_period: int, *, roll_key=rollout_key, sample_of=None, num_threads: int = 0,
-                    members: bool = False, high_mean: bool = False):
-    """The host counterpart of `make_chunk(train_iteration)`: `num_iterations` iterations, each rollout of
-    num_rollouts x num_steps stepped by C MuJoCo (`c_rollout.hierarchical_rollout_c` with
-    `c_rollout.sample_step(high_period, sample_of)`: the relay policy, or a baseline's act) and followed by
-    `update(state, rollout, iteration key)`, jitted. The rollout takes `roll_key(iteration key)`, as the MJX
-    train_iteration does (`rrf.rollout_key`, `baselines.rollout_key`), so only the engine differs.
-
-    members=False: `DriverState.rrf` is one training state. members=True: states [M] of a goal-batched run, member
-    m taking fold_in(iteration key, m) as `multigoal.make_goal_batched` does. DriverState -> (DriverState,
-    metrics [C] or [C, M]). high_mean: the relay policy's high level acts with its mean (`RRFConfig.high_rollout`)."""
-    update = jax.jit(update)
-    sample = jax.jit(c_rollout.sample_step(high_period, sample_of, high_mean))
-    worlds = c_rollout.CWorlds(env.mj_model, num_rollouts, env.config.robot_noise_ratio,
-                               env.config.object_noise_ratio, num_threads, env.config.reset_noise)
-
-    def one(state, key):
-        goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_rollouts,) + x.shape), state.goal)
-        ro = c_rollout.hierarchical_rollout_c(env, worlds, sample, state.params, roll_key(key), goals, num_steps,
-                                              high_period)
-        return update(state, ro, key)
-
-    def iteration(states, key):
-        if not members:
-            return one(states, key)
-        out = [one(MG.index_tree(states, m), jax.random.fold_in(key, m)) for m in range(MG.num_goals(states))]
-        return MG.stack_trees([s for s, _ in out]), MG.stack_trees([mt for _, mt in out])
-
-    def chunk(ds: DriverState):
-        state, key, metrics = ds.rrf, ds.key, []
-        for _ in range(num_iterations):
-            key, sub = jax.random.split(key)
-            state, mt = iteration(state, sub)
-            metrics.append(mt)
-        return DriverState(rrf=state, key=key), MG.stack_trees(metrics)
-
-    return chunk
-
-
-def make_chunk(train_iteration, num_iterations: int):
-    """A pure chunk of `num_iterations` RRF iterations under lax.scan: DriverState -> (DriverState,
-    metrics [C] per iteration)."""
-    def chunk(ds: DriverState):
-        def body(carry, _):
-            state, key = carry
-            key, sub = jax.random.split(key)
-            state, metrics = train_iteration(state, sub)
-            return (state, key), metrics
-
-        (state, key), metrics = jax.lax.scan(body, (ds.rrf, ds.key), None, length=num_iterations)
-        return DriverState(rrf=state, key=key), metrics
-
-    return chunk
-
-
 def _eval_key(config: RPLConfig, iteration: int) -> jax.Array:
     """The key of the evaluation at `iteration`: a stream of its own, so evaluating never changes the training."""
     return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(config.seed), 0x5EED), iteration)
@@ -364,24 +232,6 @@ def make_eval_c(env: KitchenEnv, config: RPLConfig, goal: G.Goal):
     return run
 
 
-def restore_driver(ckpt: common.Checkpointer, state: DriverState, rrf_config: RRFConfig) -> tuple[int, DriverState]:
-    """(iteration, state) of the newest checkpoint, shaped like `state` (init's), whose constant parts it keeps
-    (`rrf.stored_state`). Checkpoints written before those parts were left out restore whole."""
-    slim = state.replace(rrf=stored_state(state.rrf, rrf_config))
-    if slim.rrf.relay_data is not state.rrf.relay_data and _stores_whole_relay_data(ckpt):
-        start, got, _ = ckpt.restore_train_state(state)
-        return start, got
-    start, got, _ = ckpt.restore_train_state(slim)
-    return start, got.replace(rrf=restored_state(got.rrf, state.rrf, rrf_config))
-
-
-def _stores_whole_relay_data(ckpt: common.Checkpointer) -> bool:
-    """Whether the newest checkpoint holds the relay data's sampling tables, i.e. was written before
-    `rrf.stored_state` left out the demos and tables (or all of DAPG's relay data)."""
-    paths = ckpt.stored_paths() or []
-    return any("'relay_data', 'cum_low'" in p for p in paths)
-
-
 def _rows(metrics: dict, first_iteration: int) -> list[dict]:
     """Chunk metrics [C] per key -> C metrics.jsonl rows (iteration = iterations done after it)."""
     host = jax.device_get(metrics)
@@ -413,19 +263,13 @@ def main(config: RPLConfig) -> dict:
     the shell's status of the signal (130 for SIGINT, 143 for SIGTERM) instead of a traceback."""
     validate(config)
     run_dir = run_directory(config)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    try:
-        lock = common.lock_run_dir(run_dir)
-    except common.RunDirInUse as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
     done = {"iteration": None}  # the iterations done, for the interruption's message
-    try:
-        with lock, common.sigterm_raises():
-            return _run(config, run_dir, done)
-    except KeyboardInterrupt as err:
+
+    def message() -> str:
         latest = common.checkpoint_meta(run_dir / "checkpoints")
-        common.interrupted_exit(err, common.interrupted_message(done["iteration"], latest[0] if latest else None))
+        return common.interrupted_message(done["iteration"], latest[0] if latest else None)
+
+    return common.run_locked(run_dir, lambda: _run(config, run_dir, done), message)
 
 
 def last_train_metrics(run_dir: Path, iteration: int) -> dict:

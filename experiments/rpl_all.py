@@ -26,7 +26,6 @@ it stopped and that --resume continues it (exit status 130 / 143).
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -38,8 +37,9 @@ import tyro
 
 from experiments import common, logging_tb
 from experiments.finetune_config import FineTuneConfig
-from experiments.imitation import DataConfig, load_relay_data, make_goals, remove_stale_temporaries
-from experiments.rpl import DriverState, make_chunk, restore_driver, ril_initialisation
+from experiments.datasets import DataConfig, load_relay_data, make_goals
+from experiments.training import restore_driver, ril_initialisation
+from rpl_jax.train import DriverState, make_chunk
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.distill import DistillConfig, add_samples, empty_buffer, label_goals, make_distill
@@ -208,24 +208,17 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
     validate(config)
     common.git_commit()  # the commit of the code this process imported (read once)
     run_dir = run_directory(config)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    try:
-        lock = common.lock_run_dir(run_dir)
-    except common.RunDirInUse as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
     done = {"iteration": None, "stage": "setup"}  # how far it got, for the interruption's message
-    try:
-        with lock, common.sigterm_raises():
-            remove_stale_temporaries(run_dir)  # left by a run killed mid-write (kill -9: benchmarks/kill_trials.py)
-            return _run(config, run_dir, done, env)
-    except KeyboardInterrupt as err:
+
+    def message() -> str:
         latest = common.checkpoint_meta(run_dir / "checkpoints")
-        message = common.interrupted_message(done["iteration"], latest[0] if latest else None)
+        text = common.interrupted_message(done["iteration"], latest[0] if latest else None)
         if done["stage"] in ("distillation", "evaluation"):  # past fine-tuning: a resume redoes only this part
-            message = message.replace("interrupted after iteration", f"interrupted in the {done['stage']} after "
-                                      "iteration", 1)
-        common.interrupted_exit(err, message)
+            text = text.replace("interrupted after iteration", f"interrupted in the {done['stage']} after "
+                                "iteration", 1)
+        return text
+
+    return common.run_locked(run_dir, lambda: _run(config, run_dir, done, env), message)
 
 
 def _run(config: RPLAllConfig, run_dir: Path, done: dict, env: Any = None) -> dict:

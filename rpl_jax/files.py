@@ -47,3 +47,13 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write `data` to `path` atomically (see `atomic_open`)."""
     with atomic_open(path) as f:
         f.write(data)
+
+
+def remove_stale_temporaries(folder: str | Path) -> list[Path]:
+    """Remove the temporary files of `atomic_open` (`.<name>.<random>.tmp`) that a process killed mid-write left
+    under `folder`, and return them. Call it only while no other writer there can be alive (the experiments call it
+    with their run directory's lock held)."""
+    stale = [p for p in Path(folder).rglob(".*.tmp") if p.is_file()]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale

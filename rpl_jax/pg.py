@@ -38,7 +38,7 @@ Everything here is pure and unjitted; the policy is applied through `obs_apply` 
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple, get_args
 
 import chex
 import jax
@@ -52,9 +52,10 @@ from rpl_jax.relabel import RelayBatch
 from rpl_jax.rollout import Rollout
 from rpl_jax.value import ValueFns, ValueState
 
-LOW_REWARDS = ("sparse", "euclidean", "elementwise")
-LOW_REWARD_TIMINGS = ("step", "segment_end")
-HIGH_REWARDS = ("progress", "env")
+LowReward = Literal["sparse", "euclidean", "elementwise"]
+LowRewardTiming = Literal["step", "segment_end"]
+HighReward = Literal["progress", "env"]
+LOW_REWARDS, LOW_REWARD_TIMINGS, HIGH_REWARDS = get_args(LowReward), get_args(LowRewardTiming), get_args(HighReward)
 GOAL_REWARDS = LOW_REWARDS + HIGH_REWARDS
 
 

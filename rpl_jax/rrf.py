@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, Literal, get_args
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +51,9 @@ from rpl_jax.networks import HierarchicalParams, PolicyParams, set_log_std
 from rpl_jax.npg import NPGConfig
 from rpl_jax.pg import (
     HIGH_REWARDS,
+    HighReward,
+    LowReward,
+    LowRewardTiming,
     LOW_REWARD_TIMINGS,
     LOW_REWARDS,
     Functions,
@@ -76,9 +79,10 @@ from rpl_jax.relabel import RelayData, append_rollouts, make_relay_data, relay_t
 from rpl_jax.rollout import Rollout, hierarchical_rollout
 from rpl_jax.value import ValueConfig, ValueState, make_value
 
-VARIANTS = ("npg", "dapg", "iril")
-FINETUNE = ("low", "both")
-HIGH_ROLLOUTS = ("sample", "mean")
+Variant = Literal["npg", "dapg", "iril"]
+Finetune = Literal["low", "both"]
+HighRollout = Literal["sample", "mean"]
+VARIANTS, FINETUNE, HIGH_ROLLOUTS = get_args(Variant), get_args(Finetune), get_args(HighRollout)
 # The method interface of `pg` (init, train_iteration, update), under RRF's name.
 RRFFunctions = Functions
 
@@ -126,11 +130,11 @@ class RRFConfig:
         BENCHMARKS.md, "The exploration gap").
     """
 
-    variant: str = "npg"
-    finetune: str = "low"
-    low_reward: str = "sparse"
-    low_reward_timing: str = "step"
-    high_reward: str = "progress"
+    variant: Variant = "npg"
+    finetune: Finetune = "low"
+    low_reward: LowReward = "sparse"
+    low_reward_timing: LowRewardTiming = "step"
+    high_reward: HighReward = "progress"
     eps: float = 0.3
     num_rollouts: int = 100
     num_steps: int = 280
@@ -144,7 +148,7 @@ class RRFConfig:
     w_low: int | None = None
     w_high: int | None = None
     finetune_log_std: float | None = None
-    high_rollout: str = "sample"
+    high_rollout: HighRollout = "sample"
 
     def __post_init__(self):
         check_choice("variant", self.variant, VARIANTS)

@@ -64,8 +64,8 @@ def test_play_data_digest_is_the_same_on_every_processor(tmp_path, coretype):
     proc = subprocess.run([sys.executable, "-m", "experiments.make_play_data", "--num", "4", "--seed", "0", "--out",
                            str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    code = (f"from experiments import common; from rpl_jax import play_data as P; "
-            f"print(common.play_data_version(P.load_play_data({str(out)!r})))")
+    code = (f"from experiments import datasets; from rpl_jax import play_data as P; "
+            f"print(datasets.play_data_version(P.load_play_data({str(out)!r})))")
     assert _child(code, env) == GOLDEN_N4
 
 

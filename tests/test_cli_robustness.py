@@ -24,7 +24,6 @@ import pytest
 
 from experiments import common, rpl
 from rpl_jax import goals as G
-from rpl_jax import play_data
 
 from synthetic import synthetic_play_data, tiny_rpl_work  # noqa: E402
 
@@ -88,8 +87,11 @@ def resumed_finished(work, finished_run) -> dict:
     child.kill()
     child.wait(timeout=60)
     stale = (run_dir / common.LOCK_FILE).read_text()
+    temporary = run_dir / "checkpoints" / ".summary.json.k1l2m3.tmp"  # an atomic write a kill -9 cut short
+    temporary.write_text("cut short")
     summary = rpl.cli(work["base"] + [f"--run-dir={run_dir}", "--resume"])
-    return {"summary": summary, "before": before, "stale": stale, "child_pid": child.pid}
+    return {"summary": summary, "before": before, "stale": stale, "child_pid": child.pid,
+            "temporary_left": temporary.exists()}
 
 
 # ------------------------------------------------------------------------------------ 1: nothing to resume
@@ -292,6 +294,10 @@ def test_run_dir_in_use_is_refused_and_left_untouched(work, finished_run, monkey
             rpl.cli(work["base"] + [f"--run-dir={run_dir}", "--resume"])
         one_error_line(err, capsys, f"process {os.getpid()}", "in use")
         assert snapshot(run_dir) == before
+
+
+def test_resume_removes_the_temporaries_a_killed_run_left(resumed_finished):
+    assert not resumed_finished["temporary_left"]
 
 
 def test_stale_lock_of_a_killed_process_does_not_block(resumed_finished, finished_run):

@@ -155,7 +155,7 @@ def test_every_method_builds_and_its_iteration_traces(tmp_path):
     config = _config(tmp_path, methods=tuple(compare.METHODS), data=compare.DataConfig(
         dataset=str(_dataset(tmp_path / "play.npz")), cache_dir=str(tmp_path / "cache"), w_low=10, w_high=130))
     compare.validate(config)
-    from experiments.imitation import load_relay_data
+    from experiments.datasets import load_relay_data
 
     relay, play, _, _ = load_relay_data(config.data, log=lambda *_: None)
     env = ToyKitchen()
@@ -304,8 +304,8 @@ def test_merge_combines_runs_of_one_comparison_and_refuses_others(smoke, tmp_pat
 def test_every_kind_of_method_in_c_mujoco(tmp_path, monkeypatch):
     """--physics c: the fine-tuning rollouts (relay, flat DAPG, HIRO) and every evaluation stepped by C MuJoCo in
     the kitchen's MjModel (two (seed, goal) members, one after the other), reported as such; nearest
-    neighbour's C evaluation is `imitation.evaluate_act_c` of the replayed demo with the member's key."""
-    from experiments.imitation import evaluate_act_c
+    neighbour's C evaluation is `evaluation.evaluate_act_c` of the replayed demo with the member's key."""
+    from experiments.evaluation import evaluate_act_c
     from rpl_jax import c_rollout
     from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 

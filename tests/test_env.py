@@ -245,7 +245,7 @@ def test_play_goal_is_the_mean_final_state_of_the_demos_that_did_it():
     np.testing.assert_allclose(unlabelled.state, states[np.arange(n), lengths - 1].mean(0), rtol=1e-5)
     assert G.play_goal("kettle", states, lengths, sequences) is None  # no demo ends with the kettle alone
     # The drivers fall back to make_goal for it, saying so in one line.
-    from experiments.imitation import make_goals
+    from experiments.datasets import make_goals
     from rpl_jax.play_data import PlayData
 
     play = PlayData(states=states, actions=np.zeros((n, t, 9), np.float32), lengths=lengths.astype(np.int32),

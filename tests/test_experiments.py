@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import common, evaluate, imitation, rpl
+from experiments import common, datasets, evaluate, imitation, rpl, training
 from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
 from rpl_jax import goals as G
@@ -255,7 +255,7 @@ def test_stored_configs_rebuild_from_json():
     # A run's config.json / checkpoint meta back to the dataclasses: equal after a JSON round trip (tuples, nested
     # configs), newer fields at their defaults when an old file lacks them, fields since removed dropped.
     for config in (rpl.PRESETS["paper"], rpl.PRESETS["tiny"].env, PolicyConfig(hidden=(64, 32)),
-                   imitation.DataConfig(dataset="x.npz", w_low=15)):
+                   datasets.DataConfig(dataset="x.npz", w_low=15)):
         stored = json.loads(json.dumps(common.to_jsonable(config)))
         assert common.from_jsonable(type(config), stored) == config
     old = common.to_jsonable(rpl.PRESETS["paper"].env)
@@ -311,6 +311,10 @@ def test_help_works():
     assert proc.returncode == 0, proc.stderr
     for flag in ("--goal", "--variant", "--resume", "--stop-after", "--num-rollouts", "--data.dataset", "tiny|cpu|paper"):
         assert flag in proc.stdout, flag
+    # The choice flags list their choices (typing.Literal fields, one tuple of names each).
+    for choices in ("--variant {npg,dapg,iril}", "--physics {auto,mjx,c}", "--finetune {low,both}",
+                    "--low-reward {sparse,euclidean,elementwise}", "--low-reward-timing {step,segment_end}"):
+        assert choices in proc.stdout, choices
 
 
 # ----------------------------------------------------------------------------- checkpoints, load_policy
@@ -493,10 +497,10 @@ def test_play_data_cache_generates_once(tmp_path, monkeypatch):
 
     monkeypatch.setattr(scripted, "generate_play_data", fake_generate)
     logs = []
-    a, path_a = common.load_or_generate_play_data(None, 2, 7, tmp_path / "cache", log=logs.append)
-    b, path_b = common.load_or_generate_play_data(None, 2, 7, tmp_path / "cache", log=logs.append)
+    a, path_a = datasets.load_or_generate_play_data(None, 2, 7, tmp_path / "cache", log=logs.append)
+    b, path_b = datasets.load_or_generate_play_data(None, 2, 7, tmp_path / "cache", log=logs.append)
     assert calls == [(2, 7)] and path_a == path_b and len(logs) == 1
-    assert np.array_equal(a.states, b.states) and common.play_data_version(a) == common.play_data_version(b)
+    assert np.array_equal(a.states, b.states) and datasets.play_data_version(a) == datasets.play_data_version(b)
     assert [p.name for p in Path(path_a).parent.iterdir()] == [Path(path_a).name]
 
 
@@ -685,7 +689,7 @@ def test_evaluate_checkpoint_in_c_mujoco(full_run, tmp_path):
     assert numbers(again) == numbers(result)
     params, meta = common.load_policy(full_run["dir"] / "checkpoints")
     play = play_data.load_play_data(meta["config"]["data"]["dataset"])
-    goals = imitation.make_goals([G.PAPER_GOAL_A], play, "play")
+    goals = datasets.make_goals([G.PAPER_GOAL_A], play, "play")
     for row in result["rows"]:
         env = common.kitchen_env(dataclasses.replace(evaluate.run_env_config(meta), episode_length=STEPS,
                                                      reset_noise=row["reset_noise"]))
@@ -711,7 +715,7 @@ def test_evaluate_nearest_neighbour_in_c_mujoco(work):
     assert "nearest neighbour (demo" in stdout and result["iteration"] is None
     play = play_data.load_play_data(work["dataset"])
     relay = imitation.make_relay_data(play.states, play.actions, play.lengths, w_low=30, w_high=260)
-    goals = imitation.make_goals([G.PAPER_GOAL_A], play, "play")
+    goals = datasets.make_goals([G.PAPER_GOAL_A], play, "play")
     actions, demo = BL.nearest_neighbour_actions(relay, jax.tree.map(lambda x: x[0], goals))
     assert result["demo"] == int(demo)
     env = common.kitchen_env(dataclasses.replace(evaluate.run_env_config({}), episode_length=STEPS, reset_noise=0.05))
@@ -827,12 +831,12 @@ def test_kill9_then_resume_in_fresh_processes(work, full_run):
 def test_play_physics_choice_and_mjx_route(tmp_path, monkeypatch):
     """`--data.physics`: bad names fail in one line naming the choices; "auto" is C MuJoCo on a CPU; "mjx" makes
     play closed loop in KitchenEnv and then gates it by replay, cached apart from the C-made play."""
-    from experiments.imitation import DataConfig
+    from experiments.datasets import DataConfig
     from rpl_jax import scripted, scripted_mjx
 
     with pytest.raises(ValueError, match=r"--data.physics must be one of \['auto', 'c', 'mjx'\]"):
         DataConfig(physics="gpu")
-    assert common.resolve_play_physics("auto") == "c"  # the tests run on CPU
+    assert datasets.resolve_play_physics("auto") == "c"  # the tests run on CPU
     src = play_data.load_play_data(synthetic_play_data(tmp_path / "src.npz", num=3, horizon=20))
     calls = []
 
@@ -853,53 +857,59 @@ def test_play_physics_choice_and_mjx_route(tmp_path, monkeypatch):
     monkeypatch.setattr("rpl_jax.env_mjx.KitchenEnv",
                         lambda *a, **k: SimpleNamespace(reset=lambda key: key, step=lambda s, a: s))
     logs = []
-    data, path = common.load_or_generate_play_data(None, 3, 5, tmp_path / "cache", log=logs.append, physics="mjx")
+    data, path = datasets.load_or_generate_play_data(None, 3, 5, tmp_path / "cache", log=logs.append, physics="mjx")
     assert calls == [("generate", 3, 5), ("gate", 6)] and data.num == 2
     assert "-mjx-seed5-num3" in Path(path).name and "2 after the KitchenEnv replay gate" in logs[-1]
-    assert common.play_data_cache_path(3, 5, tmp_path / "cache", "c") != Path(path)
+    assert datasets.play_data_cache_path(3, 5, tmp_path / "cache", "c") != Path(path)
 
 
 def test_ril_cache_entry_appears_whole_and_a_concurrent_winner_is_kept(tmp_path, monkeypatch):
     # Runs started together all miss the RIL cache; each trains into its own staging folder and the first to
     # finish publishes (an orbax folder shared by two writers crashed both, 2026-12-13 on the GPU).
     synthetic_play_data(tmp_path / "play.npz", num=3, horizon=40)
-    relay, _, _, _ = imitation.load_relay_data(imitation.DataConfig(dataset=str(tmp_path / "play.npz"),
+    relay, _, _, _ = datasets.load_relay_data(datasets.DataConfig(dataset=str(tmp_path / "play.npz"),
                                                                     cache_dir=str(tmp_path / "c")), log=lambda *_: None)
     config = dataclasses.replace(rpl.PRESETS["tiny"], ril_steps=4, ril_chunk_steps=2, progress=False,
-                                 data=imitation.DataConfig(cache_dir=str(tmp_path / "cache")))
+                                 data=datasets.DataConfig(cache_dir=str(tmp_path / "cache")))
     logs = []
-    params, where = rpl.ril_initialisation(config, relay, "v1", log=logs.append)
+    params, where = training.ril_initialisation(config, relay, "v1", log=logs.append)
     cache = Path(where)
     assert common.checkpoint_meta(cache / "checkpoints") is not None
     assert [p.name for p in cache.parent.iterdir()] == [cache.name]  # no staging folder left
-    again, _ = rpl.ril_initialisation(config, relay, "v1", log=logs.append)
+    again, _ = training.ril_initialisation(config, relay, "v1", log=logs.append)
     assert "from the cache" in logs[-1]
     jax.tree.map(np.testing.assert_array_equal, params, again)
 
     # Another process publishes the same entry while this one trains: its entry is kept, ours dropped.
-    real = rpl.train_imitation
+    real = training.train_imitation
 
     def racing(*args, run_dir, **kw):
         out = real(*args, run_dir=run_dir, **kw)
         shutil.copytree(run_dir, Path(run_dir).parent / Path(run_dir).name[1:].rsplit(".", 2)[0])
         return out
 
-    monkeypatch.setattr(rpl, "train_imitation", racing)
+    monkeypatch.setattr(training, "train_imitation", racing)
     seed1 = dataclasses.replace(config, seed=1)
-    _, where1 = rpl.ril_initialisation(seed1, relay, "v1", log=logs.append)
+    _, where1 = training.ril_initialisation(seed1, relay, "v1", log=logs.append)
     assert "another run cached the same RIL first" in logs[-1]
     assert sorted(p.name for p in cache.parent.iterdir()) == sorted([cache.name, Path(where1).name])
 
     # A folder left by a killed run (no complete checkpoint) is replaced.
-    monkeypatch.setattr(rpl, "train_imitation", real)
+    monkeypatch.setattr(training, "train_imitation", real)
     seed2 = dataclasses.replace(config, seed=2)
     key = common.config_hash(seed2.ril, seed2.policy, seed2.data.w_low, seed2.data.w_high, seed2.ril_steps,
                              seed2.ril_chunk_steps, seed2.seed)
     stale = cache.parent / f"v1-{key}"
     (stale / "checkpoints" / "000000000002.orbax-checkpoint-tmp").mkdir(parents=True)
-    _, where2 = rpl.ril_initialisation(seed2, relay, "v1", log=logs.append)
+    # So are the staging folders of killed runs (a pid no process has); a live process's staging folder is kept.
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (cache.parent / f".v1-{key}.{dead.pid}.0123abcd" / "checkpoints").mkdir(parents=True)
+    live = cache.parent / f".v1-{key}.{os.getppid()}.4567cdef"
+    live.mkdir()
+    _, where2 = training.ril_initialisation(seed2, relay, "v1", log=logs.append)
     assert Path(where2) == stale and common.checkpoint_meta(stale / "checkpoints") is not None
-    assert not any(p.name.startswith(".") for p in cache.parent.iterdir())
+    assert [p for p in cache.parent.iterdir() if p.name.startswith(".")] == [live]
 
 
 def test_git_commit_is_read_once_per_process(monkeypatch):
@@ -918,7 +928,7 @@ def test_git_commit_is_read_once_per_process(monkeypatch):
 
 def test_stock_scene_play_is_made_in_c_on_the_stock_model(tmp_path, monkeypatch):
     """--data.scene stock: generated play comes from the C generator on the stock model, under its own cache key."""
-    import experiments.make_play_data as mpd
+    import rpl_jax.play_generation as generation
 
     calls = []
 
@@ -928,11 +938,11 @@ def test_stock_scene_play_is_made_in_c_on_the_stock_model(tmp_path, monkeypatch)
 
         return scripted.generate_play_data(1, seed, max_tries=1)[0], {"kept": 1, "generated": 1}
 
-    monkeypatch.setattr(mpd, "generate", fake_generate)
-    _, path = common.load_or_generate_play_data(None, 1, 0, tmp_path, log=lambda *_: None, physics="mjx",
+    monkeypatch.setattr(generation, "generate", fake_generate)
+    _, path = datasets.load_or_generate_play_data(None, 1, 0, tmp_path, log=lambda *_: None, physics="mjx",
                                                 scene="stock")
     assert calls == [("c", False, "stock")]
-    assert path.endswith("-stock-seed0-num1.npz") and path != str(common.play_data_cache_path(1, 0, tmp_path, "c"))
+    assert path.endswith("-stock-seed0-num1.npz") and path != str(datasets.play_data_cache_path(1, 0, tmp_path, "c"))
 
 
 def test_render_child_dies_with_its_driver(tmp_path):

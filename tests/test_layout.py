@@ -1,5 +1,6 @@
-"""The library's import graph is the README's Layout: layers import only the layers above them, and nothing in
-rpl_jax imports the drivers (experiments/) or the benchmarks."""
+"""The import graph is the README's Layout: the library's layers import only the layers above them, nothing in
+rpl_jax imports the drivers (experiments/) or the benchmarks, and in experiments/ no command-line module imports
+another (the shared pieces live in modules that are not commands), with no import cycle among its modules."""
 
 from __future__ import annotations
 
@@ -9,9 +10,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1] / "rpl_jax"
 LAYERS = (  # README, "Layout"
     ("_blas", "goals", "kitchen_model", "engine", "kitchen_rules", "env_mjx", "kitchen_c", "gym_env", "brax_env"),
-    ("scripted", "scripted_mjx", "play_data", "files"),
+    ("scripted", "scripted_mjx", "play_data", "play_generation", "files"),
     ("networks", "relabel", "ril", "rollout", "c_rollout", "npg", "value", "pg", "rrf", "multigoal", "distill"),
     ("baselines",),
+    ("train",),
 )
 LAYER_OF = {m: i for i, layer in enumerate(LAYERS) for m in layer}
 
@@ -66,3 +68,54 @@ def test_the_import_parser_sees_imports():
     """Guards the checks above against a parser that finds nothing."""
     assert {"rpl_jax.env_mjx", "rpl_jax.goals", "gymnasium", "jax"} <= _imports(ROOT / "gym_env.py")
     assert "rpl_jax.pg" in _imports(ROOT / "rrf.py")
+
+
+EXPERIMENTS = ROOT.parent / "experiments"
+# Entry points run as `python -m experiments.X`; video is the render child that experiments.video.save_video starts.
+COMMANDS = {"compare", "evaluate", "imitation", "make_play_data", "plot_runs", "render_play", "rpl", "rpl_all"}
+CHILD_ENTRIES = {"video"}
+
+
+def _experiments_imports(path: Path) -> set[str]:
+    """The experiments modules a file imports (`from experiments import x`, `from experiments.x import ...`)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module == "experiments":
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("experiments."):
+            out.add(node.module.split(".")[1])
+        elif isinstance(node, ast.Import):
+            out |= {a.name.split(".")[1] for a in node.names if a.name.startswith("experiments.")}
+    return out
+
+
+def _experiments_graph() -> dict[str, set[str]]:
+    return {p.stem: _experiments_imports(p) for p in sorted(EXPERIMENTS.glob("*.py")) if p.stem != "__init__"}
+
+
+def test_the_command_list_is_the_modules_with_a_main():
+    mains = {p.stem for p in EXPERIMENTS.glob("*.py") if '__name__ == "__main__"' in p.read_text()}
+    assert mains == COMMANDS | CHILD_ENTRIES
+
+
+def test_no_command_imports_another_command():
+    bad = [f"experiments/{m}.py imports experiments.{d}" for m, deps in _experiments_graph().items()
+           for d in deps if d in COMMANDS and d != m]
+    assert not bad, bad
+
+
+def test_experiments_have_no_import_cycle():
+    graph = _experiments_graph()
+    cycles = []
+
+    def visit(node, path):
+        for dep in sorted(graph.get(node, ())):
+            if dep in path:
+                cycles.append(" -> ".join(path[path.index(dep):] + [dep]))
+            elif dep in graph:
+                visit(dep, path + [dep])
+
+    for start in graph:
+        visit(start, [start])
+    assert not cycles, sorted(set(cycles))
+    assert {"common", "datasets"} <= graph["rpl"]  # the parser sees the drivers' imports

@@ -4,7 +4,7 @@
 nothing. Every dataset lives under a MINARI_DATASETS_PATH in the test's tmp folder.
 
 Cost: no compile. The `--data.dataset` reads run `experiments.rpl`'s CLI with its `main` replaced by the drivers'
-own loading (`imitation.load_relay_data`), so flag parsing, the checks and the load are the real ones.
+own loading (`datasets.load_relay_data`), so flag parsing, the checks and the load are the real ones.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ minari = pytest.importorskip("minari")  # the test extra installs it: pip instal
 
 from synthetic import synthetic_play_data
 
-from experiments import common, imitation, rpl
+from experiments import datasets, rpl
 from experiments import make_play_data as M
 from rpl_jax import goals as G
 from rpl_jax import play_data as P
@@ -47,7 +47,7 @@ def loaded_by_the_cli(dataset: str, tmp_path, monkeypatch) -> P.PlayData:
     got = {}
 
     def load_only(config):
-        _, got["play"], _, got["source"] = imitation.load_relay_data(config.data, log=lambda *a: None)
+        _, got["play"], _, got["source"] = datasets.load_relay_data(config.data, log=lambda *a: None)
 
     monkeypatch.setattr(rpl, "main", load_only)
     rpl.cli([f"--data.dataset={dataset}", f"--data.cache-dir={tmp_path / 'cache'}", f"--run-dir={tmp_path / 'run'}",
@@ -138,7 +138,7 @@ def test_make_play_data_format_minari_round_trip(root, demos, tmp_path, monkeypa
     for key in ("states", "actions", "lengths"):
         np.testing.assert_array_equal(getattr(play, key), getattr(data, key))
     assert (play.sequences, play.generator, play.seed) == (data.sequences, data.generator, data.seed)
-    assert common.play_data_version(play) == common.play_data_version(data)  # the same RIL cache entries
+    assert datasets.play_data_version(play) == datasets.play_data_version(data)  # the same RIL cache entries
 
     # Generated rather than converted: the same writer (generation replaced by the demos).
     monkeypatch.setattr(M, "generate", lambda *a, **k: (data, {"generated": 4, "kept": 4, "kept_fraction": 1.0,

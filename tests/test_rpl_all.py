@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import rpl_all
+from experiments import datasets, rpl_all
 
 sys.path.insert(0, str(Path(__file__).parent))
 from synthetic import write_random_walk_play  # noqa: E402
@@ -27,7 +27,7 @@ def _config(tmp: Path, **kw) -> rpl_all.RPLAllConfig:
     base = rpl_all.PRESETS["tiny"]
     fields = dict(run_dir=str(tmp / "run"), out_dir=str(tmp / "results"), progress=False, iterations=4,
                   iters_per_chunk=2, checkpoint_every=2, ril_steps=20, ril_chunk_steps=10,
-                  data=rpl_all.DataConfig(dataset=str(_dataset(tmp / "play.npz")), cache_dir=str(tmp / "cache"),
+                  data=datasets.DataConfig(dataset=str(_dataset(tmp / "play.npz")), cache_dir=str(tmp / "cache"),
                                           w_low=10, w_high=30),
                   rrf=rpl_all.RRFConfig(num_rollouts=2, num_steps=12, high_period=4, demo_batch_size=8,
                                         variant="dapg"))

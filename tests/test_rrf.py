@@ -451,7 +451,8 @@ def test_checkpointed_state_leaves_out_dapg_demos_and_restores_whole(env, tmp_pa
     # DAPG's relay data is the demos (never written to: checked above), so checkpoints leave it out and a resume
     # takes it from init; of IRIL's, the rollouts appended so far are kept, the demos and tables rebuilt.
     from experiments import common
-    from experiments.rpl import DriverState, restore_driver
+    from experiments.training import restore_driver
+    from rpl_jax.train import DriverState
     from rpl_jax.rrf import restored_state, stored_state
 
     data = make_relay_data(*toy_demos(), w_low=10, w_high=30)

@@ -113,13 +113,13 @@ def test_imitation_writes_events_with_the_flag(tmp_path):
     import jax
     from synthetic import synthetic_play_data
 
-    from experiments import imitation
+    from experiments import datasets, training
     from rpl_jax.networks import PolicyConfig
     from rpl_jax.ril import RILConfig
 
-    data = imitation.DataConfig(dataset=str(synthetic_play_data(tmp_path / "play.npz")), w_low=10, w_high=30)
-    relay, *_ = imitation.load_relay_data(data, log=lambda *a: None)
-    imitation.train_imitation(RILConfig(), PolicyConfig(), relay, jax.random.PRNGKey(0), steps=4, chunk_steps=2,
+    data = datasets.DataConfig(dataset=str(synthetic_play_data(tmp_path / "play.npz")), w_low=10, w_high=30)
+    relay, *_ = datasets.load_relay_data(data, log=lambda *a: None)
+    training.train_imitation(RILConfig(), PolicyConfig(), relay, jax.random.PRNGKey(0), steps=4, chunk_steps=2,
                               run_dir=tmp_path / "ril", progress=False, tensorboard=True)
     assert [s for s, _ in assert_events_equal_jsonl(tmp_path / "ril", "step")["time"]] == [2, 4]
 

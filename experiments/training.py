@@ -1,0 +1,179 @@
+"""The drivers' training steps that touch files: imitation trained in jitted chunks and checkpointed, the RIL
+initialisation of fine-tuning (trained once per data and settings into a cache, published atomically), the
+fine-tuning programs memoised per shape, and the restore of a checkpointed `rpl_jax.train.DriverState`.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import shutil
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+from experiments import common, logging_tb  # common first: it sets XLA_FLAGS
+
+import jax
+
+from rpl_jax.env_mjx import KitchenEnv
+from rpl_jax.networks import PolicyConfig
+from rpl_jax.ril import RILConfig, make_ril
+from rpl_jax.rrf import RRFConfig, make_rrf, restored_state, stored_state
+from rpl_jax.train import DriverState, make_chunk, make_host_chunk
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_ril(ril_config: RILConfig, policy_config: PolicyConfig):
+    """Jitted (init, train chunk) of `make_ril`, memoised so that runs in one process share them."""
+    init, train_chunk = make_ril(ril_config, policy_config)
+    return jax.jit(init), jax.jit(train_chunk, static_argnames="num_steps", donate_argnums=0)
+
+
+def train_imitation(
+    ril_config: RILConfig,
+    policy_config: PolicyConfig,
+    relay,
+    key: jax.Array,
+    steps: int,
+    chunk_steps: int,
+    run_dir: str | Path | None = None,
+    meta: dict | None = None,
+    progress: bool = True,
+    tensorboard: bool = False,
+) -> tuple[Any, dict[str, float]]:
+    """Train one imitation method in jitted chunks; log metrics.jsonl (and with `tensorboard` TensorBoard event
+    files beside it, `logging_tb.MetricsLog`) and a final checkpoint in run_dir.
+
+    Returns:
+      (params: HierarchicalParams for "ril", PolicyParams for the GCBC baselines, last chunk's metrics).
+    """
+    init, chunk = _compiled_ril(ril_config.decaying_over(steps), policy_config)
+    k_init, k_train = jax.random.split(key)
+    state = init(k_init, relay)
+    bar = common.Progress(steps, desc=ril_config.method, disable=not progress)
+    metrics_path = Path(run_dir) / "metrics.jsonl" if run_dir is not None else None
+    if metrics_path is not None and metrics_path.exists():
+        metrics_path.unlink()
+    metrics_log = logging_tb.MetricsLog(metrics_path, "step", tensorboard) if metrics_path is not None else None
+    done, last, t0 = 0, {}, time.time()
+    while done < steps:
+        n = min(chunk_steps, steps - done)
+        state, metrics = chunk(state, relay, jax.random.fold_in(k_train, done), num_steps=n)
+        done += n
+        last = common.scalars(metrics)
+        if metrics_log is not None:
+            metrics_log.append({"step": done, "time": time.time() - t0, **last})
+        bar.update(n, last)
+    bar.close()
+    if metrics_log is not None:
+        metrics_log.close()
+    if run_dir is not None:
+        ckpt = common.Checkpointer(Path(run_dir) / "checkpoints", keep=1)
+        ckpt.save(done, state.params, common.policy_meta(state.params, method=ril_config.method, **(meta or {})))
+        ckpt.close()
+    return state.params, last
+
+
+def ril_initialisation(config: Any, relay, version: str, log=print):
+    """The RIL policy to fine-tune: --ril-checkpoint, else the cache entry for (data, settings), else train
+    it into the cache. Returns (HierarchicalParams, where it came from)."""
+    if config.ril_checkpoint:
+        params, _ = common.load_policy(config.ril_checkpoint)
+        return params, config.ril_checkpoint
+    key = common.config_hash(config.ril, config.policy, config.data.w_low, config.data.w_high, config.ril_steps,
+                             config.ril_chunk_steps, config.seed)
+    cache = Path(config.data.cache_dir) / "ril" / f"{version}-{key}"
+    if common.checkpoint_meta(cache / "checkpoints") is not None:
+        params, _ = common.load_policy(cache / "checkpoints")
+        log(f"RIL initialisation from the cache: {cache}")
+        return params, str(cache)
+    t0 = time.time()
+    # Train into a folder of this process's own and move it into place when done: runs started together (the
+    # variants side by side on one card) all miss the cache, and orbax writers sharing one folder collide.
+    remove_dead_staging(cache)
+    staging = cache.parent / f".{cache.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
+    params, last = train_imitation(config.ril, config.policy, relay, jax.random.PRNGKey(config.seed),
+                                   config.ril_steps, config.ril_chunk_steps, run_dir=staging,
+                                   meta={"data_version": version, "seed": config.seed}, progress=config.progress)
+    log(f"RIL trained ({config.ril_steps} steps, {time.time() - t0:.0f}s; low nll "
+        f"{last.get('ril/low_nll', float('nan')):.3f}, high nll {last.get('ril/high_nll', float('nan')):.3f}) "
+        f"-> {cache}")
+    if not _publish(staging, cache):
+        log(f"another run cached the same RIL first; kept {cache}, this run fine-tunes its own (same data, "
+            "settings and seed)")
+    return params, str(cache)
+
+
+def remove_dead_staging(cache: Path) -> list[Path]:
+    """Remove the staging folders (`.<entry>.<pid>.<random>`) of `cache` whose process is gone (a run killed while
+    it trained the RIL); a live process's folder is kept. Returns the folders removed."""
+    removed = []
+    for folder in cache.parent.glob(f".{cache.name}.*.*"):
+        pid = folder.name[len(cache.name) + 2:].split(".")[0]
+        if folder.is_dir() and pid.isdigit() and not _process_alive(int(pid)):
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+    return removed
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _publish(staging: Path, cache: Path) -> bool:
+    """Move a finished cache entry into place (rename: atomic, never half there). False if another process's
+    complete entry is already there (ours is dropped); a stale incomplete one is replaced."""
+    for _ in range(2):
+        try:
+            os.rename(staging, cache)
+            return True
+        except OSError:
+            if common.checkpoint_meta(cache / "checkpoints") is not None:
+                shutil.rmtree(staging, ignore_errors=True)
+                return False
+            shutil.rmtree(cache, ignore_errors=True)  # left by a killed run: no complete checkpoint inside
+    raise OSError(f"could not move the RIL cache entry {staging} to {cache}")
+
+
+@functools.lru_cache(maxsize=4)
+def compiled_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int):
+    """(init, jitted chunk of `iters_per_chunk` iterations) for an env and RRFConfig, memoised so that runs in
+    one process share the traced and compiled program (the goal is part of the state, not of the program)."""
+    init, train_iteration, _ = make_rrf(env, rrf_config)
+    return init, jax.jit(make_chunk(train_iteration, iters_per_chunk), donate_argnums=0)
+
+
+@functools.lru_cache(maxsize=4)
+def host_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int, num_threads: int = 0):
+    """(init, chunk) as `compiled_rrf`'s, with each iteration's rollout stepped by C MuJoCo on the host and its
+    update (`make_rrf(...).update`) jitted (`make_host_chunk`): only the physics engine differs from the MJX chunk."""
+    init, _, update = make_rrf(env, rrf_config)
+    return init, make_host_chunk(env, update, iters_per_chunk, rrf_config.num_rollouts, rrf_config.num_steps,
+                                 rrf_config.high_period, num_threads=num_threads,
+                                 high_mean=rrf_config.high_rollout == "mean")
+
+
+def restore_driver(ckpt: common.Checkpointer, state: DriverState, rrf_config: RRFConfig) -> tuple[int, DriverState]:
+    """(iteration, state) of the newest checkpoint, shaped like `state` (init's), whose constant parts it keeps
+    (`rrf.stored_state`). Checkpoints written before those parts were left out restore whole."""
+    slim = state.replace(rrf=stored_state(state.rrf, rrf_config))
+    if slim.rrf.relay_data is not state.rrf.relay_data and _stores_whole_relay_data(ckpt):
+        start, got, _ = ckpt.restore_train_state(state)
+        return start, got
+    start, got, _ = ckpt.restore_train_state(slim)
+    return start, got.replace(rrf=restored_state(got.rrf, state.rrf, rrf_config))
+
+
+def _stores_whole_relay_data(ckpt: common.Checkpointer) -> bool:
+    """Whether the newest checkpoint holds the relay data's sampling tables, i.e. was written before
+    `rrf.stored_state` left out the demos and tables (or all of DAPG's relay data)."""
+    paths = ckpt.stored_paths() or []
+    return any("'relay_data', 'cum_low'" in p for p in paths)
