@@ -36,7 +36,6 @@ from typing import Any
 from experiments import xla_flags  # noqa: F401,E402 (sets XLA_FLAGS before jax's backend starts)
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments.checkpoints import (  # noqa: F401 (re-exported: the drivers' names for the checkpoint code)
@@ -244,36 +243,6 @@ def kitchen_env(config: Any):
     from rpl_jax.env_mjx import KitchenEnv
 
     return KitchenEnv(config)
-
-
-@functools.lru_cache(maxsize=16)
-def make_evaluator(env: Any, num_rollouts: int, num_steps: int, high_period: int = 30,
-                   hierarchical: bool = True):
-    """Jitted evaluation with the policy means, as `rollout.evaluate`, that also returns the first world's
-    trajectory (for a video), so evaluating and filming a policy share one compiled program. Memoised on
-    its (hashable) arguments: pass an env from `kitchen_env` to share it between callers.
-
-    Returns:
-      evaluate(params, key, goals [K]) -> (metrics, states [T + 1, S] of world 0 = goal 0's first rollout);
-      metrics as `rollout.evaluate`'s: per goal [K] "eval/success", "eval/success_ever",
-      "eval/step_completion", "eval/step_completion_std", "eval/invalid", and over all K R worlds the
-      scalars "eval/mean_success", "eval/mean_success_ever", "eval/mean_step_completion",
-      "eval/std_step_completion", "eval/mean_invalid".
-    """
-    from rpl_jax import rollout
-
-    def evaluate(params, key, goals):
-        k = goals.state.shape[0]
-        tiled = jax.tree.map(lambda x: jnp.repeat(x, num_rollouts, axis=0), goals)  # world i: goal i // R
-        if hierarchical:
-            ro = rollout.hierarchical_rollout(env, params, key, tiled, num_steps, high_period, deterministic=True)
-        else:
-            ro = rollout.flat_rollout(env, params, key, tiled, num_steps, deterministic=True)
-        metrics = rollout.score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, k, num_rollouts,
-                                       ro.solver_limit, ro.overflow_bits)
-        return metrics, ro.states[:, 0]
-
-    return jax.jit(evaluate)
 
 
 # ------------------------------------------------------------------------------------------- play data

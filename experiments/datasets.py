@@ -14,6 +14,7 @@ import hashlib
 import os
 import time
 from pathlib import Path
+from typing import Literal, get_args
 
 from experiments import xla_flags  # noqa: F401 (before any device use)
 
@@ -27,10 +28,14 @@ from rpl_jax.relabel import make_relay_data
 DEFAULT_CACHE = Path(os.environ.get("RPL_CACHE", Path.home() / ".cache" / "rpl_jax"))
 
 
-PLAY_PHYSICS = ("auto", "c", "mjx")
+PlayPhysics = Literal["auto", "c", "mjx"]
+PLAY_PHYSICS = get_args(PlayPhysics)
 
 
-GOAL_STATES = ("play", "init")
+GoalState = Literal["play", "init"]
+GOAL_STATES = get_args(GoalState)
+Scene = Literal["edited", "stock"]
+SCENES = get_args(Scene)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,15 +71,15 @@ class DataConfig:
     cache_dir: str = str(DEFAULT_CACHE)
     w_low: int = 30
     w_high: int = 260
-    physics: str = "auto"
-    goal_state: str = "play"
-    scene: str = "edited"
+    physics: PlayPhysics = "auto"
+    goal_state: GoalState = "play"
+    scene: Scene = "edited"
 
     def __post_init__(self):
         if self.physics not in PLAY_PHYSICS:
             raise ValueError(f"--data.physics must be one of {list(PLAY_PHYSICS)}, got {self.physics!r}")
-        if self.scene not in ("edited", "stock"):
-            raise ValueError(f"--data.scene must be one of ['edited', 'stock'], got {self.scene!r}")
+        if self.scene not in SCENES:
+            raise ValueError(f"--data.scene must be one of {list(SCENES)}, got {self.scene!r}")
         if self.goal_state not in GOAL_STATES:
             raise ValueError(f"--data.goal-state must be one of {list(GOAL_STATES)}, got {self.goal_state!r}")
 

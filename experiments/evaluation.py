@@ -5,11 +5,13 @@ MjModel, with the env's episode length, noise and scorer: the one evaluation the
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from typing import Any, Literal, get_args
 
 from experiments import common  # first: it sets XLA_FLAGS
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from rpl_jax import c_rollout
@@ -48,11 +50,79 @@ def evaluate_act_c(env: KitchenEnv, act, policy: Any, key: jax.Array, goals: G.G
 def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,
                     num_rollouts: int, physics: str = "mjx", high_period: int = 30) -> dict[str, np.ndarray]:
     """`rollout.evaluate`'s metrics over the [K] stacked `goals` (policy means, the env's episode length) on the
-    host: "eval/..." arrays. physics "mjx": KitchenEnv (`common.make_evaluator`); "c": `c_rollout.evaluate_c`
+    host: "eval/..." arrays. physics "mjx": KitchenEnv (`make_evaluator`); "c": `c_rollout.evaluate_c`
     on env.mj_model with the env's observation noise, seeded from `key`. high_period: a relay policy's H."""
     hierarchical = common.policy_kind(params) == "hierarchical"
     if physics == "c":
         return evaluate_act_c(env, _compiled_c_step(hierarchical, high_period), params, key, goals, num_rollouts)
-    fn = common.make_evaluator(env, num_rollouts, env.config.episode_length, high_period, hierarchical)
+    fn = make_evaluator(env, num_rollouts, env.config.episode_length, high_period, hierarchical)
     metrics, _ = fn(params, key, goals)
     return {k: np.asarray(v, np.float64) for k, v in jax.device_get(metrics).items()}
+
+
+@functools.lru_cache(maxsize=16)
+def make_evaluator(env: Any, num_rollouts: int, num_steps: int, high_period: int = 30,
+                   hierarchical: bool = True):
+    """Jitted evaluation with the policy means, as `rollout.evaluate`, that also returns the first world's
+    trajectory (for a video), so evaluating and filming a policy share one compiled program. Memoised on
+    its (hashable) arguments: pass an env from `kitchen_env` to share it between callers.
+
+    Returns:
+      evaluate(params, key, goals [K]) -> (metrics, states [T + 1, S] of world 0 = goal 0's first rollout);
+      metrics as `rollout.evaluate`'s: per goal [K] "eval/success", "eval/success_ever",
+      "eval/step_completion", "eval/step_completion_std", "eval/invalid", and over all K R worlds the
+      scalars "eval/mean_success", "eval/mean_success_ever", "eval/mean_step_completion",
+      "eval/std_step_completion", "eval/mean_invalid".
+    """
+    from rpl_jax import rollout
+
+    def evaluate(params, key, goals):
+        k = goals.state.shape[0]
+        tiled = jax.tree.map(lambda x: jnp.repeat(x, num_rollouts, axis=0), goals)  # world i: goal i // R
+        if hierarchical:
+            ro = rollout.hierarchical_rollout(env, params, key, tiled, num_steps, high_period, deterministic=True)
+        else:
+            ro = rollout.flat_rollout(env, params, key, tiled, num_steps, deterministic=True)
+        metrics = rollout.score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, k, num_rollouts,
+                                       ro.solver_limit, ro.overflow_bits)
+        return metrics, ro.states[:, 0]
+
+    return jax.jit(evaluate)
+
+
+def make_goal_evaluator(env, rollouts: int, steps: int, high_period: int):
+    """Jitted (params [K], goals [K], key) -> per goal "eval/success", "eval/success_ever",
+    "eval/step_completion" [K]: goal k evaluated with params k (policy means, `rollouts` worlds each)."""
+    from rpl_jax.rollout import evaluate
+
+    def one(params, goal, key):
+        out = evaluate(env, params, key, jax.tree.map(lambda x: x[None], goal), rollouts, steps,
+                       high_period=high_period)
+        return {k: out[k][0] for k in ("eval/success", "eval/success_ever", "eval/step_completion")}
+
+    return jax.jit(lambda p, g, k: jax.vmap(one)(p, g, jax.random.split(k, g.state.shape[0])))
+
+
+def make_run_evaluator(env: KitchenEnv, physics: str, goals: G.Goal, num_rollouts: int, num_steps: int,
+                       high_period: int, key_of: Callable[[int], jax.Array], num_threads: int = 0):
+    """The evaluation a fine-tuning run repeats, of a relay policy on [K] stacked `goals` (policy means,
+    `num_rollouts` worlds per goal): (params, iteration) -> (metrics as `make_evaluator`'s, observed states
+    [T + 1, S] of the first rollout, for the video). physics "mjx": one compiled program (`make_evaluator`); "c":
+    `c_rollout.evaluate_c` on the host's cores (`num_threads`; 0: one per core). The key of iteration i is
+    `key_of(i)` (a stream of its own, so evaluating never changes the training); C MuJoCo draws its noise seed from it.
+    """
+    if physics == "c":
+        act = _compiled_c_step(True, high_period)
+
+        def run_c(params, iteration: int):
+            seed = int(jax.random.randint(key_of(iteration), (), 0, 2**31 - 1))
+            return c_rollout.evaluate_c(act, params, env, goals, num_rollouts, num_steps, seed=seed,
+                                        num_threads=num_threads, first_states=True)
+
+        return run_c
+    fn = make_evaluator(env, num_rollouts, num_steps, high_period)
+
+    def run(params, iteration: int):
+        return fn(params, key_of(iteration), goals)
+
+    return run

@@ -55,11 +55,10 @@ import tyro
 from experiments import common, logging_tb  # before any rpl_jax import: common sets XLA_FLAGS
 from experiments.finetune_config import FineTuneConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
-from experiments.evaluation import PHYSICS, Physics, resolve_eval_physics
+from experiments.evaluation import PHYSICS, Physics, make_run_evaluator, resolve_eval_physics
 from experiments.training import compiled_rrf, host_rrf, restore_driver, ril_initialisation
-from rpl_jax import c_rollout
 from rpl_jax import goals as G
-from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
+from rpl_jax.env_mjx import KitchenConfig
 from rpl_jax.npg import NPGConfig
 from rpl_jax.rrf import VARIANTS, RRFConfig, stored_state
 from rpl_jax.train import DriverState
@@ -203,35 +202,6 @@ def _logged(metrics: dict) -> dict:
     return {k: v for k, v in metrics.items() if k.startswith("eval/mean_") or k == "eval/std_step_completion"}
 
 
-def make_eval(env: KitchenEnv, config: RPLConfig, goal: G.Goal):
-    """Evaluation of the relay policy on the run's goal (policy means, `eval_rollouts` worlds), one compiled
-    program: (params, iteration) -> ("eval/..." scalars, observed states [T + 1, S] of the first rollout, for
-    the video)."""
-    goals = G.stack_goals([goal])
-    fn = common.make_evaluator(env, config.eval_rollouts, config.rrf.num_steps, config.rrf.high_period)
-
-    def run(params, iteration: int):
-        metrics, states = fn(params, _eval_key(config, iteration), goals)
-        return _logged(metrics), states
-
-    return run
-
-
-def make_eval_c(env: KitchenEnv, config: RPLConfig, goal: G.Goal):
-    """`make_eval` with the evaluation rollouts stepped by C MuJoCo (`c_rollout.evaluate_c`, policy means), its
-    noise seeds drawn from the same separate stream."""
-    goals = G.stack_goals([goal])
-    act = jax.jit(c_rollout.policy_step(True, config.rrf.high_period))
-
-    def run(params, iteration: int):
-        seed = int(jax.random.randint(_eval_key(config, iteration), (), 0, 2**31 - 1))
-        metrics, states = c_rollout.evaluate_c(act, params, env, goals, config.eval_rollouts, config.rrf.num_steps,
-                                               seed=seed, num_threads=config.physics_threads, first_states=True)
-        return _logged(metrics), states  # [T + 1, S], as make_eval returns them (for the video)
-
-    return run
-
-
 def _rows(metrics: dict, first_iteration: int) -> list[dict]:
     """Chunk metrics [C] per key -> C metrics.jsonl rows (iteration = iterations done after it)."""
     host = jax.device_get(metrics)
@@ -326,7 +296,12 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
 
     evaluate = None
     if config.evaluate or config.video:
-        evaluate = (make_eval_c if physics == "c" else make_eval)(env, config, goal)
+        run_eval = make_run_evaluator(env, physics, G.stack_goals([goal]), config.eval_rollouts, config.rrf.num_steps,
+                                      config.rrf.high_period, lambda i: _eval_key(config, i), config.physics_threads)
+
+        def evaluate(params, iteration):
+            metrics, states = run_eval(params, iteration)
+            return _logged(metrics), states
     if start < config.iterations:
         where = ("C MuJoCo rollouts on the host, the update compiles in the first chunk" if physics == "c" else
                  f"MJX; the first chunk compiles unless cached (minutes on a CPU"

@@ -38,6 +38,7 @@ import tyro
 from experiments import common, logging_tb
 from experiments.finetune_config import FineTuneConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
+from experiments.evaluation import make_goal_evaluator
 from experiments.training import restore_driver, ril_initialisation
 from rpl_jax.train import DriverState, make_chunk
 from rpl_jax import goals as G
@@ -128,19 +129,6 @@ def validate(config: RPLAllConfig) -> None:
 def broadcast_params(params, k: int):
     """One policy -> the same policy stacked K times, so shared and per-goal policies use one compiled program."""
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (k,) + x.shape), params)
-
-
-def make_goal_evaluator(env, rollouts: int, steps: int, high_period: int):
-    """Jitted (params [K], goals [K], key) -> per goal "eval/success", "eval/success_ever",
-    "eval/step_completion" [K]: goal k evaluated with params k (policy means, `rollouts` worlds each)."""
-    from rpl_jax.rollout import evaluate
-
-    def one(params, goal, key):
-        out = evaluate(env, params, key, jax.tree.map(lambda x: x[None], goal), rollouts, steps,
-                       high_period=high_period)
-        return {k: out[k][0] for k in ("eval/success", "eval/success_ever", "eval/step_completion")}
-
-    return jax.jit(lambda p, g, k: jax.vmap(one)(p, g, jax.random.split(k, g.state.shape[0])))
 
 
 def distill_teachers(env, config: RPLAllConfig, teachers, student, goals, key, log=print):

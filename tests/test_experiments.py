@@ -12,7 +12,7 @@ generator), and the module-scoped fixtures run, in this order:
                 metrics line planted as a kill would leave them, then --resume (both in process: the resume
                 restores everything from disk; the slow test below does it with kill -9 and fresh processes);
   imitation_run experiments.imitation on the same shapes, evaluated in C MuJoCo (the CPU route; its MJX
-                evaluation, `common.make_evaluator`, is `full_run`'s for the relay policy, and is checked for both
+                evaluation, `evaluation.make_evaluator`, is `full_run`'s for the relay policy, and is checked for both
                 policy kinds against `rollout.evaluate` on the toy env: an MJX compile of the flat evaluation
                 here cost ~90 s of the 2-core CI machine).
 CLI error tests run in process (no compile may happen: counted with jax.monitoring) and, for the exact
@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import common, datasets, evaluate, imitation, rpl, training
+from experiments import common, datasets, evaluate, evaluation, imitation, rpl, training
 from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
 from rpl_jax import goals as G
@@ -625,7 +625,7 @@ def test_c_physics_run_stops_and_resumes_bit_for_bit(work):
 
 
 def test_make_evaluator_is_rollout_evaluate_for_both_policy_kinds():
-    # The MJX evaluation of the drivers (`common.make_evaluator`: metrics plus world 0's trajectory for the video)
+    # The MJX evaluation of the drivers (`evaluation.make_evaluator`: metrics plus world 0's trajectory for the video)
     # on the toy env of the same protocol: its metrics are `rollout.evaluate`'s, for relay and flat policies.
     from test_rollout import ToyKitchen, toy_goal
 
@@ -637,8 +637,8 @@ def test_make_evaluator_is_rollout_evaluate_for_both_policy_kinds():
     for hierarchical in (True, False):
         small = PolicyConfig(hidden=(8,))
         params = (init_hierarchical if hierarchical else init_policy)(jax.random.PRNGKey(1), small)
-        fn = common.make_evaluator(env, 3, 12, 5, hierarchical)
-        assert common.make_evaluator(env, 3, 12, 5, hierarchical) is fn  # memoised: one program per shape
+        fn = evaluation.make_evaluator(env, 3, 12, 5, hierarchical)
+        assert evaluation.make_evaluator(env, 3, 12, 5, hierarchical) is fn  # memoised: one program per shape
         metrics, states = fn(params, key, goals)
         want = jax.jit(lambda p, k, g: rollout.evaluate(env, p, k, g, 3, 12, hierarchical, high_period=5))(
             params, key, goals)
