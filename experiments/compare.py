@@ -26,11 +26,22 @@ Writes `<out-dir>/compare_<tag>.md` (summary table), `.png` (success and step co
 method (a run killed part-way keeps the methods it finished). Methods run in separate processes or on separate
 machines (same goals, seeds, budget, evaluation and data) are combined into one report by `--merge`.
 
+Resuming. Within a method, every `--checkpoint-every` iterations (default: every chunk) the method's training
+state (the stacked (seed, goal) `DriverState` its chunk carries, PRNG key included) and the curves it has so far go
+to `<out-dir>/compare_<tag>.checkpoints/<method>/` (`MethodCheckpoints`: orbax, atomic, SHA256SUMS, the newest two
+kept); once the method is in the report its folder is removed, so a finished run leaves only the report.
+`--resume` (the same flags) keeps the methods of the report's JSON, restarts the method in progress from its
+newest intact checkpoint and runs the rest; on CPU the result is the uninterrupted run's, number for number.
+`--stop-after N` ends an invocation once it has run N fine-tuning iterations (all methods together), at a chunk's
+end, as if interrupted: it checkpoints the method in progress and prints one line saying where it stopped and the
+command that goes on, so a run too long for one sitting (Fig. 5 on a GPU limited to minutes per call) runs in
+pieces. A resume whose settings differ from the run's (`fingerprint`: all but `_RESUME_FREE`) is refused in one
+line, as is a --resume with nothing to resume and a fresh run over a stopped run's checkpoints or partial report.
+
 A run holds a lock on its report (`<out-dir>/.compare_<tag>.lock`, removed when it ends): a second run writing
-the same report fails in one line naming the first's pid, while runs of other tags share the out-dir freely (the
-kernel drops the lock of a killed process). Ctrl-C or SIGTERM end a run with one line saying which methods it
-finished and how to go on (exit status 130 / 143); there is no --resume: run the methods it did not finish (their
-report gets a name of its own) and `--merge` the two reports.
+the same report (or its checkpoints) fails in one line naming the first's pid, while runs of other tags share the
+out-dir freely (the kernel drops the lock of a killed process). Ctrl-C or SIGTERM end a run with one line saying
+which methods it finished, where the method in progress was checkpointed and how to go on (exit status 130 / 143).
 """
 
 from __future__ import annotations
@@ -39,6 +50,7 @@ import dataclasses
 import io
 import json
 import os
+import shutil
 import sys
 import textwrap
 import time
@@ -51,7 +63,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from experiments import common  # sets XLA's CPU flags; importing jax starts no backend yet
+from experiments import checkpoints, common  # common sets XLA's CPU flags; jax starts no backend yet
 from experiments.finetune_config import ExperimentConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
 from experiments.evaluation import evaluate_act_c
@@ -66,10 +78,14 @@ from rpl_jax.networks import init_hierarchical
 from rpl_jax.npg import NPGConfig
 from rpl_jax.relabel import make_relay_data
 from rpl_jax.rollout import flat_rollout, hierarchical_rollout
-from rpl_jax.rrf import LOW_REWARDS, RRFConfig, make_rrf
+from rpl_jax.rrf import LOW_REWARDS, RRFConfig, make_rrf, restored_state, stored_state
 from rpl_jax.rrf import rollout_key as rrf_rollout_key
 
-_VOLATILE = ("progress", "out_dir", "tag", "merge")
+# Settings that change neither a run's numbers nor its report's name (`output_stem`).
+_VOLATILE = ("progress", "out_dir", "tag", "merge", "resume", "stop_after", "checkpoint_every")
+# Settings a --resume may change; every other one must be the run's own (`fingerprint`).
+_RESUME_FREE = ("resume", "stop_after", "checkpoint_every", "progress", "physics_threads", "data.cache_dir")
+KEEP_CHECKPOINTS = 2  # a method's newest checkpoints kept (one to fall back on if the newest is damaged)
 # What runs must share to be merged into one table: the same comparison, apart from the methods.
 _MERGE_KEYS = ("seeds", "batch_seeds", "goals", "iterations", "num_rollouts", "num_steps", "eval_rollouts",
                "imitation_steps", "data_version", "physics")
@@ -176,6 +192,12 @@ class CompareConfig(ExperimentConfig):
         figure; a run of rpl_X with --high-rollout mean merges as the method rpl_X_high_mean.
       tag: output name compare_<tag>.*; empty: a hash of the settings.
       out_dir: where the outputs go.
+      resume: continue the stopped or killed run of this report (the same flags): the methods in its JSON are
+        kept, the method in progress restarts from its newest intact checkpoint, the others run.
+      stop_after: end this invocation once it has run this many fine-tuning iterations, all methods together (a
+        multiple of eval_every; 0: never), at a chunk's end, as if interrupted: --resume goes on from there.
+      checkpoint_every: iterations between a method's checkpoints (a multiple of eval_every; 0: after every
+        chunk); a --stop-after stop checkpoints whatever this says.
       progress: progress bars.
       data: play data and relabelling windows.
       ril: imitation settings (the method is set per entry).
@@ -203,6 +225,9 @@ class CompareConfig(ExperimentConfig):
     merge: tuple[str, ...] = ()
     tag: str = ""
     out_dir: str = "results"
+    resume: bool = False
+    stop_after: int = 0
+    checkpoint_every: int = 0
     env: KitchenConfig = KitchenConfig(episode_length=30)  # noqa: RUF009 (frozen)
     rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(  # noqa: RUF009
         num_rollouts=2, num_steps=30, demo_batch_size=32, iril_capacity=4)
@@ -228,6 +253,7 @@ def validate(config: CompareConfig) -> None:
     """Every check that needs no compile (ValueError / FileNotFoundError, one line)."""
     req = common.require
     if config.merge:
+        req(not config.resume and not config.stop_after, "--merge runs no method: drop --resume and --stop-after")
         for path in config.merge:
             if not Path(path).is_file():
                 raise FileNotFoundError(f"--merge {path}: no such file")
@@ -251,6 +277,10 @@ def validate(config: CompareConfig) -> None:
         req(getattr(config, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(config, name)}")
     req(config.iterations % config.eval_every == 0,
         f"--iterations ({config.iterations}) must be a multiple of --eval-every ({config.eval_every})")
+    for name in ("stop_after", "checkpoint_every"):
+        v = getattr(config, name)
+        req(v >= 0 and v % config.eval_every == 0,
+            f"--{name.replace('_', '-')} ({v}) must be 0 or a positive multiple of --eval-every ({config.eval_every})")
     req(config.oracle_threshold > 0, f"--oracle-threshold must be > 0, got {config.oracle_threshold}")
     req(config.flat_reward in BL.GOAL_REWARDS,
         f"--flat-reward must be one of {', '.join(BL.GOAL_REWARDS)}, got {config.flat_reward!r}")
@@ -267,6 +297,7 @@ def validate(config: CompareConfig) -> None:
     if config.data.dataset:
         common.check_dataset("--data.dataset", config.data.dataset)
     check_report_free(config)
+    check_saved_run(config)
 
 
 def output_stem(config: CompareConfig) -> str:
@@ -274,6 +305,88 @@ def output_stem(config: CompareConfig) -> str:
         return f"compare_{config.tag}"
     fields = {k: v for k, v in common.without_added_defaults(common.to_jsonable(config)).items() if k not in _VOLATILE}
     return f"compare_{common.config_hash(fields, length=8)}"
+
+
+def report_path(config: CompareConfig) -> Path:
+    """The report's JSON (every curve), which --resume keeps the finished methods from."""
+    return Path(config.out_dir) / f"{output_stem(config)}.json"
+
+
+def checkpoint_root(config: CompareConfig) -> Path:
+    """`<out-dir>/compare_<tag>.checkpoints/`: a folder per method in progress (`MethodCheckpoints`), beside the
+    report; removed once every method is in the report."""
+    return Path(config.out_dir) / f"{output_stem(config)}.checkpoints"
+
+
+def fingerprint(fields: dict) -> str:
+    """Hash of the settings a --resume must share with the run it continues, from a config as JSON (this run's
+    `common.to_jsonable(config)`, or the "config" a report stored): every field but `_VOLATILE` and
+    `_RESUME_FREE` (dotted names one level down, e.g. data.cache_dir)."""
+    free = set(_VOLATILE) | set(_RESUME_FREE)
+    kept = {}
+    for k, v in common.without_added_defaults(fields).items():
+        if k not in free:
+            kept[k] = {kk: vv for kk, vv in v.items() if f"{k}.{kk}" not in free} if isinstance(v, dict) else v
+    return common.config_hash(kept)
+
+
+def _other_settings(path: Path, old: str | None, new: str) -> str:
+    flags = ", ".join(f"--{n.replace('_', '-')}" for n in _RESUME_FREE)
+    return (f"--resume: {path} was written with other settings (fingerprint {old} != {new}); only {flags} may "
+            "change on resume")
+
+
+def read_report(path: Path) -> dict:
+    """A report's JSON ({"info", "config", "methods", ...}); ValueError (one line) if it does not read as one."""
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"cannot read the report {path}: {' '.join(str(err).split())}") from None
+    missing = [k for k in ("info", "config", "methods") if not isinstance(saved, dict) or k not in saved]
+    common.require(not missing, f"the report {path} lacks {', '.join(missing)}: not a compare report")
+    return saved
+
+
+def check_saved_run(config: CompareConfig) -> None:
+    """ValueError (one line) where what is saved of this report's run and the flags disagree; reads, writes
+    nothing. --resume needs the report or a method's checkpoint to continue, written with this run's settings
+    (`fingerprint`), and each method's newest checkpoint intact (methods in the report need none). Without
+    --resume, a stopped run's checkpoints or its partial report (fewer methods than --methods, same settings) are
+    never overwritten: pass --resume, or remove them."""
+    req = common.require
+    report, root = report_path(config), checkpoint_root(config)
+    fp = fingerprint(common.to_jsonable(config))
+    scans = {m: checkpoints.scan(root / m) for m in config.methods}
+    scans = {m: s for m, s in scans.items() if s.steps}
+    if not config.resume:
+        req(not scans, f"{root} holds the checkpoints of a stopped run (methods {', '.join(scans)}); pass --resume "
+            "to continue it, or remove that folder to start afresh (nothing was deleted)")
+        try:
+            saved = read_report(report) if report.is_file() else None
+        except ValueError:
+            saved = None  # not a report this run could continue: rewritten, as before --resume existed
+        if saved is not None and fingerprint(saved["config"]) == fp:
+            done = [m for m in config.methods if m in saved["methods"]]
+            req(len(done) == len(config.methods), f"{report} holds {len(done)} of the {len(config.methods)} methods "
+                "of a stopped run of these settings; pass --resume to continue it, or remove it to start afresh "
+                "(nothing was deleted)")
+        return
+    saved = read_report(report) if report.is_file() else None
+    if saved is None and not scans:
+        raise ValueError(f"--resume: {report} does not exist and {root} holds no checkpoint, so there is nothing to "
+                         "resume; give the --tag and --out-dir of the run to continue, or drop --resume to start a "
+                         "fresh run")
+    if saved is not None:
+        old = fingerprint(saved["config"])
+        req(old == fp, _other_settings(report, old, fp))
+    for m, found in scans.items():
+        if saved is not None and m in saved["methods"]:
+            continue  # finished: its checkpoints are left from a kill just after the report, and are removed
+        if found.intact is None:
+            raise ValueError(f"--resume: {root / m} has no intact checkpoint to resume from: "
+                             f"{checkpoints.describe_damaged(found.damaged)} (nothing was changed)")
+        old = found.intact.meta.get("fingerprint")
+        req(old == fp, _other_settings(root / m, old, fp))
 
 
 # ------------------------------------------------------------------------------------------ report lock
@@ -372,21 +485,198 @@ class ReportLock:
         self.release()
 
 
-def interrupted_message(config: CompareConfig, finished: list[str], current: str | None) -> str:
-    """The line an interrupted run prints: the methods it finished (in its report) and how to go on."""
+def _kept(config: CompareConfig, finished: list[str]) -> str:
+    n = len(config.methods)
+    if not finished:
+        return f"none of the {n} methods finished"
+    return f"{len(finished)} of {n} methods finished ({', '.join(finished)}), in {report_path(config)}"
+
+
+def interrupted_message(config: CompareConfig, finished: list[str], position: Position) -> str:
+    """The line an interrupted run prints: where it was, the methods it finished (in its report), where the method
+    in progress goes on from, and how to go on."""
     if config.merge:
         return "interrupted while merging (the files merged are unchanged); run it again"
     n = len(config.methods)
-    todo = [m for m in config.methods if m not in finished]
-    where = f"in method {current}" if current else "after its last method" if finished else "before the first method"
-    if not finished:
-        return (f"interrupted {where}, before any of the {n} methods finished (compare has no --resume); run it "
-                "again")
-    report = f"{Path(config.out_dir) / output_stem(config)}.json"
-    if not todo:
-        return f"interrupted {where}; all {n} methods finished, in {report}"
-    return (f"interrupted {where}; {len(finished)} of {n} methods finished ({', '.join(finished)}), in {report}; "
-            f"compare has no --resume: run the others (--methods {' '.join(todo)}) and --merge the two reports")
+    where = position.where(config, bool(finished))
+    if all(m in finished for m in config.methods):
+        return f"interrupted {where}; all {n} methods finished, in {report_path(config)}"
+    if not finished and position.checkpoint is None:
+        return (f"interrupted {where}, before any of the {n} methods finished or was checkpointed; start it again "
+                "without --resume")
+    return f"interrupted {where}; {_kept(config, finished)}; continue with --resume{position.restart(config)}"
+
+
+def resume_command() -> str:
+    """This process's command with --resume: the one that goes on where it stopped."""
+    import shlex
+
+    command = common.command_line()
+    return command if "--resume" in shlex.split(command) else f"{command} --resume"
+
+
+def stopped_message(config: CompareConfig, finished: list[str], where: str) -> str:
+    """The line a run ended by --stop-after prints: where it stopped, what is kept, the command that goes on."""
+    return (f"stopped {where} (--stop-after {config.stop_after}); {_kept(config, finished)}; continue with "
+            f"--resume: {resume_command()}")
+
+
+# --------------------------------------------------------------------------------------------- resuming
+
+
+def seed_groups(config: CompareConfig) -> list[tuple[int, ...]]:
+    """The seed groups a method fine-tunes one after another: all seeds in one program (--batch-seeds), else
+    each seed alone."""
+    return [tuple(config.seeds)] if config.batch_seeds else [(seed,) for seed in config.seeds]
+
+
+def fine_tunes(name: str) -> bool:
+    """Whether method `name` trains (nearest neighbour replays demos: no iterations, nothing to checkpoint)."""
+    return METHODS[name].kind != "nearest"
+
+
+class StopAfter:
+    """--stop-after's count: the fine-tuning iterations this invocation has run, all methods together."""
+
+    def __init__(self, limit: int):
+        self.limit, self.done = limit, 0
+
+    def reached(self) -> bool:
+        return bool(self.limit) and self.done >= self.limit
+
+
+@dataclasses.dataclass
+class Position:
+    """How far this invocation got, for the line a stopped or interrupted run ends with.
+
+    Attributes:
+      method: the method in progress (None: between methods).
+      seeds: its seed group in progress.
+      iteration: that group's iterations done (None: none yet, in this invocation or a checkpoint).
+      checkpoint: (seeds, iteration) of the method's newest checkpoint, None if it has none.
+    """
+
+    method: str | None = None
+    seeds: tuple[int, ...] = ()
+    iteration: int | None = None
+    checkpoint: tuple[tuple[int, ...], int] | None = None
+
+    @staticmethod
+    def _seed(config: CompareConfig, seeds: tuple[int, ...]) -> str:
+        return f" (seed {seeds[0]})" if len(seed_groups(config)) > 1 else ""
+
+    def where(self, config: CompareConfig, finished: bool, before: bool = False) -> str:
+        if self.method is None:
+            return "after its last method" if finished else "before the first method"
+        if before:
+            return f"before method {self.method}{self._seed(config, self.seeds)}"
+        if self.iteration is None:
+            return f"in method {self.method}{self._seed(config, self.seeds)}"
+        return (f"in method {self.method}{self._seed(config, self.seeds)} after iteration {self.iteration} of "
+                f"{config.iterations}")
+
+    def restart(self, config: CompareConfig) -> str:
+        """Where a resume takes the method in progress up again, when that is not where it is now."""
+        if self.method is None or self.checkpoint == (self.seeds, self.iteration):
+            return ""
+        if self.checkpoint is None:
+            return f" (method {self.method} from its start)"
+        seeds, it = self.checkpoint
+        return f" (method {self.method} from its checkpoint of iteration {it}{self._seed(config, seeds)})"
+
+
+def _seed_result_of(saved: dict) -> dict:
+    """One seed's results as `run_method` returns them, from their JSON (a checkpoint's meta)."""
+    return {"points": saved["points"], "seconds": saved["seconds"], "info": saved["info"],
+            "curves": {k: np.asarray(v, np.float64) for k, v in saved["curves"].items()}}
+
+
+class MethodCheckpoints:
+    """One method's checkpoints, `<checkpoint_root>/<method>/` (`common.Checkpointer`, the newest
+    `KEEP_CHECKPOINTS` kept), and what --resume reads of them.
+
+    Step g I + i (I = --iterations) is seed group g of `seed_groups` after its iteration i. With 0 < i < I it holds
+    the group's `DriverState` (the part `Runner.store` keeps) as its train_state, and in its meta the curves so far:
+    the groups before g whole ("done", per seed as `run_method` returns them) and g's evaluations and training
+    success up to i, with the seconds spent. With i = I (written at a group's end when another group follows) group
+    g is done too, and there is no train_state. The policy item holds the members' policies. The meta's fingerprint,
+    commit and device say which settings, code and device wrote it (the last two joined over the invocations).
+
+    Args:
+      config: the run's settings.
+      name: the method.
+      fingerprint: the run's `fingerprint`.
+      position: the invocation's `Position`, told of the checkpoint a resume starts from and of every save.
+    """
+
+    def __init__(self, config: CompareConfig, name: str, fingerprint: str, position: Position):
+        self.directory = checkpoint_root(config) / name
+        self.config, self.name, self.fingerprint, self.position = config, name, fingerprint, position
+        self._ckpt: common.Checkpointer | None = None
+        latest = common.checkpoint_meta(self.directory) if config.resume else None
+        self.meta = latest[1] if latest else None  # the newest intact checkpoint's: where a resume goes on
+        self.done = [_seed_result_of(r) for r in self.meta["done"]] if self.meta else []
+        self.seen = {"commit": common.git_commit(), "device": jax.devices()[0].device_kind}
+        if self.meta:
+            self.seen = {k: _union([self.meta[k], v]) for k, v in self.seen.items()}
+            position.checkpoint = (tuple(self.meta["seeds"]), self.meta["iteration"])
+
+    def first_group(self) -> int:
+        """The first seed group not done."""
+        return len(self.done) // len(seed_groups(self.config)[0])
+
+    def resumes(self, group: int) -> bool:
+        """Whether seed group `group` goes on from a checkpoint part-way."""
+        return self.meta is not None and self.meta["group"] == group and self.meta["iteration"] < self.config.iterations
+
+    def restore(self, fresh: DriverState, store: Callable,
+                restore: Callable) -> tuple[int, DriverState, list, list, float]:
+        """(iteration, state, evaluations, training success, seconds) of the group `resumes` names: the newest intact
+        checkpoint's train_state, shaped like store(fresh), with what `store` left out taken from `fresh`."""
+        template = fresh.replace(rrf=store(fresh.rrf))
+        _, got, meta = self._open().restore_train_state(template)
+        evals = [{k: np.asarray(v, np.float64) for k, v in e.items()} for e in meta["evals"]]
+        train = [np.asarray(t, np.float64) for t in meta["train"]]
+        return meta["iteration"], got.replace(rrf=restore(got.rrf, fresh.rrf)), evals, train, float(meta["seconds"])
+
+    def save(self, group: int, seeds: tuple[int, ...], iteration: int, policy: Any, state: DriverState | None,
+             evals: list = (), train: list = (), seconds: float = 0.0) -> None:
+        """Write step group I + iteration (see the class); `state` None at a group's end."""
+        meta = {"kind": "compare_method", "method": self.name, "fingerprint": self.fingerprint, "group": group,
+                "seeds": list(seeds), "iteration": iteration, "done": self.done, "evals": list(evals),
+                "train": list(train), "seconds": seconds, **self.seen}
+        self._open().save(group * self.config.iterations + iteration, jax.device_get(policy), meta,
+                          train_state=None if state is None else jax.device_get(state))
+        self.position.checkpoint = (tuple(seeds), iteration)
+
+    def finish_group(self, group: int, seeds: tuple[int, ...], policy: Any, results: list[dict]) -> None:
+        """Seed group `group` is done with `results` (per seed); checkpointed when another group follows."""
+        self.done = self.done + results
+        if group < len(seed_groups(self.config)) - 1:
+            self.save(group, seeds, self.config.iterations, policy, None)
+
+    def _open(self) -> common.Checkpointer:
+        if self._ckpt is None:  # on first use: a method that never saves leaves no folder
+            self._ckpt = common.Checkpointer(self.directory, keep=KEEP_CHECKPOINTS)
+        return self._ckpt
+
+    def close(self) -> None:
+        if self._ckpt is not None:
+            self._ckpt.close()
+            self._ckpt = None
+
+    def remove(self) -> None:
+        """Delete the folder: the method is in the report."""
+        self.close()
+        remove_method_checkpoints(self.config, self.name)
+
+
+def remove_method_checkpoints(config: CompareConfig, name: str) -> None:
+    """Delete method `name`'s checkpoints (it is in the report), and `checkpoint_root` once it is empty."""
+    root = checkpoint_root(config)
+    shutil.rmtree(root / name, ignore_errors=True)
+    if root.is_dir() and not any(root.iterdir()):
+        root.rmdir()
 
 
 # --------------------------------------------------------------------------------------------- runners
@@ -411,6 +701,9 @@ class Runner:
       sample_of: params -> one world's sampling act (`c_rollout.sample_step`'s act_of; None: the relay policy's).
       high_period: the rollouts' H (0: a flat policy).
       high_mean: the relay high level proposes its mean in the training rollouts (`RRFConfig.high_rollout`).
+      store: states -> what a checkpoint keeps of them (what init rebuilds identically from the same data left
+        out: `rrf.stored_state`'s rule).
+      restore: (stored, init's states) -> the states `store` was given.
     """
 
     states: Any
@@ -425,6 +718,8 @@ class Runner:
     sample_of: Callable | None = None
     high_period: int = 0
     high_mean: bool = False
+    store: Callable = lambda states: states  # noqa: E731
+    restore: Callable = lambda stored, fresh: stored  # noqa: E731
 
 
 class Context:
@@ -506,7 +801,9 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
         states = _stack_inits(init, key, ctx.goals, params, relay if rrf_config.uses_demos else None)
         return Runner(states, iteration, lambda s: s.params, hierarchical(h), "rrf/success", {"high_period": h},
                       update=update, roll_key=rrf_rollout_key, act=jax.jit(c_rollout.policy_step(True, h)),
-                      high_period=h, high_mean=rrf_config.high_rollout == "mean")
+                      high_period=h, high_mean=rrf_config.high_rollout == "mean",
+                      store=lambda s: stored_state(s, rrf_config),
+                      restore=lambda s, fresh: restored_state(s, fresh, rrf_config))
     if m.kind == "flat":
         params = ctx.imitation(m.imitation, seed)
         flat_config = BL.FlatConfig(variant=m.variant, relabel=m.relabel, reward=c.flat_reward, eps=c.rrf.eps,
@@ -515,10 +812,12 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
         init, iteration, update = BL.make_flat_finetune(env, flat_config)
         relay = ctx.relay() if m.variant == "dapg" else None
         states = _stack_inits(init, key, ctx.goals, params, relay)
+        # DAPG's relay data are the demos, never written to (as in rrf.stored_state): checkpoints leave them out.
         return Runner(states, iteration, lambda s: s.params,
                       lambda p, k, g: flat_rollout(env, p, k, g, t_len, deterministic=True), "flat/success",
                       update=update, act=jax.jit(c_rollout.policy_step(False)),
-                      sample_of=lambda p: BL.act_fn("flat", p))
+                      sample_of=lambda p: BL.act_fn("flat", p), store=lambda s: s.replace(relay_data=None),
+                      restore=lambda s, fresh: s.replace(relay_data=fresh.relay_data))
     if m.kind == "hrl":
         h = c.hiro_period if m.relative_goals else c.rrf.high_period
         if m.imitation:
@@ -575,7 +874,8 @@ def _concat(trees: list) -> Any:
     return trees[0] if len(trees) == 1 else jax.tree.map(lambda *x: jnp.concatenate(x), *trees)
 
 
-def run_method(name: str, ctx: Context, seeds: tuple[int, ...]) -> list[dict]:
+def run_method(name: str, ctx: Context, seeds: tuple[int, ...], saved: MethodCheckpoints | None = None,
+               group: int = 0, stop: StopAfter | None = None, position: Position | None = None) -> list[dict] | None:
     """Fine-tune (or just evaluate) one method on every goal for `seeds` together: one curves dict per seed,
     [K, P] / [K, I].
 
@@ -585,9 +885,15 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...]) -> list[dict]:
     and the member index, so a seed's numbers depend on which seeds run beside it (not on the method: every
     method uses the same keys). With `--no-batch-seeds` each seed runs alone from its own stream, as one
     `--seeds` entry of a separate run would.
+
+    With `saved` (the method's checkpoints; `seeds` its seed group number `group`) the group goes on from its
+    checkpoint where it has one, and is checkpointed every --checkpoint-every iterations, where `stop` (--stop-after)
+    ends it (returning None) and at its end when another group follows; `position` follows its iterations.
     """
     c = ctx.config
     t0 = time.time()
+    position = Position(name) if position is None else position
+    position.seeds, position.iteration = tuple(seeds), None
     runners = [build_runner(name, ctx, seed) for seed in seeds]
     runner, k = runners[0], ctx.goals.state.shape[0]
     goals = _concat([ctx.goals] * len(seeds))
@@ -619,26 +925,45 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...]) -> list[dict]:
         return {k.split("/")[1]: np.asarray(v, np.float64) for k, v in host.items()}
 
     points = list(range(0, c.iterations + 1, c.eval_every))
-    evals = [eval_at(0, states)]
-    train = []
+    ds = None if chunk is None else DriverState(rrf=states, key=jax.random.fold_in(jax.random.PRNGKey(seeds[0]), 2))
+    if chunk is not None and saved is not None and saved.resumes(group):
+        it, ds, evals, train, before = saved.restore(ds, runner.store, runner.restore)
+        position.iteration = it
+    else:
+        it, evals, train, before = 0, [eval_at(0, states)], [], 0.0
     if chunk is not None:
-        ds = DriverState(rrf=states, key=jax.random.fold_in(jax.random.PRNGKey(seeds[0]), 2))
         label = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))}"
-        bar = common.Progress(c.iterations, desc=f"{name} {label}", disable=not c.progress)
-        for point in points[1:]:
-            ds, metrics = chunk(ds)
-            train.append(np.asarray(jax.device_get(metrics[runner.train_success]), np.float64))  # [C, S K]
-            evals.append(eval_at(point, ds.rrf))
-            bar.update(c.eval_every, {"eval/success": float(evals[-1]["success"].mean())})
-        bar.close()
+        bar = common.Progress(c.iterations, desc=f"{name} {label}", initial=it, disable=not c.progress)
+        every = c.checkpoint_every or c.eval_every
+        try:
+            while it < c.iterations:
+                ds, metrics = chunk(ds)
+                it += c.eval_every
+                train.append(np.asarray(jax.device_get(metrics[runner.train_success]), np.float64))  # [C, S K]
+                evals.append(eval_at(it, ds.rrf))
+                position.iteration = it
+                bar.update(c.eval_every, {"eval/success": float(evals[-1]["success"].mean())})
+                if stop is not None:
+                    stop.done += c.eval_every
+                stopping = stop is not None and stop.reached() and it < c.iterations
+                if saved is not None and it < c.iterations and (stopping or it % every == 0):
+                    saved.save(group, seeds, it, policy(ds.rrf), ds.replace(rrf=runner.store(ds.rrf)), evals, train,
+                               before + time.time() - t0)
+                if stopping:
+                    return None
+        finally:  # an interruption too: the bar's line ends before the message
+            bar.close()
     else:
         evals += [eval_at(p, None) for p in points[1:]]
     curves = {key: np.stack([e[key] for e in evals], axis=1) for key in evals[0]}  # [S K, P]
     curves["train_success"] = (np.concatenate(train, axis=0).T if train
                                else np.full((len(goals.state), 0), np.nan))  # [S K, I]
-    seconds = (time.time() - t0) / len(seeds)
-    return [{"points": points, "curves": {key: v[i * k:(i + 1) * k] for key, v in curves.items()},
-             "seconds": seconds, "info": r.info} for i, r in enumerate(runners)]
+    seconds = (before + time.time() - t0) / len(seeds)
+    results = [{"points": points, "curves": {key: v[i * k:(i + 1) * k] for key, v in curves.items()},
+                "seconds": seconds, "info": r.info} for i, r in enumerate(runners)]
+    if saved is not None and chunk is not None:
+        saved.finish_group(group, seeds, policy(ds.rrf), results)
+    return results
 
 
 # --------------------------------------------------------------------------------------------- reports
@@ -744,8 +1069,9 @@ def plot(results: dict[str, dict], info: dict, path: Path) -> None:
 def main(config: CompareConfig, env: Any = None) -> dict:
     """Validate, lock the report (a second run writing it fails in one line naming this process) and run the
     comparison (`_run`) or the merge; `env` replaces KitchenEnv(config.env) (any env of the same protocol; tests).
-    Ctrl-C or SIGTERM end it with one line on stderr, the methods finished and how to go on, and the shell's status
-    of the signal (130 for SIGINT, 143 for SIGTERM) instead of a traceback."""
+    Ctrl-C or SIGTERM end it with one line on stderr, the methods finished, where the method in progress goes on
+    from and how to go on, and the shell's status of the signal (130 for SIGINT, 143 for SIGTERM) instead of a
+    traceback."""
     validate(config)
     common.git_commit()  # the commit of the code this process imported (read once)
     try:
@@ -753,38 +1079,87 @@ def main(config: CompareConfig, env: Any = None) -> dict:
     except common.RunDirInUse as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
-    finished, current = [], [None]
+    finished, position = [], Position()
     try:
         with lock, common.sigterm_raises():
             if config.merge:
                 return merge(config)
-            return _run(config, env, finished, current)
+            return _run(config, env, finished, position)
     except KeyboardInterrupt as err:
-        common.interrupted_exit(err, interrupted_message(config, finished, current[0]))
+        common.interrupted_exit(err, interrupted_message(config, finished, position))
 
 
-def _run(config: CompareConfig, env: Any, finished: list[str], current: list) -> dict:
-    """The comparison of `main`, its report locked; `finished` and `current[0]` follow the methods."""
+def _run(config: CompareConfig, env: Any, finished: list[str], position: Position) -> dict:
+    """The comparison of `main`, its report locked; `finished` and `position` follow the methods.
+
+    With --resume the methods of the report are kept (not run again) and the method in progress goes on from its
+    newest intact checkpoint (`MethodCheckpoints`); with --stop-after the run ends once it has run that many
+    fine-tuning iterations, before the next chunk or the next method that fine-tunes, with one line
+    (`stopped_message`), and returns {"stopped_at": {"method", "iteration"}, "results"}."""
     t_start = time.time()
     log = print
     common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
     names = goal_names(config)
+    fp = fingerprint(common.to_jsonable(config))
+    results, earlier = {}, {"commit": "", "device": "", "seconds": 0.0}  # earlier invocations' (--resume)
+    if config.resume and report_path(config).is_file():
+        report = read_report(report_path(config))
+        results = {m: _results_of(report["methods"][m]) for m in config.methods if m in report["methods"]}
+        earlier = {k: report["info"].get(k, v) for k, v in earlier.items()}
+        finished.extend(results)
+        for name in results:  # in the report: checkpoints left by a kill just after writing it are done with
+            remove_method_checkpoints(config, name)
+        log(f"resuming {report_path(config)}: {len(results)} of {len(config.methods)} methods in it"
+            + (f" ({', '.join(results)})" if results else ""))
     relay, play, version, _ = load_relay_data(config.data, log=log)
     env = KitchenEnv(config.env) if env is None else env
     goals = make_goals(names, play, config.data.goal_state, log=log)
     ctx = Context(config, env, goals, relay, play, log=log)
-    results = {}
+    stop, groups = StopAfter(config.stop_after), seed_groups(config)
+
+    def stopped(where: str) -> dict:
+        log(stopped_message(config, finished, where))
+        return {"stopped_at": {"method": position.method, "iteration": position.iteration or 0},
+                "results": results}
+
+    paths = None
     for name in config.methods:
-        current[0] = name
-        groups = [config.seeds] if config.batch_seeds else [(seed,) for seed in config.seeds]
-        results[name] = aggregate([r for seeds in groups for r in run_method(name, ctx, seeds)])
+        if name in results:
+            continue
+        position.method, position.checkpoint = name, None
+        saved = MethodCheckpoints(config, name, fp, position) if fine_tunes(name) else None
+        per_seed = list(saved.done) if saved else []
+        if saved and saved.meta:
+            it, seed = saved.meta["iteration"], saved.meta["seeds"][0]
+            at = f"seed {seed} done" if it == config.iterations else f"iteration {it}" + (
+                f" of seed {seed}" if len(groups) > 1 else "")
+            log(f"resuming {name} from {saved.directory} ({at})")
+            earlier.update({k: _union(t for t in (earlier[k], v) if t) for k, v in saved.seen.items()})
+        try:
+            for g in range(saved.first_group() if saved else 0, len(groups)):
+                if fine_tunes(name) and stop.reached():
+                    position.seeds, position.iteration = groups[g], None
+                    return stopped(position.where(config, bool(finished), before=True))
+                out = run_method(name, ctx, groups[g], saved, g, stop, position)
+                if out is None:
+                    return stopped(position.where(config, bool(finished)))
+                per_seed += out
+        finally:
+            if saved:
+                saved.close()
+        results[name] = aggregate(per_seed)
         r = results[name]
         log(f"{name}: success {100 * r['success_mean'][0]:.1f} % -> {100 * r['success_mean'][-1]:.1f} % "
             f"({r['seconds']:.0f}s)")
-        info = _info(config, names, version, play.num, t_start, done=len(results))
+        info = _info(config, names, version, play.num, t_start, len(results), earlier)
         paths, text = write_report(config, results, info)  # after every method: a killed run keeps what it finished
         finished.append(name)
-    current[0] = None
+        if saved:
+            saved.remove()  # in the report now
+    position.method = None
+    if paths is None:  # every method was in the report already: written again, its numbers as they were
+        info = _info(config, names, version, play.num, t_start, len(results), earlier)
+        paths, text = write_report(config, results, info)
     log(text)
     log(f"wrote {paths['md']}, {paths['png']} and {paths['json']}")
     return {"results": results, "info": info, "paths": paths}
@@ -799,9 +1174,11 @@ def _title(done: int, todo: int, num_goals: int, num_seeds: int) -> str:
     return f"RPL vs baselines: {methods}, {n(num_goals, 'goal')}, {n(num_seeds, 'seed')}"
 
 
-def _info(config: CompareConfig, names, version: str, num_demos: int, t_start: float, done: int) -> dict:
-    """The report's settings; `done` methods of config.methods have finished."""
-    return {"title": _title(done, len(config.methods), len(names), len(config.seeds)),
+def _info(config: CompareConfig, names, version: str, num_demos: int, t_start: float, done: int,
+          earlier: dict | None = None) -> dict:
+    """The report's settings; `done` methods of config.methods have finished. `earlier`: the commits, devices and
+    seconds of the invocations a --resume continues (joined with this one's)."""
+    info = {"title": _title(done, len(config.methods), len(names), len(config.seeds)),
             "command": common.command_line(), "commit": common.git_commit(), "seeds": list(config.seeds),
             "batch_seeds": config.batch_seeds and len(config.seeds) > 1,
             "num_goals": len(names), "goals": [", ".join(g) for g in names], "iterations": config.iterations,
@@ -809,6 +1186,11 @@ def _info(config: CompareConfig, names, version: str, num_demos: int, t_start: f
             "eval_rollouts": config.eval_rollouts, "imitation_steps": config.imitation_steps,
             "data_version": version, "num_demos": num_demos, "device": jax.devices()[0].device_kind,
             "physics": config.physics, "seconds": time.time() - t_start}
+    if earlier:
+        for k in ("commit", "device"):
+            info[k] = _union(t for t in (earlier.get(k, ""), info[k]) if t)
+        info["seconds"] += earlier.get("seconds", 0.0)
+    return info
 
 
 def write_report(config: CompareConfig, results: dict[str, dict], info: dict,
@@ -877,6 +1259,12 @@ def _reads(kind: str, field: str) -> bool:
     return only.get(field, kind) == kind
 
 
+def _results_of(saved: dict) -> dict:
+    """One method's results as `aggregate` returns them, from a report's JSON (its curves as float64 arrays)."""
+    return {k: (v if k in ("points", "info", "seconds") else np.asarray(v, np.float64))
+            for k, v in saved.items() if k != "label"}
+
+
 def read_merge(paths: tuple[str, ...]) -> tuple[dict, list[dict], dict, dict]:
     """The compare_*.json files of one comparison: (results by method, sources, the first run's info, the runs'
     config with every method). ValueError (one line) where they are not runs of the same comparison: the same
@@ -911,8 +1299,7 @@ def read_merge(paths: tuple[str, ...]) -> tuple[dict, list[dict], dict, dict]:
                 raise ValueError(f"--merge: method {name} is in more than one file ({path})")
             if name not in METHODS:
                 raise ValueError(f"--merge: {path} has unknown method {name!r}; valid methods: {', '.join(METHODS)}")
-            results[name] = {k: (v if k in ("points", "info", "seconds", "label") else np.asarray(v, np.float64))
-                             for k, v in r.items() if k != "label"}
+            results[name] = _results_of(r)
         sources.append({"file": str(path), "commit": info["commit"], "device": info["device"],
                         "command": info["command"]})
     # The registry's order, not the files': a table merged from runs of W_l = 30 and of 15 / 60 / 120 reads 15 ... 120.

@@ -1,5 +1,6 @@
 """experiments.compare on the toy env: a 3-method smoke run (imitation -> fine-tuning / replay -> curves, table, PNG),
-every method's runner built and traced (no compile), and one-line errors before any compile."""
+every method's runner built and traced (no compile), one-line errors before any compile, and the smoke run in
+pieces (--stop-after, --resume) giving its numbers exactly."""
 
 import dataclasses
 import json
@@ -109,6 +110,7 @@ def test_a_run_killed_part_way_keeps_the_methods_it_finished(tmp_path, monkeypat
     with pytest.raises(SystemExit) as stopped:
         compare.main(_config(tmp_path, methods=("nearest", "rpl_npg"), seeds=(0,)), env=ToyKitchen())
     assert str(stopped.value).startswith("interrupted in method rpl_npg; 1 of 2 methods finished (nearest)")
+    assert str(stopped.value).endswith("; continue with --resume (method rpl_npg from its start)")
     assert not (tmp_path / "results" / ".compare_smoke.lock").exists()
     text = (tmp_path / "results" / "compare_smoke.md").read_text()
     assert text.startswith("# RPL vs baselines: 1 of 2 methods, 2 goals, 1 seed\n")
@@ -198,6 +200,10 @@ def test_every_method_builds_and_its_iteration_traces(tmp_path):
     ({"seeds": ()}, "--seeds must be distinct"),
     ({"goals": ("microwave,lamp",)}, "unknown kitchen element 'lamp'"),
     ({"physics": "gpu"}, "--physics must be one of mjx, c"),
+    ({"stop_after": 3, "eval_every": 2, "iterations": 4},
+     "--stop-after (3) must be 0 or a positive multiple of --eval-every (2)"),
+    ({"checkpoint_every": -2}, "--checkpoint-every (-2) must be 0 or a positive multiple of --eval-every (1)"),
+    ({"merge": ("a.json",), "resume": True}, "--merge runs no method: drop --resume and --stop-after"),
 ])
 def test_validate_errors(tmp_path, change, needle):
     with pytest.raises(ValueError, match=None) as err:
@@ -208,6 +214,7 @@ def test_validate_errors(tmp_path, change, needle):
 @pytest.mark.parametrize("args, needle", [
     (["--methods", "rpl_npg", "ppo"], "valid methods: rpl_npg, rpl_dapg, rpl_iril, bc_npg"),
     (["--preset", "huge"], "valid presets: tiny, paper, ablations"),
+    (["--resume", "--tag", "t"], "compare_t.json does not exist and "),
 ])
 def test_cli_errors_are_one_line_exit_2(args, needle, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "experiments.compare", *args, "--out-dir", str(tmp_path / "r")],
@@ -364,3 +371,122 @@ def test_curve_colours_stay_distinct_past_ten_methods():
     twelve = compare.curve_colours(12)
     assert not any(frozenset(ab) in pairs for ab in zip(twelve, twelve[1:]))
     assert len(compare.curve_colours(25)) == 25  # every method of METHODS at once still plots
+
+
+
+def _report_curves(path: Path) -> dict:
+    """A report's numbers per method: every curve, mean and std (not the seconds, which differ run to run)."""
+    return {name: {k: v for k, v in r.items() if k != "seconds"}
+            for name, r in json.loads(path.read_text())["methods"].items()}
+
+
+def test_stop_after_and_resume_give_the_uninterrupted_runs_numbers(smoke, tmp_path, monkeypatch, capsys):
+    # The smoke run in pieces of one iteration: stopped in rpl_npg, before pretrain_low, in pretrain_low, then run
+    # to the end. The report is the uninterrupted run's number for number (CPU), and no checkpoint is left.
+    monkeypatch.setattr(compare.common, "git_commit", lambda: "abc1234")
+    pieces = _config(tmp_path, tag="pieces", stop_after=1)
+    out, ckpts = tmp_path / "results", tmp_path / "results" / "compare_pieces.checkpoints"
+
+    def run(**change) -> tuple[dict, str]:
+        capsys.readouterr()
+        report = compare.main(dataclasses.replace(pieces, **change), env=ToyKitchen())
+        return report, capsys.readouterr().out.strip().splitlines()[-1]
+
+    def refused(needle: str, **change) -> None:
+        with pytest.raises(ValueError) as err:
+            compare.validate(dataclasses.replace(pieces, **change))
+        assert needle in str(err.value) and "\n" not in str(err.value), str(err.value)
+
+    report, line = run()
+    assert report["stopped_at"] == {"method": "rpl_npg", "iteration": 1}
+    assert line.startswith("stopped in method rpl_npg after iteration 1 of 2 (--stop-after 1); none of the 3 "
+                           "methods finished; continue with --resume: ") and line.endswith(" --resume"), line
+    assert not (out / "compare_pieces.json").exists() and (ckpts / "rpl_npg").is_dir()
+    # What is saved is never overwritten by a fresh run, and a resume of other settings or of nothing is refused,
+    # each in one line; the volatile flags may change.
+    refused(f"{ckpts} holds the checkpoints of a stopped run (methods rpl_npg); pass --resume")
+    refused(f"--resume: {ckpts / 'rpl_npg'} was written with other settings (fingerprint ", resume=True,
+            eval_rollouts=3)
+    refused(f"--resume: {out / 'compare_other.json'} does not exist and {out / 'compare_other.checkpoints'} holds "
+            "no checkpoint, so there is nothing to resume", resume=True, tag="other")
+    compare.validate(dataclasses.replace(pieces, resume=True, stop_after=0, progress=True, checkpoint_every=2,
+                                         physics_threads=1))
+
+    report, line = run(resume=True)  # rpl_npg's last iteration: then pretrain_low would be past the budget
+    assert report["stopped_at"] == {"method": "pretrain_low", "iteration": 0}
+    assert line.startswith("stopped before method pretrain_low (--stop-after 1); 1 of 3 methods finished (rpl_npg), "
+                           f"in {out / 'compare_pieces.json'}; continue with --resume: "), line
+    assert list(json.loads((out / "compare_pieces.json").read_text())["methods"]) == ["rpl_npg"]
+    assert not ckpts.exists()
+    refused(f"{out / 'compare_pieces.json'} holds 1 of the 3 methods of a stopped run of these settings; pass "
+            "--resume", stop_after=0)
+    refused("--resume: " + str(out / "compare_pieces.json") + " was written with other settings", resume=True,
+            iterations=4)
+
+    report, line = run(resume=True)
+    assert report["stopped_at"] == {"method": "pretrain_low", "iteration": 1} and (ckpts / "pretrain_low").is_dir()
+    report, _ = run(resume=True, stop_after=0)
+    assert _report_curves(out / "compare_pieces.json") == _report_curves(Path(smoke[1]["paths"]["json"]))
+    assert not ckpts.exists()
+
+
+
+def test_interrupted_lines_say_where_a_resume_goes_on(tmp_path):
+    config = _config(tmp_path, methods=("nearest", "rpl_npg", "hiro"), iterations=4)
+    report = tmp_path / "results" / "compare_smoke.json"
+    at_3 = compare.Position("rpl_npg", (0, 1), 3, ((0, 1), 2))
+    assert compare.interrupted_message(config, ["nearest"], at_3) == (
+        f"interrupted in method rpl_npg after iteration 3 of 4; 1 of 3 methods finished (nearest), in {report}; "
+        "continue with --resume (method rpl_npg from its checkpoint of iteration 2)")
+    # Seeds one after another: which seed; a checkpoint but no method finished is enough to resume.
+    alone = dataclasses.replace(config, batch_seeds=False)
+    seed_1 = compare.Position("rpl_npg", (1,), 1, ((0,), 4))
+    assert compare.interrupted_message(alone, [], seed_1) == (
+        "interrupted in method rpl_npg (seed 1) after iteration 1 of 4; none of the 3 methods finished; continue "
+        "with --resume (method rpl_npg from its checkpoint of iteration 4 (seed 0))")
+    assert compare.interrupted_message(config, [], compare.Position("rpl_npg", (0, 1), 2, ((0, 1), 2))) == (
+        "interrupted in method rpl_npg after iteration 2 of 4; none of the 3 methods finished; continue with --resume")
+    assert compare.interrupted_message(config, [], compare.Position("nearest")) == (
+        "interrupted in method nearest, before any of the 3 methods finished or was checkpointed; start it again "
+        "without --resume")
+
+
+@pytest.mark.parametrize("method", ["rpl_iril", "rpl_dapg", "dapg_gcbc", "hiro", "oracle"])
+def test_a_checkpoint_restores_every_kind_of_training_state_whole(tmp_path, method):
+    # What a checkpoint leaves out (IRIL's demos and sampling tables, DAPG's demos) comes back from init's state:
+    # the restored state is the saved one, leaf for leaf. A seed group's end is a checkpoint of its own.
+    config = _config(tmp_path, methods=(method,), batch_seeds=False)
+    relay, play, _, _ = compare.load_relay_data(config.data, log=lambda *_: None)
+    goals = G.stack_goals([G.make_goal(g) for g in GOALS])
+    ctx = compare.Context(config, ToyKitchen(), goals, relay, play, log=lambda *_: None)
+    ctx.imitation = _fake_imitation(ctx)
+    runner = compare.build_runner(method, ctx, seed=0)
+    # A state of later iterations: other policies and, in IRIL's ring, rollouts after the demos (the demos stay).
+    rrf = runner.states.replace(params=jax.tree.map(lambda x: x + 1, runner.states.params))
+    if method == "rpl_iril":
+        d = rrf.relay_data
+        rrf = rrf.replace(relay_data=d.replace(states=d.states.at[..., d.num_demos:, :, :].add(1.0)))
+    state = compare.DriverState(rrf=rrf, key=jax.random.PRNGKey(5))
+    fresh = compare.DriverState(rrf=runner.states, key=jax.random.PRNGKey(0))
+    position = compare.Position(method)
+    saved = compare.MethodCheckpoints(config, method, "fp", position)
+    evals = [{"success": np.array([0.5, 0.0])}]
+    saved.save(0, (0,), 1, runner.policy(state.rrf), state.replace(rrf=runner.store(state.rrf)), evals, [], 2.0)
+    saved.close()
+    again = compare.MethodCheckpoints(dataclasses.replace(config, resume=True), method, "fp", position)
+    assert again.resumes(0) and again.first_group() == 0 and position.checkpoint == ((0,), 1)
+    it, got, got_evals, _, seconds = again.restore(fresh, runner.store, runner.restore)
+    assert (it, seconds) == (1, 2.0) and np.array_equal(got_evals[0]["success"], evals[0]["success"])
+    if method in ("rpl_iril", "rpl_dapg", "dapg_gcbc"):  # the demos are not in the checkpoint
+        assert runner.states.relay_data is not None
+        assert not any("'relay_data', 'cum_low'" in k for k in again._open().stored_paths())
+    assert jax.tree.structure(got) == jax.tree.structure(state)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(state)):
+        np.testing.assert_array_equal(a, b)
+    # Seed 0's end: seed 1 starts afresh, seed 0's curves are kept.
+    result = {"points": [0, 1], "curves": {"success": np.zeros((2, 2))}, "seconds": 1.0, "info": {}}
+    again.finish_group(0, (0,), runner.policy(state.rrf), [result])
+    again.close()
+    last = compare.MethodCheckpoints(dataclasses.replace(config, resume=True), method, "fp", position)
+    assert last.first_group() == 1 and not last.resumes(1) and len(last.done) == 1
+    np.testing.assert_array_equal(last.done[0]["curves"]["success"], np.zeros((2, 2)))
