@@ -56,7 +56,7 @@ from experiments import common, logging_tb  # before any rpl_jax import: common 
 from experiments.finetune_config import FineTuneConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
 from experiments.evaluation import PHYSICS, Physics, make_run_evaluator, resolve_eval_physics
-from experiments.training import compiled_rrf, host_rrf, restore_driver, ril_initialisation
+from experiments.training import compiled_rrf, host_rrf, open_run, ril_initialisation
 from rpl_jax import goals as G
 from rpl_jax.env_mjx import KitchenConfig
 from rpl_jax.npg import NPGConfig
@@ -275,19 +275,9 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
     goal = jax.tree.map(lambda x: x[0], make_goals([goal_names], play, config.data.goal_state, log=log))
     state = DriverState(rrf=init(k_init, ril_params, relay, goal=goal), key=k_train)
 
-    ckpt = common.Checkpointer(run_dir / "checkpoints", keep=config.keep_checkpoints)
+    ckpt, start, state = open_run(run_dir, state, config.rrf, config.resume, config.keep_checkpoints, log)
     metrics_path = run_dir / "metrics.jsonl"
-    start = 0
-    if config.resume and ckpt.latest_step() is not None:
-        start, state = restore_driver(ckpt, state, config.rrf)
-        log(f"resumed {run_dir} at iteration {start}")
     done["iteration"] = start
-    # Rows logged after the checkpoint we restart from belong to iterations about to be redone (from scratch:
-    # all of them, the iteration-0 evaluation included).
-    if start == 0:
-        metrics_path.unlink(missing_ok=True)
-    else:
-        common.truncate_metrics(metrics_path, start, key="iteration")
     metrics_log = logging_tb.MetricsLog(metrics_path, "iteration", tensorboard=config.tensorboard)
     meta = {"goal": list(goal_names), "variant": config.rrf.variant, "physics": physics,
             "fingerprint": fingerprint(config),

@@ -39,7 +39,7 @@ from experiments import common, logging_tb
 from experiments.finetune_config import FineTuneConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
 from experiments.evaluation import make_goal_evaluator
-from experiments.training import restore_driver, ril_initialisation
+from experiments.training import open_run, ril_initialisation
 from rpl_jax.train import DriverState, make_chunk
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
@@ -228,14 +228,9 @@ def _run(config: RPLAllConfig, run_dir: Path, done: dict, env: Any = None) -> di
     padded, valid = MG.pad_goals(states, mesh.size)
     state = DriverState(rrf=padded, key=jax.random.fold_in(root, 2))  # rrf: the [K'] goal-batched states
 
-    ckpt = common.Checkpointer(run_dir / "checkpoints", keep=config.keep_checkpoints)
+    ckpt, start, state = open_run(run_dir, state, config.rrf, config.resume, config.keep_checkpoints, log)
     metrics_path = run_dir / "metrics.jsonl"
-    start = 0
-    if config.resume and ckpt.latest_step() is not None:
-        start, state = restore_driver(ckpt, state, config.rrf)
-        log(f"resumed {run_dir} at iteration {start}")
     done.update(iteration=start, stage="fine-tuning")
-    common.truncate_metrics(metrics_path, start, key="iteration")
     metrics_log = logging_tb.MetricsLog(metrics_path, "iteration", tensorboard=config.tensorboard)
     state = state.replace(rrf=MG.shard_goals(state.rrf, mesh)[0])
     meta = {"kind": "goal_batched_rrf", "goals": [list(g) for g in names], "variant": config.rrf.variant,

@@ -172,6 +172,25 @@ def restore_driver(ckpt: common.Checkpointer, state: DriverState, rrf_config: RR
     return start, got.replace(rrf=restored_state(got.rrf, state.rrf, rrf_config))
 
 
+def open_run(run_dir: Path, state: DriverState, rrf_config: RRFConfig, resume: bool, keep: int,
+             log=print) -> tuple[common.Checkpointer, int, DriverState]:
+    """(the run's Checkpointer, the iteration it starts at, its state) for a fine-tuning run in `run_dir`: with
+    `resume` the newest intact checkpoint restored into `state` (`restore_driver`), else `state` at 0. Rows of
+    metrics.jsonl past the start belong to iterations about to be redone and are dropped (from scratch: all of
+    them, the iteration-0 evaluation included)."""
+    ckpt = common.Checkpointer(Path(run_dir) / "checkpoints", keep=keep)
+    start = 0
+    if resume and ckpt.latest_step() is not None:
+        start, state = restore_driver(ckpt, state, rrf_config)
+        log(f"resumed {run_dir} at iteration {start}")
+    metrics_path = Path(run_dir) / "metrics.jsonl"
+    if start == 0:
+        metrics_path.unlink(missing_ok=True)
+    else:
+        common.truncate_metrics(metrics_path, start, key="iteration")
+    return ckpt, start, state
+
+
 def _stores_whole_relay_data(ckpt: common.Checkpointer) -> bool:
     """Whether the newest checkpoint holds the relay data's sampling tables, i.e. was written before
     `rrf.stored_state` left out the demos and tables (or all of DAPG's relay data)."""

@@ -50,7 +50,7 @@ from rpl_jax.networks import PolicyParams, clamp_log_std, policy_apply
 from rpl_jax.npg import NPGConfig, gae, npg_update
 from rpl_jax.relabel import RelayBatch
 from rpl_jax.rollout import Rollout
-from rpl_jax.value import ValueFns, ValueState
+from rpl_jax.value import ValueConfig, ValueFns, ValueState
 
 LowReward = Literal["sparse", "euclidean", "elementwise"]
 LowRewardTiming = Literal["step", "segment_end"]
@@ -61,6 +61,26 @@ GOAL_REWARDS = LOW_REWARDS + HIGH_REWARDS
 
 # ---------------------------------------------------------------------------------------------------------
 # Config checks and the method interface
+
+
+class LevelSettings:
+    """The two levels' update settings of a hierarchical fine-tuning config (`rrf.RRFConfig`, `baselines.HRLConfig`),
+    read from its fields `npg`, `npg_high`, `low_value`, `high_value`, `high_period` (H) and `num_steps` (T)."""
+
+    @property
+    def high_npg_config(self) -> NPGConfig:
+        """The high level's NPG settings (`npg_high`, else `npg`)."""
+        return self.npg if self.npg_high is None else self.npg_high
+
+    @property
+    def low_value_config(self) -> ValueConfig:
+        """The low level's value baseline (`low_value`, else ValueConfig(time_scale=H))."""
+        return self.low_value or ValueConfig(time_scale=float(self.high_period))
+
+    @property
+    def high_value_config(self) -> ValueConfig:
+        """The high level's value baseline (`high_value`, else ValueConfig(time_scale=T))."""
+        return self.high_value or ValueConfig(time_scale=float(self.num_steps))
 
 
 def check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:

@@ -52,6 +52,7 @@ from rpl_jax.npg import NPGConfig
 from rpl_jax.pg import (
     HIGH_REWARDS,
     HighReward,
+    LevelSettings,
     LowReward,
     LowRewardTiming,
     LOW_REWARD_TIMINGS,
@@ -88,7 +89,7 @@ RRFFunctions = Functions
 
 
 @dataclasses.dataclass(frozen=True)
-class RRFConfig:
+class RRFConfig(LevelSettings):
     """Hyperparameters of relay reinforcement fine-tuning (paper Sec. 4.3 and Appendix A-B).
 
     Attributes:
@@ -173,21 +174,6 @@ class RRFConfig:
     def num_decisions(self) -> int:
         """J = ceil(T / H), high-level decisions per episode."""
         return math.ceil(self.num_steps / self.high_period)
-
-    @property
-    def high_npg_config(self) -> NPGConfig:
-        """The high level's NPG settings (`npg_high`, else `npg`)."""
-        return self.npg if self.npg_high is None else self.npg_high
-
-    @property
-    def low_value_config(self) -> ValueConfig:
-        """The low level's value baseline (`low_value`, else ValueConfig(time_scale=H))."""
-        return self.low_value or ValueConfig(time_scale=float(self.high_period))
-
-    @property
-    def high_value_config(self) -> ValueConfig:
-        """The high level's value baseline (`high_value`, else ValueConfig(time_scale=T))."""
-        return self.high_value or ValueConfig(time_scale=float(self.num_steps))
 
 
 @struct.dataclass

@@ -341,22 +341,26 @@ def test_compare_interrupt_is_one_line_and_keeps_the_report(signum, work, tmp_pa
         child.kill()
         raise
     line = interrupt(child, signum)
-    assert line == (f"interrupted in method rpl_npg; 1 of 2 methods finished (nearest), in {report}; compare has no "
-                    "--resume: run the others (--methods rpl_npg) and --merge the two reports"), line
+    assert line == (f"interrupted in method rpl_npg; 1 of 2 methods finished (nearest), in {report}; continue with "
+                    "--resume (method rpl_npg from its start)"), line
     saved = json.loads(report.read_text())
     assert list(saved["methods"]) == ["nearest"] and "1 of 2 methods" in saved["info"]["title"]
     assert not (out_dir / ".compare_t.lock").exists()
-    assert sorted(p.name for p in out_dir.iterdir()) == ["compare_t.json", "compare_t.md", "compare_t.png"]
+    kept = sorted(p.name for p in out_dir.iterdir())
+    assert set(kept) - {"compare_t.checkpoints"} == {"compare_t.json", "compare_t.md", "compare_t.png"}, kept
+    # No checkpoint was written before the interruption (its one chunk never ended): nothing half-made is left.
+    assert not any((out_dir / "compare_t.checkpoints").rglob("*.orbax-checkpoint-tmp*"))
 
 
 def test_compare_interrupted_message_says_how_to_go_on():
+    # Where the run was and how to go on (the mid-method cases: tests/test_compare.py).
     config = compare.CompareConfig(methods=("a", "b", "c"), tag="x", out_dir="res")
     msg = compare.interrupted_message
-    assert "before any of the 3 methods" in msg(config, [], "a")
-    assert msg(config, ["a", "b", "c"], None) == "interrupted after its last method; all 3 methods finished, in " \
-        "res/compare_x.json"
-    assert msg(config, ["a"], "b").endswith("run the others (--methods b c) and --merge the two reports")
-    assert "merging" in msg(dataclasses.replace(config, merge=("x.json",)), [], None)
+    assert "before any of the 3 methods" in msg(config, [], compare.Position("a"))
+    assert msg(config, ["a", "b", "c"], compare.Position()) == "interrupted after its last method; all 3 methods " \
+        "finished, in res/compare_x.json"
+    assert msg(config, ["a"], compare.Position("b")).endswith("continue with --resume (method b from its start)")
+    assert "merging" in msg(dataclasses.replace(config, merge=("x.json",)), [], compare.Position())
 
 
 # -------------------------------------------------------------------------------------------------- evaluate

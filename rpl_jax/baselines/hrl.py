@@ -28,6 +28,7 @@ from rpl_jax.goals import Goal
 from rpl_jax.networks import HierarchicalParams, init_policy, policy_sample
 from rpl_jax.npg import NPGConfig
 from rpl_jax.pg import (
+    LevelSettings,
     GOAL_REWARDS,
     LOW_REWARDS,
     Functions,
@@ -102,7 +103,7 @@ def high_actions(ro: Rollout, starts: jax.Array, relative_goals: bool) -> jax.Ar
 
 
 @dataclasses.dataclass(frozen=True)
-class HRLConfig:
+class HRLConfig(LevelSettings):
     """On-policy goal-conditioned HRL by NPG (HIRO from scratch; pre-train-low-level).
 
     Attributes:
@@ -138,21 +139,6 @@ class HRLConfig:
         check_choice("low_reward", self.low_reward, LOW_REWARDS)
         check_choice("high_reward", self.high_reward, GOAL_REWARDS)
         check_sizes(self, ("num_rollouts", "num_steps", "high_period"))
-
-    @property
-    def high_npg_config(self) -> NPGConfig:
-        """The high level's NPG settings (`npg_high`, else `npg`)."""
-        return self.npg if self.npg_high is None else self.npg_high
-
-    @property
-    def low_value_config(self) -> ValueConfig:
-        """The low level's value baseline (`low_value`, else ValueConfig(time_scale=H))."""
-        return self.low_value or ValueConfig(time_scale=float(self.high_period))
-
-    @property
-    def high_value_config(self) -> ValueConfig:
-        """The high level's value baseline (`high_value`, else ValueConfig(time_scale=T))."""
-        return self.high_value or ValueConfig(time_scale=float(self.num_steps))
 
 
 @struct.dataclass
