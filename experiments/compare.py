@@ -812,12 +812,11 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
         init, iteration, update = BL.make_flat_finetune(env, flat_config)
         relay = ctx.relay() if m.variant == "dapg" else None
         states = _stack_inits(init, key, ctx.goals, params, relay)
-        # DAPG's relay data are the demos, never written to (as in rrf.stored_state): checkpoints leave them out.
         return Runner(states, iteration, lambda s: s.params,
                       lambda p, k, g: flat_rollout(env, p, k, g, t_len, deterministic=True), "flat/success",
                       update=update, act=jax.jit(c_rollout.policy_step(False)),
-                      sample_of=lambda p: BL.act_fn("flat", p), store=lambda s: s.replace(relay_data=None),
-                      restore=lambda s, fresh: s.replace(relay_data=fresh.relay_data))
+                      sample_of=lambda p: BL.act_fn("flat", p), store=BL.stored_flat_state,
+                      restore=BL.restored_flat_state)
     if m.kind == "hrl":
         h = c.hiro_period if m.relative_goals else c.rrf.high_period
         if m.imitation:

@@ -20,7 +20,14 @@ from __future__ import annotations
 
 from typing import Any
 
-from rpl_jax.baselines.flat import FLAT_VARIANTS, FlatConfig, FlatState, make_flat_finetune
+from rpl_jax.baselines.flat import (
+    FLAT_VARIANTS,
+    FlatConfig,
+    FlatState,
+    make_flat_finetune,
+    restored_flat_state,
+    stored_flat_state,
+)
 from rpl_jax.baselines.hrl import (
     HRL_FINETUNE,
     HRLConfig,
@@ -80,6 +87,7 @@ __all__ = [
     "HRLConfig", "HRLState", "OracleData", "act_fn", "demo_end_states", "element_entry_mask", "episode_metrics",
     "goal_reward", "high_actions", "hrl_rollout", "level_update", "low_goals", "make_flat_finetune", "make_hrl",
     "make_oracle_data", "make_oracle_ril", "nearest_neighbour_actions", "oracle_next_split", "oracle_period",
-    "oracle_segments", "pretrain_low_params", "relative_act", "replay_rollout", "rollout_key", "sample_oracle_high",
+    "oracle_segments", "pretrain_low_params", "relative_act", "replay_rollout", "restored_flat_state", "rollout_key",
+    "sample_oracle_high", "stored_flat_state",
     "sample_oracle_low", "semi_mdp_rewards",
 ]

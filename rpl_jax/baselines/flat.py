@@ -98,6 +98,17 @@ class FlatState:
     iteration: jax.Array
 
 
+def stored_flat_state(state: FlatState) -> FlatState:
+    """What a checkpoint needs of `state` (as `rrf.stored_state`): everything but DAPG's relay data, the demos,
+    never written to, which `init` rebuilds identically from the same play data. Stacked states [M, ...] too."""
+    return state.replace(relay_data=None)
+
+
+def restored_flat_state(stored: FlatState, fresh: FlatState) -> FlatState:
+    """Inverse of `stored_flat_state`: the relay data taken from `fresh` (init's state)."""
+    return stored.replace(relay_data=fresh.relay_data)
+
+
 def init_flat_state(config: FlatConfig, key: jax.Array, params: PolicyParams, relay_data: RelayData | None,
                     goal: Goal | None) -> FlatState:
     """Iteration 0: `params` (log-std reset by `finetune_log_std`), a fresh value baseline from `key`, the relay
