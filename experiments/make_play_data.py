@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import tyro
@@ -45,6 +46,8 @@ class Config:
       scene: with physics "c", the model the controller and the C gate run on: "edited" (the package's edited
         physics, 0.008 s x 10) or "stock" (FrankaKitchen-v1's unedited model, 0.002 s x 40, NEWTON 100/50, every
         collision; ~10x slower), whose demos replay in FrankaKitchen-v1 itself (results/play_stock).
+      workers: with physics "c", processes making the demos (0: one per core); each slot is seeded by (seed, slot,
+        attempt), so the data do not depend on it.
     """
 
     num: int = 400
@@ -56,6 +59,7 @@ class Config:
     from_data: str | None = None
     physics: str = "c"
     scene: str = "edited"
+    workers: int = 1
 
 
 PHYSICS = ("c", "mjx")
@@ -100,6 +104,8 @@ def main(cfg: Config) -> dict:
         raise SystemExit(f"--scene must be one of {list(scripted.SCENES)}, got {cfg.scene!r}")
     if cfg.scene != "edited" and (cfg.physics != "c" or cfg.from_data is not None):
         raise SystemExit("--scene applies to C MuJoCo generation only (--physics c, no --from-data)")
+    if cfg.workers < 0:
+        raise SystemExit(f"--workers must be >= 0 (0: one per core), got {cfg.workers}")
     if cfg.format not in FORMATS:
         raise SystemExit(f"--format must be one of {list(FORMATS)}, got {cfg.format!r}")
     # Check where the data goes before minutes of generation, not after.
@@ -116,7 +122,7 @@ def main(cfg: Config) -> dict:
             data, report = gate_in_mjx(kitchen_env(), data, cfg.seed, report)
     else:
         data, report = generate(cfg.num, cfg.seed, cfg.physics, cfg.verify_mjx, cfg.max_tries, log=print,
-                                scene=cfg.scene)
+                                scene=cfg.scene, workers=cfg.workers or os.cpu_count() or 1)
     if cfg.format == "minari":
         try:
             where = play_data.save_minari(out, data)

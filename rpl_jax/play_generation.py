@@ -34,10 +34,10 @@ def gate_in_mjx(env, data: play_data.PlayData, seed: int, report: dict) -> tuple
 
 
 def generate(num: int, seed: int, physics: str = "c", verify_mjx: bool = False, max_tries: int = 3,
-             log=None, scene: str = "edited") -> tuple[play_data.PlayData, dict]:
+             log=None, scene: str = "edited", workers: int = 1) -> tuple[play_data.PlayData, dict]:
     """Scripted play made in C MuJoCo ("c", on the `scene` model) or closed loop in KitchenEnv ("mjx"), then
     optionally gated in KitchenEnv (`gate_in_mjx`). Returns (data, report); one KitchenEnv serves generation and
-    gate."""
+    gate. workers: processes making C MuJoCo demos (`scripted.generate_play_data`; the data do not depend on it)."""
     env = kitchen_env() if physics == "mjx" or verify_mjx else None
     if physics == "mjx":
         from rpl_jax import scripted_mjx
@@ -45,7 +45,8 @@ def generate(num: int, seed: int, physics: str = "c", verify_mjx: bool = False, 
         fns = scripted_mjx.BatchFns(*map(jax.jit, scripted_mjx.batch_fns(env)))
         data, report = scripted_mjx.generate_play_data_mjx(env, fns, num, seed, max_tries=max_tries, log=log or print)
     else:
-        data, report = scripted.generate_play_data(num, seed, max_tries=max_tries, log=log, scene=scene)
+        data, report = scripted.generate_play_data(num, seed, max_tries=max_tries, log=log, scene=scene,
+                                                    workers=workers)
     if verify_mjx:
         data, report = gate_in_mjx(env, data, seed, report)
     return data, report

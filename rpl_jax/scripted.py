@@ -737,8 +737,49 @@ def mjx_gated(replay, data, seed: int = 0):
     return gated, kept
 
 
+def _attempt_slot(model: mujoco.MjModel, tuning, i: int, seed: int, max_tries: int, max_steps: int):
+    """(the first attempt of slot i that passes the controller and the C replay gate, or None; attempts made)."""
+    seq = G.SEQUENCES[i % len(G.SEQUENCES)]
+    for attempt in range(max_tries):
+        demo_seed = (seed * 1_000_003 + i) * max_tries + attempt
+        demo = run_sequence(model, seq, demo_seed, max_steps=max_steps, tuning=tuning)
+        if demo.success and replay_c(model, demo.actions, seq, seed=demo_seed + 7):
+            return demo, attempt + 1
+    return None, max_tries
+
+
+def _slots_in_worker(scene: str, slots: list[int], seed: int, max_tries: int, max_steps: int) -> list:
+    """`_attempt_slot` of each of `slots` in a worker process, on the scene's model built there."""
+    model = scene_model(scene)
+    return [_attempt_slot(model, SCENE_TUNINGS[scene], i, seed, max_tries, max_steps) for i in slots]
+
+
+def _slot_results(num: int, seed: int, model, scene: str, max_tries: int, max_steps: int, workers: int, log, t0):
+    """[(demo or None, attempts)] of slots 0..num-1, in order: in this process, or over `workers` processes."""
+    if workers <= 1:
+        out = []
+        for i in range(num):
+            out.append(_attempt_slot(model, SCENE_TUNINGS[scene], i, seed, max_tries, max_steps))
+            if log is not None and (i + 1) % 23 == 0:
+                log(f"{i + 1}/{num} slots, {sum(d is not None for d, _ in out)} kept, {time.time() - t0:.1f}s")
+        return out
+    import concurrent.futures
+    import multiprocessing
+
+    size = max(1, -(-num // (4 * workers)))  # ~4 pieces per worker: the sequences differ in cost
+    pieces = [list(range(a, min(a + size, num))) for a in range(0, num, size)]
+    out = []
+    # spawn: a fresh interpreter (MuJoCo and JAX are not fork-safe); OPENBLAS_CORETYPE is inherited with the env.
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        for part in pool.map(_slots_in_worker, *zip(*[(scene, p, seed, max_tries, max_steps) for p in pieces])):
+            out.extend(part)
+            if log is not None:
+                log(f"{len(out)}/{num} slots, {sum(d is not None for d, _ in out)} kept, {time.time() - t0:.1f}s")
+    return out
+
+
 def generate_play_data(num: int, seed: int, model: mujoco.MjModel | None = None, max_tries: int = 3,
-                       max_steps: int = MAX_STEPS, log=None, scene: str = "edited"):
+                       max_steps: int = MAX_STEPS, log=None, scene: str = "edited", workers: int = 1):
     """Scripted play spread evenly over the 23 sequences, kept only where the C MuJoCo replay gate passes.
 
     A demo that fails (the controller's own run or its replay) is retried with the next seed, up to max_tries
@@ -749,6 +790,9 @@ def generate_play_data(num: int, seed: int, model: mujoco.MjModel | None = None,
     picks the model where `model` is None, and the primitives' `SCENE_TUNINGS`. Demos made on the stock scene
     replay open loop in FrankaKitchen-v1 itself; the edited scene's complete about half their elements there.
 
+    workers: processes making the slots (each slot's attempts are seeded by (seed, slot, attempt), so the data do
+    not depend on it); > 1 needs `model` None (each worker builds the scene's model).
+
     Returns:
       (PlayData with [N <= num, max_steps] arrays, report dict: generated, kept, kept_fraction, per_sequence
       kept counts, seconds).
@@ -757,26 +801,22 @@ def generate_play_data(num: int, seed: int, model: mujoco.MjModel | None = None,
 
     if scene not in SCENES:
         raise ValueError(f"scene must be one of {list(SCENES)}, got {scene!r}")
-    tuning = SCENE_TUNINGS[scene]
-    model = scene_model(scene) if model is None else model
+    if workers > 1 and model is not None:
+        raise ValueError("workers > 1 builds the scene's model in each worker; pass model=None")
+    model = scene_model(scene) if model is None and workers <= 1 else model
     t0 = time.time()
     states, actions, seqs = [], [], []
     generated = 0
     per_seq = {",".join(q): 0 for q in G.SEQUENCES}
-    for i in range(num):
-        seq = G.SEQUENCES[i % len(G.SEQUENCES)]
-        for attempt in range(max_tries):
-            demo_seed = (seed * 1_000_003 + i) * max_tries + attempt
-            generated += 1
-            demo = run_sequence(model, seq, demo_seed, max_steps=max_steps, tuning=tuning)
-            if demo.success and replay_c(model, demo.actions, seq, seed=demo_seed + 7):
-                states.append(demo.states)
-                actions.append(demo.actions)
-                seqs.append(seq)
-                per_seq[",".join(seq)] += 1
-                break
-        if log is not None and (i + 1) % 23 == 0:
-            log(f"{i + 1}/{num} slots, {len(states)} kept, {time.time() - t0:.1f}s")
+    for i, (demo, attempts) in enumerate(_slot_results(num, seed, model, scene, max_tries, max_steps, workers, log,
+                                                        t0)):
+        generated += attempts
+        if demo is not None:
+            seq = G.SEQUENCES[i % len(G.SEQUENCES)]
+            states.append(demo.states)
+            actions.append(demo.actions)
+            seqs.append(seq)
+            per_seq[",".join(seq)] += 1
     if not states:
         raise RuntimeError(f"no demo passed the gate in {generated} attempts")
     generator = GENERATOR_VERSION if scene == "edited" else f"{GENERATOR_VERSION}+{scene}"

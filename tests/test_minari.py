@@ -218,6 +218,8 @@ def test_make_play_data_checks_its_minari_out_before_generating(root, demos, mon
         M.main(M.Config(num=2, out="minari:tests/x-v0"))
     with pytest.raises(SystemExit, match="--format must be one of"):
         M.main(M.Config(num=2, format="parquet"))
+    with pytest.raises(SystemExit, match=r"--workers must be >= 0 \(0: one per core\), got -1"):
+        M.main(M.Config(num=2, workers=-1))
     assert not root.exists()
     M.main(M.Config(from_data=str(path), format="minari", out="minari:tests/x-v0"))  # "minari:" is optional
     with pytest.raises(SystemExit, match="already exists"):

@@ -89,6 +89,19 @@ def test_completed_in_order():
     assert not S.completed_in_order(done, seq)
 
 
+def test_generate_in_worker_processes_gives_the_same_data(model):
+    """Slots are seeded by (seed, slot, attempt): two worker processes make the serial run's data, array for array,
+    and the same report counts."""
+    serial, r1 = S.generate_play_data(3, 1, model=model, max_tries=2)
+    parallel, r2 = S.generate_play_data(3, 1, max_tries=2, workers=2)
+    for name in ("states", "actions", "lengths"):
+        np.testing.assert_array_equal(getattr(serial, name), getattr(parallel, name))
+    assert serial.sequences == parallel.sequences and r1["per_sequence"] == r2["per_sequence"]
+    assert (r1["generated"], r1["kept"]) == (r2["generated"], r2["kept"])
+    with pytest.raises(ValueError, match="pass model=None"):
+        S.generate_play_data(1, 0, model=model, workers=2)
+
+
 def test_generate_and_c_gate(model):
     """One demo per sequence, no retries: nearly all pass the open-loop replay gate."""
     data, report = S.generate_play_data(23, 0, model=model, max_tries=1)
