@@ -46,6 +46,7 @@ from rpl_jax import c_rollout
 from rpl_jax import goals as G
 from rpl_jax import play_data
 from rpl_jax.networks import HierarchicalParams, PolicyConfig, PolicyParams, init_hierarchical, init_policy
+from rpl_jax.relabel import make_relay_data
 
 REPO = Path(__file__).resolve().parent.parent
 CLI_SECONDS = 20.0  # a bad flag must fail within this, compile-free
@@ -714,7 +715,7 @@ def test_evaluate_nearest_neighbour_in_c_mujoco(work):
     result, stdout, _ = run_in_process(evaluate.cli, args)
     assert "nearest neighbour (demo" in stdout and result["iteration"] is None
     play = play_data.load_play_data(work["dataset"])
-    relay = imitation.make_relay_data(play.states, play.actions, play.lengths, w_low=30, w_high=260)
+    relay = make_relay_data(play.states, play.actions, play.lengths, w_low=30, w_high=260)
     goals = datasets.make_goals([G.PAPER_GOAL_A], play, "play")
     actions, demo = BL.nearest_neighbour_actions(relay, jax.tree.map(lambda x: x[0], goals))
     assert result["demo"] == int(demo)
