@@ -47,12 +47,10 @@ which methods it finished, where the method in progress was checkpointed and how
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import os
 import shutil
 import sys
-import textwrap
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -64,99 +62,24 @@ import numpy as np
 import tyro
 
 from experiments import checkpoints, common  # common sets XLA's CPU flags; jax starts no backend yet
+from experiments.compare_methods import (ABLATIONS, FIG5, METHODS, Context, build_runner, make_goal_eval,
+                                         make_goal_eval_c)
+from experiments.compare_report import (_VOLATILE, _info, _results_of, _union, aggregate, merge, output_stem,
+                                        read_merge, write_report)
 from experiments.finetune_config import ExperimentConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
-from experiments.evaluation import evaluate_act_c
-from experiments.training import train_imitation
 from rpl_jax.train import DriverState, make_chunk, make_host_chunk
 from rpl_jax import baselines as BL
-from rpl_jax import c_rollout
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
-from rpl_jax.networks import init_hierarchical
 from rpl_jax.npg import NPGConfig
-from rpl_jax.relabel import make_relay_data
-from rpl_jax.rollout import flat_rollout, hierarchical_rollout
-from rpl_jax.rrf import LOW_REWARDS, RRFConfig, make_rrf, restored_state, stored_state
-from rpl_jax.rrf import rollout_key as rrf_rollout_key
+from rpl_jax.rrf import LOW_REWARDS, RRFConfig
 
-# Settings that change neither a run's numbers nor its report's name (`output_stem`).
-_VOLATILE = ("progress", "out_dir", "tag", "merge", "resume", "stop_after", "checkpoint_every")
 # Settings a --resume may change; every other one must be the run's own (`fingerprint`).
 _RESUME_FREE = ("resume", "stop_after", "checkpoint_every", "progress", "physics_threads", "data.cache_dir")
 KEEP_CHECKPOINTS = 2  # a method's newest checkpoints kept (one to fall back on if the newest is damaged)
-# What runs must share to be merged into one table: the same comparison, apart from the methods.
-_MERGE_KEYS = ("seeds", "batch_seeds", "goals", "iterations", "num_rollouts", "num_steps", "eval_rollouts",
-               "imitation_steps", "data_version", "physics")
-_MERGE_DEFAULTS = {"physics": "mjx"}
-# Config fields runs of one comparison may differ in (where and how they ran, which methods, how often they were
-# evaluated); every other setting (reset noise, fine-tuning flags, networks, ...) must be equal.
-_MERGE_FREE = _VOLATILE + ("methods", "physics_threads", "eval_every", "data.dataset", "data.cache_dir")
-# The shared fine-tuning settings the flat and hierarchical baselines read (the relay methods read all of them).
-_RRF_READ = {
-    "flat": ("rrf.eps", "rrf.num_rollouts", "rrf.num_steps", "rrf.demo_batch_size", "rrf.npg."),
-    "hrl": ("rrf.eps", "rrf.num_rollouts", "rrf.num_steps", "rrf.low_reward", "rrf.high_reward", "rrf.high_period",
-            "rrf.npg.", "rrf.npg_high"),
-}
 PHYSICS = ("mjx", "c")
-
-
-@dataclasses.dataclass(frozen=True)
-class Method:
-    """One entry of the comparison.
-
-    Attributes:
-      kind: "rpl" (imitation -> RRF), "flat", "oracle", "hrl" (HIRO / pre-train-low) or "nearest".
-      label: what the table calls it.
-      imitation: the `ril` method of the initialisation ("ril", "gcbc", "gcbc_relabel"; "" none).
-      variant: RRF / flat variant.
-      low_reward: RRF low-level reward (None: the shared --low-reward).
-      low_reward_timing: when it is paid (None: the shared --low-reward-timing).
-      window: W_l of imitation and H of fine-tuning (None: --data.w-low and --high-period).
-      relabel: flat DAPG demo tuples relabelled (GCBC) or with the demo's final state (BC).
-      relative_goals, finetune: `baselines.HRLConfig` fields.
-      high_rollout: `RRFConfig.high_rollout` of a relay method (None: the shared --high-rollout).
-    """
-
-    kind: str
-    label: str
-    imitation: str = "ril"
-    variant: str = "npg"
-    low_reward: str | None = None
-    low_reward_timing: str | None = None
-    window: int | None = None
-    relabel: bool = True
-    relative_goals: bool = False
-    finetune: str = "both"
-    high_rollout: str | None = None
-
-
-WINDOWS = (15, 30, 60, 120)
-METHODS: dict[str, Method] = {
-    "rpl_npg": Method("rpl", "NPG-RPL"),
-    "rpl_dapg": Method("rpl", "DAPG-RPL", variant="dapg"),
-    "rpl_iril": Method("rpl", "IRIL-RPL", variant="iril"),
-    "bc_npg": Method("flat", "BC + NPG", imitation="gcbc", relabel=False),
-    "gcbc_npg": Method("flat", "GCBC + NPG", imitation="gcbc_relabel"),
-    "dapg_bc": Method("flat", "DAPG-BC", imitation="gcbc", variant="dapg", relabel=False),
-    "dapg_gcbc": Method("flat", "DAPG-GCBC", imitation="gcbc_relabel", variant="dapg"),
-    "oracle": Method("oracle", "oracle segmentation + RRF", imitation="oracle"),
-    "hiro": Method("hrl", "HIRO (NPG, from scratch)", imitation="", relative_goals=True, finetune="both"),
-    "pretrain_low": Method("hrl", "pre-train low level", relative_goals=False, finetune="high"),
-    "nearest": Method("nearest", "nearest neighbour (open loop)", imitation=""),
-    **{f"rpl_w{w}": Method("rpl", f"NPG-RPL, W_l = {w}", window=w) for w in WINDOWS},
-    **{f"rpl_{r}": Method("rpl", f"NPG-RPL, {r} reward", low_reward=r) for r in LOW_REWARDS},
-    "rpl_sparse_end": Method("rpl", "NPG-RPL, sparse reward at segment ends", low_reward="sparse",
-                             low_reward_timing="segment_end"),
-}
-# Our departure (not in the paper): the fixed high level proposes its mean subgoal in the training rollouts.
-METHODS.update({f"{n}_high_mean": dataclasses.replace(METHODS[n], label=f"{METHODS[n].label}, high-level mean in "
-                                                      "rollouts", high_rollout="mean")
-                for n in ("rpl_npg", "rpl_dapg", "rpl_iril")})
-FIG5 = ("rpl_npg", "rpl_dapg", "rpl_iril", "bc_npg", "gcbc_npg", "dapg_bc", "dapg_gcbc", "oracle", "hiro",
-        "pretrain_low", "nearest")
-ABLATIONS = tuple(f"rpl_w{w}" for w in WINDOWS) + tuple(f"rpl_{r}" for r in LOW_REWARDS) + ("rpl_sparse_end",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -298,13 +221,6 @@ def validate(config: CompareConfig) -> None:
         common.check_dataset("--data.dataset", config.data.dataset)
     check_report_free(config)
     check_saved_run(config)
-
-
-def output_stem(config: CompareConfig) -> str:
-    if config.tag:
-        return f"compare_{config.tag}"
-    fields = {k: v for k, v in common.without_added_defaults(common.to_jsonable(config)).items() if k not in _VOLATILE}
-    return f"compare_{common.config_hash(fields, length=8)}"
 
 
 def report_path(config: CompareConfig) -> Path:
@@ -679,193 +595,7 @@ def remove_method_checkpoints(config: CompareConfig, name: str) -> None:
         root.rmdir()
 
 
-# --------------------------------------------------------------------------------------------- runners
-
-
-@dataclasses.dataclass
-class Runner:
-    """One method on K goals and one seed.
-
-    Attributes:
-      states: training states [K] (None: nothing is trained).
-      iteration: one goal's (state, key) -> (state, metrics), or None.
-      policy: states -> what `rollout` acts with, [K] leading axis.
-      rollout: (policy of one goal, key, goal [R]) -> deterministic `Rollout`.
-      train_success: the metric of the training rollouts' success.
-      info: what to report about the run (e.g. the oracle period).
-      update: (state, rollout, key) -> (state, metrics): `iteration` after its rollout, given the same
-        iteration key (the C MuJoCo path).
-      roll_key: iteration key -> the key `iteration` makes its rollout with.
-      act: `c_rollout`'s act function of the deterministic rollout (C MuJoCo evaluation), jitted (numpy for
-        the replay), or None.
-      sample_of: params -> one world's sampling act (`c_rollout.sample_step`'s act_of; None: the relay policy's).
-      high_period: the rollouts' H (0: a flat policy).
-      high_mean: the relay high level proposes its mean in the training rollouts (`RRFConfig.high_rollout`).
-      store: states -> what a checkpoint keeps of them (what init rebuilds identically from the same data left
-        out: `rrf.stored_state`'s rule).
-      restore: (stored, init's states) -> the states `store` was given.
-    """
-
-    states: Any
-    iteration: Callable | None
-    policy: Callable
-    rollout: Callable
-    train_success: str = ""
-    info: dict = dataclasses.field(default_factory=dict)
-    update: Callable | None = None
-    roll_key: Callable = BL.rollout_key
-    act: Callable | None = None
-    sample_of: Callable | None = None
-    high_period: int = 0
-    high_mean: bool = False
-    store: Callable = lambda states: states  # noqa: E731
-    restore: Callable = lambda stored, fresh: stored  # noqa: E731
-
-
-class Context:
-    """What the runners share within one `main`: env, goals, data, and the imitation initialisations."""
-
-    def __init__(self, config: CompareConfig, env: Any, goals: G.Goal, relay, play, log=print):
-        self.config, self.env, self.goals, self.play, self.log = config, env, goals, play, log
-        self._relay = {config.data.w_low: relay}
-        self._imitation: dict = {}
-        self.programs: dict = {}  # method -> (jitted chunk or None, jitted evaluation), shared by the seeds
-
-    @property
-    def imitations(self) -> dict:
-        """The imitation initialisations trained so far: {(method, seed, W_l): params (oracle: (params, data))}."""
-        return dict(self._imitation)
-
-    def relay(self, w_low: int | None = None):
-        w = self.config.data.w_low if w_low is None else w_low
-        if w not in self._relay:
-            p = self.play
-            self._relay[w] = make_relay_data(p.states, p.actions, p.lengths, w_low=w, w_high=self.config.data.w_high)
-        return self._relay[w]
-
-    def imitation(self, method: str, seed: int, w_low: int | None = None):
-        """The imitation policy of (method, seed, W_l), trained on first use."""
-        key = (method, seed, self.config.data.w_low if w_low is None else w_low)
-        if key not in self._imitation:
-            c = self.config
-            t0 = time.time()
-            k = jax.random.fold_in(jax.random.PRNGKey(seed), 11)
-            if method == "oracle":
-                data = BL.make_oracle_data(self.relay(w_low), c.oracle_threshold)
-                init, train_chunk = BL.make_oracle_ril(c.ril.decaying_over(c.imitation_steps), c.policy)
-                chunk = jax.jit(train_chunk, static_argnames="num_steps", donate_argnums=0)
-                k_init, k_train = jax.random.split(k)
-                state, done = jax.jit(init)(k_init, data), 0
-                while done < c.imitation_steps:
-                    n = min(c.imitation_chunk_steps, c.imitation_steps - done)
-                    state, _ = chunk(state, data, jax.random.fold_in(k_train, done), num_steps=n)
-                    done += n
-                self._imitation[key] = (state.params, data)
-            else:
-                params, _ = train_imitation(dataclasses.replace(c.ril, method=method), c.policy, self.relay(w_low), k,
-                                            c.imitation_steps, c.imitation_chunk_steps, progress=c.progress)
-                self._imitation[key] = params
-            self.log(f"imitation {method} (seed {seed}, W_l {key[2]}): {time.time() - t0:.0f}s")
-        return self._imitation[key]
-
-
-def _stack_inits(init, key: jax.Array, goals: G.Goal, *args) -> Any:
-    """K states init(fold_in(key, k), *args, goal=goal k), stacked (as multigoal.init_goals)."""
-    k = goals.state.shape[0]
-    return MG.stack_trees([init(jax.random.fold_in(key, i), *args, goal=MG.index_tree(goals, i)) for i in range(k)])
-
-
-def build_runner(name: str, ctx: Context, seed: int) -> Runner:
-    """The `Runner` of method `name` for one seed (trains its imitation initialisation if not done yet)."""
-    m, c, env = METHODS[name], ctx.config, ctx.env
-    t_len = c.rrf.num_steps
-    key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
-
-    def hierarchical(h):
-        return lambda p, k, g: hierarchical_rollout(env, p, k, g, t_len, h, deterministic=True)
-
-    if m.kind in ("rpl", "oracle"):
-        h = m.window or c.rrf.high_period
-        low_reward = m.low_reward or c.rrf.low_reward
-        timing = m.low_reward_timing or c.rrf.low_reward_timing
-        if m.kind == "oracle":
-            params, odata = ctx.imitation("oracle", seed)
-            h = BL.oracle_period(odata, t_len)
-            relay = None
-        else:
-            params, relay = ctx.imitation("ril", seed, m.window), ctx.relay(m.window)
-        rrf_config = dataclasses.replace(c.rrf, variant=m.variant, finetune="low", low_reward=low_reward,
-                                         low_reward_timing=timing, high_period=h, w_low=None, w_high=None,
-                                         high_rollout=m.high_rollout or c.rrf.high_rollout)
-        init, iteration, update = make_rrf(env, rrf_config)
-        states = _stack_inits(init, key, ctx.goals, params, relay if rrf_config.uses_demos else None)
-        return Runner(states, iteration, lambda s: s.params, hierarchical(h), "rrf/success", {"high_period": h},
-                      update=update, roll_key=rrf_rollout_key, act=jax.jit(c_rollout.policy_step(True, h)),
-                      high_period=h, high_mean=rrf_config.high_rollout == "mean",
-                      store=lambda s: stored_state(s, rrf_config),
-                      restore=lambda s, fresh: restored_state(s, fresh, rrf_config))
-    if m.kind == "flat":
-        params = ctx.imitation(m.imitation, seed)
-        flat_config = BL.FlatConfig(variant=m.variant, relabel=m.relabel, reward=c.flat_reward, eps=c.rrf.eps,
-                                    num_rollouts=c.rrf.num_rollouts, num_steps=t_len, npg=c.rrf.npg,
-                                    demo_batch_size=c.rrf.demo_batch_size, finetune_log_std=c.flat_log_std)
-        init, iteration, update = BL.make_flat_finetune(env, flat_config)
-        relay = ctx.relay() if m.variant == "dapg" else None
-        states = _stack_inits(init, key, ctx.goals, params, relay)
-        return Runner(states, iteration, lambda s: s.params,
-                      lambda p, k, g: flat_rollout(env, p, k, g, t_len, deterministic=True), "flat/success",
-                      update=update, act=jax.jit(c_rollout.policy_step(False)),
-                      sample_of=lambda p: BL.act_fn("flat", p), store=BL.stored_flat_state,
-                      restore=BL.restored_flat_state)
-    if m.kind == "hrl":
-        h = c.hiro_period if m.relative_goals else c.rrf.high_period
-        if m.imitation:
-            params = BL.pretrain_low_params(jax.random.fold_in(key, 7), ctx.imitation(m.imitation, seed))
-        else:
-            params = init_hierarchical(jax.random.fold_in(key, 7), c.policy)
-        hrl_config = BL.HRLConfig(relative_goals=m.relative_goals, finetune=m.finetune,
-                                  low_reward=c.hiro_low_reward if m.relative_goals else c.rrf.low_reward,
-                                  high_reward=c.rrf.high_reward, eps=c.rrf.eps, num_rollouts=c.rrf.num_rollouts,
-                                  num_steps=t_len, high_period=h, npg=c.rrf.npg, npg_high=c.rrf.npg_high)
-        init, iteration, update = BL.make_hrl(env, hrl_config)
-        states = _stack_inits(init, key, ctx.goals, params)
-        rel = m.relative_goals
-        kind = "relative" if rel else "hierarchical"
-        return Runner(states, iteration, lambda s: s.params,
-                      lambda p, k, g: BL.hrl_rollout(env, p, k, g, t_len, h, rel, deterministic=True),
-                      "hrl/success", {"high_period": h}, update=update,
-                      act=jax.jit(c_rollout.mean_step(lambda p: BL.act_fn(kind, p, h, deterministic=True))),
-                      sample_of=lambda p: BL.act_fn(kind, p, h), high_period=h)
-    if m.kind == "nearest":
-        relay = ctx.relay()
-        actions, index = jax.jit(jax.vmap(lambda g: BL.nearest_neighbour_actions(relay, g)))(ctx.goals)
-        return Runner(None, None, lambda s: actions,
-                      lambda a, k, g: BL.replay_rollout(env, a, k, g, t_len), "",
-                      {"demos": [int(i) for i in np.asarray(index)]}, act=c_rollout.replay_act)
-    raise ValueError(f"unknown method kind {m.kind!r}")
-
-
-def make_goal_eval(rollout: Callable, num_rollouts: int) -> Callable:
-    """Jitted (policies [K], goals [K], key) -> {"eval/success", "eval/success_ever", "eval/step_completion"} [K]."""
-    def one(policy, goal, key):
-        ro = rollout(policy, key, jax.tree.map(lambda x: jnp.broadcast_to(x, (num_rollouts,) + x.shape), goal))
-        out = BL.episode_metrics(ro, "eval")
-        return {k: out[k] for k in ("eval/success", "eval/success_ever", "eval/step_completion")}
-
-    return jax.jit(lambda p, g, k: jax.vmap(one)(p, g, jax.random.split(k, g.state.shape[0])))
-
-
-def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
-    """`make_goal_eval` in C MuJoCo: (policies [K], goals [K], key) -> the same metrics [K] as numpy, member k
-    evaluated by `evaluation.evaluate_act_c` with the k-th of split(key, K) (so the seeds differ from MJX's)."""
-    def evaluate(policies, goals, key):
-        keys = jax.random.split(key, goals.state.shape[0])
-        rows = [evaluate_act_c(env, act, jax.device_get(MG.index_tree(policies, i)), k_i,
-                               MG.stack_trees([MG.index_tree(goals, i)]), num_rollouts) for i, k_i in enumerate(keys)]
-        return {name: np.concatenate([r[name] for r in rows])
-                for name in ("eval/success", "eval/success_ever", "eval/step_completion")}
-
-    return evaluate
+# ------------------------------------------------------------------------------------- running a method
 
 
 def _concat(trees: list) -> Any:
@@ -965,106 +695,6 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...], saved: MethodChe
     return results
 
 
-# --------------------------------------------------------------------------------------------- reports
-
-
-def aggregate(per_seed: list[dict]) -> dict:
-    """Runs of one method over seeds -> curves [S K, P] and mean / std over goals x seeds."""
-    out = {"points": per_seed[0]["points"], "seconds": float(sum(r["seconds"] for r in per_seed)),
-           "info": [r["info"] for r in per_seed]}
-    for k in ("success", "success_ever", "step_completion", "train_success"):
-        runs = np.concatenate([r["curves"][k] for r in per_seed], axis=0)
-        out[k] = runs
-        out[f"{k}_mean"] = runs.mean(axis=0) if runs.size else np.zeros(runs.shape[1])
-        out[f"{k}_std"] = runs.std(axis=0) if runs.size else np.zeros(runs.shape[1])
-    return out
-
-
-def format_table(results: dict[str, dict], info: dict) -> str:
-    lines = [f"# {info['title']}", "",
-             ("| method | success at iteration 0 | final success | change in success | best success | "
-              "final step completion | change in step completion | last training success | seconds |"),
-             "|---|---|---|---|---|---|---|---|---|"]
-
-    def pm(r, k, i, scale=100.0, unit=" %"):
-        return f"{scale * r[f'{k}_mean'][i]:.1f} +- {scale * r[f'{k}_std'][i]:.1f}{unit}"
-
-    def change(r, k, scale=100.0, unit=" pts", digits=1):
-        # Each member's last evaluation minus its own first: a run's policies at iteration 0 move with rounding
-        # (GPU processes, processors: BENCHMARKS), so the paired change is the fairer comparison between runs.
-        d = scale * (np.asarray(r[k])[:, -1] - np.asarray(r[k])[:, 0])
-        mean = float(np.round(d.mean(), digits)) + 0.0  # + 0.0: no "-0.0"
-        return f"{mean:+.{digits}f} +- {d.std():.{digits}f}{unit}"
-
-    for name, r in results.items():
-        best = int(np.argmax(r["success_mean"]))
-        train = (f"{100 * r['train_success_mean'][-1]:.1f} %" if r["train_success"].shape[1] else "-")
-        lines.append(f"| {METHODS[name].label} (`{name}`) | {pm(r, 'success', 0)} | {pm(r, 'success', -1)} | "
-                     f"{change(r, 'success')} | {100 * r['success_mean'][best]:.1f} % (it. {r['points'][best]}) | "
-                     f"{pm(r, 'step_completion', -1, 1.0, '')} | {change(r, 'step_completion', 1.0, '', 2)} | "
-                     f"{train} | {r['seconds']:.0f} |")
-    seeds = ", ".join(map(str, info["seeds"]))
-    lines += ["", (f"- {info['num_goals']} goals x {len(info['seeds'])} seeds ({seeds}); mean +- std over goals x "
-                   "seeds; success: every goal element done at the last step of an evaluation episode "
-                   f"({info['eval_rollouts']} worlds per goal, policy means; the same evaluation keys for every "
-                   "method)"),
-              (f"- fine-tuning budget per goal: {info['iterations']} iterations x {info['num_rollouts']} rollouts x "
-               f"{info['num_steps']} steps; imitation: {info['imitation_steps']} Adam steps"),
-              f"- goals: {'; '.join(info['goals'])}",
-              f"- data: {info['data_version']} ({info['num_demos']} demos); device {info['device']}; physics "
-              f"{'C MuJoCo on the host' if info.get('physics') == 'c' else 'MJX (KitchenEnv)'}",
-              f"- commit {info['commit']}", f"- command: `{info['command']}`", ""]
-    return "\n".join(lines)
-
-
-def curve_colours(n: int) -> list[tuple[float, float, float]]:
-    """n distinct colours for the learning curves, in legend order.
-
-    More methods than the default cycle's 10 colours (Fig. 5 has 11) take tab20's ten dark colours first, then its
-    light ones: tab20 lists each dark colour beside its light one, so in its own order neighbours look alike.
-    """
-    from matplotlib import colormaps
-
-    if n <= 10:
-        return list(colormaps["tab10"].colors[:n])
-    tab20 = colormaps["tab20"].colors
-    ordered = tab20[0::2] + tab20[1::2]
-    # Past 20 (all of METHODS at once) colours repeat; the legend and the table still name every curve.
-    return [ordered[i % len(ordered)] for i in range(n)]
-
-
-def plot(results: dict[str, dict], info: dict, path: Path) -> None:
-    """Success and step completion vs iteration, mean +- std over goals x seeds, command and commit below."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), squeeze=False)
-    panels = (("success", "success rate", 1.0), ("step_completion", "step completion", np.inf))
-    colours = curve_colours(len(results))
-    for ax, (key, ylabel, top) in zip(axes[0], panels):
-        for i, (name, r) in enumerate(results.items()):
-            x, mean, std = np.asarray(r["points"]), r[f"{key}_mean"], r[f"{key}_std"]
-            (line,) = ax.plot(x, mean, marker="o" if len(x) < 30 else None, label=name, color=colours[i])
-            # The spread band stays within what the metric can take (a rate in [0, 1], a count >= 0).
-            ax.fill_between(x, np.clip(mean - std, 0.0, top), np.clip(mean + std, 0.0, top), color=line.get_color(),
-                            alpha=0.2)
-        ax.set_xlabel("iteration")
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
-    fig.suptitle(info["title"], fontsize=10)
-    footer = textwrap.fill(f"commit {info['commit']}  |  {info['command']}", width=190)
-    fig.text(0.01, 0.01, footer, fontsize=6, family="monospace")
-    # A merged table's command runs to several lines: keep them clear of the axis labels.
-    fig.tight_layout(rect=(0, min(0.3, 0.035 * (footer.count("\n") + 1) + 0.02), 1, 0.95))
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
-    common.atomic_write_bytes(path, buf.getvalue())
-
-
 def main(config: CompareConfig, env: Any = None) -> dict:
     """Validate, lock the report (a second run writing it fails in one line naming this process) and run the
     comparison (`_run`) or the merge; `env` replaces KitchenEnv(config.env) (any env of the same protocol; tests).
@@ -1162,166 +792,6 @@ def _run(config: CompareConfig, env: Any, finished: list[str], position: Positio
     log(text)
     log(f"wrote {paths['md']}, {paths['png']} and {paths['json']}")
     return {"results": results, "info": info, "paths": paths}
-
-
-def _title(done: int, todo: int, num_goals: int, num_seeds: int) -> str:
-    """A report's title; `done` of the `todo` methods have finished (a partial report says so)."""
-    def n(count: int, noun: str) -> str:
-        return f"{count} {noun}" + ("" if count == 1 else "s")
-
-    methods = n(todo, "method") if done == todo else f"{done} of {n(todo, 'method')}"
-    return f"RPL vs baselines: {methods}, {n(num_goals, 'goal')}, {n(num_seeds, 'seed')}"
-
-
-def _info(config: CompareConfig, names, version: str, num_demos: int, t_start: float, done: int,
-          earlier: dict | None = None) -> dict:
-    """The report's settings; `done` methods of config.methods have finished. `earlier`: the commits, devices and
-    seconds of the invocations a --resume continues (joined with this one's)."""
-    info = {"title": _title(done, len(config.methods), len(names), len(config.seeds)),
-            "command": common.command_line(), "commit": common.git_commit(), "seeds": list(config.seeds),
-            "batch_seeds": config.batch_seeds and len(config.seeds) > 1,
-            "num_goals": len(names), "goals": [", ".join(g) for g in names], "iterations": config.iterations,
-            "num_rollouts": config.rrf.num_rollouts, "num_steps": config.rrf.num_steps,
-            "eval_rollouts": config.eval_rollouts, "imitation_steps": config.imitation_steps,
-            "data_version": version, "num_demos": num_demos, "device": jax.devices()[0].device_kind,
-            "physics": config.physics, "seconds": time.time() - t_start}
-    if earlier:
-        for k in ("commit", "device"):
-            info[k] = _union(t for t in (earlier.get(k, ""), info[k]) if t)
-        info["seconds"] += earlier.get("seconds", 0.0)
-    return info
-
-
-def write_report(config: CompareConfig, results: dict[str, dict], info: dict,
-                 sources: list[dict] | None = None, run_config: dict | None = None) -> tuple[dict, str]:
-    """Writes <out-dir>/<stem>.md, .png and .json for the methods in `results` (called after every method, so a
-    run killed part-way keeps the methods it finished). The JSON's "config" is `run_config` if given (a merge:
-    the settings of the runs merged, not of the merging command), else `config`. Returns (paths, Markdown
-    table)."""
-    out = Path(config.out_dir)
-    stem = output_stem(config)
-    paths = {"md": out / f"{stem}.md", "png": out / f"{stem}.png", "json": out / f"{stem}.json"}
-    text = format_table(results, info)
-    if sources:
-        text += "".join(f"- merged from `{s['file']}`: commit {s['commit']}, device {s['device']}, "
-                        f"command `{s['command']}`\n" for s in sources)
-    common.atomic_write_text(paths["md"], text)
-    plot(results, info, paths["png"])
-    body = {"info": info, "config": run_config if run_config is not None else common.to_jsonable(config),
-            "methods": {k: {"label": METHODS[k].label, **v} for k, v in results.items()}}
-    if sources:
-        body["sources"] = sources
-    common.write_json(paths["json"], body)
-    return {k: str(v) for k, v in paths.items()}, text
-
-
-def _flat_fields(fields: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in fields.items():
-        if isinstance(v, dict):
-            out.update(_flat_fields(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def _as_named_methods(saved: dict) -> tuple[dict, dict]:
-    """(methods, config) of a saved run with `--high-rollout mean` given to every method written as the methods
-    that name it (rpl_iril -> rpl_iril_high_mean, the config's high_rollout back to "sample"), so such a run merges
-    beside the paper's RPL. Left as saved where a method it changed has no such name (e.g. the oracle)."""
-    methods, config = saved["methods"], saved["config"]
-    if config.get("rrf", {}).get("high_rollout", "sample") != "mean":
-        return methods, config
-    renamed = {}
-    for name, r in methods.items():
-        m = METHODS.get(name)
-        if m is not None and m.kind in ("rpl", "oracle") and m.high_rollout is None:
-            if f"{name}_high_mean" not in METHODS:
-                return methods, config
-            name = f"{name}_high_mean"
-        renamed[name] = r
-    return renamed, {**config, "rrf": {**config["rrf"], "high_rollout": "sample"}}
-
-
-def _reads(kind: str, field: str) -> bool:
-    """Whether a method of `kind` depends on the config field (dotted): a run of nearest neighbour merges beside
-    RPL runs of any fine-tuning flags, as it fine-tunes nothing."""
-    top = field.split(".")[0]
-    if top in _MERGE_FREE or field in _MERGE_FREE:
-        return False
-    if top in ("ril", "policy", "imitation_steps", "imitation_chunk_steps"):
-        return kind != "nearest"
-    if top == "rrf":
-        return kind in ("rpl", "oracle") or any(field.startswith(p) for p in _RRF_READ.get(kind, ()))
-    only = {"hiro_period": "hrl", "hiro_low_reward": "hrl", "flat_reward": "flat", "flat_log_std": "flat",
-            "oracle_threshold": "oracle"}
-    return only.get(field, kind) == kind
-
-
-def _results_of(saved: dict) -> dict:
-    """One method's results as `aggregate` returns them, from a report's JSON (its curves as float64 arrays)."""
-    return {k: (v if k in ("points", "info", "seconds") else np.asarray(v, np.float64))
-            for k, v in saved.items() if k != "label"}
-
-
-def read_merge(paths: tuple[str, ...]) -> tuple[dict, list[dict], dict, dict]:
-    """The compare_*.json files of one comparison: (results by method, sources, the first run's info, the runs'
-    config with every method). ValueError (one line) where they are not runs of the same comparison: the same
-    goals, seeds, budget and evaluation (`_MERGE_KEYS` of their info), and the same value of every setting that
-    methods of two files both depend on (`_reads`; not where they ran or which methods: `_MERGE_FREE`)."""
-    results, sources, ref, run_config = {}, [], None, None
-    seen: dict[str, tuple] = {}  # setting -> (value, file) of the first file whose methods depend on it
-    for path in paths:
-        saved = json.loads(Path(path).read_text())
-        info = saved["info"]
-        methods, config = _as_named_methods(saved)
-        if ref is None:
-            ref, run_config = info, {**config, "methods": []}
-        for k in _MERGE_KEYS:
-            # Runs written before a key existed held its first value (every run before --physics was MJX).
-            mine, theirs = info.get(k, _MERGE_DEFAULTS.get(k)), ref.get(k, _MERGE_DEFAULTS.get(k))
-            if mine != theirs:
-                raise ValueError(f"--merge: {path} differs from {paths[0]} in {k} "
-                                 f"({mine!r} vs {theirs!r}); only runs of the same comparison merge")
-        # A run written before a setting existed ran with its old-behaviour value.
-        fields = {**common.ADDED_FIELDS, **_flat_fields(config)}
-        kinds = {METHODS[n].kind for n in methods if n in METHODS}
-        for k, v in sorted(fields.items()):
-            if not any(_reads(kind, k) for kind in kinds):
-                continue
-            first, where = seen.setdefault(k, (v, path))
-            if v != first:
-                raise ValueError(f"--merge: {path} differs from {where} in setting {k} ({v!r} vs {first!r}); "
-                                 "only runs of the same settings merge")
-        for name, r in methods.items():
-            if name in results:
-                raise ValueError(f"--merge: method {name} is in more than one file ({path})")
-            if name not in METHODS:
-                raise ValueError(f"--merge: {path} has unknown method {name!r}; valid methods: {', '.join(METHODS)}")
-            results[name] = _results_of(r)
-        sources.append({"file": str(path), "commit": info["commit"], "device": info["device"],
-                        "command": info["command"]})
-    # The registry's order, not the files': a table merged from runs of W_l = 30 and of 15 / 60 / 120 reads 15 ... 120.
-    results = {name: results[name] for name in METHODS if name in results}
-    run_config["methods"] = list(results)
-    return results, sources, ref, run_config
-
-
-def _union(joined) -> str:
-    """", "-joined lists (a merged file's commits or devices) as one list, each item once, in first-seen order."""
-    return ", ".join(dict.fromkeys(item for text in joined for item in text.split(", ")))
-
-
-def merge(config: CompareConfig, log=print) -> dict:
-    """Combines the methods of several compare_*.json files of the same comparison into one report."""
-    results, sources, ref, run_config = read_merge(config.merge)
-    merged = {**ref, "title": _title(len(results), len(results), ref["num_goals"], len(ref["seeds"])),
-              "command": common.command_line(), "commit": _union(s["commit"] for s in sources),
-              "device": _union(s["device"] for s in sources)}
-    paths, text = write_report(config, results, merged, sources=sources, run_config=run_config)
-    log(text)
-    log(f"wrote {paths['md']}, {paths['png']} and {paths['json']}")
-    return {"results": results, "info": merged, "paths": paths}
 
 
 def cli(args: list[str] | None = None):

@@ -15,7 +15,7 @@ import pytest
 from synthetic import write_random_walk_play
 from test_rollout import ToyKitchen
 
-from experiments import compare
+from experiments import compare, compare_methods, compare_report
 from rpl_jax import baselines as BL
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
@@ -50,8 +50,9 @@ def smoke(tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setattr(compare.common, "git_commit", lambda: "abc1234")  # no git in tests
     calls = []
-    train = compare.train_imitation
-    mp.setattr(compare, "train_imitation", lambda cfg, *a, **k: calls.append(cfg.method) or train(cfg, *a, **k))
+    train = compare_methods.train_imitation  # what Context.imitation calls
+    mp.setattr(compare_methods, "train_imitation",
+               lambda cfg, *a, **k: calls.append(cfg.method) or train(cfg, *a, **k))
     try:
         report = compare.main(_config(tmp), env=ToyKitchen())
     finally:
@@ -348,7 +349,7 @@ def test_table_reports_each_members_change_from_its_own_iteration_0():
     info = {"title": "t", "seeds": [0], "num_goals": 2, "eval_rollouts": 4, "iterations": 2, "num_rollouts": 2,
             "num_steps": 12, "imitation_steps": 20, "goals": ["a", "b"], "data_version": "v", "num_demos": 8,
             "device": "cpu", "commit": "abc1234", "command": "c"}
-    text = compare.format_table({"rpl_npg": r}, info)
+    text = compare_report.format_table({"rpl_npg": r}, info)
     header, _, row = text.splitlines()[2:5]
     cells = dict(zip([c.strip() for c in header.split("|")[1:-1]], [c.strip() for c in row.split("|")[1:-1]]))
     assert cells["success at iteration 0"] == "10.0 +- 10.0 %" and cells["final success"] == "20.0 +- 10.0 %"
@@ -356,7 +357,7 @@ def test_table_reports_each_members_change_from_its_own_iteration_0():
     assert cells["change in step completion"] == "+0.20 +- 0.30"  # +0.5 and -0.1
     assert cells["best success"] == "20.0 % (it. 2)" and cells["seconds"] == "3"
     flat = dict(r, success=np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2 - 1e-9]]))
-    assert "| +0.0 +- 0.0 pts |" in compare.format_table({"rpl_npg": flat}, info)  # not "-0.0"
+    assert "| +0.0 +- 0.0 pts |" in compare_report.format_table({"rpl_npg": flat}, info)  # not "-0.0"
 
 
 def test_curve_colours_stay_distinct_past_ten_methods():
@@ -364,13 +365,13 @@ def test_curve_colours_stay_distinct_past_ten_methods():
     from matplotlib import colormaps
 
     for n in (3, 10, 11, 12, 20):
-        colours = compare.curve_colours(n)
+        colours = compare_report.curve_colours(n)
         assert len(colours) == n and len(set(colours)) == n
     tab20 = colormaps["tab20"].colors
     pairs = {frozenset((tab20[i], tab20[i + 1])) for i in range(0, 20, 2)}
-    twelve = compare.curve_colours(12)
+    twelve = compare_report.curve_colours(12)
     assert not any(frozenset(ab) in pairs for ab in zip(twelve, twelve[1:]))
-    assert len(compare.curve_colours(25)) == 25  # every method of METHODS at once still plots
+    assert len(compare_report.curve_colours(25)) == 25  # every method of METHODS at once still plots
 
 
 

@@ -14,7 +14,7 @@ from test_compare import _config
 from test_rollout import ToyKitchen
 
 from benchmarks import repeatability as R
-from experiments import compare
+from experiments import compare, compare_methods
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,7 +67,7 @@ def test_digest_is_of_compares_own_imitation(run, monkeypatch):
 def test_a_perturbed_repeat_is_caught(tmp_path, monkeypatch):
     # Stand-in for a nondeterministic op: the second training of each imitation moves one weight by 1e-6.
     monkeypatch.setattr(compare.common, "git_commit", lambda: "abc1234")
-    train, seen = compare.train_imitation, set()
+    train, seen = compare_methods.train_imitation, set()  # what Context.imitation calls
 
     def perturbed(cfg, policy, relay, key, *a, **k):
         params, metrics = train(cfg, policy, relay, key, *a, **k)
@@ -79,7 +79,7 @@ def test_a_perturbed_repeat_is_caught(tmp_path, monkeypatch):
         seen.add(tag)
         return params, metrics
 
-    monkeypatch.setattr(compare, "train_imitation", perturbed)
+    monkeypatch.setattr(compare_methods, "train_imitation", perturbed)
     config = _config(tmp_path, methods=("rpl_npg",), goals=("microwave,kettle",), seeds=(0,), iterations=1, tag="p")
     result = R.main(config, env=ToyKitchen())
     assert not result["repeats_identical"]
