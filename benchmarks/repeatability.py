@@ -7,7 +7,7 @@
     python -m benchmarks.repeatability --merge repeat_a.json repeat_det.json   # where two processes differ
 
 Why: on the GPU two `experiments.compare` runs that share one imitation and the evaluation keys differed at
-iteration 0 by 0.8 and 2.5 points of success (BENCHMARKS, twentieth and twenty-first sessions), while on the CPU
+iteration 0 by 0.8 and 2.5 points of success (BENCHMARKS, "GPU runs with XLA's defaults"), while on the CPU
 they agree to the digit. This runs `experiments.compare`'s own code (its `Context` and `run_method`, the same
 keys) twice in one process for each of `--methods`, with `--iterations` fine-tuning iterations (1 is enough; the
 evaluation comes after each of them), each pass training the imitation afresh and reusing the first pass's
