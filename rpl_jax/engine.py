@@ -29,6 +29,7 @@ import sys
 
 ENGINES = ("auto", "jax", "warp")
 WARP_ON_CPU_ENV_VAR = "RPL_WARP_ON_CPU"
+WARP_VERBOSE_ENV_VAR = "RPL_WARP_VERBOSE"  # keep warp-lang's console output (`quiet_warp`)
 
 # MuJoCo Warp's OverflowType bits (mujoco_warp/_src/types.py), restated so that decoding needs no warp import.
 NEFC, NJMAX_NNZ, BROADPHASE, NARROWPHASE, CCD, HFIELD, CONTACT_MATCH, NVMAX, EPA_HORIZON = (1 << k for k in range(9))
@@ -67,10 +68,22 @@ def import_mjx():
     return mjx
 
 
+def quiet_warp() -> None:
+    """Turn off warp-lang's informational console output (its start-up banner and a "Module ... load on device"
+    line per kernel module it builds or loads: ~40 lines on a run's first Warp call) by raising
+    `warp.config.log_level` to warnings, before warp initialises. Errors and warnings still print;
+    `RPL_WARP_VERBOSE=1` keeps everything."""
+    import warp
+
+    if not os.environ.get(WARP_VERBOSE_ENV_VAR):
+        warp.config.log_level = warp.LOG_WARNING
+
+
 def warp_installed() -> bool:
     """True if MJX's Warp engine can be used here (warp-lang imports and the bundled mujoco_warp with it)."""
     if importlib.util.find_spec("warp") is None:
         return False
+    quiet_warp()
     import_mjx()
     from mujoco.mjx import warp as mjxw
 

@@ -197,3 +197,19 @@ def test_warp_engine_on_cpu(monkeypatch):
     qpos, invalid, overflow, _ = _batched_rollout(small, actions, batch)
     assert float(overflow[-1].min()) == 1.0 and float(invalid[-1].min()) == 1.0
     assert np.isfinite(np.asarray(qpos)).all()
+
+
+@pytest.mark.skipif(not HAS_WARP, reason="warp-lang not installed (pip install -e '.[test,warp]')")
+def test_warp_console_output_is_off_unless_asked(monkeypatch):
+    """warp-lang's banner and per-module load lines (~40 on a first call) are info-level: quiet_warp raises the
+    threshold to warnings, RPL_WARP_VERBOSE=1 keeps them."""
+    import warp
+
+    monkeypatch.setattr(warp.config, "log_level", warp.LOG_INFO)
+    monkeypatch.delenv(E.WARP_VERBOSE_ENV_VAR, raising=False)
+    E.quiet_warp()
+    assert warp.config.log_level == warp.LOG_WARNING
+    warp.config.log_level = warp.LOG_INFO
+    monkeypatch.setenv(E.WARP_VERBOSE_ENV_VAR, "1")
+    E.quiet_warp()
+    assert warp.config.log_level == warp.LOG_INFO
