@@ -1,13 +1,14 @@
 """Pin OpenBLAS's kernels so scripted play data are the same on every x86-64 processor.
 
-The scripted controller's damped least-squares IK (`scripted._Arm`) runs through numpy's bundled OpenBLAS, which
-is built with DYNAMIC_ARCH and picks its kernels for the processor it loads on: AVX-512 (SkylakeX) kernels on one
+The scripted controller's damped least-squares IK (`scripted._Arm`) runs through numpy's bundled OpenBLAS, which is
+built with DYNAMIC_ARCH and picks its kernels for the processor it loads on: AVX-512 (SkylakeX) kernels on one
 machine and AVX2 ones on another sum in different orders, the contact-rich demos amplify the last-bit differences,
-and the same seed gave two datasets (digests 5fdbae67d4 on an AVX-512 Xeon, d8f1ae0596 on an AMD EPYC; forcing the
-Haswell or Zen kernels on the Xeon gives d8f1ae0596). OpenBLAS reads OPENBLAS_CORETYPE once, when it is loaded
-with numpy, so this must run before numpy is first imported: `rpl_jax/__init__` calls it first thing (and loads
-nothing else until a public name is used), `experiments/__init__` imports and calls it, and `benchmarks` imports
-`experiments`. A value already in the environment is kept.
+and the same seed gave two datasets on an AVX-512 Intel Xeon and an AMD EPYC, while forcing the Haswell or Zen
+kernels on the Xeon reproduced the EPYC's (measured: BENCHMARKS.md, "Play data", "The scripted generator in C
+MuJoCo"). OpenBLAS reads OPENBLAS_CORETYPE once, when it is loaded with numpy, so this must run before numpy is first
+imported: `rpl_jax/__init__` calls it first thing (and loads nothing else until a public name is used),
+`experiments/__init__` imports and calls it, and `benchmarks` imports `experiments`. A value already in the
+environment is kept.
 """
 
 import os

@@ -31,8 +31,9 @@ replays the first reset, as for all Brax envs; `reset_noise` therefore varies th
 one world's episodes).
 
 With the fixed start (`reset_noise` 0, the JAX engine) `reset` redraws only the observation noise around one
-precomputed `KitchenEnv.reset` state (`KitchenBraxEnv._fixed_start`), so a reset compiles in seconds, not the
-minute of a CPU `mjx.forward`. `reset` and `step` called outside jit (one world, eagerly) run jitted copies.
+precomputed `KitchenEnv.reset` state (`KitchenBraxEnv._fixed_start`), so a reset compiles in seconds, not the minute
+of a CPU `mjx.forward` (BENCHMARKS.md, "Env throughput", "MJX on a CPU"). `reset` and `step` called outside jit (one
+world, eagerly) run jitted copies.
 
 Brax is an optional dependency (`pip install 'rpl_jax[brax]'`); `import rpl_jax` does not import this module.
 Tested on MJX's JAX engine (tests/test_brax.py); on the Warp engine `KitchenModelConfig.max_worlds` must cover the

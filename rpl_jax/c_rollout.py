@@ -1,13 +1,14 @@
 """The relay (or flat) policy evaluated in the kitchen stepped by C MuJoCo: Table 1's numbers on a CPU in minutes.
 
-MJX on a CPU takes ~1.5 s per batched kitchen step, so `rollout.evaluate` of 17 goals x 100 rollouts x 280 steps is
-a GPU job. Here the same protocol runs on the host: B `kitchen_c.CKitchen` worlds (the env's own MjModel, control
-law and observation noise) step under `mujoco.mj_step`, and the policy acts on all B observations at once through
-`policy_step`, which the caller jits. Success and step completion are judged by `KitchenEnv.reward_and_metrics`
-itself (true qpos, fixed element targets, eps), as in training rollouts, and the scores come from
-`rollout.score_worlds`, so both evaluations report the same keys. The physics is C MuJoCo's, not MJX's: the two engines agree to ~1e-4 over a few steps on this model
-(tests/test_env.py), but a closed-loop policy can amplify small differences, so the two evaluations of one policy
-agree statistically, not world by world.
+MJX on a CPU takes seconds per batched kitchen step (BENCHMARKS.md, "Env throughput", "MJX on a CPU"), so
+`rollout.evaluate` of 17 goals x 100 rollouts x 280 steps is a GPU job. Here the same protocol runs on the host: B
+`kitchen_c.CKitchen` worlds (the env's own MjModel, control law and observation noise) step under `mujoco.mj_step`,
+and the policy acts on all B observations at once through `policy_step`, which the caller jits. Success and step
+completion are judged by `KitchenEnv.reward_and_metrics` itself (true qpos, fixed element targets, eps), as in
+training rollouts, and the scores come from `rollout.score_worlds`, so both evaluations report the same keys. The
+physics is C MuJoCo's, not MJX's: the two engines agree to ~1e-4 over a few steps on this model (tests/test_env.py),
+but a closed-loop policy can amplify small differences, so the two evaluations of one policy agree statistically, not
+world by world.
 
 The same host stepping makes training rollouts: `hierarchical_rollout_c` returns the `rollout.Rollout` that
 `rollout.hierarchical_rollout` makes in MJX (sampled actions, log-probabilities, subgoals, rewards and metrics

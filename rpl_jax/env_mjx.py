@@ -58,7 +58,7 @@ class KitchenConfig:
       reset_noise: amplitude (rad) of uniform noise on the 7 arm joints' initial qpos (0, the default: the
         reference's fixed start; FrankaKitchen-v1 has no reset noise). A perturbed start tells a policy that
         closes the loop from one that replays (open-loop replay of a play demo is all but certain to succeed
-        from the fixed start: BENCHMARKS.md).
+        from the fixed start: BENCHMARKS.md, "Transfer to MJX and start noise").
     """
 
     model: kitchen_model.KitchenModelConfig = kitchen_model.KitchenModelConfig()

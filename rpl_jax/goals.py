@@ -7,13 +7,11 @@ does, on the fixed element targets `ELEMENT_GOALS` (`element_goal_distances` < 0
 - `make_goal(elements)`: the reference initial state with the goal elements' entries set to their target values
   (rather than D4RL's zeros: every non-goal entry then equals what an undisturbed scene shows).
 - `play_goal(elements, states, lengths, sequences)`: the mean final state of the play demos that did that compound
-  goal. Relay-relabelled goals are always states the play data reached, robot included, and a policy trained on
-  them follows the second far better. Measured (CPU, C MuJoCo, one RIL policy trained on 400 scripted demos, the
-  17 evaluation goals x 4 rollouts): step completion 0.87 of 4 and 1.5 % success with `make_goal`'s state,
-  2.19 and 11.8 % with `play_goal`'s, 1.35 and 7.4 % with `play_goal`'s state but the goal entries overwritten by
-  the exact targets (the demos end within 0.3 of the targets, not on them: microwave -0.85 for -0.75, hinge 1.29
-  for 1.45). The drivers use `play_goal` (`--data.goal-state play`, the default) and fall back to `make_goal`
-  for a compound goal that no demo did.
+  goal. Relay-relabelled goals are always states the play data reached, robot included, and a policy trained on them
+  follows the second far better, and better than `play_goal`'s state with the goal entries overwritten by the exact
+  targets (the demos end within 0.3 of the targets, not on them: microwave -0.85 for -0.75, hinge 1.29 for 1.45)
+  (measured: BENCHMARKS.md, "Table 1", "Why Table 1 was 0 %"). The drivers use `play_goal` (`--data.goal-state play`,
+  the default) and fall back to `make_goal` for a compound goal that no demo did.
 """
 
 from __future__ import annotations

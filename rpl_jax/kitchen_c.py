@@ -1,8 +1,9 @@
 """The same kitchen stepped by C MuJoCo (numpy), and the FrankaKitchen-v1 reference.
 
-`CKitchen` applies KitchenEnv's control law to the same `mj_model` with `mujoco.mj_step`: on this CPU MJX takes tens
-of ms per step, so long checks (parity over hundreds of steps, scripted-play development, the CPU reference of the
-benchmark) run here, and the MJX env is checked against it over a few steps.
+`CKitchen` applies KitchenEnv's control law to the same `mj_model` with `mujoco.mj_step`: on a CPU MJX takes tens of
+ms per step (BENCHMARKS.md, "Env throughput", "MJX on a CPU"), so long checks (parity over hundreds of steps,
+scripted-play development, the CPU reference of the benchmark) run here, and the MJX env is checked against it over a
+few steps.
 
 `make_reference_env()` builds gymnasium-robotics' FrankaKitchen-v1 with the shim it needs under mujoco 3.17:
 gymnasium-robotics 1.4.2 tests `model.jnt_type[j] in (mjtJoint.mjJNT_HINGE, ...)`, which is False for numpy

@@ -37,13 +37,14 @@ Edits of the "edited" scene, and why (BENCHMARKS.md, "Parity", has the measureme
    to 3 it carries 1,594, with the same parity against FrankaKitchen-v1 and the scripted primitives (knob twists
    included) as reliable or more (BENCHMARKS.md, "Parity").
 6. Solver options (timestep, iterations, line-search iterations, cone) are configurable; the defaults are chosen by
-   the parity test against FrankaKitchen-v1 and by the GPU benchmark (BENCHMARKS.md).
+   the parity test against FrankaKitchen-v1 and by the GPU benchmark (BENCHMARKS.md, "Parity" and "Env
+   throughput").
 7. Zero contact margins. MJX's convex colliders (every pair with a box; sphere- and capsule-box) report a contact
    only once the geoms penetrate, ignoring the margin, while C MuJoCo and MJX's analytic colliders make it active
    from dist < margin (stock: 0.001 per geom, 0.002 a pair). With the stock margins the two engines therefore saw
    different contact sets on the same model; with none they see the same. The kettle's corner spheres reach 2 mm
-   below its box, so it still rests at the stock model's height. Measured (150 zero-action steps from the reset
-   state): kettle creep in MJX 2.8 mm and a 0.17 rad yaw before edits 3 (kettle) and 7, now 0.03 mm, equal to C.
+   below its box, so it still rests at the stock model's height. With edits 3 (kettle) and 7 the resting kettle
+   holds still in MJX as in C MuJoCo (measured: BENCHMARKS.md, "Parity", "The resting kettle").
 """
 
 from __future__ import annotations
@@ -260,10 +261,11 @@ _STOCK_PAIR_MARGIN = 0.002  # 0.001 per geom in the stock scene; a pair's margin
 def _add_corner_spheres(body, stock: mujoco.MjModel, i: int) -> None:
     """Eight small spheres in the corners of box geom `i` that carry its support contacts.
 
-    MJX's box-box collider returns one contact point (repeated) for a box resting almost flat on another box, where
-    C MuJoCo returns the four corners: the resting kettle then balances on one corner and creeps (2.8 mm and a 0.17
-    rad yaw in 150 steps, against < 0.01 mm in C; BENCHMARKS.md). Sphere-box and sphere-plane contacts are exact in
-    both engines, so the kettle rests on four points in either, and the top corners hold it if it tips over.
+    MJX's box-box collider returns one contact point (repeated) for a box resting almost flat on another box, where C
+    MuJoCo returns the four corners: the resting kettle then balances on one corner and creeps (2.8 mm and a 0.17 rad
+    yaw in 150 steps, against < 0.01 mm in C; BENCHMARKS.md, "The resting kettle"). Sphere-box and sphere-plane
+    contacts are exact in both engines, so the kettle rests on four points in either, and the top corners hold it if
+    it tips over.
     """
     size, rot = stock.geom_size[i], _rotmat(stock.geom_quat[i])
     # The spheres reach the box's faces, and beyond its bottom by the stock pair margin: with zero margins (edit 7)

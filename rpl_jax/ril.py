@@ -62,10 +62,8 @@ class RILConfig:
       min_scale: floor on normaliser scales (see `fit_normalizer`).
       lr_schedule: "cosine" decays the step size from learning_rate to lr_final x learning_rate over
         decay_steps Adam steps (then holds it); "constant" keeps learning_rate (the paper states only 0.005).
-        Measured (CPU, 400 scripted demos, low level on its demos' own subgoals from on-distribution starts):
-        60k constant steps complete the second to fourth elements in 0-55 % of trials (burners 31-36 %, slide
-        cabinet 24 %), 26k further steps decayed to 2e-4 in 40-89 % (75-77 %, 67 %); low-level action MSE
-        0.027 -> 0.017.
+        Decayed, the low level completes the later elements of a sequence from the demos' own subgoals far more
+        often than at the constant step size (measured: BENCHMARKS.md, "Table 1", "Why Table 1 was 0 %").
       lr_final: final fraction of the cosine schedule.
       decay_steps: length of the cosine decay; drivers set it to the run's step count (`decaying_over`).
     """

@@ -17,44 +17,38 @@ sweep into a bar sideways. Element angles are driven closed loop on the element'
 twist), with the command running a lead past the measured angle (clipped at the end angle, friction loss stalls the
 element just short of it).
 
-Primitives (C MuJoCo, env physics 0.008 x 10, observation noise on; measured over 10 seeds each: from the initial
-state, closed loop and in open-loop replay with fresh noise, and after each element that precedes it in some
-sequence, 20 transitions; steps include the approach from the initial state):
+Primitives (each function's docstring says more; their measured success: BENCHMARKS.md, "Play data", "The
+scripted primitives"):
   kettle         open fingers, hand pitched 0.8 rad down and yawed -0.15 rad, push the body from behind onto the
                  top-left burner; the two pads 11 cm apart hold its yaw (closed fingers, one contact point, let it
-                 yaw +-0.4 rad), the pitch keeps the arm out of joint 7's limit. 10/10 and 10/10 replayed, 45 steps,
-                 distance 0.06-0.09; after the microwave 19/20 (one push lets the kettle turn 0.7 rad).
+                 yaw +-0.4 rad), the pitch keeps the arm out of joint 7's limit.
   microwave      grasp the handle (hand pitched down 0.3 rad) and pull the door along its arc to -0.85 rad while the
-                 hand counter-turns 0.8x the door angle (pads across the pull, not along it): 10/10, 10/10 replayed,
-                 63-65 steps, distance 0.07-0.16. Only ever first in a sequence.
+                 hand counter-turns 0.8x the door angle (pads across the pull, not along it). Only ever first in a
+                 sequence.
   bottom / top burner  grasp-twist on the knob's axis: open fingers over the bar (2.8 x 9.6 x 3.6 cm), close, turn
                  the hand about the knob axis 0.3-0.6 rad ahead of the knob angle (closed loop), release at -0.9 /
-                 -0.95. 10/10 each, replayed 10/10, 63-64 steps, after every predecessor 50/50. Off-axis grasps and
-                 lever pushes slipped or forced a finger open (the finger servos squeeze with ~7 N); a hand pitched
-                 for the lower knob met joint limits. The site stops 0.60 / 0.605 in y so the hand's collision box
-                 stays in front of the light-switch lever's tip and the fingertips below the hinge door's edge: the box
-                 brushing the lever at the bottom knob was the largest single cause of replay failures (top-then-
-                 bottom chains kept 59 % before, 95 % after).
+                 -0.95. Off-axis grasps and lever pushes slipped or forced a finger open (the finger servos squeeze
+                 with ~7 N); a hand pitched for the lower knob met joint limits. The site stops 0.60 / 0.605 in y so
+                 the hand's collision box stays in front of the light-switch lever's tip and the fingertips below the
+                 hinge door's edge: the box brushing the lever at the bottom knob was the largest single cause of
+                 replay failures.
   light switch   fingers turned vertical (7 cm tall pads) sweep the lever's tip towards -x at the lever's axis
                  height (off it, the contact normal tilts and the pads slip under or over the lever); fingertips stay
-                 short of the knob bars. 10/10, 10/10 replayed, 45 steps, after every predecessor 40/40.
+                 short of the knob bars.
   slide cabinet  fingers turned vertical (the hand 6 cm wide) push the handle's left side towards +x. With the hinge
                  door open there is no room in front of the handle (the hinge handle stands 20 cm before it, the
                  hand is 21 cm long): the hand is yawed 0.4 rad and comes in from the front right along its axis,
                  swinging the wrist clear of the hinge handle (dragging the door by pad friction moved it 2-3 cm).
-                 10/10, 10/10 replayed, 67-70 steps, after every predecessor 30/30.
   hinge cabinet  grasp the handle bar, pull along the door's arc (closed loop) to 1.29 rad (goal 1.45, done above
                  1.15: wider leaves the slide handle no room), release, back off along -y (backing off sideways
-                 dragged the door from 1.45 back to 1.19). 10/10, 10/10 replayed, 86-89 steps, distance 0.09-0.17,
-                 after every predecessor 40/40.
+                 dragged the door shut again).
 Open-loop replay: the servo target is rebuilt from the observed qpos every step, so the arm integrates every
-disturbance and nothing pulls a replay back onto the recorded path. In free space two noisy replays drift apart by
-only ~0.01 rad in 170 steps; contacts are what amplify it (a slipping grasp or a stray touch leaves 0.05-0.3 rad),
-and the late elements of a chain then miss. So every primitive avoids touching anything but its element (checked
-with a contact audit over generated demos) and takes its element with centimetres of margin. End to end
-(`generate_play_data`): one attempt per slot over 230 slots kept 97 %; `make_play_data --num 400 --seed 0` kept
-400 of 417 generated (95.9 %, 17-18 per sequence) in 145 s on a 2-core CPU. What is left is mostly a hinge grasp
-missed late in a chain after two knob twists, and a kettle push that lets the kettle turn.
+disturbance and nothing pulls a replay back onto the recorded path. In free space two noisy replays stay close;
+contacts are what amplify their difference (a slipping grasp or a stray touch), and the late elements of a chain
+then miss. So every primitive avoids touching anything but its element (checked with a contact audit over
+generated demos) and takes its element with centimetres of margin. `generate_play_data` retries a slot whose demo
+fails, and keeps only demos that pass the replay gate (kept fractions, and what still fails: BENCHMARKS.md, "Play
+data").
 
 Unstructured: each demo draws a `_Style` from its own seed (speed, approach offsets, pauses, a detour waypoint
 between elements, push depths and action noise), so demos of the same sequence differ.
@@ -62,8 +56,9 @@ between elements, push depths and action noise), so demos of the same sequence d
 Stock scene (`generate_play_data(scene="stock")`, `make_play_data --scene stock`): the same controller on
 FrankaKitchen-v1's unedited model and physics (`kitchen_model.load_stock_model()`: 0.002 s x 40, NEWTON 100/50,
 every collision, capsule-stack fingers), with the primitive settings of `SCENE_TUNINGS["stock"]` (`SceneTuning`
-says what differs and why), gated by `replay_c` on the stock model. Demos made on the edited model complete only
-~40 % of their elements replayed in FrankaKitchen-v1; stock-made demos all of them (results/play_stock/README.md).
+says what differs and why), gated by `replay_c` on the stock model. Demos made on the edited model complete fewer
+than half of their elements replayed in FrankaKitchen-v1, stock-made demos nearly all of them (measured:
+BENCHMARKS.md, "Play data made on the stock scene"; results/play_stock/README.md).
 
 The quality gates: `replay_c` replays recorded actions open-loop in C MuJoCo (fresh observation noise) and
 `verify_in_mjx` replays them in `KitchenEnv` (MJX), vmapped over demos in one jitted `lax.scan`; a demo is kept
@@ -184,7 +179,8 @@ class SceneTuning:
     The defaults are the edited model's (`kitchen_model.build_model()`: pad-box fingers that touch only the
     elements, no gripper-furniture contacts), with which every primitive behaves exactly as before this class
     existed. The stock scene (`kitchen_model.load_stock_model()`, FrankaKitchen-v1 unedited) differs where it
-    matters to the primitives (measured in C MuJoCo, results/play_stock/README.md):
+    matters to the primitives (measured in C MuJoCo: BENCHMARKS.md, "Play data made on the stock scene";
+    results/play_stock/README.md):
       - the fingertips of the kettle push drag on the stove top (the edited gripper ignores furniture), so the
         push runs `kettle_dz` higher; the kettle's spout, colliding there with the microwave's front, and a single
         pad touching the kettle's back let it yaw by 0.5-0.9 rad, so the push steers on the kettle's measured yaw
@@ -786,9 +782,10 @@ def generate_play_data(num: int, seed: int, model: mujoco.MjModel | None = None,
     attempts per slot; a slot without a passing attempt is dropped.
 
     scene: "edited" (the default: the package's edited physics, `kitchen_model.build_model()`) or "stock"
-    (FrankaKitchen-v1's unedited model and physics, `kitchen_model.load_stock_model()`, ~10x slower to step):
-    picks the model where `model` is None, and the primitives' `SCENE_TUNINGS`. Demos made on the stock scene
-    replay open loop in FrankaKitchen-v1 itself; the edited scene's complete about half their elements there.
+    (FrankaKitchen-v1's unedited model and physics, `kitchen_model.load_stock_model()`, several times slower per
+    demo): picks the model where `model` is None, and the primitives' `SCENE_TUNINGS`. Demos made on the stock scene
+    replay open loop in FrankaKitchen-v1 itself; the edited scene's complete fewer than half of their elements there
+    (BENCHMARKS.md, "Play data made on the stock scene").
 
     workers: processes making the slots (each slot's attempts are seeded by (seed, slot, attempt), so the data do
     not depend on it); > 1 needs `model` None (each worker builds the scene's model).

@@ -2,9 +2,10 @@
 
 The controller (`scripted.run_sequence`) is host code written against C MuJoCo: it reads site poses, Jacobians and
 bias forces from an MjData and hands one 9-D action per control step to `sim.step`. Open-loop replays of C-MuJoCo
-demos complete in MJX for only about half of the chains (BENCHMARKS.md), because MJX's contacts differ from C
-MuJoCo's on the grasps. Here every demo's controller runs in its own host thread against an `MJXWorld`, which
-looks like a `CKitchen` to the controller but whose physics is one world of a vmapped KitchenEnv:
+demos fail in MJX for many of the chains, the knob twists most (BENCHMARKS.md, "Play data", "The KitchenEnv gate"),
+because MJX's contacts differ from C MuJoCo's on the grasps. Here every demo's controller runs in its own host thread
+against an `MJXWorld`, which looks like a `CKitchen` to the controller but whose physics is one world of a vmapped
+KitchenEnv:
 
 - `MJXWorld.step(action)` hands the action to the shared `LockstepBatch` and blocks;
 - once every live demo has handed one in, the batch runs one jitted `vmap(env.step)` for all worlds
@@ -15,10 +16,9 @@ looks like a `CKitchen` to the controller but whose physics is one world of a vm
 
 A demo that finishes (or runs out of steps) leaves the batch; its world then holds still on zero actions. The
 recorded states are the observations KitchenEnv produced, and the recorded actions are what it received, so the
-demos are KitchenEnv trajectories, closed loop in the training physics. The GIL serialises the controllers: on
-this repo's CPU they took ~0.6 ms per world per step (mj_forward and IK included; 0.27 s of a 443 s run of 2 worlds
-x 227 steps), so 400 worlds spend ~0.25 s per step on the host, ~70 s for a 280-step wave, beside the batched MJX
-steps.
+demos are KitchenEnv trajectories, closed loop in the training physics. The GIL serialises the controllers, so
+their host time (mj_forward and IK) grows with the number of worlds and adds to the batched MJX steps (measured:
+BENCHMARKS.md, "Play data", "Play generated closed loop in KitchenEnv").
 """
 
 from __future__ import annotations
