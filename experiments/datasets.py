@@ -54,8 +54,8 @@ class DataConfig:
       goal_state: the goal state handed to the policies for a compound goal: "play" is the mean final state of
         the play demos that did it (`goals.play_goal`; the initial-state goal for one no demo did), "init" the
         initial state with the goal's elements at their targets (`goals.make_goal`). Success is judged on the
-        element targets either way; "play" is what relabelled training goals look like (RIL's step completion
-        0.87 -> 2.19 of 4 in a CPU measurement, `goals` module docstring).
+        element targets either way; "play" is what relabelled training goals look like (measured: BENCHMARKS.md,
+        "Why Table 1 was 0 %").
       physics: where generated play is made: "mjx" runs the controller closed loop in KitchenEnv (the training
         physics; 96 % of demos pass the KitchenEnv replay gate, ~3.5 minutes for 400 on one GPU), "c" in C MuJoCo
         (minutes on a CPU, where MJX is too slow; ~70 % of those demos also complete in KitchenEnv), "auto" picks

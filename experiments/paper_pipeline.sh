@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# The paper's main pipeline in pieces of at most $BUDGET seconds, on a machine where the package is installed (a GPU:
+# MJX's Warp engine; docs/paper_at_scale.md has the costs): `experiments.rpl_all --preset paper` trains RIL on 400
+# scripted play demos, fine-tunes the 17 goals at once for $ITERATIONS iterations and distils them into one policy.
+#
+#   RUN=runs/paper_dapg BUDGET=540 bash experiments/paper_pipeline.sh     # again and again until "pipeline done"
+#
+# Each invocation makes the play data if $DATA is missing (C MuJoCo on every core), then starts the run or goes on
+# from its newest checkpoint (--resume), and is ended by SIGTERM at the budget: rpl_all then prints one line, keeps
+# its newest checkpoint (every 10 iterations) and exits 143. Copy $RUN along to go on elsewhere: keep the same
+# relative $DATA path (the run's settings name it) or the same play data (made again from its seed, the same file).
+# PRESET=tiny ITERATIONS=2 NUM_DEMOS=23 runs the same steps at the tests' size (a smoke run on a CPU, ~3 minutes).
+set -u -o pipefail
+RUN=${RUN:-runs/paper_dapg}
+DATA=${DATA:-runs/play400.npz}
+BUDGET=${BUDGET:-540}
+PRESET=${PRESET:-paper}
+VARIANT=${VARIANT:-dapg}
+ITERATIONS=${ITERATIONS:-300}
+OUT_DIR=${OUT_DIR:-$RUN/report}
+NUM_DEMOS=${NUM_DEMOS:-400}
+start=$(date +%s)
+
+if [ -f "$RUN/all_goals.json" ]; then
+  echo "pipeline done: $RUN/all_goals.md"; exit 0
+fi
+if [ ! -f "$DATA" ]; then
+  mkdir -p "$(dirname "$DATA")"
+  python -m experiments.make_play_data --num "$NUM_DEMOS" --seed 0 --workers 0 --out "$DATA" | tail -1 || exit
+fi
+resume=()
+if [ -n "$(ls -A "$RUN/checkpoints" 2>/dev/null)" ]; then resume=(--resume); fi
+left=$(( BUDGET - ($(date +%s) - start) ))
+[ "$left" -gt 30 ] || { echo "no time left in the budget after the play data; run again"; exit 124; }
+# shellcheck disable=SC2086
+timeout --signal=TERM "$left" python -m experiments.rpl_all --preset "$PRESET" --variant "$VARIANT" \
+  --iterations "$ITERATIONS" --data.dataset "$DATA" --run-dir "$RUN" --out-dir "$OUT_DIR" --no-progress \
+  ${EXTRA:-} "${resume[@]}"
+rc=$?
+if [ "$rc" -eq 0 ]; then
+  echo "pipeline done: $RUN/all_goals.md"
+elif [ "$rc" -eq 143 ] || [ "$rc" -eq 124 ]; then
+  echo "piece ended at the budget ($BUDGET s); run the same command again to go on"
+fi
+exit "$rc"
