@@ -3,7 +3,7 @@
     python -m benchmarks.parity [--demos 16]
 
 Settings span model (the edited scene, the stock scene) x timestep (0.008, 0.004, 0.002) x solver iterations.
-`--demos N` also replays N scripted play demos (`scripted.generate_play_data`, made on the edited model, or with
+`--demos N` also replays N scripted play demos (`play_generation.generate_play_data`, made on the edited model, or with
 `--demo-scene stock` on the stock one) open loop under each setting and reports the fraction of their elements done
 at the end (observation noise as the env's).
 
@@ -94,9 +94,9 @@ def main():
             cells.append(f"{err[:, :9].max():.3f} / {err[:, 9:].max():.3f}")
         print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
     if args.demos > 0:
-        from rpl_jax import scripted
+        from rpl_jax import play_generation
 
-        data, _ = scripted.generate_play_data(args.demos, 0, max_tries=3, scene=args.demo_scene)
+        data, _ = play_generation.generate_play_data(args.demos, 0, max_tries=3, scene=args.demo_scene)
         cells = [f"{demo_elements(model, data):.3f}" for model in models.values()]
         print(f"| {data.num} scripted demos made on the {args.demo_scene} model: elements done, open loop | "
               + " | ".join(cells) + " |", flush=True)

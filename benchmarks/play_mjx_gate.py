@@ -7,7 +7,7 @@ The replay model is `--scene` / `--engine` / `--timestep` / `--iterations` / `--
 also replayed in C MuJoCo on that model and on FrankaKitchen-v1's stock model at its own physics (the reference),
 so one row says how many elements each physics completes from the same actions.
 
-Generates `--num` demos (spread over the 23 sequences) with `scripted.generate_play_data` (C MuJoCo gate), replays
+Generates `--num` demos (spread over the 23 sequences) with `play_generation.generate_play_data` (C MuJoCo gate), replays
 each demo's recorded actions in KitchenEnv from env.reset (vmapped over demos, one jitted lax.scan), and reports the
 fraction that still completes its four elements in order, and per element how often the element a demo manipulates
 is done at the end in MJX. On a CPU this is slow (MJX ~0.1-1 s per batched env step): keep --num small.
@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rpl_jax import goals as G
-from rpl_jax import kitchen_c, kitchen_model, scripted
+from rpl_jax import kitchen_c, kitchen_model, play_generation, scripted
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 
 
@@ -64,7 +64,7 @@ def main():
     p.add_argument("--out", default="play_mjx_gate.json")
     args = p.parse_args()
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)  # before the run, not after it
-    data, report = scripted.generate_play_data(args.num, args.seed, max_tries=3)
+    data, report = play_generation.generate_play_data(args.num, args.seed, max_tries=3)
     model_cfg = kitchen_model.KitchenModelConfig(scene=args.scene, engine=args.engine, timestep=args.timestep,
                                                  iterations=args.iterations, ls_iterations=args.ls_iterations,
                                                  max_worlds=max(data.num, 1))

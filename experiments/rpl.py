@@ -105,14 +105,14 @@ class RPLConfig(FineTuneConfig):
 PRESETS: dict[str, RPLConfig] = {
     "tiny": RPLConfig(),
     # The CLI's default (`CLI_PRESET`, the README's main job): a setting measured to learn on a 2-core CPU in under
-    # 10 minutes, play generation and RIL included (results/cpu_main_job). Against the paper: 200 demos (400), RIL
-    # 16,000 steps, 48 rollouts per iteration (100), 10 iterations, NPG step 0.1 and DAPG weight 0.01 (0.05, 1e-4),
+    # 10 minutes, play generation and RIL included (results/cpu_main_job). Against the paper: 400 demos and RIL
+    # 20,000 steps as the paper, 48 rollouts per iteration (100), 20 iterations, NPG step 0.1 and DAPG weight 0.01 (0.05, 1e-4),
     # and three departures measured at the paper's size or at 3 goals x 2 seeds (results/README.md): the low level's
     # subgoal reward paid at segment ends, its log-std starting at mjrl's floor (-3), and the high level proposing
     # its mean subgoal in the training rollouts.
     "cpu": RPLConfig(
-        iterations=10, iters_per_chunk=5, checkpoint_every=5, eval_every=5, eval_rollouts=30,
-        ril_steps=16_000, ril_chunk_steps=1_000, data=DataConfig(num_demos=200), env=KitchenConfig(),
+        iterations=20, iters_per_chunk=5, checkpoint_every=5, eval_every=5, eval_rollouts=30,
+        ril_steps=20_000, ril_chunk_steps=1_000, data=DataConfig(num_demos=400), env=KitchenConfig(),
         rrf=RRFConfig(variant="dapg", num_rollouts=48, low_reward_timing="segment_end", finetune_log_std=-3.0,
                       high_rollout="mean", npg=NPGConfig(delta=0.1, dapg_lambda0=0.01))),
     # The paper's Appendix A settings (100 rollouts of 280 steps per iteration, H = 30, gamma 0.995,
@@ -128,10 +128,10 @@ CLI_PRESET = "cpu"  # `python -m experiments.rpl` without --preset; RPLConfig() 
 EXPECTED = {
     "tiny": "a smoke test of the pipeline (23 demos, 2 rollouts x 60 steps): 0 % success is expected; the CLI's "
             "default (--preset cpu) is the smallest size that learns",
-    "cpu": "on this goal seed 0 (the default) went RIL 7 % -> 10 % (iteration 5) -> 70 % (10) in 6.9 min on 2 CPU "
-           "cores; seeds 1-3 (--seed) RIL 10 / 43 / 13 % -> 0 / 67 / 0 %: a seed whose RIL rarely completes the goal "
-           "in its sampled rollouts stays there (at the paper's size too), and the policy means' success swings by "
-           "tens of points between checkpoints",
+    "cpu": "on this goal seed 0 (the default) went RIL 27 % -> 67 % (iteration 5) -> 80 % (20) on a 2-core AMD "
+           "EPYC; seed 1 (--seed 1) went RIL 17 % -> 0 %: a seed whose fine-tuning loses the imitation's success "
+           "does not win it back at this size, the policy means' success swings by tens of points between "
+           "checkpoints, and another processor gives other numbers (results/cpu_main_job)",
     "paper": "on a GPU DAPG-RPL reached 42 % at iteration 10 (MJX, the paper's per-step subgoal reward); with "
              "--low-reward-timing segment_end --finetune-log-std -3 DAPG-RPL 86 % at 40 and IRIL-RPL 92 % from "
              "150 on (C MuJoCo; results/README.md)",

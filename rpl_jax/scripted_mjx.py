@@ -174,7 +174,7 @@ def generate_play_data_mjx(env, fns: BatchFns, num: int, seed: int, max_tries: i
 
     Each wave runs every open slot as one batch; a slot whose demo fails (elements not completed in order within
     max_steps, in MJX) is retried in the next wave with the next seed, up to max_tries waves. Seeds follow
-    `scripted.generate_play_data`'s, so slot i attempt k draws the same style in both generators.
+    `play_generation.generate_play_data`'s, so slot i attempt k draws the same style in both generators.
 
     Returns:
       (PlayData of the successful demos, with KitchenEnv's observations as states; report dict: generated,

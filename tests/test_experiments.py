@@ -487,7 +487,7 @@ def test_render_child_imports_no_jax():
 
 
 def test_play_data_cache_generates_once(tmp_path, monkeypatch):
-    from rpl_jax import scripted
+    from rpl_jax import play_generation
 
     calls = []
     src = synthetic_play_data(tmp_path / "src.npz", num=2, horizon=20)
@@ -496,7 +496,7 @@ def test_play_data_cache_generates_once(tmp_path, monkeypatch):
         calls.append((num, seed))
         return play_data.load_play_data(src), {"kept": 2, "generated": 3}
 
-    monkeypatch.setattr(scripted, "generate_play_data", fake_generate)
+    monkeypatch.setattr(play_generation, "generate_play_data", fake_generate)
     logs = []
     a, path_a = datasets.load_or_generate_play_data(None, 2, 7, tmp_path / "cache", log=logs.append)
     b, path_b = datasets.load_or_generate_play_data(None, 2, 7, tmp_path / "cache", log=logs.append)
@@ -833,7 +833,7 @@ def test_play_physics_choice_and_mjx_route(tmp_path, monkeypatch):
     """`--data.physics`: bad names fail in one line naming the choices; "auto" is C MuJoCo on a CPU; "mjx" makes
     play closed loop in KitchenEnv and then gates it by replay, cached apart from the C-made play."""
     from experiments.datasets import DataConfig
-    from rpl_jax import scripted, scripted_mjx
+    from rpl_jax import play_generation, scripted_mjx
 
     with pytest.raises(ValueError, match=r"--data.physics must be one of \['auto', 'c', 'mjx'\]"):
         DataConfig(physics="gpu")
@@ -853,7 +853,7 @@ def test_play_physics_choice_and_mjx_route(tmp_path, monkeypatch):
                                   generator=data.generator, seed=data.seed), kept
 
     monkeypatch.setattr(scripted_mjx, "generate_play_data_mjx", fake_mjx)
-    monkeypatch.setattr(scripted, "mjx_gated", fake_gate)
+    monkeypatch.setattr(play_generation, "mjx_gated", fake_gate)
     # No model build needed here: the env only has to be something the drivers can wrap (vmap, jit) lazily.
     monkeypatch.setattr("rpl_jax.env_mjx.KitchenEnv",
                         lambda *a, **k: SimpleNamespace(reset=lambda key: key, step=lambda s, a: s))
@@ -935,9 +935,7 @@ def test_stock_scene_play_is_made_in_c_on_the_stock_model(tmp_path, monkeypatch)
 
     def fake_generate(num, seed, physics, verify_mjx=False, log=None, scene="edited"):
         calls.append((physics, verify_mjx, scene))
-        from rpl_jax import scripted
-
-        return scripted.generate_play_data(1, seed, max_tries=1)[0], {"kept": 1, "generated": 1}
+        return generation.generate_play_data(1, seed, max_tries=1)[0], {"kept": 1, "generated": 1}
 
     monkeypatch.setattr(generation, "generate", fake_generate)
     _, path = datasets.load_or_generate_play_data(None, 1, 0, tmp_path, log=lambda *_: None, physics="mjx",

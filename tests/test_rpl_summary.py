@@ -39,11 +39,12 @@ def rows(*evals: tuple[int, float, float]) -> list[dict]:
 
 
 def test_summary_lines_per_preset():
-    cpu = rpl.summary_lines(rpl.PRESETS["cpu"], rows((0, 0.1, 2.5), (5, 0.3, 3.0), (10, 0.5, 3.25)), 480.0)
-    assert cpu[0] == ("summary: dapg-RPL on microwave, kettle, light switch, slide cabinet, 10 iterations of 48 "
+    cpu = rpl.summary_lines(rpl.PRESETS["cpu"], rows((0, 0.1, 2.5), (5, 0.3, 3.0), (10, 0.4, 3.1), (15, 0.45, 3.2),
+                                                     (20, 0.5, 3.25)), 480.0)
+    assert cpu[0] == ("summary: dapg-RPL on microwave, kettle, light switch, slide cabinet, 20 iterations of 48 "
                       "rollouts x 280 steps (preset cpu's size), 8.0 min")
-    assert "RIL 10 % -> 50 % after 10 iterations; step completion 2.50 -> 3.25 of 4" in cpu[1]
-    assert "at iterations 0/5/10: 10, 30, 50 %" in cpu[1]
+    assert "RIL 10 % -> 50 % after 20 iterations; step completion 2.50 -> 3.25 of 4" in cpu[1]
+    assert "at iterations 0/5/10/15/20: 10, 30, 40, 45, 50 %" in cpu[1]
     assert cpu[2] == f"  expect at this size: {rpl.EXPECTED['cpu']}"
     assert "python -m experiments.rpl --goal='microwave,kettle,light switch,slide cabinet' --preset paper" in cpu[3]
     assert len(cpu) == 4

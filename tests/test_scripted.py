@@ -7,6 +7,7 @@ import pytest
 
 from rpl_jax import goals as G
 from rpl_jax import kitchen_model
+from rpl_jax import play_generation as PG
 from rpl_jax import scripted as S
 from rpl_jax.kitchen_c import CKitchen
 
@@ -92,19 +93,19 @@ def test_completed_in_order():
 def test_generate_in_worker_processes_gives_the_same_data(model):
     """Slots are seeded by (seed, slot, attempt): two worker processes make the serial run's data, array for array,
     and the same report counts."""
-    serial, r1 = S.generate_play_data(3, 1, model=model, max_tries=2)
-    parallel, r2 = S.generate_play_data(3, 1, max_tries=2, workers=2)
+    serial, r1 = PG.generate_play_data(3, 1, model=model, max_tries=2)
+    parallel, r2 = PG.generate_play_data(3, 1, max_tries=2, workers=2)
     for name in ("states", "actions", "lengths"):
         np.testing.assert_array_equal(getattr(serial, name), getattr(parallel, name))
     assert serial.sequences == parallel.sequences and r1["per_sequence"] == r2["per_sequence"]
     assert (r1["generated"], r1["kept"]) == (r2["generated"], r2["kept"])
     with pytest.raises(ValueError, match="pass model=None"):
-        S.generate_play_data(1, 0, model=model, workers=2)
+        PG.generate_play_data(1, 0, model=model, workers=2)
 
 
 def test_generate_and_c_gate(model):
     """One demo per sequence, no retries: nearly all pass the open-loop replay gate."""
-    data, report = S.generate_play_data(23, 0, model=model, max_tries=1)
+    data, report = PG.generate_play_data(23, 0, model=model, max_tries=1)
     assert report["generated"] == 23 and data.states.shape[1:] == (S.MAX_STEPS, 30)
     assert sum(report["per_sequence"].values()) == report["kept"] == data.num
     assert report["kept_fraction"] >= 0.9, report
@@ -122,17 +123,17 @@ def test_mjx_gated_keeps_passing_demos_with_their_mjx_states(monkeypatch):
     data = P.make_play_data([rng.normal(size=(5, 30)).astype(np.float32) for _ in seqs],
                             [rng.uniform(-1, 1, (5, 9)).astype(np.float32) for _ in seqs], seqs, "test-v0", 3)
     mjx_states = rng.normal(size=data.states.shape).astype(np.float32)
-    monkeypatch.setattr(S, "verify_in_mjx", lambda env, st, ac, ln, sq, seed=0: (np.array([True, False, True]),
+    monkeypatch.setattr(PG, "verify_in_mjx", lambda env, st, ac, ln, sq, seed=0: (np.array([True, False, True]),
                                                                                  mjx_states))
-    gated, kept = S.mjx_gated(None, data)
+    gated, kept = PG.mjx_gated(None, data)
     assert kept.tolist() == [True, False, True]
     assert gated.num == 2 and gated.sequences == (seqs[0], seqs[2])
     np.testing.assert_array_equal(gated.states, mjx_states[[0, 2]])  # the training physics' states, not C's
     np.testing.assert_array_equal(gated.actions, data.actions[[0, 2]])
     assert gated.generator == "test-v0+mjx-gate" and gated.seed == 3
-    monkeypatch.setattr(S, "verify_in_mjx", lambda *a, **k: (np.zeros(3, bool), mjx_states))
+    monkeypatch.setattr(PG, "verify_in_mjx", lambda *a, **k: (np.zeros(3, bool), mjx_states))
     with pytest.raises(RuntimeError, match="no demo of 3 passed the MJX gate"):
-        S.mjx_gated(None, data)
+        PG.mjx_gated(None, data)
 
 
 def test_make_play_data_from_existing_file(tmp_path):

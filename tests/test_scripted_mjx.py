@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from rpl_jax import goals as G
+from rpl_jax import play_generation as PG
 from rpl_jax import scripted as S
 from rpl_jax import scripted_mjx as SM
 
@@ -38,7 +39,7 @@ def test_lockstep_batch_records_kitchenenv_trajectories(env, fns):
     # The recorded pairs are KitchenEnv's: replaying the actions from the same reset keys (the MJX gate,
     # `verify_in_mjx`, whose keys are split(PRNGKey(seed), N) as run_batch's) reproduces the states, the first
     # one included: a demo starts at the env's reset observation of its world's key, noise included.
-    kept, replayed = S.verify_in_mjx(jax.jit(S.mjx_replay(env)), np.stack([d.states for d in demos]),
+    kept, replayed = PG.verify_in_mjx(jax.jit(PG.mjx_replay(env)), np.stack([d.states for d in demos]),
                                      np.stack([d.actions for d in demos]), np.array([t, t]), [j[0] for j in jobs],
                                      seed=4)
     assert replayed.shape == (2, t, 30) and replayed.dtype == np.float32

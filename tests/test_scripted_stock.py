@@ -9,6 +9,7 @@ import pytest
 
 from rpl_jax import goals as G
 from rpl_jax import kitchen_model
+from rpl_jax import play_generation as PG
 from rpl_jax import scripted as S
 from rpl_jax.kitchen_c import CKitchen
 
@@ -31,7 +32,7 @@ def test_edited_tuning_is_the_default():
     assert S.SCENE_TUNINGS["edited"] == S.SceneTuning()
     assert set(S.SCENE_TUNINGS) == set(S.SCENES) == {"edited", "stock"}
     with pytest.raises(ValueError, match="scene must be one of"):
-        S.generate_play_data(1, 0, scene="bogus")
+        PG.generate_play_data(1, 0, scene="bogus")
 
 
 @pytest.mark.parametrize("name", G.ELEMENTS)
@@ -59,7 +60,7 @@ def test_stock_chain_replays_in_stock_model(stock, i):
 
 
 def test_generate_play_data_on_stock_scene():
-    data, report = S.generate_play_data(3, 0, max_tries=2, scene="stock")
+    data, report = PG.generate_play_data(3, 0, max_tries=2, scene="stock")
     assert report["scene"] == "stock" and report["kept"] == data.num == 3, report
     assert data.generator == S.GENERATOR_VERSION + "+stock"
 
