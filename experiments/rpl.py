@@ -1,6 +1,6 @@
 """Relay policy learning for one compound goal: RIL initialisation, then relay reinforcement fine-tuning.
 
-  python -m experiments.rpl --goal=microwave,kettle,light,slider                 # preset cpu: ~7 min on 2 cores
+  python -m experiments.rpl --goal=microwave,kettle,light,slider                 # preset cpu: ~5 min on 2 cores
   python -m experiments.rpl --goal=microwave,kettle,light,slider --preset paper --variant dapg
   python -m experiments.rpl ... --resume                                         # continue a killed run
 
@@ -30,7 +30,7 @@ memoised per configuration within a process and kept in JAX's persistent compila
 The PRNG key lives in the checkpointed driver state and evaluation draws its keys from a separate
 stream, so `--resume` after a kill reproduces the uninterrupted run exactly (same compiled chunk, same
 keys; bit-for-bit on CPU). Presets give whole settings (`tiny`, a smoke run for the tests; `cpu`, the CLI's default,
-which learns on 2 CPU cores in ~7 minutes; `paper`); explicit flags override the preset's values. The run ends with a
+which learns on 2 CPU cores in ~5 minutes; `paper`); explicit flags override the preset's values. The run ends with a
 few summary lines (also in summary.json): what it reached, what to expect at its size, the paper-size command.
 Flags, goals, the dataset file (read whole) and sizes are checked before anything is created or compiled, and an
 existing run directory with checkpoints is only ever continued
