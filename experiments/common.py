@@ -437,7 +437,8 @@ class RunDirInUse(ValueError):
     """Another live process holds the run directory's lock."""
 
 
-def _lock_text(path: Path) -> str:
+def lock_text(path: Path) -> str:
+    """What a lock file says of its holder ("process 123 on host h since ..."), or "another process"."""
     try:
         text = " ".join(path.read_text().split())
     except OSError:
@@ -445,13 +446,13 @@ def _lock_text(path: Path) -> str:
     return text or "another process"
 
 
-def run_dir_holder(run_dir: str | Path) -> str | None:
-    """Who holds `run_dir`'s lock ("process 123 on host h since ..."), or None when it is free. The lock is a
-    flock on `<run_dir>/run.lock`, which the kernel drops when its process ends however it ends, so the file a
-    killed run leaves behind never blocks. Probing takes a shared lock for an instant and changes nothing."""
+def lock_holder(path: str | Path) -> str | None:
+    """Who holds the flock on the lock file `path` (`lock_text`), or None when it is free or there is no file. The
+    kernel drops a flock when its process ends however it ends, so a file a killed run leaves behind never blocks.
+    Probing takes a shared lock for an instant and changes nothing."""
     import fcntl
 
-    path = Path(run_dir) / LOCK_FILE
+    path = Path(path)
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:  # no lock file (or no directory): nobody ran here under a lock
@@ -460,11 +461,16 @@ def run_dir_holder(run_dir: str | Path) -> str | None:
         try:
             fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
         except BlockingIOError:
-            return _lock_text(path)
+            return lock_text(path)
         fcntl.flock(fd, fcntl.LOCK_UN)
         return None
     finally:
         os.close(fd)
+
+
+def run_dir_holder(run_dir: str | Path) -> str | None:
+    """Who holds `run_dir`'s lock (`<run_dir>/run.lock`, `lock_holder`), or None when it is free."""
+    return lock_holder(Path(run_dir) / LOCK_FILE)
 
 
 class RunLock:
@@ -504,7 +510,7 @@ def lock_run_dir(run_dir: str | Path, tries: int = 20) -> RunLock:
         except BlockingIOError:
             if attempt == tries - 1:
                 os.close(fd)
-                raise RunDirInUse(f"{run_dir} is in use by {_lock_text(path)}; wait for it to end or choose another "
+                raise RunDirInUse(f"{run_dir} is in use by {lock_text(path)}; wait for it to end or choose another "
                                   f"--run-dir (lock file {path})") from None
             time.sleep(0.05)
     os.ftruncate(fd, 0)

@@ -313,33 +313,10 @@ def report_lock_path(config: CompareConfig) -> Path:
     return Path(config.out_dir) / f".{output_stem(config)}.lock"
 
 
-def _holder_text(path: Path) -> str:
-    try:
-        text = " ".join(path.read_text().split())
-    except OSError:
-        text = ""
-    return text or "another process"
-
-
 def report_holder(config: CompareConfig) -> str | None:
     """Who holds the lock of the report `config` writes ("process 123 on host h since ..."), or None when it is
-    free (as `common.run_dir_holder`: a shared flock for an instant, nothing changed)."""
-    import fcntl
-
-    path = report_lock_path(config)
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return None
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        except BlockingIOError:
-            return _holder_text(path)
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        return None
-    finally:
-        os.close(fd)
+    free (`common.lock_holder`)."""
+    return common.lock_holder(report_lock_path(config))
 
 
 def _in_use(config: CompareConfig, holder: str) -> str:
@@ -371,7 +348,7 @@ class ReportLock:
             except BlockingIOError:  # held, or another process's probe for an instant
                 os.close(fd)
                 if attempt == tries - 1:
-                    raise common.RunDirInUse(_in_use(config, _holder_text(path))) from None
+                    raise common.RunDirInUse(_in_use(config, common.lock_text(path))) from None
                 time.sleep(0.05)
                 continue
             try:
@@ -382,7 +359,7 @@ class ReportLock:
                 break
             os.close(fd)  # removed by the run that held it, after we opened it: lock the new file
         else:
-            raise common.RunDirInUse(_in_use(config, _holder_text(path)))
+            raise common.RunDirInUse(_in_use(config, common.lock_text(path)))
         os.ftruncate(fd, 0)
         os.write(fd, f"process {os.getpid()} on host {os.uname().nodename} since "
                      f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')}\n".encode())

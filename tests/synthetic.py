@@ -1,4 +1,5 @@
-"""Synthetic play data for the driver tests: random walks near the kitchen's initial pose, in the play-data format."""
+"""Shared pieces of the driver tests: synthetic play data (random walks near the kitchen's initial pose, in the
+play-data format), the tiny-run flag set, and the checks of a refusal (one error line) and of untouched files."""
 
 from pathlib import Path
 
@@ -47,3 +48,19 @@ def tiny_rpl_work(root: Path, steps: int, *extra: str) -> dict:
             f"--data.cache-dir={cache}", f"--num-steps={steps}", f"--env.episode-length={steps}", "--ril-steps=20",
             "--ril-chunk-steps=20", "--iterations=2", "--eval-rollouts=2", "--seed=3", "--no-progress", *extra]
     return {"root": root, "dataset": dataset, "cache": cache, "base": base}
+
+
+def one_error_line(err, capsys, *expected: str) -> str:
+    """A refusal as the drivers report bad input: exit status 2 and one stderr line "error: ..." with `expected`."""
+    assert err.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    for word in expected:
+        assert word in lines[0], (word, lines[0])
+    return lines[0]
+
+
+def snapshot(directory: Path) -> dict[str, tuple[int, int, bytes]]:
+    """Every file under `directory` -> (size, mtime_ns, contents)."""
+    return {str(p.relative_to(directory)): (p.stat().st_size, p.stat().st_mtime_ns, p.read_bytes())
+            for p in sorted(directory.rglob("*")) if p.is_file()}

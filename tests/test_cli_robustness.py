@@ -25,26 +25,10 @@ import pytest
 from experiments import common, rpl
 from rpl_jax import goals as G
 
-from synthetic import synthetic_play_data, tiny_rpl_work  # noqa: E402
+from synthetic import one_error_line, snapshot, synthetic_play_data, tiny_rpl_work  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 STEPS = 40
-
-
-def one_error_line(err, capsys, *expected: str) -> str:
-    """A refusal as the drivers report bad input: exit status 2 and one stderr line "error: ..." with `expected`."""
-    assert err.value.code == 2
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), lines
-    for word in expected:
-        assert word in lines[0], (word, lines[0])
-    return lines[0]
-
-
-def snapshot(directory: Path) -> dict[str, tuple[int, int, bytes]]:
-    """Every file under `directory` -> (size, mtime_ns, contents)."""
-    return {str(p.relative_to(directory)): (p.stat().st_size, p.stat().st_mtime_ns, p.read_bytes())
-            for p in sorted(directory.rglob("*")) if p.is_file()}
 
 
 def refused(args: list[str], monkeypatch, capsys, *expected: str) -> str:

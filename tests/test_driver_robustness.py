@@ -30,7 +30,7 @@ import pytest
 
 from experiments import common, compare, evaluate, imitation, rpl_all
 
-from synthetic import synthetic_play_data, write_random_walk_play  # noqa: E402
+from synthetic import one_error_line, snapshot, synthetic_play_data, write_random_walk_play  # noqa: E402
 from test_rollout import ToyKitchen  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
@@ -75,16 +75,6 @@ def compare_args(work, out_dir: Path, tag: str) -> list[str]:
             *data_args(work, "play30")]
 
 
-def one_error_line(err, capsys, *expected: str) -> str:
-    """A refusal as the drivers report bad input: exit status 2 and one stderr line "error: ..." with `expected`."""
-    assert err.value.code == 2
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), lines
-    for word in expected:
-        assert word in lines[0], (word, lines[0])
-    return lines[0]
-
-
 def refused(cli, args: list[str], monkeypatch, capsys, *expected: str, module=None) -> str:
     """cli(args) must stop in its checks with one error line (the driver's main never starts)."""
     with monkeypatch.context() as m:
@@ -92,12 +82,6 @@ def refused(cli, args: list[str], monkeypatch, capsys, *expected: str, module=No
         with pytest.raises(SystemExit) as err:
             cli(args)
     return one_error_line(err, capsys, *expected)
-
-
-def snapshot(directory: Path) -> dict[str, tuple[int, int, bytes]]:
-    """Every file under `directory` -> (size, mtime_ns, contents)."""
-    return {str(p.relative_to(directory)): (p.stat().st_size, p.stat().st_mtime_ns, p.read_bytes())
-            for p in sorted(directory.rglob("*")) if p.is_file()}
 
 
 def start_child(module: str, args: list[str], ready, what: str) -> subprocess.Popen:

@@ -50,7 +50,7 @@ from rpl_jax.relabel import make_relay_data
 
 REPO = Path(__file__).resolve().parent.parent
 CLI_SECONDS = 20.0  # a bad flag must fail within this, compile-free
-from synthetic import synthetic_play_data, tiny_rpl_work  # noqa: E402
+from synthetic import one_error_line, synthetic_play_data, tiny_rpl_work  # noqa: E402
 
 STEPS = 40  # episode length of the MJX runs
 
@@ -67,16 +67,6 @@ jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
 # ------------------------------------------------------------------------------------------ helpers
-
-
-def assert_one_error_line(err, capsys, expected=()) -> str:
-    """A CLI failure as the drivers report bad input: exit status 2, one stderr line "error: ..." with `expected`."""
-    assert err.value.code == 2
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), lines
-    for word in expected:
-        assert word in lines[0], (word, lines[0])
-    return lines[0]
 
 
 def run_in_process(fn, args: list[str]) -> tuple[object, str, float]:
@@ -227,7 +217,7 @@ def test_rpl_bad_input_fails_fast_in_one_line(args, expected, tmp_path, capsys, 
     compiles, t0 = _COMPILES[0], time.time()
     with pytest.raises(SystemExit) as err:
         rpl.cli(args + [f"--run-dir={run_dir}", f"--data.cache-dir={tmp_path / 'cache'}"])
-    assert_one_error_line(err, capsys, expected)
+    one_error_line(err, capsys, *expected)
     assert _COMPILES[0] == compiles, "a compile happened before the error"
     assert time.time() - t0 < CLI_SECONDS
     assert not run_dir.exists() and not (tmp_path / "cache").exists()
@@ -247,7 +237,7 @@ def test_imitation_bad_input_fails_fast_in_one_line(args, expected, tmp_path, ca
     compiles = _COMPILES[0]
     with pytest.raises(SystemExit) as err:
         imitation.cli(args + [f"--run-dir={tmp_path / 'runs'}", f"--out-dir={tmp_path / 'out'}"])
-    assert_one_error_line(err, capsys, expected)
+    one_error_line(err, capsys, *expected)
     assert _COMPILES[0] == compiles
     assert not (tmp_path / "runs").exists() and not (tmp_path / "out").exists()
 
@@ -751,20 +741,20 @@ def test_evaluate_bad_input_fails_fast_in_one_line(full_run, args, expected, cap
     compiles = _COMPILES[0]
     with pytest.raises(SystemExit) as err:
         evaluate.cli([str(full_run["dir"] / "checkpoints")] + args)
-    assert_one_error_line(err, capsys, expected)
+    one_error_line(err, capsys, *expected)
     assert _COMPILES[0] == compiles
 
 
 def test_evaluate_nearest_needs_a_goal_one_line(capsys):
     with pytest.raises(SystemExit) as err:
         evaluate.cli(["nearest"])
-    assert_one_error_line(err, capsys, ("--goal",))
+    one_error_line(err, capsys, "--goal")
 
 
 def test_evaluate_missing_checkpoint_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit) as err:
         evaluate.cli([str(tmp_path / "nothing")])
-    assert_one_error_line(err, capsys, ("neither a checkpoint",))
+    one_error_line(err, capsys, "neither a checkpoint")
 
 
 def test_imitation_table(imitation_run):
