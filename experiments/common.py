@@ -658,5 +658,10 @@ def run_cli(main_fn, config_cls, validate_fn=None, args: list[str] | None = None
         return main_fn(config)
     except CheckpointError as err:
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr, flush=True)
+        # The failed save can leave orbax's async write coroutine unawaited; its warning would print at shutdown,
+        # after the one line (seen 1 in 5 fresh-clone runs of test_driver_on_a_full_disk_is_one_line).
+        import warnings
+
+        warnings.filterwarnings("ignore", message="coroutine .* was never awaited", category=RuntimeWarning)
         raise SystemExit(1) from None
 
