@@ -564,11 +564,24 @@ def sigterm_raises():
     def handler(signum, frame):
         raise Terminated(signum)
 
+    # A signal that lands while Python runs a callback whose exceptions are "ignored" (e.g. jax's GC callback)
+    # would be swallowed there and the run would go on: deliver it again, to be raised once that callback returns.
+    previous_hook = sys.unraisablehook
+
+    def redeliver(unraisable):
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            signum = getattr(unraisable.exc_value, "signum", signal.SIGINT)
+            threading.Timer(0.05, os.kill, (os.getpid(), signum)).start()  # after the callback has returned
+            return
+        previous_hook(unraisable)
+
     previous = signal.signal(signal.SIGTERM, handler)
+    sys.unraisablehook = redeliver
     try:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+        sys.unraisablehook = previous_hook
 
 
 def interrupted_exit(err: KeyboardInterrupt, message: str):
@@ -660,8 +673,10 @@ def run_cli(main_fn, config_cls, validate_fn=None, args: list[str] | None = None
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr, flush=True)
         # The failed save can leave orbax's async write coroutine unawaited; its warning would print at shutdown,
         # after the one line (seen 1 in 5 fresh-clone runs of test_driver_on_a_full_disk_is_one_line).
+        import logging
         import warnings
 
         warnings.filterwarnings("ignore", message="coroutine .* was never awaited", category=RuntimeWarning)
+        logging.getLogger("asyncio").setLevel(logging.CRITICAL + 1)  # "Task exception was never retrieved"
         raise SystemExit(1) from None
 
