@@ -25,9 +25,9 @@ case "${1:-env}" in
     timeout ${T_TRAIN:-560} python -m benchmarks.train_throughput --engine warp --variants npg,dapg --skip ril \
       --out "$OUT/train_warp.json" 2>&1 | quiet | tee "$OUT/train_warp.log" ;;
   stock)
-    timeout ${T_STOCK:-560} python -m benchmarks.env_throughput --engines warp --no-c \
-      --variants stock_0.002x40_newton100/50,stock_0.008x10_newton8/16 --variant-batches 100,1700,8192 \
-      --variant-steps 28 --check --check-variants stock_0.002x40_newton100/50 \
+    timeout ${T_STOCK:-560} python -m benchmarks.env_throughput --engines warp --c-steps 56 \
+      --variants ${STOCK_VARIANTS:-stock_0.004x20_newton8/16,stock_0.008x10_newton8/16} --variant-batches 100,1700,8192 \
+      --variant-steps 28 --check --check-variants ${STOCK_CHECK:-stock_0.004x20_newton8/16,stock_0.008x10_newton8/16} \
       --out "$OUT/env_stock.json" 2>&1 | quiet | tee "$OUT/env_stock.log" ;;
   core)
     timeout ${T_TRAIN:-300} python -m benchmarks.train_throughput --engine warp --variants dapg --skip ril \

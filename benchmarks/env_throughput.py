@@ -54,6 +54,7 @@ VARIANTS = {
     STOCK_REF: (KMC(scene="stock", timestep=0.002, iterations=100, ls_iterations=50), True),
     "stock_0.004x20_newton100/50": (KMC(scene="stock", timestep=0.004, iterations=100, ls_iterations=50), True),
     "stock_0.008x10_newton100/50": (KMC(scene="stock", timestep=0.008, iterations=100, ls_iterations=50), True),
+    "stock_0.004x20_newton8/16": (KMC(scene="stock", timestep=0.004, iterations=8, ls_iterations=16), True),
     "stock_0.008x10_newton8/16": (KMC(scene="stock", timestep=0.008, iterations=8, ls_iterations=16), True),
     "0.008x10_newton4/8_stock_condim": (KMC(max_condim=None), True),
     "0.008x10_newton3/6_condim3": (KMC(iterations=3, ls_iterations=6), True),
