@@ -68,7 +68,8 @@ from experiments.compare_report import (_VOLATILE, _info, _results_of, _union, a
                                         read_merge, write_report)
 from experiments.finetune_config import ExperimentConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
-from rpl_jax.train import DriverState, make_chunk, make_host_chunk
+from experiments.training import host_chunk
+from rpl_jax.train import DriverState, make_chunk
 from rpl_jax import baselines as BL
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
@@ -614,9 +615,9 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...], saved: MethodChe
     if name not in ctx.programs and c.physics == "c":
         chunk = None
         if runner.update is not None:
-            chunk = make_host_chunk(ctx.env, runner.update, c.eval_every, c.rrf.num_rollouts, c.rrf.num_steps,
-                                    runner.high_period, roll_key=runner.roll_key, sample_of=runner.sample_of,
-                                    num_threads=c.physics_threads, members=True, high_mean=runner.high_mean)
+            chunk = host_chunk(ctx.env, runner.update, c.eval_every, c.rrf.num_rollouts, c.rrf.num_steps,
+                               runner.high_period, roll_key=runner.roll_key, sample_of=runner.sample_of,
+                               num_threads=c.physics_threads, members=True, high_mean=runner.high_mean)
         ctx.programs[name] = (chunk, make_goal_eval_c(ctx.env, runner.act, c.eval_rollouts))
     if name not in ctx.programs:
         chunk = None

@@ -124,12 +124,23 @@ def load_or_generate_play_data(dataset: str | None, num: int, seed: int,
     t0 = time.time()
     from rpl_jax.play_generation import generate  # mjx play is also replay-gated
 
-    data, report = generate(num, seed, physics, verify_mjx=physics == "mjx", log=log, scene=scene)
+    data, report = generate(num, seed, physics, verify_mjx=physics == "mjx", log=log, scene=scene,
+                            mjx=mjx_play() if physics == "mjx" else None)
     play_data.save_play_data(path, data)  # atomic: a parallel run sees the whole file or none
     log(f"generated {data.num} scripted demos in {physics} ({report['kept']}/{report['generated']} kept"
         + (f", {report['mjx_kept']} after the KitchenEnv replay gate" if "mjx_kept" in report else "")
         + f") in {time.time() - t0:.1f}s -> {path}")
     return data, str(path)
+
+
+def mjx_play():
+    """A fresh KitchenEnv and its play programs, jitted here (`play_generation.MJXPlay`: closed-loop generation and
+    the replay gate; each compiles on its first call): for `play_generation.generate` and `gate_in_mjx`."""
+    from rpl_jax import play_generation, scripted_mjx
+
+    env = play_generation.kitchen_env()
+    return play_generation.MJXPlay(env=env, fns=scripted_mjx.BatchFns(*map(jax.jit, scripted_mjx.batch_fns(env))),
+                                   replay=jax.jit(play_generation.mjx_replay(env)))
 
 
 def read_dataset(dataset: str | Path):

@@ -38,13 +38,21 @@ def _compiled_c_step(hierarchical: bool, high_period: int = 30):
     return jax.jit(c_rollout.policy_step(hierarchical, high_period))
 
 
+@functools.lru_cache(maxsize=8)
+def c_scorer(env: KitchenEnv):
+    """Jitted `c_rollout.scorer(env)`: one program per env, shared by every C MuJoCo evaluation and training
+    rollout (`training.host_chunk`) with that env in the process."""
+    return jax.jit(c_rollout.scorer(env))
+
+
 def evaluate_act_c(env: KitchenEnv, act, policy: Any, key: jax.Array, goals: G.Goal,
                    num_rollouts: int) -> dict[str, np.ndarray]:
     """`c_rollout.evaluate_c` of `act` (a policy step or `c_rollout.replay_act`) in the env's MjModel with its
     episode length, noise, start perturbation and scorer, seeded from `key` as every C evaluation of the drivers
     is."""
     seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
-    return c_rollout.evaluate_c(act, policy, env, goals, num_rollouts, env.config.episode_length, seed=seed)
+    return c_rollout.evaluate_c(act, policy, env, goals, num_rollouts, env.config.episode_length, seed=seed,
+                                score=c_scorer(env))
 
 
 def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,
@@ -112,12 +120,12 @@ def make_run_evaluator(env: KitchenEnv, physics: str, goals: G.Goal, num_rollout
     `key_of(i)` (a stream of its own, so evaluating never changes the training); C MuJoCo draws its noise seed from it.
     """
     if physics == "c":
-        act = _compiled_c_step(True, high_period)
+        act, score = _compiled_c_step(True, high_period), c_scorer(env)
 
         def run_c(params, iteration: int):
             seed = int(jax.random.randint(key_of(iteration), (), 0, 2**31 - 1))
             return c_rollout.evaluate_c(act, params, env, goals, num_rollouts, num_steps, seed=seed,
-                                        num_threads=num_threads, first_states=True)
+                                        num_threads=num_threads, first_states=True, score=score)
 
         return run_c
     fn = make_evaluator(env, num_rollouts, num_steps, high_period)

@@ -22,7 +22,7 @@ import tyro
 
 from experiments import datasets  # sets XLA_FLAGS before a backend starts
 from rpl_jax import play_data, scripted
-from rpl_jax.play_generation import gate_in_mjx, generate, kitchen_env
+from rpl_jax.play_generation import gate_in_mjx, generate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,10 +119,11 @@ def main(cfg: Config) -> dict:
         report = {"from_data": cfg.from_data, "generated": data.num, "kept": data.num, "kept_fraction": 1.0,
                   "seconds": 0.0}
         if cfg.verify_mjx:
-            data, report = gate_in_mjx(kitchen_env(), data, cfg.seed, report)
+            data, report = gate_in_mjx(datasets.mjx_play().replay, data, cfg.seed, report)
     else:
         data, report = generate(cfg.num, cfg.seed, cfg.physics, cfg.verify_mjx, cfg.max_tries, log=print,
-                                scene=cfg.scene, workers=cfg.workers or os.cpu_count() or 1)
+                                scene=cfg.scene, workers=cfg.workers or os.cpu_count() or 1,
+                                mjx=datasets.mjx_play() if cfg.physics == "mjx" or cfg.verify_mjx else None)
     if cfg.format == "minari":
         try:
             where = play_data.save_minari(out, data)

@@ -17,10 +17,12 @@ from experiments import common, logging_tb  # common first: it sets XLA_FLAGS
 
 import jax
 
+from experiments.evaluation import c_scorer
+from rpl_jax import c_rollout
 from rpl_jax.env_mjx import KitchenEnv
 from rpl_jax.networks import PolicyConfig
 from rpl_jax.ril import RILConfig, make_ril
-from rpl_jax.rrf import RRFConfig, make_rrf, restored_state, stored_state
+from rpl_jax.rrf import RRFConfig, make_rrf, restored_state, rollout_key, stored_state
 from rpl_jax.train import DriverState, make_chunk, make_host_chunk
 
 
@@ -151,14 +153,26 @@ def compiled_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int):
     return init, jax.jit(make_chunk(train_iteration, iters_per_chunk), donate_argnums=0)
 
 
+def host_chunk(env: KitchenEnv, update, num_iterations: int, num_rollouts: int, num_steps: int, high_period: int,
+               *, roll_key=rollout_key, sample_of=None, num_threads: int = 0, members: bool = False,
+               high_mean: bool = False):
+    """`train.make_host_chunk` with its programs jitted here: `update`, the sampling step
+    `c_rollout.sample_step(high_period, sample_of, high_mean)` (sample_of None: the relay policy; high_mean: its
+    high level acts with its mean) and the env's scorer (`evaluation.c_scorer`, shared with the C evaluations).
+    Call it once per program and keep the chunk (`host_rrf` memoises it; compare keeps it in `Context.programs`)."""
+    sample = jax.jit(c_rollout.sample_step(high_period, sample_of, high_mean))
+    return make_host_chunk(env, jax.jit(update), sample, c_scorer(env), num_iterations, num_rollouts, num_steps,
+                           high_period, roll_key=roll_key, num_threads=num_threads, members=members)
+
+
 @functools.lru_cache(maxsize=4)
 def host_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int, num_threads: int = 0):
     """(init, chunk) as `compiled_rrf`'s, with each iteration's rollout stepped by C MuJoCo on the host and its
-    update (`make_rrf(...).update`) jitted (`make_host_chunk`): only the physics engine differs from the MJX chunk."""
+    update (`make_rrf(...).update`) jitted (`host_chunk`): only the physics engine differs from the MJX chunk."""
     init, _, update = make_rrf(env, rrf_config)
-    return init, make_host_chunk(env, update, iters_per_chunk, rrf_config.num_rollouts, rrf_config.num_steps,
-                                 rrf_config.high_period, num_threads=num_threads,
-                                 high_mean=rrf_config.high_rollout == "mean")
+    return init, host_chunk(env, update, iters_per_chunk, rrf_config.num_rollouts, rrf_config.num_steps,
+                            rrf_config.high_period, num_threads=num_threads,
+                            high_mean=rrf_config.high_rollout == "mean")
 
 
 def restore_driver(ckpt: common.Checkpointer, state: DriverState, rrf_config: RRFConfig) -> tuple[int, DriverState]:

@@ -4,8 +4,9 @@ MJX on a CPU takes seconds per batched kitchen step (BENCHMARKS.md, "Env through
 `rollout.evaluate` of 17 goals x 100 rollouts x 280 steps is a GPU job. Here the same protocol runs on the host: B
 `kitchen_c.CKitchen` worlds (the env's own MjModel, control law and observation noise) step under `mujoco.mj_step`,
 and the policy acts on all B observations at once through `policy_step`, which the caller jits. Success and step
-completion are judged by `KitchenEnv.reward_and_metrics` itself (true qpos, fixed element targets, eps), as in
-training rollouts, and the scores come from `rollout.score_worlds`, so both evaluations report the same keys. The
+completion are judged by `KitchenEnv.reward_and_metrics` itself (true qpos, fixed element targets, eps; `scorer`,
+which the caller jits once per env), as in training rollouts, and the scores come from `rollout.score_worlds`, so
+both evaluations report the same keys. The
 physics is C MuJoCo's, not MJX's: the two engines agree to ~1e-4 over a few steps on this model (tests/test_env.py),
 but a closed-loop policy can amplify small differences, so the two evaluations of one policy agree statistically, not
 world by world.
@@ -17,15 +18,14 @@ with C MuJoCo physics on a CPU (`experiments.rpl --physics c`). `CWorlds` steps 
 (`mj_step` releases the GIL), one slice of worlds per thread, so the result does not depend on the thread count.
 
 Usage:
-  act = jax.jit(policy_step(hierarchical=True, high_period=30))
-  metrics = evaluate_c(act, params, env, goals, num_rollouts=10)
+  act, score = jax.jit(policy_step(hierarchical=True, high_period=30)), jax.jit(scorer(env))  # once per env
+  metrics = evaluate_c(act, params, env, goals, num_rollouts=10, score=score)
   worlds, sample = CWorlds(env.mj_model, 100), jax.jit(sample_step(high_period=30))
-  ro = hierarchical_rollout_c(env, worlds, sample, params, key, goals, 280, 30)   # goals: Goal [100]
+  ro = hierarchical_rollout_c(env, worlds, sample, params, key, goals, 280, 30, score=score)  # goals: Goal [100]
 """
 
 from __future__ import annotations
 
-import functools
 import os
 from collections.abc import Callable
 from typing import Any
@@ -201,16 +201,20 @@ def mean_step(act_of: Callable) -> ActFn:
     return act
 
 
-@functools.lru_cache(maxsize=8)
-def _scorer(env: Any):
-    """Jitted [T, B] scoring of true qpos with env.reward_and_metrics, one program per env."""
+# score(qpos [T, B, S], goal_states [B, S], elements [B, 7]) -> (reward, success, step_completion), each [T, B]
+ScoreFn = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array, jax.Array]]
+
+
+def scorer(env: Any) -> ScoreFn:
+    """The [T, B] scoring of true qpos with env.reward_and_metrics that `hierarchical_rollout_c` and `evaluate_c`
+    take as `score`. Pure; jit it once per env and pass that jitted copy to every call with the env."""
     def score(qpos, goal_states, elements):
         goal = G.Goal(state=goal_states, elements=elements)
         per_world = jax.vmap(env.reward_and_metrics)
         r, m = jax.vmap(lambda q: per_world(q, goal))(qpos)
         return r, m["success"], m["step_completion"]
 
-    return jax.jit(score)
+    return score
 
 
 def hierarchical_rollout_c(
@@ -222,6 +226,8 @@ def hierarchical_rollout_c(
     goal: G.Goal,
     num_steps: int = 280,
     high_period: int = 30,
+    *,
+    score: ScoreFn,
 ) -> Rollout:
     """`rollout.hierarchical_rollout` (sampled actions) with the worlds stepped by C MuJoCo.
 
@@ -240,6 +246,7 @@ def hierarchical_rollout_c(
       num_steps: T.
       high_period: H, as `sample` was built with (it only fills `Rollout.high_steps`; 0: none, a flat
         policy's rollout).
+      score: `scorer(env)`, jitted by the caller (once per env).
 
     Returns:
       `Rollout` of T steps and B worlds (jax arrays).
@@ -263,7 +270,7 @@ def hierarchical_rollout_c(
         for name, v in zip(out, (action, subgoal, logp, high_logp), strict=True):
             out[name].append(v)
         states[t + 1], qpos[t + 1], ok[t] = worlds.step(np.asarray(action))
-    reward, success, completion = _scorer(env)(jnp.asarray(qpos), goal_states, jnp.asarray(goal.elements))
+    reward, success, completion = score(jnp.asarray(qpos), goal_states, jnp.asarray(goal.elements))
     invalid = jnp.asarray(~ok, jnp.float32)  # cumulative: a world never recovers
     truncation = (jnp.arange(1, num_steps + 1) >= env.config.episode_length).astype(jnp.float32)[:, None]
     dones = jnp.maximum(truncation, invalid)
@@ -302,6 +309,8 @@ def evaluate_c(
     num_threads: int = 0,
     first_states: bool = False,
     reset_noise: float | None = None,
+    *,
+    score: ScoreFn,
 ) -> dict[str, np.ndarray] | tuple[dict[str, np.ndarray], np.ndarray]:
     """K goals x R rollouts of `act` in C MuJoCo, scored as `rollout.evaluate` scores them.
 
@@ -309,7 +318,7 @@ def evaluate_c(
       act: `policy_step(...)`, jitted by the caller.
       params: the policy `act` is called with.
       env: the `KitchenEnv` whose mj_model the worlds step and whose `reward_and_metrics` judges every step
-        (the scorer of `hierarchical_rollout_c` too: eps and element targets as KitchenEnv's).
+        (through `score`, as in `hierarchical_rollout_c`: eps and element targets as KitchenEnv's).
       goals: `Goal` with a leading [K] axis (world i evaluates goal i // R).
       num_rollouts: R per goal.
       num_steps: T control steps per episode.
@@ -318,6 +327,7 @@ def evaluate_c(
       num_threads: threads stepping the worlds (`CWorlds`; 0: one per core); the result does not depend on it.
       first_states: also return world 0's observed states [T + 1, S] (for a video).
       reset_noise: arm noise at reset (None: the env's `KitchenConfig.reset_noise`; 0: the fixed start).
+      score: `scorer(env)`, jitted by the caller (once per env).
 
     Returns:
       `rollout.evaluate`'s keys as numpy: per goal [K] "eval/success", "eval/success_ever",
@@ -343,7 +353,7 @@ def evaluate_c(
             states, qpos[t], ok = worlds.step(actions)
             first.append(states[0])
             invalid[t] = ~ok
-    _, success, completion = _scorer(env)(jnp.asarray(qpos), jnp.asarray(goal_states), jnp.asarray(elements))
+    _, success, completion = score(jnp.asarray(qpos), jnp.asarray(goal_states), jnp.asarray(elements))
     valid = 1.0 - np.concatenate([np.zeros((1, b), np.float32), invalid[:-1]])  # up to and including the first done
     metrics = score_worlds(success, valid, completion, invalid, k, num_rollouts)
     metrics = {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}

@@ -6,14 +6,16 @@ in C MuJoCo on the edited or the stock model, and keeps a slot's first attempt t
 KitchenEnv gate: the demos' actions replayed open loop in MJX with fresh observation noise, vmapped over demos in
 one jitted `lax.scan` (`mjx_replay`, jitted by the caller); a demo is kept when its four elements complete in order
 and stay completed. `generate` puts them together (or generates closed loop on KitchenEnv worlds,
-`rpl_jax.scripted_mjx`), and `gate_in_mjx` is the KitchenEnv gate with its report.
+`rpl_jax.scripted_mjx`), and `gate_in_mjx` is the KitchenEnv gate with its report. Both take the KitchenEnv programs
+jitted by the caller (`MJXPlay`); nothing here jits.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
-import jax
 import mujoco
 import numpy as np
 
@@ -91,6 +93,17 @@ def mjx_gated(replay, data, seed: int = 0):
                      sequences=tuple(data.sequences[i] for i in idx), generator=data.generator + "+mjx-gate",
                      seed=data.seed)
     return gated, kept
+
+
+class MJXPlay(NamedTuple):
+    """A KitchenEnv and its programs for play, jitted by the caller (once per env: MJX programs compile slowly on a
+    CPU): `fns` = `scripted_mjx.BatchFns(*map(jax.jit, scripted_mjx.batch_fns(env)))` (closed-loop generation,
+    `generate(physics="mjx")`) and `replay` = `jax.jit(mjx_replay(env))` (the gate, `gate_in_mjx`). jax.jit
+    compiles on first call, so wrapping both costs nothing where only one is used."""
+
+    env: Any
+    fns: Any
+    replay: Callable
 
 
 def _attempt_slot(model: mujoco.MjModel, tuning, i: int, seed: int, max_tries: int, max_steps: int):
@@ -190,11 +203,12 @@ def kitchen_env():
     return KitchenEnv()
 
 
-def gate_in_mjx(env, data: play_data.PlayData, seed: int, report: dict) -> tuple[play_data.PlayData, dict]:
+def gate_in_mjx(replay, data: play_data.PlayData, seed: int, report: dict) -> tuple[play_data.PlayData, dict]:
     """Keep the demos whose actions, replayed open loop in KitchenEnv with fresh observation noise (seed + 1),
-    complete their sequence; add the gate's counts and time to `report`."""
+    complete their sequence; add the gate's counts and time to `report`. replay: `jax.jit(mjx_replay(env))`
+    (`MJXPlay.replay`)."""
     t0 = time.time()
-    gated, kept = mjx_gated(jax.jit(mjx_replay(env)), data, seed=seed + 1)
+    gated, kept = mjx_gated(replay, data, seed=seed + 1)
     report["mjx_kept"] = int(kept.sum())
     report["mjx_kept_fraction"] = float(kept.mean())
     report["mjx_kept_per_sequence"] = {",".join(q): int(sum(k for k, s in zip(kept, data.sequences) if s == q))
@@ -204,19 +218,22 @@ def gate_in_mjx(env, data: play_data.PlayData, seed: int, report: dict) -> tuple
 
 
 def generate(num: int, seed: int, physics: str = "c", verify_mjx: bool = False, max_tries: int = 3,
-             log=None, scene: str = "edited", workers: int = 1) -> tuple[play_data.PlayData, dict]:
+             log=None, scene: str = "edited", workers: int = 1,
+             mjx: MJXPlay | None = None) -> tuple[play_data.PlayData, dict]:
     """Scripted play made in C MuJoCo ("c", on the `scene` model) or closed loop in KitchenEnv ("mjx"), then
     optionally gated in KitchenEnv (`gate_in_mjx`). Returns (data, report); one KitchenEnv serves generation and
-    gate. workers: processes making C MuJoCo demos (`generate_play_data`; the data do not depend on it)."""
-    env = kitchen_env() if physics == "mjx" or verify_mjx else None
+    gate: `mjx`, its programs jitted by the caller (needed with physics "mjx" or verify_mjx). workers: processes
+    making C MuJoCo demos (`generate_play_data`; the data do not depend on it)."""
+    if (physics == "mjx" or verify_mjx) and mjx is None:
+        raise ValueError("physics 'mjx' and verify_mjx need mjx: an MJXPlay of a KitchenEnv with its jitted programs")
     if physics == "mjx":
         from rpl_jax import scripted_mjx
 
-        fns = scripted_mjx.BatchFns(*map(jax.jit, scripted_mjx.batch_fns(env)))
-        data, report = scripted_mjx.generate_play_data_mjx(env, fns, num, seed, max_tries=max_tries, log=log or print)
+        data, report = scripted_mjx.generate_play_data_mjx(mjx.env, mjx.fns, num, seed, max_tries=max_tries,
+                                                           log=log or print)
     else:
         data, report = generate_play_data(num, seed, max_tries=max_tries, log=log, scene=scene,
                                                     workers=workers)
     if verify_mjx:
-        data, report = gate_in_mjx(env, data, seed, report)
+        data, report = gate_in_mjx(mjx.replay, data, seed, report)
     return data, report

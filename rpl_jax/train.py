@@ -2,8 +2,9 @@
 
 A driver (experiments/) jits one chunk, runs it, and does its host I/O (metrics, checkpoints, evaluation) between
 chunks. `make_chunk` scans an MJX `train_iteration` (`rrf.make_rrf`, `baselines.*`, `multigoal.make_goal_batched`);
-`make_host_chunk` is the same chunk with each rollout stepped by C MuJoCo on the host and the update jitted, so
-that only the physics engine differs.
+`make_host_chunk` is the same chunk with each rollout stepped by C MuJoCo on the host between calls of the
+programs the driver jitted (the policy's sampling step, the scorer, the update), so that only the physics engine
+differs.
 """
 
 from __future__ import annotations
@@ -44,27 +45,29 @@ def make_chunk(train_iteration, num_iterations: int):
     return chunk
 
 
-def make_host_chunk(env: KitchenEnv, update, num_iterations: int, num_rollouts: int, num_steps: int,
-                    high_period: int, *, roll_key=rollout_key, sample_of=None, num_threads: int = 0,
-                    members: bool = False, high_mean: bool = False):
+def make_host_chunk(env: KitchenEnv, update, sample, score, num_iterations: int, num_rollouts: int, num_steps: int,
+                    high_period: int, *, roll_key=rollout_key, num_threads: int = 0, members: bool = False):
     """The host counterpart of `make_chunk(train_iteration)`: `num_iterations` iterations, each rollout of
-    num_rollouts x num_steps stepped by C MuJoCo (`c_rollout.hierarchical_rollout_c` with
-    `c_rollout.sample_step(high_period, sample_of)`: the relay policy, or a baseline's act) and followed by
-    `update(state, rollout, iteration key)`, jitted. The rollout takes `roll_key(iteration key)`, as the MJX
+    num_rollouts x num_steps stepped by C MuJoCo (`c_rollout.hierarchical_rollout_c`) and followed by
+    `update(state, rollout, iteration key)`. The rollout takes `roll_key(iteration key)`, as the MJX
     train_iteration does (`rrf.rollout_key`, `baselines.rollout_key`), so only the engine differs.
+
+    The caller jits the three programs (once: the chunk calls them every iteration):
+      update: the iteration on a given rollout (`rrf.make_rrf(...).update`, a baseline's update), jitted.
+      sample: `c_rollout.sample_step(high_period, sample_of, high_mean)`, jitted: the relay policy (sample_of None;
+        high_mean: its high level acts with its mean, `RRFConfig.high_rollout`), or a baseline's act.
+      score: `c_rollout.scorer(env)`, jitted.
 
     members=False: `DriverState.rrf` is one training state. members=True: states [M] of a goal-batched run, member
     m taking fold_in(iteration key, m) as `multigoal.make_goal_batched` does. DriverState -> (DriverState,
-    metrics [C] or [C, M]). high_mean: the relay policy's high level acts with its mean (`RRFConfig.high_rollout`)."""
-    update = jax.jit(update)
-    sample = jax.jit(c_rollout.sample_step(high_period, sample_of, high_mean))
+    metrics [C] or [C, M])."""
     worlds = c_rollout.CWorlds(env.mj_model, num_rollouts, env.config.robot_noise_ratio,
                                env.config.object_noise_ratio, num_threads, env.config.reset_noise)
 
     def one(state, key):
         goals = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_rollouts,) + x.shape), state.goal)
         ro = c_rollout.hierarchical_rollout_c(env, worlds, sample, state.params, roll_key(key), goals, num_steps,
-                                              high_period)
+                                              high_period, score=score)
         return update(state, ro, key)
 
     def iteration(states, key):

@@ -1,6 +1,8 @@
 """Tests of the C MuJoCo evaluation (its judgement on a scripted demo, its policy step, its scores' shapes) and of
 the C MuJoCo training rollout (`hierarchical_rollout_c`: the Rollout that RRF's update takes)."""
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -9,7 +11,7 @@ import pytest
 
 from rpl_jax import goals as G
 from rpl_jax import scripted as S
-from rpl_jax.c_rollout import CWorlds, evaluate_c, hierarchical_rollout_c, policy_step, sample_step
+from rpl_jax.c_rollout import CWorlds, evaluate_c, hierarchical_rollout_c, policy_step, sample_step, scorer
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.networks import PolicyConfig, gaussian_log_prob, hierarchical_act, init_hierarchical, init_policy, \
     policy_apply
@@ -21,6 +23,12 @@ SEQ = G.SEQUENCES[15]  # top burner, bottom burner, light switch, slide cabinet
 @pytest.fixture(scope="module")
 def kitchen():
     return KitchenEnv(KitchenConfig())
+
+
+@functools.lru_cache(maxsize=8)
+def _score(env):
+    """The env's jitted scorer, compiled once per env as a driver keeps it (`experiments.evaluation.c_scorer`)."""
+    return jax.jit(scorer(env))
 
 
 def _replay(actions: np.ndarray):
@@ -37,7 +45,7 @@ def test_a_completed_demo_is_judged_a_success(kitchen):
     # Noise-free replay of the demo's own actions reaches its four elements; the goal's state is arbitrary.
     goals = G.stack_goals([G.make_goal(SEQ), G.make_goal(SEQ).replace(state=jnp.zeros(30)), G.make_goal("kettle")])
     m = evaluate_c(_replay(demo.actions), None, kitchen, goals, num_rollouts=1, num_steps=len(demo.actions),
-                   robot_noise_ratio=0.0, object_noise_ratio=0.0)
+                   robot_noise_ratio=0.0, object_noise_ratio=0.0, score=_score(kitchen))
     np.testing.assert_array_equal(m["eval/success"], [1.0, 1.0, 0.0])
     np.testing.assert_array_equal(m["eval/step_completion"], [4.0, 4.0, 0.0])
     np.testing.assert_array_equal(m["eval/invalid"], 0.0)
@@ -45,12 +53,12 @@ def test_a_completed_demo_is_judged_a_success(kitchen):
     # Cut short, before the last element: not a success, 3 elements.
     done_at = int(np.argmax(S.element_done(demo.qpos)[:, G.ELEMENTS.index(SEQ[-1])]))
     m = evaluate_c(_replay(demo.actions), None, kitchen, goals, 1, num_steps=done_at - 1, robot_noise_ratio=0.0,
-                   object_noise_ratio=0.0)
+                   object_noise_ratio=0.0, score=_score(kitchen))
     np.testing.assert_array_equal(m["eval/step_completion"], [3.0, 3.0, 0.0])
     # The judge is the env's own reward_and_metrics: with its threshold at ~0 nothing counts as done.
     strict = KitchenEnv(KitchenConfig(eps=1e-9))
     m = evaluate_c(_replay(demo.actions), None, strict, goals, 1, num_steps=len(demo.actions),
-                   robot_noise_ratio=0.0, object_noise_ratio=0.0)
+                   robot_noise_ratio=0.0, object_noise_ratio=0.0, score=_score(strict))
     np.testing.assert_array_equal(m["eval/step_completion"], [0.0, 0.0, 0.0])
 
 
@@ -86,8 +94,8 @@ def test_evaluate_c_shapes_and_seeds(kitchen):
     params = init_hierarchical(jax.random.PRNGKey(2), PolicyConfig(hidden=(16, 16)))
     act = jax.jit(policy_step(True))
     goals = G.stack_goals([G.make_goal(SEQ), G.make_goal(G.PAPER_GOAL_A)])
-    a = evaluate_c(act, params, kitchen, goals, num_rollouts=2, num_steps=4, seed=1)
-    b = evaluate_c(act, params, kitchen, goals, num_rollouts=2, num_steps=4, seed=1)
+    a = evaluate_c(act, params, kitchen, goals, num_rollouts=2, num_steps=4, seed=1, score=_score(kitchen))
+    b = evaluate_c(act, params, kitchen, goals, num_rollouts=2, num_steps=4, seed=1, score=_score(kitchen))
     for name in ("success", "success_ever", "step_completion", "step_completion_std", "invalid"):
         chex.assert_shape(a[f"eval/{name}"], (2,))
     chex.assert_trees_all_equal(a, b)  # the same seed, the same result
@@ -102,7 +110,7 @@ def test_a_diverging_world_is_frozen_and_marked_invalid(kitchen):
         return a, subgoals
 
     goals = G.stack_goals([G.make_goal(SEQ)])
-    m = evaluate_c(act, None, kitchen, goals, num_rollouts=2, num_steps=5)
+    m = evaluate_c(act, None, kitchen, goals, num_rollouts=2, num_steps=5, score=_score(kitchen))
     np.testing.assert_allclose(m["eval/invalid"], [0.5])
     assert m["eval/mean_invalid"] == pytest.approx(0.5)
 
@@ -111,7 +119,7 @@ def _c_rollout(env, params, key, num_worlds=3, num_steps=7, high_period=3, num_t
     worlds = CWorlds(env.mj_model, num_worlds, num_threads=num_threads)
     goals = G.stack_goals([G.make_goal(G.PAPER_GOAL_A)] * num_worlds)
     sample = jax.jit(sample_step(high_period, act_of))
-    return hierarchical_rollout_c(env, worlds, sample, params, key, goals, num_steps, high_period)
+    return hierarchical_rollout_c(env, worlds, sample, params, key, goals, num_steps, high_period, score=_score(env))
 
 
 def test_worlds_close_stops_the_threads_and_keeps_stepping():
@@ -196,7 +204,8 @@ def test_c_training_rollout_marks_a_diverging_world(monkeypatch):
 
     monkeypatch.setattr(worlds, "step", bad_step)
     goals = G.stack_goals([G.make_goal(G.PAPER_GOAL_A)] * 2)
-    ro = hierarchical_rollout_c(env, worlds, jax.jit(sample_step(3)), params, jax.random.PRNGKey(0), goals, 5, 3)
+    ro = hierarchical_rollout_c(env, worlds, jax.jit(sample_step(3)), params, jax.random.PRNGKey(0), goals, 5, 3,
+                                score=_score(env))
     np.testing.assert_array_equal(ro.invalid[:, 1], [0, 0, 1, 1, 1])
     np.testing.assert_array_equal(ro.invalid[:, 0], 0)
     np.testing.assert_array_equal(ro.valid[:, 1], [1, 1, 1, 0, 0])  # up to and including the first done

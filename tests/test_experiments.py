@@ -711,7 +711,8 @@ def test_evaluate_nearest_neighbour_in_c_mujoco(work):
     assert result["demo"] == int(demo)
     env = common.kitchen_env(dataclasses.replace(evaluate.run_env_config({}), episode_length=STEPS, reset_noise=0.05))
     seed = int(jax.random.randint(jax.random.fold_in(jax.random.PRNGKey(0), 0), (), 0, 2**31 - 1))
-    ev = c_rollout.evaluate_c(c_rollout.replay_act, np.asarray(actions), env, goals, 2, STEPS, seed=seed)
+    ev = c_rollout.evaluate_c(c_rollout.replay_act, np.asarray(actions), env, goals, 2, STEPS, seed=seed,
+                              score=evaluation.c_scorer(env))
     got = result["rows"][0]["per_seed"][0]
     assert got["success"] == 100.0 * float(ev["eval/mean_success"])
     assert got["step_completion"] == float(ev["eval/mean_step_completion"])
@@ -923,14 +924,14 @@ def test_stock_scene_play_is_made_in_c_on_the_stock_model(tmp_path, monkeypatch)
 
     calls = []
 
-    def fake_generate(num, seed, physics, verify_mjx=False, log=None, scene="edited"):
-        calls.append((physics, verify_mjx, scene))
+    def fake_generate(num, seed, physics, verify_mjx=False, log=None, scene="edited", mjx=None):
+        calls.append((physics, verify_mjx, scene, mjx))
         return generation.generate_play_data(1, seed, max_tries=1)[0], {"kept": 1, "generated": 1}
 
     monkeypatch.setattr(generation, "generate", fake_generate)
     _, path = datasets.load_or_generate_play_data(None, 1, 0, tmp_path, log=lambda *_: None, physics="mjx",
                                                 scene="stock")
-    assert calls == [("c", False, "stock")]
+    assert calls == [("c", False, "stock", None)]
     assert path.endswith("-stock-seed0-num1.npz") and path != str(datasets.play_data_cache_path(1, 0, tmp_path, "c"))
 
 

@@ -119,3 +119,83 @@ def test_experiments_have_no_import_cycle():
         visit(start, [start])
     assert not cycles, sorted(set(cycles))
     assert {"common", "datasets"} <= graph["rpl"]  # the parser sees the drivers' imports
+
+
+# The library returns pure functions or takes already-jitted callables; the caller (a driver in experiments/ or
+# benchmarks/, a test) owns the jit boundary and its caching. The only exceptions are adapter objects that
+# third-party code builds and calls as they are, so there is no driver of ours to jit for them:
+ALLOWED_JIT = {
+    # gymnasium.make_vec builds the vector env; its batch is reset and stepped by one compiled program, shared by
+    # every vector env of one configuration (lru_cached there).
+    ("gym_env.py", "_programs"):
+        "Gymnasium adapter: the vector env is built by gymnasium.make_vec and steps numpy batches itself",
+    # Brax calls reset/step eagerly (one world, outside its own jit) as well as inside its jitted programs.
+    ("brax_env.py", "KitchenBraxEnv.__init__"):
+        "Brax adapter: eager reset/step (outside Brax's jit) run compiled copies, not op by op",
+    ("brax_env.py", "KitchenBraxEnv._fixed_start"):
+        "Brax adapter: the fixed start state is computed once, when Brax's code constructs the env",
+}
+
+
+def _jit_uses(path: Path) -> list[tuple[str, int]]:
+    """(qualified name of the enclosing function or class, line) of every use of jax.jit in a file's code (not its
+    docstrings or comments): `jax.jit(...)`, `@jax.jit`, `map(jax.jit, ...)`, `jit` imported from jax (under any
+    alias), and jax itself imported under another name."""
+    tree = ast.parse(path.read_text())
+    jax_names, jit_names = {"jax"}, set()
+    uses: list[tuple[str, int]] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            jax_names |= {a.asname for a in node.names if a.name == "jax" and a.asname}
+        elif isinstance(node, ast.ImportFrom) and node.module == "jax":
+            jit_names |= {a.asname or a.name for a in node.names if a.name == "jit"}
+
+    def visit(node, scope: tuple[str, ...]):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            for d in getattr(node, "decorator_list", []):
+                visit(d, scope)
+            inner = scope + (node.name,)
+            for child in ast.iter_child_nodes(node):
+                if child not in getattr(node, "decorator_list", []):
+                    visit(child, inner)
+            return
+        is_jit = (isinstance(node, ast.Attribute) and node.attr == "jit" and isinstance(node.value, ast.Name)
+                  and node.value.id in jax_names)
+        is_jit |= isinstance(node, ast.Name) and node.id in jit_names
+        is_jit |= isinstance(node, ast.ImportFrom) and node.module == "jax" and any(a.name == "jit"
+                                                                                   for a in node.names)
+        if is_jit:
+            uses.append((".".join(scope) or "<module>", node.lineno))
+        for child in ast.iter_child_nodes(node):
+            visit(child, scope)
+
+    visit(tree, ())
+    return uses
+
+
+def test_library_does_not_jit():
+    """rpl_jax/ never calls jax.jit outside the adapters of ALLOWED_JIT: its functions are pure and the caller
+    jits them (once: a driver caches the jitted program per env where the library used to)."""
+    found = {(str(path.relative_to(ROOT)), scope, line) for path in sorted(ROOT.rglob("*.py"))
+             for scope, line in _jit_uses(path)}
+    bad = sorted(f"rpl_jax/{f}:{line} in {scope}" for f, scope, line in found if (f, scope) not in ALLOWED_JIT)
+    assert not bad, ("the library jits; return the pure function (or take the jitted callable as an argument) and "
+                     f"jit it in the caller: {bad}")
+    stale = sorted(set(ALLOWED_JIT) - {(f, scope) for f, scope, _ in found})
+    assert not stale, f"ALLOWED_JIT lists places that no longer jit (remove them): {stale}"
+
+
+def test_the_jit_finder_sees_every_form():
+    """Guards the check above against a finder that misses a spelling."""
+    import tempfile
+
+    src = ('"""jax.jit(f) in a docstring is fine."""\nimport jax\nimport jax as jx\nfrom jax import jit\n'
+           'from jax import jit as J\n# jax.jit(g) in a comment\n\n@jax.jit\ndef a(x):\n    return x\n\n'
+           'def b(f):\n    "jax.jit(f)"\n    return jx.jit(f), list(map(jax.jit, [f])), jit(f), J(f)\n\n'
+           'class C:\n    def m(self, f):\n        return jax.jit(f)\n')
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "m.py"
+        path.write_text(src)
+        uses = _jit_uses(path)
+    assert sorted(uses) == [("<module>", 4), ("<module>", 5), ("<module>", 8), ("C.m", 18), ("b", 14),
+                            ("b", 14), ("b", 14), ("b", 14)], uses
