@@ -182,7 +182,9 @@ def format_table(rows: list[dict], info: dict) -> str:
               f">= {info['success_target']:.0%}",
               f"- wall-clock: fine-tuning {info['finetune_seconds']:.0f} s ({info['seconds_per_iteration']:.2f} s "
               f"per {len(rows)}-goal iteration), distillation {info['distill_seconds']:.0f} s, total "
-              f"{info['seconds']:.0f} s on {info['device']} x{info['devices']}",
+              f"{info['seconds']:.0f} s on {info['device']} x{info['devices']}"
+              + (f"; the whole pipeline {info['pipeline_seconds']:.0f} s over {info['pieces']} invocations"
+                 if info.get("pieces", 1) > 1 else ""),
               f"- data: {info['data_version']} ({info['num_demos']} demos); seed {info['seed']}; commit "
               f"{info['commit']}", f"- command: `{info['command']}`", ""]
     return "\n".join(lines)
@@ -209,9 +211,31 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
     return common.run_locked(run_dir, lambda: _run(config, run_dir, done, env), message)
 
 
+PIECES = "pieces.jsonl"
+
+
+def pipeline_seconds(run_dir: Path) -> float:
+    """Wall time of every invocation (piece) of the run so far: the rows of `run_dir/pieces.jsonl`."""
+    return float(sum(r["seconds"] for r in common.read_metrics(Path(run_dir) / PIECES)))
+
+
 def _run(config: RPLAllConfig, run_dir: Path, done: dict, env: Any = None) -> dict:
-    """The pipeline of `main` in a locked `run_dir`; `done` follows the iterations done and the stage."""
+    """The pipeline of `main` in a locked `run_dir`; `done` follows the iterations done and the stage. Every
+    invocation, finished, stopped or interrupted, appends its wall time to `run_dir/pieces.jsonl`, so that a run
+    made in pieces reports its whole cost (`pipeline_seconds`); a fresh start (no --resume) clears it."""
     t_start = time.time()
+    pieces = run_dir / PIECES
+    if not config.resume:
+        pieces.unlink(missing_ok=True)
+    try:
+        return _pipeline(config, run_dir, done, env, t_start, pieces)
+    finally:
+        common.append_metrics(pieces, {"from_iteration": done.get("start"), "to_iteration": done.get("iteration"),
+                                       "stage": done.get("stage"), "seconds": time.time() - t_start,
+                                       "device": jax.devices()[0].device_kind, "commit": common.git_commit()})
+
+
+def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start: float, pieces: Path) -> dict:
     names = goal_names(config)
     common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
     log = print
@@ -230,7 +254,7 @@ def _run(config: RPLAllConfig, run_dir: Path, done: dict, env: Any = None) -> di
 
     ckpt, start, state = open_run(run_dir, state, config.rrf, config.resume, config.keep_checkpoints, log)
     metrics_path = run_dir / "metrics.jsonl"
-    done.update(iteration=start, stage="fine-tuning")
+    done.update(iteration=start, start=start, stage="fine-tuning")
     metrics_log = logging_tb.MetricsLog(metrics_path, "iteration", tensorboard=config.tensorboard)
     state = state.replace(rrf=MG.shard_goals(state.rrf, mesh)[0])
     meta = {"kind": "goal_batched_rrf", "goals": [list(g) for g in names], "variant": config.rrf.variant,
@@ -307,6 +331,9 @@ def _run(config: RPLAllConfig, run_dir: Path, done: dict, env: Any = None) -> di
             # The first chunk of this invocation includes the compile.
             "seconds_per_iteration": float(np.median(chunk_times[1:] or chunk_times or [float("nan")])),
             "seconds": time.time() - t_start, "device": jax.devices()[0].device_kind, "devices": mesh.size,
+            # this invocation and every earlier piece of the run (pieces.jsonl): the pipeline's whole cost
+            "pipeline_seconds": pipeline_seconds(run_dir) + time.time() - t_start,
+            "pieces": len(common.read_metrics(pieces)) + 1,
             "data_version": version, "data_source": source, "num_demos": play.num, "seed": config.seed,
             "commit": common.git_commit(),
             "distill_history": distill_history}

@@ -2,6 +2,7 @@
 bit-for-bit, and one-line errors before any compile. The MJX kitchen path of the same code is the KitchenEnv that
 `main` builds when no env is given (covered by test_env, test_experiments and the GPU runs)."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -72,6 +73,13 @@ def test_kill_and_resume_is_bit_identical(runs):
     b = (part_dir / "run" / "metrics.jsonl").read_text()
     assert a == b
     assert [r["finetuned_success"] for r in full["rows"]] == [r["finetuned_success"] for r in resumed["rows"]]
+    # The run in two pieces reports both pieces' wall time; the uninterrupted one, its one invocation.
+    pieces = [json.loads(x) for x in (part_dir / "run" / "pieces.jsonl").read_text().splitlines()]
+    assert [(p["from_iteration"], p["to_iteration"]) for p in pieces] == [(0, 2), (2, 4)]
+    assert resumed["info"]["pieces"] == 2 and full["info"]["pieces"] == 1
+    assert resumed["info"]["pipeline_seconds"] >= pieces[0]["seconds"] + resumed["info"]["seconds"] - 1e-6
+    assert "over 2 invocations" in (part_dir / "results" / "all_goals.md").read_text()
+    assert len((full_dir / "run" / "pieces.jsonl").read_text().splitlines()) == 1
     from experiments.common import load_policy
 
     sa, _ = load_policy(full_dir / "run" / "student")
