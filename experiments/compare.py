@@ -69,7 +69,7 @@ from experiments.compare_report import (_VOLATILE, _info, _results_of, _union, a
 from experiments.finetune_config import ExperimentConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
 from experiments.training import host_chunk
-from rpl_jax.train import DriverState, make_chunk
+from rpl_jax.train import DriverState, make_chunk, run_chunks
 from rpl_jax import baselines as BL
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
@@ -641,25 +641,28 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...], saved: MethodChe
     if chunk is not None:
         label = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(map(str, seeds))}"
         bar = common.Progress(c.iterations, desc=f"{name} {label}", initial=it, disable=not c.progress)
-        every = c.checkpoint_every or c.eval_every
+        # --stop-after counts all methods together: what is left of it when this method starts
+        left = stop.limit - stop.done if stop is not None and stop.limit else 0
+
+        def on_chunk(it, ds, metrics, seconds, checkpoint):
+            train.append(np.asarray(jax.device_get(metrics[runner.train_success]), np.float64))  # [C, S K]
+            evals.append(eval_at(it, ds.rrf))
+            position.iteration = it
+            bar.update(c.eval_every, {"eval/success": float(evals[-1]["success"].mean())})
+            if stop is not None:
+                stop.done += c.eval_every
+            if saved is not None and it < c.iterations and checkpoint:
+                saved.save(group, seeds, it, policy(ds.rrf), ds.replace(rrf=runner.store(ds.rrf)), evals, train,
+                           before + time.time() - t0)
+
         try:
-            while it < c.iterations:
-                ds, metrics = chunk(ds)
-                it += c.eval_every
-                train.append(np.asarray(jax.device_get(metrics[runner.train_success]), np.float64))  # [C, S K]
-                evals.append(eval_at(it, ds.rrf))
-                position.iteration = it
-                bar.update(c.eval_every, {"eval/success": float(evals[-1]["success"].mean())})
-                if stop is not None:
-                    stop.done += c.eval_every
-                stopping = stop is not None and stop.reached() and it < c.iterations
-                if saved is not None and it < c.iterations and (stopping or it % every == 0):
-                    saved.save(group, seeds, it, policy(ds.rrf), ds.replace(rrf=runner.store(ds.rrf)), evals, train,
-                               before + time.time() - t0)
-                if stopping:
-                    return None
+            ds, it, stopped = run_chunks(chunk, ds, it, c.iterations, c.eval_every, on_chunk,
+                                         checkpoint_every=c.checkpoint_every or c.eval_every, stop_after=left,
+                                         checkpoint_on_stop=True)
         finally:  # an interruption too: the bar's line ends before the message
             bar.close()
+        if stopped:
+            return None
     else:
         evals += [eval_at(p, None) for p in points[1:]]
     curves = {key: np.stack([e[key] for e in evals], axis=1) for key in evals[0]}  # [S K, P]

@@ -61,7 +61,7 @@ from rpl_jax import goals as G
 from rpl_jax.env_mjx import KitchenConfig
 from rpl_jax.npg import NPGConfig
 from rpl_jax.rrf import VARIANTS, RRFConfig, stored_state
-from rpl_jax.train import DriverState
+from rpl_jax.train import DriverState, run_chunks
 
 # Settings that do not change a run's result; a resumed run must agree on all the others.
 _VOLATILE = ("resume", "progress", "video", "stop_after", "keep_checkpoints", "iterations", "run_dir",
@@ -302,27 +302,26 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
                           disable=not config.progress)
     if config.evaluate and config.eval_every and start == 0:
         metrics_log.append({"iteration": 0, **common.scalars(evaluate(ril_params, 0)[0])})
-    it, stopped, last = start, False, {}
+    last = {}
+
+    def on_chunk(it, state, metrics, seconds, checkpoint):
+        nonlocal last
+        rows = _rows(metrics, it - config.iters_per_chunk)
+        done["iteration"] = it
+        rows[-1]["time_per_iteration"] = seconds / config.iters_per_chunk
+        if config.evaluate and config.eval_every and it % config.eval_every == 0 and it < config.iterations:
+            rows[-1].update(common.scalars(evaluate(state.rrf.params, it)[0]))
+        for row in rows:
+            metrics_log.append(row)
+        last = rows[-1]
+        bar.update(config.iters_per_chunk, last)
+        if checkpoint:
+            ckpt.save(it, state.rrf.params, common.policy_meta(state.rrf.params, **meta, iteration=it),
+                      train_state=state.replace(rrf=stored_state(state.rrf, config.rrf)))
+
     try:
-        while it < config.iterations:
-            t0 = time.time()
-            state, metrics = chunk(state)
-            rows = _rows(metrics, it)
-            it += config.iters_per_chunk
-            done["iteration"] = it
-            rows[-1]["time_per_iteration"] = (time.time() - t0) / config.iters_per_chunk
-            if config.evaluate and config.eval_every and it % config.eval_every == 0 and it < config.iterations:
-                rows[-1].update(common.scalars(evaluate(state.rrf.params, it)[0]))
-            for row in rows:
-                metrics_log.append(row)
-            last = rows[-1]
-            bar.update(config.iters_per_chunk, last)
-            if it % config.checkpoint_every == 0 or it == config.iterations:
-                ckpt.save(it, state.rrf.params, common.policy_meta(state.rrf.params, **meta, iteration=it),
-                          train_state=state.replace(rrf=stored_state(state.rrf, config.rrf)))
-            if config.stop_after and it - start >= config.stop_after and it < config.iterations:
-                stopped = True
-                break
+        state, it, stopped = run_chunks(chunk, state, start, config.iterations, config.iters_per_chunk, on_chunk,
+                                        checkpoint_every=config.checkpoint_every, stop_after=config.stop_after)
     finally:  # an interruption too: the bar's line ends before the message, the manager's threads stop
         bar.close()
         ckpt.close()

@@ -40,7 +40,7 @@ from experiments.finetune_config import FineTuneConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
 from experiments.evaluation import make_goal_evaluator
 from experiments.training import open_run, ril_initialisation
-from rpl_jax.train import DriverState, make_chunk
+from rpl_jax.train import DriverState, make_chunk, run_chunks
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.distill import DistillConfig, add_samples, empty_buffer, label_goals, make_distill
@@ -266,28 +266,27 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
     chunk = jax.jit(make_chunk(iteration, config.iters_per_chunk), donate_argnums=0)
     bar = common.Progress(config.iterations, desc=f"rpl_all {config.rrf.variant} x{k}", initial=start,
                           disable=not config.progress)
-    it, t_ft, chunk_times, stopped = start, time.time(), [], False
+    t_ft, chunk_times = time.time(), []
+
+    def on_chunk(it, state, metrics, seconds, checkpoint):
+        host = jax.device_get(metrics)
+        chunk_times.append(seconds / config.iters_per_chunk)
+        first = it - config.iters_per_chunk
+        for i in range(config.iters_per_chunk):
+            row = {"iteration": first + i + 1}
+            for name in ("rrf/success", "rrf/step_completion", "npg/kl"):
+                row[name] = [float(x) for x in np.asarray(host[name][i])[valid]]
+            metrics_log.append(row)
+        done["iteration"] = it
+        bar.update(config.iters_per_chunk, {"success": float(np.mean(row["rrf/success"])),
+                                            "step_completion": float(np.mean(row["rrf/step_completion"]))})
+        if checkpoint:
+            ckpt.save(it, ril_params, {**meta, "iteration": it},
+                      train_state=jax.device_get(state.replace(rrf=stored_state(state.rrf, config.rrf))))
+
     try:
-        while it < config.iterations:
-            t0 = time.time()
-            state, metrics = chunk(state)
-            host = jax.device_get(metrics)
-            chunk_times.append((time.time() - t0) / config.iters_per_chunk)
-            for i in range(config.iters_per_chunk):
-                row = {"iteration": it + i + 1}
-                for name in ("rrf/success", "rrf/step_completion", "npg/kl"):
-                    row[name] = [float(x) for x in np.asarray(host[name][i])[valid]]
-                metrics_log.append(row)
-            it += config.iters_per_chunk
-            done["iteration"] = it
-            bar.update(config.iters_per_chunk, {"success": float(np.mean(row["rrf/success"])),
-                                                "step_completion": float(np.mean(row["rrf/step_completion"]))})
-            if it % config.checkpoint_every == 0 or it == config.iterations:
-                ckpt.save(it, ril_params, {**meta, "iteration": it},
-                          train_state=jax.device_get(state.replace(rrf=stored_state(state.rrf, config.rrf))))
-            if config.stop_after and it - start >= config.stop_after and it < config.iterations:
-                stopped = True
-                break
+        state, it, stopped = run_chunks(chunk, state, start, config.iterations, config.iters_per_chunk, on_chunk,
+                                        checkpoint_every=config.checkpoint_every, stop_after=config.stop_after)
     finally:  # an interruption too: the bar's line ends before the message, the manager's threads stop
         bar.close()
         ckpt.close()

@@ -4,12 +4,14 @@ A driver (experiments/) jits one chunk, runs it, and does its host I/O (metrics,
 chunks. `make_chunk` scans an MJX `train_iteration` (`rrf.make_rrf`, `baselines.*`, `multigoal.make_goal_batched`);
 `make_host_chunk` is the same chunk with each rollout stepped by C MuJoCo on the host between calls of the
 programs the driver jitted (the policy's sampling step, the scorer, the update), so that only the physics engine
-differs.
+differs. `run_chunks` is the host loop around either: chunk after chunk to the last iteration, the driver's I/O in
+one `on_chunk` hook, `--stop-after` handled in one place.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import time
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -85,3 +87,27 @@ def make_host_chunk(env: KitchenEnv, update, sample, score, num_iterations: int,
         return DriverState(rrf=state, key=key), MG.stack_trees(metrics)
 
     return chunk
+
+
+def run_chunks(chunk: Callable, state: Any, start: int, iterations: int, iters_per_chunk: int,
+               on_chunk: Callable, *, checkpoint_every: int = 0, stop_after: int = 0,
+               checkpoint_on_stop: bool = False) -> tuple[Any, int, bool]:
+    """The drivers' host loop: `state, metrics = chunk(state)` from iteration `start` until `iterations`, then
+    `on_chunk(it, state, metrics, seconds, checkpoint)` (logging, evaluation, progress, checkpoints: the driver's
+    host I/O, between chunks only). `it` counts iterations done, `seconds` is the chunk's wall time (its compile
+    included on a first call), `checkpoint` says the driver should checkpoint now: every `checkpoint_every`
+    iterations, at the last one, and where `stop_after` ends the invocation if `checkpoint_on_stop`.
+    `stop_after` > 0 ends the loop once this invocation has run that many iterations (as if killed: a test and
+    wall-clock-limited pieces use it). Returns (state, it, stopped)."""
+    it = start
+    while it < iterations:
+        t0 = time.time()
+        state, metrics = chunk(state)
+        it += iters_per_chunk
+        stopping = bool(stop_after) and it - start >= stop_after and it < iterations
+        checkpoint = (it == iterations or bool(checkpoint_every and it % checkpoint_every == 0)
+                      or (stopping and checkpoint_on_stop))
+        on_chunk(it, state, metrics, time.time() - t0, checkpoint)
+        if stopping:
+            return state, it, True
+    return state, it, False
