@@ -57,11 +57,23 @@ def test_pipeline_writes_table_and_student(runs):
             assert 0.0 <= row[k] <= 1.0
     text = (full_dir / "results" / "all_goals.md").read_text()
     assert "| **mean** |" in text and "command:" in text
-    assert len(full["info"]["distill_history"]) == 2  # teacher round + 1 DAgger round
+    history = full["info"]["distill_history"]
+    assert len(history) == 2  # teacher round + 1 DAgger round
+    # Distillation did something: the DAgger round's loss is far below the first round's (2.93 -> 0.28 on this
+    # toy), and the student is not the RIL policy it started from (the one entry of the run's RIL cache).
+    assert history[1]["distill/loss"] < 0.5 * history[0]["distill/loss"]
     from experiments.common import load_policy
 
     student, meta = load_policy(full_dir / "run" / "student")
     assert meta["kind"] == "hierarchical" and len(meta["goals"]) == 2
+    (ril_dir,) = (full_dir / "cache" / "ril").glob("*/checkpoints")
+    ril, _ = load_policy(ril_dir)
+    import jax
+
+    assert any(not np.array_equal(np.asarray(a), np.asarray(b))
+               for a, b in zip(jax.tree.leaves(student), jax.tree.leaves(ril)))
+    # The scoring did something: some rollout completed a step of its goal (0.5 and 1.0 of the second goal here).
+    assert max(max(r["finetuned_step_completion"], r["distilled_step_completion"]) for r in full["rows"]) > 0
     lines = (full_dir / "run" / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == 4
 
