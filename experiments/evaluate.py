@@ -12,7 +12,7 @@ The checkpoint (a run's checkpoint folder, or one `{step:012d}/` checkpoint) hol
 experiments.rpl / compare / rpl_all, the goal and the data settings that make the goal state; --goal and
 --dataset override them. Each (noise level, seed) pair is `eval_rollouts` worlds with the policy means, scored
 as the training runs' evaluations (`experiments.evaluation.evaluate_policy`). Use it to check that a policy
-trained in one engine works in the other (`--physics`), and how it copes with starts away from the fixed one
+trained in one engine works in the other, or in FrankaKitchen-v1 itself (`--physics`), and how it copes with starts away from the fixed one
 (`--reset-noise`: uniform noise of that many radians on the arm joints at reset). Flags, the checkpoint and the
 --dataset file (read whole, as the training drivers read theirs) are checked before anything is evaluated or
 written: a problem is one line naming it.
@@ -33,7 +33,7 @@ import tyro
 
 from experiments import common, datasets  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
 from experiments.datasets import DataConfig, make_goals
-from experiments.evaluation import PHYSICS, Physics, evaluate_act_c, evaluate_policy, resolve_eval_physics
+from experiments.evaluation import EVAL_PHYSICS, EvalPhysics, evaluate_act_c, evaluate_policy, resolve_eval_physics
 from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
 from rpl_jax import goals as G
@@ -52,7 +52,9 @@ class EvaluateConfig:
       goal: compound goal (comma-separated element names); empty: the one stored with the checkpoint.
       dataset: play data for the goal state (`DataConfig.goal_state`) and nearest neighbour's demos; empty: the
         checkpoint's run's (for nearest: scripted play, generated once into the cache).
-      physics: "mjx" (KitchenEnv), "c" (C MuJoCo on the host's cores), "auto" (mjx on a GPU/TPU, c on a CPU).
+      physics: "mjx" (KitchenEnv), "c" (C MuJoCo on the host's cores, the run's own model), "reference"
+        (gymnasium-robotics' FrankaKitchen-v1 itself: its control loop, noise, stock model and physics, in C MuJoCo;
+        the transfer check of a policy trained in KitchenEnv), "auto" (mjx on a GPU/TPU, c on a CPU).
       eval_rollouts: worlds per (noise level, seed).
       seeds: evaluation seeds per noise level (observation noise, and the start noise when there is some).
       seed: the first evaluation seed.
@@ -65,7 +67,7 @@ class EvaluateConfig:
     checkpoint: Annotated[str, tyro.conf.Positional]
     goal: str = ""
     dataset: str = ""
-    physics: Physics = "auto"
+    physics: EvalPhysics = "auto"
     eval_rollouts: int = 100
     seeds: int = 3
     seed: int = 0
@@ -77,7 +79,7 @@ class EvaluateConfig:
 
 def validate(config: EvaluateConfig) -> None:
     req = common.require
-    req(config.physics in PHYSICS, f"--physics must be one of {', '.join(PHYSICS)}, got {config.physics!r}")
+    req(config.physics in EVAL_PHYSICS, f"--physics must be one of {', '.join(EVAL_PHYSICS)}, got {config.physics!r}")
     req(config.eval_rollouts >= 1, f"--eval-rollouts must be >= 1, got {config.eval_rollouts}")
     req(config.seeds >= 1, f"--seeds must be >= 1, got {config.seeds}")
     req(config.num_steps >= 1, f"--num-steps must be >= 1, got {config.num_steps}")
@@ -128,8 +130,9 @@ def _replay_evaluator(env, num_rollouts: int, num_steps: int):
 
 def evaluate_nearest(env, actions, key, goals: G.Goal, num_rollouts: int, physics: str) -> dict[str, np.ndarray]:
     """`evaluation.evaluate_policy` for open-loop replay of `actions` [T', A] (one goal; the same key use)."""
-    if physics == "c":
-        return evaluate_act_c(env, c_rollout.replay_act, np.asarray(actions), key, goals, num_rollouts)
+    if physics in ("c", "reference"):
+        return evaluate_act_c(env, c_rollout.replay_act, np.asarray(actions), key, goals, num_rollouts,
+                              reference=physics == "reference")
     metrics = _replay_evaluator(env, num_rollouts, env.config.episode_length)(actions, key, goals)
     return {k: np.asarray(v, np.float64) for k, v in jax.device_get(metrics).items()}
 

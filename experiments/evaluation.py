@@ -23,6 +23,10 @@ from rpl_jax.env_mjx import KitchenEnv
 # (the same MjModel), "auto" the first on a GPU or TPU and the second on a CPU.
 Physics = Literal["auto", "mjx", "c"]
 PHYSICS = get_args(Physics)
+# experiments.evaluate also acts in "reference": gymnasium-robotics' FrankaKitchen-v1 itself (its control loop, its
+# noise, the stock model and physics; C MuJoCo on the host), the transfer check of a trained policy.
+EvalPhysics = Literal["auto", "mjx", "c", "reference"]
+EVAL_PHYSICS = get_args(EvalPhysics)
 
 
 def resolve_eval_physics(physics: str) -> str:
@@ -46,13 +50,13 @@ def c_scorer(env: KitchenEnv):
 
 
 def evaluate_act_c(env: KitchenEnv, act, policy: Any, key: jax.Array, goals: G.Goal,
-                   num_rollouts: int) -> dict[str, np.ndarray]:
+                   num_rollouts: int, reference: bool = False) -> dict[str, np.ndarray]:
     """`c_rollout.evaluate_c` of `act` (a policy step or `c_rollout.replay_act`) in the env's MjModel with its
     episode length, noise, start perturbation and scorer, seeded from `key` as every C evaluation of the drivers
-    is."""
+    is; `reference`: in gymnasium-robotics' FrankaKitchen-v1 itself, with the same noise settings and judge."""
     seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
     return c_rollout.evaluate_c(act, policy, env, goals, num_rollouts, env.config.episode_length, seed=seed,
-                                score=c_scorer(env))
+                                score=c_scorer(env), reference=reference)
 
 
 def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,
@@ -61,8 +65,9 @@ def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,
     host: "eval/..." arrays. physics "mjx": KitchenEnv (`make_evaluator`); "c": `c_rollout.evaluate_c`
     on env.mj_model with the env's observation noise, seeded from `key`. high_period: a relay policy's H."""
     hierarchical = common.policy_kind(params) == "hierarchical"
-    if physics == "c":
-        return evaluate_act_c(env, _compiled_c_step(hierarchical, high_period), params, key, goals, num_rollouts)
+    if physics in ("c", "reference"):
+        return evaluate_act_c(env, _compiled_c_step(hierarchical, high_period), params, key, goals, num_rollouts,
+                              reference=physics == "reference")
     fn = make_evaluator(env, num_rollouts, env.config.episode_length, high_period, hierarchical)
     metrics, _ = fn(params, key, goals)
     return {k: np.asarray(v, np.float64) for k, v in jax.device_get(metrics).items()}

@@ -37,7 +37,7 @@ import mujoco
 import numpy as np
 
 from rpl_jax import goals as G
-from rpl_jax.kitchen_c import CKitchen
+from rpl_jax.kitchen_c import CKitchen, ReferenceKitchen
 from rpl_jax.networks import HierarchicalParams, PolicyParams, policy_apply
 from rpl_jax.rollout import Rollout, relay_act_fn, score_worlds, valid_mask
 
@@ -95,14 +95,19 @@ class CWorlds:
       num_threads: threads stepping the worlds (0: one per CPU core); each steps a fixed slice of worlds.
       reset_noise: uniform noise amplitude (rad) on the 7 arm joints' initial qpos (`KitchenConfig.reset_noise`),
         drawn from each world's own generator at `reset`.
+      reference: step gymnasium-robotics' FrankaKitchen-v1 itself (`kitchen_c.ReferenceKitchen`: its control loop,
+        its noise, the stock model) instead of `model` with KitchenEnv's control law; `model` is then unused.
     """
 
-    def __init__(self, model: mujoco.MjModel, num_worlds: int, robot_noise_ratio: float = 0.01,
-                 object_noise_ratio: float = 0.0005, num_threads: int = 0, reset_noise: float = 0.0):
+    def __init__(self, model: mujoco.MjModel | None, num_worlds: int, robot_noise_ratio: float = 0.01,
+                 object_noise_ratio: float = 0.0005, num_threads: int = 0, reset_noise: float = 0.0,
+                 reference: bool = False):
         if num_worlds < 1:
             raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
         self.reset_noise = reset_noise
-        self.worlds = [CKitchen(model, robot_noise_ratio, object_noise_ratio) for _ in range(num_worlds)]
+        world = ((lambda: ReferenceKitchen(robot_noise_ratio, object_noise_ratio)) if reference else
+                 (lambda: CKitchen(model, robot_noise_ratio, object_noise_ratio)))
+        self.worlds = [world() for _ in range(num_worlds)]
         n = max(1, min(num_threads or os.cpu_count() or 1, num_worlds))
         self._slices = np.array_split(np.arange(num_worlds), n)
         self._pool = ThreadPoolExecutor(n) if n > 1 else None
@@ -311,6 +316,7 @@ def evaluate_c(
     reset_noise: float | None = None,
     *,
     score: ScoreFn,
+    reference: bool = False,
 ) -> dict[str, np.ndarray] | tuple[dict[str, np.ndarray], np.ndarray]:
     """K goals x R rollouts of `act` in C MuJoCo, scored as `rollout.evaluate` scores them.
 
@@ -328,6 +334,8 @@ def evaluate_c(
       first_states: also return world 0's observed states [T + 1, S] (for a video).
       reset_noise: arm noise at reset (None: the env's `KitchenConfig.reset_noise`; 0: the fixed start).
       score: `scorer(env)`, jitted by the caller (once per env).
+      reference: act in gymnasium-robotics' FrankaKitchen-v1 itself (`CWorlds(reference=True)`), scored by the
+        same judge; the env then gives only the judge and the noise settings.
 
     Returns:
       `rollout.evaluate`'s keys as numpy: per goal [K] "eval/success", "eval/success_ever",
@@ -343,7 +351,7 @@ def evaluate_c(
     k, b = goals.state.shape[0], goal_states.shape[0]
     qpos = np.zeros((num_steps, b, G.STATE_SIZE), np.float32)
     invalid = np.zeros((num_steps, b), np.float32)
-    with CWorlds(env.mj_model, b, robot, obj, num_threads, arm) as worlds:
+    with CWorlds(env.mj_model, b, robot, obj, num_threads, arm, reference=reference) as worlds:
         states = worlds.reset([np.random.SeedSequence([seed, i]).generate_state(1)[0] for i in range(b)])
         subgoals = np.zeros_like(goal_states)
         first = [states[0]]

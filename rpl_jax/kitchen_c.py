@@ -100,6 +100,52 @@ def make_reference_env(robot_noise_ratio: float = 0.0, object_noise_ratio: float
                       terminate_on_tasks_completed=False)
 
 
+class ReferenceKitchen:
+    """gymnasium-robotics' FrankaKitchen-v1 itself behind `CKitchen`'s interface, so that `c_rollout.CWorlds` (and
+    every C evaluation) can run a policy in the reference env: its own `step` (action clipping, velocity and
+    position limits, 40 substeps of 0.002 s on the stock model) and its own observation noise. The policy's 30-D
+    state is the env's noisy robot qpos and noisy object qpos (its "observation" minus the velocities); `data.qpos`
+    is the true state the judge scores. What a transfer check measures: a policy trained in KitchenEnv (any scene,
+    any engine) acting through the reference's control loop.
+
+    Args:
+      robot_noise_ratio, object_noise_ratio: the env's observation noise (reference 0.01 / 0.0005).
+      seed: numpy seed; each `reset` seeds the env's noise generator from it (CWorlds reseeds it per world).
+    """
+
+    def __init__(self, robot_noise_ratio: float = 0.01, object_noise_ratio: float = 0.0005, seed: int = 0):
+        self.env = make_reference_env(robot_noise_ratio, object_noise_ratio)
+        self.model, self.data = self.env.robot_env.model, self.env.robot_env.data
+        self.rules = Rules(np, self.model.nq, robot_noise_ratio, object_noise_ratio)  # start and validity only
+        self.rng = np.random.default_rng(seed)
+        self._obs = None
+        self.reset()
+
+    def _state(self, obs: dict) -> np.ndarray:
+        o = obs["observation"]  # robot qpos [9], robot qvel [9], object qpos [21], object qvel [20]
+        return np.concatenate([o[:9], o[18:18 + G.STATE_SIZE - 9]])
+
+    def reset(self, qpos: np.ndarray | None = None) -> np.ndarray:
+        """The env's reset (its fixed start), its noise seeded from `rng`; `qpos` [nq] moves the start there (the
+        arm perturbation of `KitchenConfig.reset_noise`) and observes it again with the env's own noise."""
+        obs, _ = self.env.reset(seed=int(self.rng.integers(2**31 - 1)))
+        if qpos is not None:
+            self.data.qpos[:] = qpos
+            self.data.qvel[:] = 0.0
+            mujoco.mj_forward(self.model, self.data)
+            obs = self.env._get_obs(self.env.robot_env._get_obs())
+        self._obs = obs
+        return self._state(obs)
+
+    def observe(self) -> np.ndarray:
+        """The state the last reset or step observed (the reference draws its noise once per step)."""
+        return self._state(self._obs)
+
+    def step(self, action: np.ndarray) -> np.ndarray:
+        self._obs = self.env.step(np.asarray(action, np.float64))[0]
+        return self._state(self._obs)
+
+
 def reference_rollout(env, actions: np.ndarray, seed: int = 0) -> np.ndarray:
     """[T, 9] actions through FrankaKitchen-v1 from its reset -> [T, 30] true qpos after each step."""
     env.reset(seed=seed)

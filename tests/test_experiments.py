@@ -695,6 +695,14 @@ def test_evaluate_checkpoint_in_c_mujoco(full_run, tmp_path):
     ev = imitation.evaluate_policy(env, params, jax.random.fold_in(jax.random.PRNGKey(5), 0), goals, 2, "c", 10)
     assert h10["high_period"] == 10
     assert h10["rows"][0]["per_seed"][0]["step_completion"] == float(ev["eval/mean_step_completion"])
+    # --physics reference: the same policy acting in gymnasium-robotics' FrankaKitchen-v1 itself (the transfer
+    # check), scored by the same judge with the same seeds.
+    pytest.importorskip("gymnasium_robotics")
+    ref, stdout, _ = run_in_process(evaluate.cli, args[:1] + ["--physics=reference", "--eval-rollouts=2", "--seeds=1",
+                                                             f"--num-steps={STEPS}", "--seed=5"])
+    assert ref["physics"] == "reference" and "reference physics" in stdout
+    ev = imitation.evaluate_policy(env, params, jax.random.fold_in(jax.random.PRNGKey(5), 0), goals, 2, "reference")
+    assert ref["rows"][0]["per_seed"][0]["step_completion"] == float(ev["eval/mean_step_completion"])
 
 
 def test_evaluate_nearest_neighbour_in_c_mujoco(work):

@@ -76,3 +76,57 @@ def test_c_stepping_equals_frankakitchen(stock):
     sim.reset()
     np.testing.assert_array_equal(sim.rollout(actions), kitchen_c.reference_rollout(kitchen_c.make_reference_env(),
                                                                                     actions))
+
+
+def test_reference_worlds_are_frankakitchen_itself(stock):
+    """`CWorlds(reference=True)` steps FrankaKitchen-v1 through its own `step`: without noise the very qpos of
+    CKitchen on the stock model (which is the env's, above); with the env's noise the state is its noisy robot
+    and object qpos; a reset-noise start moves only the arm, by at most the noise."""
+    pytest.importorskip("gymnasium_robotics")
+    from rpl_jax.c_rollout import CWorlds
+
+    actions = S.run_sequence(stock, G.SEQUENCES[4], 12, tuning=STOCK, max_steps=40).actions.astype(np.float64)
+    with CWorlds(None, 2, 0.0, 0.0, num_threads=2, reference=True) as ref, CWorlds(stock, 2, 0.0, 0.0) as ours:
+        np.testing.assert_array_equal(ref.reset([1, 2]), ours.reset([1, 2]))
+        for a in actions[:20]:
+            (s_ref, q_ref, ok), (s_ours, q_ours, _) = ref.step(np.stack([a, a])), ours.step(np.stack([a, a]))
+            np.testing.assert_array_equal(q_ref, q_ours)
+            np.testing.assert_allclose(s_ref, q_ref, atol=1e-6)  # no noise: the state is the true qpos
+            np.testing.assert_allclose(s_ref, s_ours, atol=1e-6)
+            assert ok.all()
+    with CWorlds(None, 2, 0.01, 0.0005, reference=True, reset_noise=0.1) as noisy:
+        start = noisy.reset([3, 4])
+        qpos = np.stack([w.data.qpos[:30] for w in noisy.worlds])
+        arm = np.abs(qpos[:, :7] - np.asarray(G.INIT_QPOS)[:7])
+        assert (arm <= 0.1 + 1e-9).all() and arm.max() > 0.01 and not np.allclose(qpos[0], qpos[1])
+        np.testing.assert_allclose(qpos[:, 7:], np.broadcast_to(np.asarray(G.INIT_QPOS)[7:], (2, 23)), atol=1e-9)
+        assert 0 < np.abs(start - qpos).max() < 0.05  # the env's own observation noise
+        again = CWorlds(None, 2, 0.01, 0.0005, reference=True, reset_noise=0.1)
+        np.testing.assert_array_equal(again.reset([3, 4]), start)  # seeded: the same start and noise
+        again.close()
+
+
+def test_a_stock_demo_succeeds_in_the_reference_through_evaluate_c(stock):
+    """The transfer check's path (`evaluate_c(reference=True)`, `experiments.evaluate --physics reference`): a
+    stock-model demo replayed open loop in FrankaKitchen-v1 itself is judged done by KitchenEnv's judge; the same
+    actions cut short are not."""
+    pytest.importorskip("gymnasium_robotics")
+    import jax
+    import jax.numpy as jnp
+
+    from rpl_jax.c_rollout import evaluate_c, replay_act, scorer
+    from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
+
+    seq = G.SEQUENCES[15]
+    demo = S.run_sequence(stock, seq, 0, tuning=STOCK)
+    assert demo.success
+    env = KitchenEnv(KitchenConfig())  # only its judge and noise settings are used
+    score = jax.jit(scorer(env))
+    goals = G.stack_goals([G.make_goal(seq), G.make_goal(seq).replace(state=jnp.zeros(30))])
+    m = evaluate_c(replay_act, np.asarray(demo.actions), env, goals, 1, len(demo.actions), robot_noise_ratio=0.0,
+                   object_noise_ratio=0.0, score=score, reference=True)
+    np.testing.assert_array_equal(m["eval/success"], [1.0, 1.0])
+    np.testing.assert_array_equal(m["eval/invalid"], 0.0)
+    m = evaluate_c(replay_act, np.asarray(demo.actions), env, goals, 1, 30, robot_noise_ratio=0.0,
+                   object_noise_ratio=0.0, score=score, reference=True)
+    np.testing.assert_array_equal(m["eval/success"], [0.0, 0.0])
