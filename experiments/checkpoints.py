@@ -545,6 +545,20 @@ def load_policy(path: str | Path) -> tuple[Any, dict]:
 # ------------------------------------------------------------------------------------------ writing
 
 
+def save_policy(directory: str | Path, step: int, params: Any, meta: Mapping[str, Any]) -> None:
+    """`directory` holding one policy checkpoint, `step` (a run's final policies: `load_policy` and
+    experiments.evaluate read it alone). A run that derives it again (a resume after that stage) replaces it: the
+    step's old folder is removed first, as orbax refuses to write a step that exists."""
+    old = Path(directory) / f"{int(step):012d}"
+    if old.exists():
+        shutil.rmtree(old)
+    ckpt = Checkpointer(directory, keep=1)
+    try:
+        ckpt.save(step, params, meta)
+    finally:
+        ckpt.close()
+
+
 def file_system_cause(err: BaseException) -> str | None:
     """The file system's reason for a failed write ("No space left on device"), found in `err`, its causes or its
     text (orbax and tensorstore wrap OSErrors in their own errors); None when the failure is not the file system's."""

@@ -42,6 +42,7 @@ from experiments.checkpoints import (  # noqa: F401 (re-exported: the drivers' n
     _POLICY_KINDS,
     CheckpointError,
     Checkpointer,
+    save_policy,
     CheckpointWriteError,
     DamagedCheckpoint,
     NoIntactCheckpoint,

@@ -49,7 +49,8 @@ class EvaluateConfig:
     """Attributes:
       checkpoint: a run's checkpoint folder (its newest checkpoint is used), one checkpoint, or "nearest" (the
         nearest-neighbour baseline on --goal).
-      goal: compound goal (comma-separated element names); empty: the one stored with the checkpoint.
+      goal: compound goal (comma-separated element names); empty: the one stored with the checkpoint, or every goal
+        of a distilled multi-goal policy (`experiments.rpl_all`'s student/), evaluated together.
       dataset: play data for the goal state (`DataConfig.goal_state`) and nearest neighbour's demos; empty: the
         checkpoint's run's (for nearest: scripted play, generated once into the cache).
       physics: "mjx" (KitchenEnv), "c" (C MuJoCo on the host's cores, the run's own model), "reference"
@@ -95,9 +96,9 @@ def validate(config: EvaluateConfig) -> None:
             raise FileNotFoundError(f"{config.checkpoint}: neither a checkpoint nor a folder of checkpoints "
                                     f"(nor '{NEAREST}')")
         _, meta = found
-        req(bool(config.goal or meta.get("goal")),
+        req(bool(config.goal or meta.get("goal") or meta.get("goals")),
             f"{config.checkpoint} stores no goal (an imitation checkpoint?): pass --goal")
-        G.parse_goal(config.goal or ",".join(meta["goal"]))
+        goal_list(config, meta)
     if config.dataset:  # read whole, as the training drivers check --data.dataset: one line naming the file
         datasets.check_dataset("--dataset", config.dataset)
     elif config.checkpoint != NEAREST and meta.get("config", {}).get("data", {}).get("dataset"):
@@ -109,6 +110,16 @@ def validate(config: EvaluateConfig) -> None:
                             f"which fails now: {' '.join(str(err).split())}; pass --dataset to give the file") from None
     if config.out:
         req(not Path(config.out).is_dir(), f"--out {config.out} is a folder; give a .json file path")
+
+
+def goal_list(config: EvaluateConfig, meta: dict) -> list[tuple[str, ...]]:
+    """The goals to evaluate: --goal, else the checkpoint's goal, else all of its goals (a distilled multi-goal
+    policy, `experiments.rpl_all`'s student/, stores the list)."""
+    if config.goal:
+        return [G.parse_goal(config.goal)]
+    if meta.get("goal"):
+        return [G.parse_goal(meta["goal"])]
+    return [G.parse_goal(g) for g in meta["goals"]]
 
 
 def run_env_config(meta: dict) -> KitchenConfig:
@@ -149,10 +160,11 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
     data = common.from_jsonable(DataConfig, stored.get("data", {}))
     if config.dataset:
         data = dataclasses.replace(data, dataset=config.dataset)
-    goal_names = G.parse_goal(config.goal or ",".join(meta["goal"]))
+    goal_set = goal_list(config, meta)
+    goal_names = goal_set[0]
     play, source = datasets.load_or_generate_play_data(data.dataset or None, data.num_demos, data.data_seed,
                                                      data.cache_dir, physics=data.physics, scene=data.scene)
-    goals = make_goals([goal_names], play, data.goal_state)
+    goals = make_goals(goal_set, play, data.goal_state)  # [K]
     if nearest:
         relay = make_relay_data(play.states, play.actions, play.lengths, w_low=data.w_low, w_high=data.w_high)
         params, demo = BL.nearest_neighbour_actions(relay, jax.tree.map(lambda x: x[0], goals))
@@ -162,8 +174,9 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
     what = (f"nearest neighbour (demo {meta['demo']} replayed open loop)" if nearest else
             f"{config.checkpoint} (iteration {meta.get('iteration', '?')}, trained with "
             f"{meta.get('physics', 'mjx')} physics)")
-    print(f"{what} on {', '.join(goal_names)}: {physics} physics, {config.eval_rollouts} rollouts x "
-          f"{config.seeds} seeds")
+    on = ", ".join(goal_names) if len(goal_set) == 1 else f"{len(goal_set)} goals"
+    print(f"{what} on {on}: {physics} physics, {config.eval_rollouts} rollouts x {config.seeds} seeds"
+          + ("" if len(goal_set) == 1 else " per goal"))
     high_period = config.high_period or int(stored.get("rrf", {}).get("high_period", 30))
     evaluate = evaluate_nearest if nearest else functools.partial(evaluate_policy, high_period=high_period)
     rows = []
@@ -177,17 +190,23 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
                           config.eval_rollouts, physics)
             per_seed.append({"seed": config.seed + s, "success": 100.0 * float(ev["eval/mean_success"]),
                              "step_completion": float(ev["eval/mean_step_completion"]),
+                             "per_goal_success": [100.0 * float(x) for x in np.atleast_1d(ev["eval/success"])],
                              "seconds": time.time() - t0})
         succ = np.array([r["success"] for r in per_seed])
         comp = np.array([r["step_completion"] for r in per_seed])
+        per_goal = np.array([r["per_goal_success"] for r in per_seed]).mean(axis=0)  # [K], mean over seeds
         row = {"reset_noise": float(noise), "success_mean": float(succ.mean()), "success_std": float(succ.std()),
-               "step_completion_mean": float(comp.mean()), "per_seed": per_seed}
+               "step_completion_mean": float(comp.mean()), "per_goal_success_mean": per_goal.tolist(),
+               "per_seed": per_seed}
         rows.append(row)
         print(f"  reset noise {noise:g} rad: success {row['success_mean']:.1f} +- {row['success_std']:.1f} % "
               f"(seeds: {', '.join(f'{v:.0f}' for v in succ)}), step completion {comp.mean():.2f} of "
-              f"{len(goal_names)}", flush=True)
+              f"{len(goal_names)}" + ("" if len(goal_set) == 1 else
+                                      f"; lowest goal {per_goal.min():.0f} % ({', '.join(goal_set[int(per_goal.argmin())])})"),
+              flush=True)
     result = {"checkpoint": str(config.checkpoint), "iteration": meta.get("iteration"), "demo": meta.get("demo"),
               "trained_physics": meta.get("physics", "mjx"), "physics": physics, "goal": list(goal_names),
+              "goals": [list(g) for g in goal_set],
               "play_data": source, "eval_rollouts": config.eval_rollouts, "num_steps": config.num_steps,
               "high_period": None if nearest else high_period,
               "rows": rows, "command": common.command_line(), "commit": common.git_commit(),

@@ -139,14 +139,10 @@ EXPECTED = {
 PAPER_FLAGS = "--preset paper --variant dapg --low-reward-timing segment_end --finetune-log-std -3"
 
 
-def goal_slug(goal: tuple[str, ...]) -> str:
-    return "-".join(e.replace(" ", "_") for e in goal)
-
-
 def run_directory(config: RPLConfig) -> Path:
     if config.run_dir:
         return Path(config.run_dir)
-    return Path("runs/rpl") / f"{goal_slug(G.parse_goal(config.goal))}_{config.rrf.variant}_seed{config.seed}"
+    return Path("runs/rpl") / f"{G.goal_slug(G.parse_goal(config.goal))}_{config.rrf.variant}_seed{config.seed}"
 
 
 def fingerprint(config: RPLConfig) -> str:

@@ -298,14 +298,20 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
     done["stage"] = "distillation"
 
     teachers = MG.index_tree(jax.device_get(state.rrf.params), slice(0, k))
+    # Every final policy as a plain policy checkpoint that `experiments.evaluate` loads alone (goal, data, env and
+    # H from its meta): the fine-tuned one of each goal, policies/<goal>/, and the distilled one, student/.
+    saved = {"variant": config.rrf.variant, "physics": "mjx", "iteration": config.iterations,
+             "data_version": version, "config": common.to_jsonable(config)}
+    for j, g in enumerate(names):
+        teacher = MG.index_tree(teachers, j)
+        common.save_policy(run_dir / "policies" / G.goal_slug(g), config.iterations, teacher,
+                           common.policy_meta(teacher, goal=list(g), **saved))
     t_d = time.time()
     student, distill_history = distill_teachers(env, config, teachers, ril_params, goals,
                                                 jax.random.fold_in(root, 3), log=log)
     distill_seconds = time.time() - t_d
-    student_ckpt = common.Checkpointer(run_dir / "student", keep=1)
-    student_ckpt.save(config.iterations, student, common.policy_meta(student, goals=[list(g) for g in names],
-                                                                      data_version=version))
-    student_ckpt.close()
+    common.save_policy(run_dir / "student", config.iterations, student,
+                       common.policy_meta(student, goals=[list(g) for g in names], **saved))
 
     done["stage"] = "evaluation"
     evaluate = make_goal_evaluator(env, config.eval_rollouts, config.rrf.num_steps, config.rrf.high_period)

@@ -98,6 +98,11 @@ def target_state() -> np.ndarray:
     return state
 
 
+def goal_slug(goal: tuple[str, ...]) -> str:
+    """A compound goal as a file name: its element names joined by "-", spaces as "_"."""
+    return "-".join(e.replace(" ", "_") for e in goal)
+
+
 def parse_goal(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
     """'microwave,kettle,light,slider' (or a sequence of names) -> canonical element names, in order."""
     parts = [p for p in text.split(",")] if isinstance(text, str) else list(text)

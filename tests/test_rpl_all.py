@@ -129,3 +129,27 @@ def test_bad_flags_fail_in_one_line(flag, needle, tmp_path, capsys, monkeypatch)
         err = [ln for ln in proc.stderr.strip().splitlines() if "warp" not in ln.lower()]
         assert len(err) == 1 and err[0].startswith("error:") and needle in err[0], proc.stderr
         assert not (tmp_path / "r").exists()
+
+
+def test_final_policies_evaluate_alone(runs, tmp_path):
+    """Each goal's fine-tuned policy (policies/<goal>/) and the distilled one (student/) are plain policy
+    checkpoints that experiments.evaluate loads alone: the fine-tuned one on its goal, the student on all goals."""
+    from experiments import common, evaluate
+    from rpl_jax import goals as G
+
+    full_dir, full, *_ = runs
+    names = [G.parse_goal(r["goal"]) for r in full["rows"]]
+    folders = sorted(p.name for p in (full_dir / "run" / "policies").iterdir())
+    assert folders == sorted(G.goal_slug(g) for g in names)
+    args = ["--physics=c", "--eval-rollouts=2", "--seeds=1", "--num-steps=12"]
+    one = evaluate.cli([str(full_dir / "run" / "policies" / G.goal_slug(names[1]))] + args)
+    assert one["goals"] == [list(names[1])] and one["iteration"] == 4
+    assert len(one["rows"][0]["per_goal_success_mean"]) == 1
+    both = evaluate.cli([str(full_dir / "run" / "student")] + args + [f"--out={tmp_path / 'student.json'}"])
+    assert both["goals"] == [list(g) for g in names] and len(both["rows"][0]["per_seed"][0]["per_goal_success"]) == 2
+    # A stage run again (a resume after it) replaces its policy checkpoint instead of failing on the step.
+    params, meta = common.load_policy(full_dir / "run" / "student")
+    again = tmp_path / "again"
+    common.save_policy(again, 4, params, meta)
+    common.save_policy(again, 4, params, {**meta, "note": "second"})
+    assert common.load_policy(again)[1]["note"] == "second"
