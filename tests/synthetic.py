@@ -1,13 +1,36 @@
 """Shared pieces of the driver tests: synthetic play data (random walks near the kitchen's initial pose, in the
-play-data format), the tiny-run flag set, and the checks of a refusal (one error line) and of untouched files."""
+play-data format), the tiny-run flag set, the checks of a refusal (one error line) and of untouched files, a
+command run in a subprocess, a count of this process's backend compiles, and leaf-by-leaf equality of pytrees."""
 
+import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from rpl_jax import goals as G
 from rpl_jax import play_data
 from rpl_jax.play_data import PlayData, save_play_data
+
+REPO = Path(__file__).resolve().parent.parent
+CLI_SECONDS = 20.0  # a bad flag must fail within this, compile-free
+# The kitchen's elements the drivers' goal errors list as the valid choices.
+VALID_ELEMENTS = ("microwave", "kettle", "light switch", "slide cabinet")
+
+# Backend compiles in this process (a persistent-cache hit does not count): a check that compiles nothing compares
+# COMPILES[0] before and after.
+COMPILES = [0]
+
+
+def _on_duration(event: str, duration: float, **kwargs) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":
+        COMPILES[0] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
 def write_random_walk_play(path: Path, num: int, horizon: int, step: float, seed: int = 0) -> Path:
@@ -64,3 +87,18 @@ def snapshot(directory: Path) -> dict[str, tuple[int, int, bytes]]:
     """Every file under `directory` -> (size, mtime_ns, contents)."""
     return {str(p.relative_to(directory)): (p.stat().st_size, p.stat().st_mtime_ns, p.read_bytes())
             for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+def run_cli_subprocess(module: str, args: list[str], timeout: float = 600) -> tuple[subprocess.CompletedProcess, float]:
+    env = dict(os.environ)
+    env.pop("JAX_LOG_COMPILES", None)
+    t0 = time.time()
+    proc = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+    return proc, time.time() - t0
+
+
+def tree_leaves_equal(a, b) -> bool:
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return (jax.tree.structure(a) == jax.tree.structure(b)
+            and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb)))

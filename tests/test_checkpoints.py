@@ -4,12 +4,14 @@ A damaged newest checkpoint (flipped or cut data, a missing item, bad meta JSON,
 markers) is reported in one line naming it and the cause, and --resume, the check before it and `load_policy` all
 take the newest intact one; with none intact there is one error line and nothing is touched. A save the file
 system refuses (full, read-only) is one line naming step, directory and cause, leaves no temporary files, and the
-checkpoints before it intact.
+checkpoints before it intact. `load_policy` rebuilds a policy from its checkpoint alone, a checkpoint written on
+another machine (its devices recorded) loads here, and a kill -9 while a checkpoint is written leaves the one before
+it the newest.
 
-Cost model: the damage cases run on a small policy's checkpoints written in the test (a second each). The driver
-tests share one tiny `experiments.rpl` run (C MuJoCo physics, 40-step episodes, 2 iterations: checkpoints 1 and 2)
-whose copies are damaged and resumed in process; the full-disk run is a subprocess, for its exit status and
-exactly what reaches stderr.
+Cost model: the damage cases run on a small policy's checkpoints written in the test (a second each), the kill -9
+on a child process that writes such checkpoints. The driver tests share one tiny `experiments.rpl` run (C MuJoCo
+physics, 40-step episodes, 2 iterations: checkpoints 1 and 2) whose copies are damaged and resumed in process; the
+full-disk run is a subprocess, for its exit status and exactly what reaches stderr.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import jax
@@ -30,9 +33,9 @@ import numpy as np
 import pytest
 
 from experiments import checkpoints, common, evaluate, rpl
-from rpl_jax.networks import PolicyConfig, init_hierarchical
+from rpl_jax.networks import HierarchicalParams, PolicyConfig, init_hierarchical, init_policy
 
-from synthetic import tiny_rpl_work  # noqa: E402
+from synthetic import tiny_rpl_work, tree_leaves_equal  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 STEPS = 40
@@ -341,6 +344,119 @@ def test_read_only_directory(tmp_path, monkeypatch, capsys):
 
     err, before, ckpt = _two_and_a_failure(directory, read_only)
     _check_failed_save(directory, err, before, ckpt, "Permission denied", capsys)
+
+
+# --------------------------------------------------------------- load_policy, other machines, kill -9
+
+
+def _small_policies():
+    config = PolicyConfig(hidden=(8, 4), init_log_std=-0.5)
+    hier = init_hierarchical(jax.random.PRNGKey(1), config)
+    # Non-trivial normaliser constants, so that they are checked too.
+    hier = hier.replace(low=hier.low.replace(normalizer=jax.tree.map(lambda x: x * 1.5 + 0.25, hier.low.normalizer)))
+    flat = init_policy(jax.random.PRNGKey(2), config)
+    return config, hier, flat
+
+
+def test_load_policy_rebuilds_from_checkpoint_alone(tmp_path):
+    config, hier, flat = _small_policies()
+    for name, params in (("hier", hier), ("flat", flat)):
+        ckpt = common.Checkpointer(tmp_path / name, keep=2)
+        ckpt.save(5, params, common.policy_meta(params, note=name))
+        ckpt.close()
+        for where in (tmp_path / name, tmp_path / name / f"{5:012d}"):
+            loaded, meta = common.load_policy(where)
+            assert meta["kind"] == common.policy_kind(params) and meta["note"] == name
+            assert type(loaded) is type(params)
+            assert tree_leaves_equal(loaded, params)
+    loaded, _ = common.load_policy(tmp_path / "hier")
+    assert isinstance(loaded, HierarchicalParams) and loaded.low.config == config
+    assert loaded.high.config.act_dim == config.goal_dim
+    with pytest.raises(FileNotFoundError):
+        common.load_policy(tmp_path / "nowhere")
+
+
+def test_checkpoint_from_another_machine_loads_here(tmp_path):
+    # A GPU run's checkpoint records its devices (cuda:0); read on a CPU-only machine it must still load, both
+    # the policy (load_policy) and the training state (--resume). Found with a checkpoint from an H200.
+    import re
+
+    _, hier, _ = _small_policies()
+    state = {"params": hier, "key": jax.random.PRNGKey(3), "step": jnp.arange(4)}
+    ckpt = common.Checkpointer(tmp_path / "run", keep=2)
+    ckpt.save(7, hier, common.policy_meta(hier), train_state=state)
+    ckpt.close()
+    files = list((tmp_path / "run").rglob("_sharding"))
+    assert files
+    for f in files:  # what the GPU machine wrote
+        f.write_text(re.sub(r'device_str\\": \\"[^\\"]*\\"', r'device_str\\": \\"cuda:0\\"', f.read_text()))
+    assert all("cuda:0" in f.read_text() for f in files)
+    from experiments import checkpoints
+
+    checkpoints.write_checksums(tmp_path / "run" / f"{7:012d}")  # the GPU machine's SHA256SUMS, of its _sharding
+    loaded, _ = common.load_policy(tmp_path / "run")
+    assert tree_leaves_equal(loaded, hier)
+    step, restored, _ = common.Checkpointer(tmp_path / "run").restore_train_state(state)
+    assert step == 7 and tree_leaves_equal(restored["params"], hier)
+    np.testing.assert_array_equal(jax.random.key_data(restored["key"]) if jnp.issubdtype(
+        restored["key"].dtype, jax.dtypes.prng_key) else restored["key"], state["key"])
+    np.testing.assert_array_equal(restored["step"], np.arange(4))
+
+
+_KILL_CHILD = textwrap.dedent("""
+    import sys, time
+    from pathlib import Path
+    import jax
+    from experiments import common
+    from rpl_jax.networks import PolicyConfig, init_hierarchical
+    from orbax.checkpoint._src.path import async_path
+
+    directory, marker = Path(sys.argv[1]), Path(sys.argv[2])
+    config = PolicyConfig(hidden=(8, 4))
+    ckpt = common.Checkpointer(directory, keep=3)
+    ckpt.save(1, init_hierarchical(jax.random.PRNGKey(1), config), {"kind": "hierarchical",
+              "policy_config": common.to_jsonable(config)})
+
+    async def stuck_rename(*args, **kwargs):  # checkpoint 2 is fully written but never committed
+        marker.write_text("writing")
+        time.sleep(600)
+
+    async_path.rename = stuck_rename
+    ckpt.save(2, init_hierarchical(jax.random.PRNGKey(2), config), {"kind": "hierarchical",
+              "policy_config": common.to_jsonable(config)})
+""")
+
+
+def test_kill_during_checkpoint_keeps_newest_complete(tmp_path):
+    """kill -9 while orbax writes a checkpoint: the previous one stays the newest, load_policy and the
+    manager ignore the leftover temporary directory, and the next Checkpointer deletes it."""
+    directory, marker = tmp_path / "ckpts", tmp_path / "marker"
+    child = subprocess.Popen([sys.executable, "-c", _KILL_CHILD, str(directory), str(marker)], cwd=REPO,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 120
+        while not marker.exists():
+            assert child.poll() is None, child.communicate()
+            assert time.time() < deadline, "the child never reached the commit"
+            time.sleep(0.2)
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    leftovers = [p.name for p in directory.iterdir() if ".orbax-checkpoint-tmp" in p.name]
+    assert leftovers, sorted(p.name for p in directory.iterdir())
+    config = PolicyConfig(hidden=(8, 4))
+    expected = init_hierarchical(jax.random.PRNGKey(1), config)
+    loaded, meta = common.load_policy(directory)
+    assert meta["kind"] == "hierarchical" and tree_leaves_equal(loaded, expected)
+    assert common._resolve_checkpoint(directory).name == f"{1:012d}"
+    ckpt = common.Checkpointer(directory)
+    assert ckpt.latest_step() == 1 and ckpt.all_steps() == [1]
+    ckpt.save(2, expected, common.policy_meta(expected))
+    assert ckpt.all_steps() == [1, 2]
+    ckpt.close()
+    assert not [p for p in directory.iterdir() if ".orbax-checkpoint-tmp" in p.name]
 
 
 # ------------------------------------------------------------------------------------------ the drivers

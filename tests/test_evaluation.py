@@ -1,0 +1,47 @@
+"""The evaluation pieces that need no kitchen run: experiments.evaluation's MJX evaluator against
+`rollout.evaluate` on the toy env of the same protocol (tests/test_rollout.py's), and the open-loop "act" that
+the nearest-neighbour evaluation replays (rpl_jax.c_rollout.replay_act). The evaluations of real runs are
+tests/test_experiments.py's."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from experiments import evaluation
+from rpl_jax import c_rollout
+from rpl_jax import goals as G
+from rpl_jax.networks import PolicyConfig, init_hierarchical, init_policy
+
+
+def test_make_evaluator_is_rollout_evaluate_for_both_policy_kinds():
+    # The MJX evaluation of the drivers (`evaluation.make_evaluator`: metrics plus world 0's trajectory for the video)
+    # on the toy env of the same protocol: its metrics are `rollout.evaluate`'s, for relay and flat policies.
+    from test_rollout import ToyKitchen, toy_goal
+
+    from rpl_jax import rollout
+
+    env = ToyKitchen()
+    goals = G.stack_goals([toy_goal(np.full(9, 0.2)), toy_goal(np.full(9, -0.3))])
+    key = jax.random.PRNGKey(4)
+    for hierarchical in (True, False):
+        small = PolicyConfig(hidden=(8,))
+        params = (init_hierarchical if hierarchical else init_policy)(jax.random.PRNGKey(1), small)
+        fn = evaluation.make_evaluator(env, 3, 12, 5, hierarchical)
+        assert evaluation.make_evaluator(env, 3, 12, 5, hierarchical) is fn  # memoised: one program per shape
+        metrics, states = fn(params, key, goals)
+        want = jax.jit(lambda p, k, g: rollout.evaluate(env, p, k, g, 3, 12, hierarchical, high_period=5))(
+            params, key, goals)
+        assert metrics.keys() == want.keys()
+        for k in want:
+            np.testing.assert_allclose(metrics[k], want[k], atol=1e-6, err_msg=k)
+        assert states.shape == (13, goals.state.shape[1])
+
+
+def test_replay_act_steps_through_the_actions_then_zeros():
+    actions = np.arange(6, dtype=np.float32).reshape(3, 2)
+    states, subgoals = np.zeros((4, 30)), np.ones((4, 30))
+    a, sg = c_rollout.replay_act(actions, states, None, 1, subgoals)
+    np.testing.assert_array_equal(a, np.broadcast_to([2.0, 3.0], (4, 2)))
+    assert sg is subgoals
+    np.testing.assert_array_equal(c_rollout.replay_act(actions, states, None, 3, subgoals)[0], np.zeros((4, 2)))
