@@ -115,28 +115,32 @@ def resolve_engine(engine: str, backend: str | None = None) -> str:
     return "warp"
 
 
-def resolve_model_engine(model_config) -> str:
+STOCK_ON_JAX = ("scene='stock' needs engine='warp' (MJX's JAX engine rejects the stock scene's meshes); use "
+                "scene='edited', engine='warp' on a GPU, or C MuJoCo (--physics c)")
+
+
+def resolve_model_engine(model_config, mjx: bool = True) -> str:
     """The engine of a `KitchenModelConfig` ("jax" or "warp"), checked against its scene: one-line ValueErrors as
-    `resolve_engine`'s, and for the stock scene on the JAX engine (which rejects its meshes)."""
+    `resolve_engine`'s, and, where MJX will step it (`mjx`), for the stock scene on the JAX engine (which rejects
+    its meshes; C MuJoCo runs it)."""
     engine = resolve_engine(model_config.engine)
-    if model_config.scene == "stock" and engine == "jax":
-        raise ValueError("scene='stock' needs engine='warp' (MJX's JAX engine rejects the stock scene's meshes); "
-                         "use scene='edited' or engine='warp' on a GPU")
+    if mjx and model_config.scene == "stock" and engine == "jax":
+        raise ValueError(STOCK_ON_JAX)
     return engine
 
 
-def check_engines(config) -> None:
+def check_engines(config, mjx: bool = True) -> None:
     """Resolve every `KitchenModelConfig` inside a (nested) dataclass config, so that a CLI rejects an engine that
-    cannot run here before anything compiles."""
+    cannot run here before anything compiles; `mjx` False: the run steps the kitchen in C MuJoCo only."""
     import dataclasses
 
     from rpl_jax.kitchen_model import KitchenModelConfig
 
     if isinstance(config, KitchenModelConfig):
-        resolve_model_engine(config)
+        resolve_model_engine(config, mjx)
     elif dataclasses.is_dataclass(config) and not isinstance(config, type):
         for f in dataclasses.fields(config):
-            check_engines(getattr(config, f.name))
+            check_engines(getattr(config, f.name), mjx)
 
 
 def warp_graph_mode(name: str):

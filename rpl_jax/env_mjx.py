@@ -129,8 +129,9 @@ class KitchenEnv:
     def __init__(self, config: KitchenConfig = KitchenConfig()):
         self.config = config
         model_cfg = config.model
-        self.engine = E.resolve_model_engine(model_cfg)
+        self.engine = E.resolve_model_engine(model_cfg, mjx=False)
         self.mj_model = kitchen_model.build_model(model_cfg)
+        self._mjx_model = None
         if self.engine == "warp":
             self.mjx_model = E.quiet_warp_model(
                 mjx.put_model(self.mj_model, impl="warp", graph_mode=E.warp_graph_mode(model_cfg.warp_graph_mode)))
@@ -139,13 +140,26 @@ class KitchenEnv:
             data0 = mjx.make_data(self.mj_model, impl="warp", naconmax=self.naconmax, njmax=self.njmax)
             leaves, self._data_treedef = jax.tree_util.tree_flatten(data0)
             self._data_leaves = [_template_leaf(x) for x in leaves]
-        else:
-            self.mjx_model = mjx.put_model(self.mj_model)
+        else:  # the stock scene on the JAX engine serves C MuJoCo only (mjx_model raises the one-line error)
+            if model_cfg.scene != "stock":
+                self.mjx_model = mjx.put_model(self.mj_model)
             self.naconmax = self.njmax = None
         self.n_substeps = model_cfg.substeps
         self.rules = Rules(jnp, self.mj_model.nq, config.robot_noise_ratio, config.object_noise_ratio)
         self.default_goal = G.make_goal(config.goal)
         self._init_qpos = jnp.asarray(G.INIT_QPOS, jnp.float32)
+
+    @property
+    def mjx_model(self):
+        """The MJX model of this env's engine. The stock scene on the JAX engine has none (the engine rejects its
+        meshes): the env then serves C MuJoCo paths (mj_model, the rules, the judge) and this raises."""
+        if self._mjx_model is None:
+            raise ValueError(E.STOCK_ON_JAX)
+        return self._mjx_model
+
+    @mjx_model.setter
+    def mjx_model(self, value) -> None:
+        self._mjx_model = value
 
     def check_worlds(self, num_worlds: int) -> None:
         """Raise a one-line ValueError if one call's `num_worlds` cannot fit Warp's contact pool (sized for

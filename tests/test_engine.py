@@ -61,8 +61,16 @@ def test_stock_scene_model_and_jax_engine_error():
     ref = kitchen_model.load_stock_model()
     assert (stock.nq, stock.nv, stock.nu, stock.ngeom) == (ref.nq, ref.nv, ref.nu, ref.ngeom)  # unedited
     assert (stock.opt.timestep, stock.opt.iterations, stock.opt.ls_iterations) == (0.004, 7, 9)
+    # On the JAX engine the stock-scene env serves C MuJoCo only (its mj_model, rules and judge); anything that
+    # would step it in MJX, and a CLI whose physics is MJX, is the one-line error.
+    env = KitchenEnv(KitchenConfig(model=KMC(scene="stock", engine="jax")))
+    assert env.mj_model.ngeom == ref.ngeom
+    for use in (lambda: env.mjx_model, lambda: env.reset(jax.random.PRNGKey(0))):
+        with pytest.raises(ValueError, match="scene='stock' needs engine='warp'"):
+            use()
     with pytest.raises(ValueError, match="scene='stock' needs engine='warp'"):
-        KitchenEnv(KitchenConfig(model=KMC(scene="stock", engine="jax")))
+        E.check_engines(KitchenConfig(model=KMC(scene="stock", engine="jax")))
+    E.check_engines(KitchenConfig(model=KMC(scene="stock", engine="jax")), mjx=False)
 
 
 def test_capacity_message_names_the_setting():

@@ -37,7 +37,8 @@ from synthetic import VALID_ELEMENTS as _VALID_ELEMENTS  # noqa: E402
     (["--physics-threads=-1"], ("--physics-threads", ">= 0")),
     (["--env.model.engine=cuda"], ("engine", "auto", "jax", "warp")),
     (["--env.model.engine=warp"], ("engine='warp'", "engine='jax'")),  # no GPU here (or no warp-lang)
-    (["--env.model.scene=stock", "--env.model.engine=jax"], ("scene='stock' needs engine='warp'",)),
+    (["--env.model.scene=stock", "--env.model.engine=jax", "--physics=mjx"], ("scene='stock' needs engine='warp'",
+                                                                              "--physics c")),
     (["--data.scene=full"], ("--data.scene", "edited", "stock")),
 ])
 def test_rpl_bad_input_fails_fast_in_one_line(args, expected, tmp_path, capsys, monkeypatch):
@@ -71,3 +72,12 @@ def test_help_works():
     for choices in ("--variant {npg,dapg,iril}", "--physics {auto,mjx,c}", "--finetune {low,both}",
                     "--low-reward {sparse,euclidean,elementwise}", "--low-reward-timing {step,segment_end}"):
         assert choices in proc.stdout, choices
+
+
+def test_stock_scene_in_c_mujoco_passes_the_engine_check(tmp_path, monkeypatch):
+    """C MuJoCo steps the stock scene on any engine setting: `--physics c` (and "auto" on a CPU) reaches main."""
+    monkeypatch.setattr(rpl, "main", lambda config: config)
+    for physics in (["--physics=c"], []):
+        config = rpl.cli(["--env.model.scene=stock", "--env.model.engine=jax", f"--run-dir={tmp_path / 'run'}",
+                          f"--data.cache-dir={tmp_path / 'cache'}"] + physics)
+        assert config.env.model.scene == "stock"
