@@ -62,8 +62,8 @@ import numpy as np
 import tyro
 
 from experiments import checkpoints, common  # common sets XLA's CPU flags; jax starts no backend yet
-from experiments.compare_methods import (ABLATIONS, FIG5, METHODS, Context, build_runner, make_goal_eval,
-                                         make_goal_eval_c)
+from experiments.compare_methods import ABLATIONS, FIG5, METHODS, Context, build_runner
+from experiments.evaluation import make_goal_eval, make_goal_eval_c
 from experiments.compare_report import (_VOLATILE, _info, _results_of, _union, aggregate, merge, output_stem,
                                         read_merge, write_report)
 from experiments.finetune_config import ExperimentConfig

@@ -1,7 +1,7 @@
 """What a method of `experiments.compare` is and how it trains: the registry (`Method`, `METHODS`, `FIG5`,
 `ABLATIONS`, `WINDOWS`), the `Runner` each method builds for one seed (`build_runner`) over the `Context` its
 seeds share (env, goals, relay data, the imitation initialisations trained once), and the goal-batched
-evaluations in MJX and C MuJoCo (`make_goal_eval`, `make_goal_eval_c`).
+evaluations in MJX and C MuJoCo (`evaluation.make_goal_eval`, `evaluation.make_goal_eval_c`).
 
 Kept apart from the command (`compare`: its config, resuming and training loop) so that the benchmarks and tests
 build the same runners; no command module is imported here, so `config` (a `compare.CompareConfig`) is typed
@@ -17,10 +17,8 @@ from typing import Any
 from experiments import xla_flags  # noqa: F401 (sets XLA_FLAGS before jax's backend starts)
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from experiments.evaluation import evaluate_act_c
 from experiments.training import train_imitation
 from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
@@ -254,26 +252,3 @@ def build_runner(name: str, ctx: Context, seed: int) -> Runner:
                       lambda a, k, g: BL.replay_rollout(env, a, k, g, t_len), "",
                       {"demos": [int(i) for i in np.asarray(index)]}, act=c_rollout.replay_act)
     raise ValueError(f"unknown method kind {m.kind!r}")
-
-
-def make_goal_eval(rollout: Callable, num_rollouts: int) -> Callable:
-    """Jitted (policies [K], goals [K], key) -> {"eval/success", "eval/success_ever", "eval/step_completion"} [K]."""
-    def one(policy, goal, key):
-        ro = rollout(policy, key, jax.tree.map(lambda x: jnp.broadcast_to(x, (num_rollouts,) + x.shape), goal))
-        out = BL.episode_metrics(ro, "eval")
-        return {k: out[k] for k in ("eval/success", "eval/success_ever", "eval/step_completion")}
-
-    return jax.jit(lambda p, g, k: jax.vmap(one)(p, g, jax.random.split(k, g.state.shape[0])))
-
-
-def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
-    """`make_goal_eval` in C MuJoCo: (policies [K], goals [K], key) -> the same metrics [K] as numpy, member k
-    evaluated by `evaluation.evaluate_act_c` with the k-th of split(key, K) (so the seeds differ from MJX's)."""
-    def evaluate(policies, goals, key):
-        keys = jax.random.split(key, goals.state.shape[0])
-        rows = [evaluate_act_c(env, act, jax.device_get(MG.index_tree(policies, i)), k_i,
-                               MG.stack_trees([MG.index_tree(goals, i)]), num_rollouts) for i, k_i in enumerate(keys)]
-        return {name: np.concatenate([r[name] for r in rows])
-                for name in ("eval/success", "eval/success_ever", "eval/step_completion")}
-
-    return evaluate

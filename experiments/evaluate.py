@@ -27,18 +27,15 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import tyro
 
 from experiments import common, datasets  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
 from experiments.datasets import DataConfig, make_goals
-from experiments.evaluation import EVAL_PHYSICS, EvalPhysics, evaluate_act_c, evaluate_policy, resolve_eval_physics
+from experiments.evaluation import EVAL_PHYSICS, EvalPhysics, evaluate_policy, evaluate_replay, resolve_eval_physics
 from rpl_jax import baselines as BL
-from rpl_jax import c_rollout
 from rpl_jax import goals as G
 from rpl_jax.relabel import make_relay_data
-from rpl_jax.rollout import score_worlds
 from rpl_jax.env_mjx import KitchenConfig
 
 NEAREST = "nearest"
@@ -127,27 +124,6 @@ def run_env_config(meta: dict) -> KitchenConfig:
     return common.from_jsonable(KitchenConfig, meta.get("config", {}).get("env", {}))
 
 
-@functools.lru_cache(maxsize=4)
-def _replay_evaluator(env, num_rollouts: int, num_steps: int):
-    """Jitted (actions [T', A], key, goals [1]) -> `rollout.evaluate`'s metrics of open-loop replay in MJX."""
-    def run(actions, key, goals):
-        tiled = jax.tree.map(lambda x: jnp.repeat(x, num_rollouts, axis=0), goals)
-        ro = BL.replay_rollout(env, actions, key, tiled, num_steps)
-        return score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, 1, num_rollouts, ro.solver_limit,
-                            ro.overflow_bits)
-
-    return jax.jit(run)
-
-
-def evaluate_nearest(env, actions, key, goals: G.Goal, num_rollouts: int, physics: str) -> dict[str, np.ndarray]:
-    """`evaluation.evaluate_policy` for open-loop replay of `actions` [T', A] (one goal; the same key use)."""
-    if physics in ("c", "reference"):
-        return evaluate_act_c(env, c_rollout.replay_act, np.asarray(actions), key, goals, num_rollouts,
-                              reference=physics == "reference")
-    metrics = _replay_evaluator(env, num_rollouts, env.config.episode_length)(actions, key, goals)
-    return {k: np.asarray(v, np.float64) for k, v in jax.device_get(metrics).items()}
-
-
 def main(config: EvaluateConfig) -> dict[str, Any]:
     validate(config)
     common.git_commit()  # the commit of the code this process imported (read once)
@@ -178,7 +154,7 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
     print(f"{what} on {on}: {physics} physics, {config.eval_rollouts} rollouts x {config.seeds} seeds"
           + ("" if len(goal_set) == 1 else " per goal"))
     high_period = config.high_period or int(stored.get("rrf", {}).get("high_period", 30))
-    evaluate = evaluate_nearest if nearest else functools.partial(evaluate_policy, high_period=high_period)
+    evaluate = evaluate_replay if nearest else functools.partial(evaluate_policy, high_period=high_period)
     rows = []
     for noise in config.reset_noise:
         env = common.kitchen_env(dataclasses.replace(base_env, episode_length=config.num_steps,

@@ -1,5 +1,8 @@
 """Evaluating a policy or an act function over stacked goals, in KitchenEnv (MJX) or in C MuJoCo on the same
-MjModel, with the env's episode length, noise and scorer: the one evaluation the drivers share.
+MjModel (or FrankaKitchen-v1 itself), with the env's episode length, noise and scorer: the one evaluation module
+the drivers share (a policy: `evaluate_policy`, `make_evaluator`, `make_run_evaluator`, `make_goal_evaluator`; any
+rollout or act function of compare's methods: `make_goal_eval`, `make_goal_eval_c`; open-loop replay:
+`evaluate_replay`).
 """
 
 from __future__ import annotations
@@ -14,9 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
 from rpl_jax import goals as G
+from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenEnv
+from rpl_jax.rollout import score_worlds
 
 
 # Where rollouts and evaluations run: "mjx" KitchenEnv (MJX's JAX or Warp engine), "c" C MuJoCo on the host's cores
@@ -139,3 +145,48 @@ def make_run_evaluator(env: KitchenEnv, physics: str, goals: G.Goal, num_rollout
         return fn(params, key_of(iteration), goals)
 
     return run
+
+
+@functools.lru_cache(maxsize=4)
+def _replay_evaluator(env, num_rollouts: int, num_steps: int):
+    """Jitted (actions [T', A], key, goals [1]) -> `rollout.evaluate`'s metrics of open-loop replay in MJX."""
+    def run(actions, key, goals):
+        tiled = jax.tree.map(lambda x: jnp.repeat(x, num_rollouts, axis=0), goals)
+        ro = BL.replay_rollout(env, actions, key, tiled, num_steps)
+        return score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, 1, num_rollouts, ro.solver_limit,
+                            ro.overflow_bits)
+
+    return jax.jit(run)
+
+
+def evaluate_replay(env, actions, key, goals: G.Goal, num_rollouts: int, physics: str) -> dict[str, np.ndarray]:
+    """`evaluate_policy` for open-loop replay of `actions` [T', A] (the nearest-neighbour baseline; one goal, the
+    same key use; physics "mjx", "c" or "reference")."""
+    if physics in ("c", "reference"):
+        return evaluate_act_c(env, c_rollout.replay_act, np.asarray(actions), key, goals, num_rollouts,
+                              reference=physics == "reference")
+    metrics = _replay_evaluator(env, num_rollouts, env.config.episode_length)(actions, key, goals)
+    return {k: np.asarray(v, np.float64) for k, v in jax.device_get(metrics).items()}
+
+
+def make_goal_eval(rollout: Callable, num_rollouts: int) -> Callable:
+    """Jitted (policies [K], goals [K], key) -> {"eval/success", "eval/success_ever", "eval/step_completion"} [K]."""
+    def one(policy, goal, key):
+        ro = rollout(policy, key, jax.tree.map(lambda x: jnp.broadcast_to(x, (num_rollouts,) + x.shape), goal))
+        out = BL.episode_metrics(ro, "eval")
+        return {k: out[k] for k in ("eval/success", "eval/success_ever", "eval/step_completion")}
+
+    return jax.jit(lambda p, g, k: jax.vmap(one)(p, g, jax.random.split(k, g.state.shape[0])))
+
+
+def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
+    """`make_goal_eval` in C MuJoCo: (policies [K], goals [K], key) -> the same metrics [K] as numpy, member k
+    evaluated by `evaluation.evaluate_act_c` with the k-th of split(key, K) (so the seeds differ from MJX's)."""
+    def evaluate(policies, goals, key):
+        keys = jax.random.split(key, goals.state.shape[0])
+        rows = [evaluate_act_c(env, act, jax.device_get(MG.index_tree(policies, i)), k_i,
+                               MG.stack_trees([MG.index_tree(goals, i)]), num_rollouts) for i, k_i in enumerate(keys)]
+        return {name: np.concatenate([r[name] for r in rows])
+                for name in ("eval/success", "eval/success_ever", "eval/step_completion")}
+
+    return evaluate
