@@ -214,15 +214,10 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
 PIECES = "pieces.jsonl"
 
 
-def pipeline_seconds(run_dir: Path) -> float:
-    """Wall time of every invocation (piece) of the run so far: the rows of `run_dir/pieces.jsonl`."""
-    return float(sum(r["seconds"] for r in common.read_metrics(Path(run_dir) / PIECES)))
-
-
 def _run(config: RPLAllConfig, run_dir: Path, done: dict, env: Any = None) -> dict:
     """The pipeline of `main` in a locked `run_dir`; `done` follows the iterations done and the stage. Every
     invocation, finished, stopped or interrupted, appends its wall time to `run_dir/pieces.jsonl`, so that a run
-    made in pieces reports its whole cost (`pipeline_seconds`); a fresh start (no --resume) clears it."""
+    made in pieces reports its whole cost (info's `pipeline_seconds`); a fresh start (no --resume) clears it."""
     t_start = time.time()
     pieces = run_dir / PIECES
     if not config.resume:
@@ -329,6 +324,7 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
                      "finetuned_step_completion": float(ev_ft["eval/step_completion"][j]),
                      "distilled_step_completion": float(ev_st["eval/step_completion"][j]),
                      "iterations_to_target": reached})
+    earlier = common.read_metrics(pieces)  # the earlier invocations of this run
     info = {"command": common.command_line(), "iterations": config.iterations, "variant": config.rrf.variant,
             "num_rollouts": config.rrf.num_rollouts, "num_steps": config.rrf.num_steps,
             "eval_rollouts": config.eval_rollouts, "success_target": config.success_target,
@@ -337,8 +333,8 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
             "seconds_per_iteration": float(np.median(chunk_times[1:] or chunk_times or [float("nan")])),
             "seconds": time.time() - t_start, "device": jax.devices()[0].device_kind, "devices": mesh.size,
             # this invocation and every earlier piece of the run (pieces.jsonl): the pipeline's whole cost
-            "pipeline_seconds": pipeline_seconds(run_dir) + time.time() - t_start,
-            "pieces": len(common.read_metrics(pieces)) + 1,
+            "pipeline_seconds": sum(r["seconds"] for r in earlier) + time.time() - t_start,
+            "pieces": len(earlier) + 1,
             "data_version": version, "data_source": source, "num_demos": play.num, "seed": config.seed,
             "commit": common.git_commit(),
             "distill_history": distill_history}

@@ -102,3 +102,21 @@ def tree_leaves_equal(a, b) -> bool:
     la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
     return (jax.tree.structure(a) == jax.tree.structure(b)
             and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb)))
+
+
+def kill9_when(child: subprocess.Popen, ready, timeout: float, interval: float = 0.1) -> None:
+    """SIGKILL `child` once `ready()` holds, within `timeout` seconds from now; the child must not exit first
+    (the assertion shows the end of its stderr). On any failure the child is killed too."""
+    import signal
+
+    deadline = time.time() + timeout
+    try:
+        while not ready():
+            assert child.poll() is None, child.communicate()[1][-3000:]
+            assert time.time() < deadline, f"the child did not get there within {timeout} s"
+            time.sleep(interval)
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=60)
+    finally:
+        if child.poll() is None:
+            child.kill()

@@ -24,7 +24,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import jax
@@ -35,7 +34,7 @@ import pytest
 from experiments import checkpoints, common, evaluate, rpl
 from rpl_jax.networks import HierarchicalParams, PolicyConfig, init_hierarchical, init_policy
 
-from synthetic import tiny_rpl_work, tree_leaves_equal  # noqa: E402
+from synthetic import kill9_when, tiny_rpl_work, tree_leaves_equal  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 STEPS = 40
@@ -433,17 +432,7 @@ def test_kill_during_checkpoint_keeps_newest_complete(tmp_path):
     directory, marker = tmp_path / "ckpts", tmp_path / "marker"
     child = subprocess.Popen([sys.executable, "-c", _KILL_CHILD, str(directory), str(marker)], cwd=REPO,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
-        deadline = time.time() + 120
-        while not marker.exists():
-            assert child.poll() is None, child.communicate()
-            assert time.time() < deadline, "the child never reached the commit"
-            time.sleep(0.2)
-        child.send_signal(signal.SIGKILL)
-        child.wait(timeout=30)
-    finally:
-        if child.poll() is None:
-            child.kill()
+    kill9_when(child, marker.exists, timeout=120, interval=0.2)  # the child reached the commit
     leftovers = [p.name for p in directory.iterdir() if ".orbax-checkpoint-tmp" in p.name]
     assert leftovers, sorted(p.name for p in directory.iterdir())
     config = PolicyConfig(hidden=(8, 4))

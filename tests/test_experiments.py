@@ -31,7 +31,6 @@ import dataclasses
 import io
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -51,7 +50,7 @@ from rpl_jax.relabel import make_relay_data
 
 from synthetic import CLI_SECONDS, REPO, one_error_line, run_cli_subprocess, tiny_rpl_work  # noqa: E402
 from synthetic import COMPILES as _COMPILES  # noqa: E402
-from synthetic import tree_leaves_equal  # noqa: E402
+from synthetic import kill9_when, tree_leaves_equal  # noqa: E402
 
 STEPS = 40  # episode length of the MJX runs
 
@@ -425,16 +424,7 @@ def test_kill9_then_resume_in_fresh_processes(work, full_run):
     t0 = time.time()
     child = subprocess.Popen([sys.executable, "-m", "experiments.rpl", *args], cwd=REPO, env=env,
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        while not (run_dir / "checkpoints" / f"{1:012d}").exists():
-            assert child.poll() is None, child.communicate()[1][-3000:]
-            assert time.time() - t0 < 600
-            time.sleep(0.05)
-        child.send_signal(signal.SIGKILL)
-        child.wait(timeout=60)
-    finally:
-        if child.poll() is None:
-            child.kill()
+    kill9_when(child, (run_dir / "checkpoints" / f"{1:012d}").exists, timeout=600, interval=0.05)
     killed_after = time.time() - t0
     proc, seconds = run_cli_subprocess("experiments.rpl", args + ["--resume"])
     print(f"killed after {killed_after:.0f}s; resume in a fresh process {seconds:.0f}s")
