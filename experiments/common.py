@@ -650,13 +650,15 @@ def run_cli(main_fn, config_cls, validate_fn=None, args: list[str] | None = None
             config = parse()
         if validate_fn is not None:
             validate_fn(config)
-        from experiments.evaluation import resolve_eval_physics  # not at import: evaluation imports this module
         from rpl_jax.engine import check_engines
 
         # An engine that cannot run here, before anything compiles; a run whose physics is C MuJoCo (--physics c,
-        # or "auto" on a CPU) steps no MJX model, so the stock scene passes there on any engine.
+        # or "auto" on a CPU, as evaluation.resolve_eval_physics resolves it: that module imports this one) steps
+        # no MJX model, so the stock scene passes there on any engine.
         physics = getattr(config, "physics", None) or getattr(config, "eval_physics", None) or "mjx"
-        check_engines(config, mjx=resolve_eval_physics(physics) == "mjx")
+        if physics == "auto":
+            physics = "c" if jax.default_backend() == "cpu" else "mjx"
+        check_engines(config, mjx=physics == "mjx")
     except SystemExit as err:
         if err.code in (0, None):
             raise
