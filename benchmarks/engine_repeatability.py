@@ -24,24 +24,9 @@ import time
 import jax
 import numpy as np
 
+from benchmarks.env_throughput import random_rollout
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.kitchen_model import KitchenModelConfig
-
-
-def final_qpos(env: KitchenEnv, batch: int, steps: int):
-    """Jitted key -> [B, 30] qpos after `steps` random-action steps of B worlds."""
-
-    def run(key):
-        k_reset, k_act = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
-
-        def body(s, k):
-            a = jax.random.uniform(k, (batch, 9), minval=-1.0, maxval=1.0)
-            return jax.vmap(env.step)(s, a), None
-
-        return jax.lax.scan(body, state, jax.random.split(k_act, steps))[0].data.qpos
-
-    return jax.jit(run)
 
 
 def main():
@@ -56,7 +41,11 @@ def main():
     if args.batch < 1 or args.steps < 1:
         raise SystemExit(f"--batch and --steps must be >= 1, got {args.batch} and {args.steps}")
     env = KitchenEnv(KitchenConfig(model=KitchenModelConfig(engine=args.engine, max_worlds=args.batch)))
-    fn = final_qpos(env, args.batch, args.steps)
+    rollout = random_rollout(env, args.batch, args.steps, action_scale=1.0)
+
+    def fn(key):  # [B, 30] final qpos
+        return rollout(key)[0]
+
     key = jax.random.PRNGKey(args.seed)
     t0 = time.perf_counter()
     a = np.asarray(fn(key))

@@ -81,13 +81,18 @@ def make_env(name: str, engine: str = "jax", batch: int = 1) -> KitchenEnv:
     return env
 
 
-def _rollout_fn(env: KitchenEnv, batch: int, steps: int):
+def random_rollout(env: KitchenEnv, batch: int, steps: int, action_scale: float = 0.3):
+    """Jitted key -> (qpos [B, 30] after `steps` steps of B worlds under uniform random actions in
+    [-action_scale, action_scale], worlds invalid at the end, mean solver-limit share, the most constraint rows of
+    any world, the most contacts of the pool, overflows): the one random-action rollout the benchmarks time and
+    compare."""
+
     def run(key):
         k_reset, k_act = jax.random.split(key)
         state = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
 
         def body(state, k):
-            action = jax.random.uniform(k, (batch, 9), minval=-0.3, maxval=0.3)
+            action = jax.random.uniform(k, (batch, 9), minval=-action_scale, maxval=action_scale)
             state = jax.vmap(env.step)(state, action)
             if env.engine == "warp":  # capacity use: most rows of any world, contacts of the whole pool
                 use = (state.data._impl.nefc.max(), state.data._impl.nacon.reshape(-1)[0])
@@ -127,7 +132,7 @@ def compile_rows(rows: list[dict]) -> list[dict]:
     for row in rows:
         env = make_env(row["variant"], row["engine"], row["batch"])
         t0 = time.perf_counter()
-        _rollout_fn(env, row["batch"], row["steps"]).lower(jax.random.PRNGKey(0)).compile()
+        random_rollout(env, row["batch"], row["steps"]).lower(jax.random.PRNGKey(0)).compile()
         out.append({**row, "compile_s": time.perf_counter() - t0})
         print(f"compiled {row} in {out[-1]['compile_s']:.1f}s", flush=True)
     return out
@@ -136,7 +141,7 @@ def compile_rows(rows: list[dict]) -> list[dict]:
 def time_row(row: dict) -> dict:
     env = make_env(row["variant"], row["engine"], row["batch"])
     t0 = time.perf_counter()
-    fn = _rollout_fn(env, row["batch"], row["steps"]).lower(jax.random.PRNGKey(0)).compile()
+    fn = random_rollout(env, row["batch"], row["steps"]).lower(jax.random.PRNGKey(0)).compile()
     jax.block_until_ready(fn(jax.random.PRNGKey(0)))  # first run: module load, allocations (Warp: kernel builds)
     load_s = time.perf_counter() - t0
     t0 = time.perf_counter()

@@ -58,6 +58,7 @@ from experiments.checkpoints import (  # noqa: F401 (re-exported: the drivers' n
     policy_meta,
     policy_template,
 )
+from experiments.physics import resolve as resolve_physics
 from experiments.gl import GL_BACKENDS, find_gl_backend  # noqa: F401 (re-exported)
 from experiments.video import free_camera, render_frames, save_video  # noqa: F401 (re-exported)
 from experiments.configs import (  # noqa: F401 (re-exported: the drivers' names)
@@ -653,12 +654,9 @@ def run_cli(main_fn, config_cls, validate_fn=None, args: list[str] | None = None
         from rpl_jax.engine import check_engines
 
         # An engine that cannot run here, before anything compiles; a run whose physics is C MuJoCo (--physics c,
-        # or "auto" on a CPU, as evaluation.resolve_eval_physics resolves it: that module imports this one) steps
-        # no MJX model, so the stock scene passes there on any engine.
+        # or "auto" on a CPU) steps no MJX model, so the stock scene passes there on any engine.
         physics = getattr(config, "physics", None) or getattr(config, "eval_physics", None) or "mjx"
-        if physics == "auto":
-            physics = "c" if jax.default_backend() == "cpu" else "mjx"
-        check_engines(config, mjx=physics == "mjx")
+        check_engines(config, mjx=resolve_physics(physics) == "mjx")
     except SystemExit as err:
         if err.code in (0, None):
             raise

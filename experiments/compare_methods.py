@@ -27,7 +27,8 @@ from rpl_jax import multigoal as MG
 from rpl_jax.networks import init_hierarchical
 from rpl_jax.relabel import make_relay_data
 from rpl_jax.rollout import flat_rollout, hierarchical_rollout
-from rpl_jax.rrf import LOW_REWARDS, make_rrf, restored_state, stored_state
+from rpl_jax.rrf import LOW_REWARDS, make_rrf
+from rpl_jax.rrf_store import restored_state, stored_state
 from rpl_jax.rrf import rollout_key as rrf_rollout_key
 
 
@@ -111,7 +112,7 @@ class Runner:
       high_period: the rollouts' H (0: a flat policy).
       high_mean: the relay high level proposes its mean in the training rollouts (`RRFConfig.high_rollout`).
       store: states -> what a checkpoint keeps of them (what init rebuilds identically from the same data left
-        out: `rrf.stored_state`'s rule).
+        out: `rrf_store.stored_state`'s rule).
       restore: (stored, init's states) -> the states `store` was given.
     """
 

@@ -21,6 +21,8 @@ from experiments import xla_flags  # noqa: F401 (before any device use)
 import jax
 import numpy as np
 
+from experiments.physics import PHYSICS, Physics
+from experiments.physics import resolve as resolve_physics
 from rpl_jax import goals as G
 from rpl_jax.relabel import make_relay_data
 
@@ -28,8 +30,8 @@ from rpl_jax.relabel import make_relay_data
 DEFAULT_CACHE = Path(os.environ.get("RPL_CACHE", Path.home() / ".cache" / "rpl_jax"))
 
 
-PlayPhysics = Literal["auto", "c", "mjx"]
-PLAY_PHYSICS = get_args(PlayPhysics)
+PlayPhysics = Physics
+PLAY_PHYSICS = PHYSICS
 
 
 GoalState = Literal["play", "init"]
@@ -88,9 +90,7 @@ def resolve_play_physics(physics: str) -> str:
     """"auto" -> "mjx" on an accelerator (closed loop in the training physics), "c" on a CPU (MJX is too slow there)."""
     if physics not in PLAY_PHYSICS:
         raise ValueError(f"play-data physics must be one of {list(PLAY_PHYSICS)}, got {physics!r}")
-    if physics == "auto":
-        return "c" if jax.default_backend() == "cpu" else "mjx"
-    return physics
+    return resolve_physics(physics)
 
 
 def play_data_cache_path(num: int, seed: int, cache_dir: str | Path = DEFAULT_CACHE, physics: str = "c",

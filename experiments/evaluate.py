@@ -32,7 +32,9 @@ import tyro
 
 from experiments import common, datasets  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
 from experiments.datasets import DataConfig, make_goals
-from experiments.evaluation import EVAL_PHYSICS, EvalPhysics, evaluate_policy, evaluate_replay, resolve_eval_physics
+from experiments.evaluation import evaluate_policy, evaluate_replay
+from experiments.physics import EVAL_PHYSICS, EvalPhysics
+from experiments.physics import resolve as resolve_physics
 from rpl_jax import baselines as BL
 from rpl_jax import goals as G
 from rpl_jax.relabel import make_relay_data
@@ -145,7 +147,7 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
         relay = make_relay_data(play.states, play.actions, play.lengths, w_low=data.w_low, w_high=data.w_high)
         params, demo = BL.nearest_neighbour_actions(relay, jax.tree.map(lambda x: x[0], goals))
         meta["demo"] = int(demo)
-    physics = resolve_eval_physics(config.physics)
+    physics = resolve_physics(config.physics)
     base_env = run_env_config(meta)
     what = (f"nearest neighbour (demo {meta['demo']} replayed open loop)" if nearest else
             f"{config.checkpoint} (iteration {meta.get('iteration', '?')}, trained with "

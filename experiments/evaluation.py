@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import Any, Literal, get_args
+from typing import Any
 
 from experiments import common  # first: it sets XLA_FLAGS
 
@@ -23,23 +23,6 @@ from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenEnv
 from rpl_jax.rollout import score_worlds
-
-
-# Where rollouts and evaluations run: "mjx" KitchenEnv (MJX's JAX or Warp engine), "c" C MuJoCo on the host's cores
-# (the same MjModel), "auto" the first on a GPU or TPU and the second on a CPU.
-Physics = Literal["auto", "mjx", "c"]
-PHYSICS = get_args(Physics)
-# experiments.evaluate also acts in "reference": gymnasium-robotics' FrankaKitchen-v1 itself (its control loop, its
-# noise, the stock model and physics; C MuJoCo on the host), the transfer check of a trained policy.
-EvalPhysics = Literal["auto", "mjx", "c", "reference"]
-EVAL_PHYSICS = get_args(EvalPhysics)
-
-
-def resolve_eval_physics(physics: str) -> str:
-    """"auto" -> "mjx" on an accelerator, "c" on a CPU."""
-    if physics != "auto":
-        return physics
-    return "c" if jax.default_backend() == "cpu" else "mjx"
 
 
 @functools.lru_cache(maxsize=4)

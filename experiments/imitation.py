@@ -32,8 +32,10 @@ import numpy as np
 
 from experiments import common, datasets  # before any rpl_jax import: common sets XLA_FLAGS
 from experiments.datasets import DataConfig, load_relay_data, make_goals
-from experiments.evaluation import PHYSICS as EVAL_PHYSICS
-from experiments.evaluation import Physics, evaluate_policy, resolve_eval_physics
+from experiments.evaluation import evaluate_policy
+from experiments.physics import PHYSICS as EVAL_PHYSICS
+from experiments.physics import Physics
+from experiments.physics import resolve as resolve_physics
 from experiments.training import train_imitation
 from rpl_jax import goals as G
 from rpl_jax.env_mjx import KitchenConfig
@@ -263,7 +265,7 @@ def _run(config: ImitationConfig, progress: dict) -> dict:
     goal_names = eval_goal_names(config.goals)
     relay, play, version, source = load_relay_data(config.data)
     goals = make_goals(goal_names, play, config.data.goal_state)
-    eval_physics = resolve_eval_physics(config.eval_physics)
+    eval_physics = resolve_physics(config.eval_physics)
     env = common.kitchen_env(config.env)
     key = jax.random.PRNGKey(config.seed)
     info = {"command": common.command_line(), "seed": config.seed, "steps": config.steps,

@@ -55,12 +55,15 @@ import tyro
 from experiments import common, logging_tb  # before any rpl_jax import: common sets XLA_FLAGS
 from experiments.finetune_config import FineTuneConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
-from experiments.evaluation import PHYSICS, Physics, make_run_evaluator, resolve_eval_physics
+from experiments.evaluation import make_run_evaluator
+from experiments.physics import PHYSICS, Physics
+from experiments.physics import resolve as resolve_physics
 from experiments.training import compiled_rrf, host_rrf, open_run, ril_initialisation
 from rpl_jax import goals as G
 from rpl_jax.env_mjx import KitchenConfig
 from rpl_jax.npg import NPGConfig
-from rpl_jax.rrf import VARIANTS, RRFConfig, stored_state
+from rpl_jax.rrf import VARIANTS, RRFConfig
+from rpl_jax.rrf_store import stored_state
 from rpl_jax.train import DriverState, run_chunks
 
 # Settings that do not change a run's result; a resumed run must agree on all the others.
@@ -161,7 +164,7 @@ def fingerprint(config: RPLConfig) -> str:
 
 def physics_of(config: RPLConfig) -> str:
     """The engine a run uses: --physics, with "auto" resolved for this process's JAX backend."""
-    return resolve_eval_physics(config.physics)
+    return resolve_physics(config.physics)
 
 
 def validate(config: RPLConfig) -> None:

@@ -47,7 +47,8 @@ from rpl_jax.distill import DistillConfig, add_samples, empty_buffer, label_goal
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.npg import NPGConfig
 from rpl_jax.rollout import hierarchical_rollout
-from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf, stored_state
+from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf
+from rpl_jax.rrf_store import stored_state
 
 _VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir", "tensorboard")
 

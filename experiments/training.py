@@ -22,7 +22,8 @@ from rpl_jax import c_rollout
 from rpl_jax.env_mjx import KitchenEnv
 from rpl_jax.networks import PolicyConfig
 from rpl_jax.ril import RILConfig, make_ril
-from rpl_jax.rrf import RRFConfig, make_rrf, restored_state, rollout_key, stored_state
+from rpl_jax.rrf import RRFConfig, make_rrf, rollout_key
+from rpl_jax.rrf_store import restored_state, stored_state
 from rpl_jax.train import DriverState, make_chunk, make_host_chunk
 
 
@@ -177,7 +178,7 @@ def host_rrf(env: KitchenEnv, rrf_config: RRFConfig, iters_per_chunk: int, num_t
 
 def restore_driver(ckpt: common.Checkpointer, state: DriverState, rrf_config: RRFConfig) -> tuple[int, DriverState]:
     """(iteration, state) of the newest checkpoint, shaped like `state` (init's), whose constant parts it keeps
-    (`rrf.stored_state`). Checkpoints written before those parts were left out restore whole."""
+    (`rrf_store.stored_state`). Checkpoints written before those parts were left out restore whole."""
     slim = state.replace(rrf=stored_state(state.rrf, rrf_config))
     if slim.rrf.relay_data is not state.rrf.relay_data and _stores_whole_relay_data(ckpt):
         start, got, _ = ckpt.restore_train_state(state)
@@ -207,6 +208,6 @@ def open_run(run_dir: Path, state: DriverState, rrf_config: RRFConfig, resume: b
 
 def _stores_whole_relay_data(ckpt: common.Checkpointer) -> bool:
     """Whether the newest checkpoint holds the relay data's sampling tables, i.e. was written before
-    `rrf.stored_state` left out the demos and tables (or all of DAPG's relay data)."""
+    `rrf_store.stored_state` left out the demos and tables (or all of DAPG's relay data)."""
     paths = ckpt.stored_paths() or []
     return any("'relay_data', 'cum_low'" in p for p in paths)

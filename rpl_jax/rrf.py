@@ -76,7 +76,7 @@ from rpl_jax.pg import (
     segment_layout,
     segment_rewards,
 )
-from rpl_jax.relabel import RelayData, append_rollouts, make_relay_data, relay_tables, sample_high, sample_low
+from rpl_jax.relabel import RelayData, append_rollouts, make_relay_data, sample_high, sample_low
 from rpl_jax.rollout import Rollout, hierarchical_rollout
 from rpl_jax.value import ValueConfig, ValueState, make_value
 
@@ -195,38 +195,6 @@ class RRFState:
     relay_data: RelayData | None
     goal: Goal
     iteration: jax.Array
-
-
-def stored_state(state: RRFState, config: RRFConfig) -> RRFState:
-    """What a checkpoint needs of `state`: everything but what `init` rebuilds identically from the same play
-    data (a resumed run's fingerprint includes the data version). That is DAPG's relay data (the demos, never
-    written to: 17 MB for 400 demos, K times that for K goals) and, of IRIL's, the demos and the sampling tables
-    (recomputed exactly from the lengths); IRIL keeps its rollout slots and ring counters. Goal-batched states
-    [K, ...] work too."""
-    if config.variant == "dapg":
-        return state.replace(relay_data=None)
-    if config.variant == "iril":
-        d, n = state.relay_data, state.relay_data.num_demos
-        return state.replace(relay_data=d.replace(
-            states=d.states[..., n:, :, :], actions=d.actions[..., n:, :, :], lengths=d.lengths[..., n:],
-            cum_low=None, cum_high=None, cum_full=None, cum_pair=None))
-    return state
-
-
-def restored_state(stored: RRFState, fresh: RRFState, config: RRFConfig) -> RRFState:
-    """Inverse of `stored_state`: `stored` with the parts it left out taken from `fresh` (init's state)."""
-    if config.variant == "dapg":
-        return stored.replace(relay_data=fresh.relay_data)
-    if config.variant == "iril":
-        f, d, n = fresh.relay_data, stored.relay_data, fresh.relay_data.num_demos
-        full = f.replace(
-            states=jnp.concatenate([f.states[..., :n, :, :], d.states], axis=-3),
-            actions=jnp.concatenate([f.actions[..., :n, :, :], d.actions], axis=-3),
-            lengths=jnp.concatenate([f.lengths[..., :n], d.lengths], axis=-1),
-            next_slot=d.next_slot, num_rollouts=d.num_rollouts)
-        tables = jax.vmap(relay_tables) if full.lengths.ndim == 2 else relay_tables
-        return stored.replace(relay_data=tables(full))
-    return stored
 
 
 def with_log_std(params: HierarchicalParams, log_std: float, both: bool) -> HierarchicalParams:
@@ -426,7 +394,7 @@ def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> Functions
 
 __all__ = [
     "FINETUNE", "HIGH_REWARDS", "HIGH_ROLLOUTS", "LOW_REWARDS", "LOW_REWARD_TIMINGS", "VARIANTS", "RRFConfig",
-    "RRFFunctions", "RRFState", "append_iril_rollouts", "init_state", "low_reward", "make_rrf", "restored_state",
-    "rollout_key", "sample_demos", "segment_rewards", "stored_state", "train_iteration", "update", "update_high",
+    "RRFFunctions", "RRFState", "append_iril_rollouts", "init_state", "low_reward", "make_rrf",
+    "rollout_key", "sample_demos", "segment_rewards", "train_iteration", "update", "update_high",
     "update_low", "with_log_std",
 ]

@@ -41,7 +41,7 @@ def test_play_physics_choice_and_mjx_route(tmp_path, monkeypatch):
     from experiments.datasets import DataConfig
     from rpl_jax import play_generation, scripted_mjx
 
-    with pytest.raises(ValueError, match=r"--data.physics must be one of \['auto', 'c', 'mjx'\]"):
+    with pytest.raises(ValueError, match=r"--data.physics must be one of \['auto', 'mjx', 'c'\]"):
         DataConfig(physics="gpu")
     assert datasets.resolve_play_physics("auto") == "c"  # the tests run on CPU
     src = play_data.load_play_data(synthetic_play_data(tmp_path / "src.npz", num=3, horizon=20))

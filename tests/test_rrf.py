@@ -453,7 +453,7 @@ def test_checkpointed_state_leaves_out_dapg_demos_and_restores_whole(env, tmp_pa
     from experiments import common
     from experiments.training import restore_driver
     from rpl_jax.train import DriverState
-    from rpl_jax.rrf import restored_state, stored_state
+    from rpl_jax.rrf_store import restored_state, stored_state
 
     data = make_relay_data(*toy_demos(), w_low=10, w_high=30)
     params = init_hierarchical(jax.random.PRNGKey(0), POLICY)
