@@ -274,8 +274,13 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
                 row[name] = [float(x) for x in np.asarray(host[name][i])[valid]]
             metrics_log.append(row)
         done["iteration"] = it
-        bar.update(config.iters_per_chunk, {"success": float(np.mean(row["rrf/success"])),
-                                            "step_completion": float(np.mean(row["rrf/step_completion"]))})
+        now = {"success": float(np.mean(row["rrf/success"])),
+               "step_completion": float(np.mean(row["rrf/step_completion"]))}
+        bar.update(config.iters_per_chunk, now)
+        if not config.progress:  # a log's line per chunk instead of the bar
+            log(f"iteration {it}/{config.iterations}: training success {now['success']:.3f}, step completion "
+                f"{now['step_completion']:.2f} (mean of {k} goals), {seconds / config.iters_per_chunk:.2f} s per "
+                "iteration")
         if checkpoint:
             ckpt.save(it, ril_params, {**meta, "iteration": it},
                       train_state=jax.device_get(state.replace(rrf=stored_state(state.rrf, config.rrf))))
