@@ -100,8 +100,18 @@ def make_goal_evaluator(env, rollouts: int, steps: int, high_period: int):
     def one(params, goal, key):
         out = evaluate(env, params, key, jax.tree.map(lambda x: x[None], goal), rollouts, steps,
                        high_period=high_period)
-        return {k: out[k][0] for k in ("eval/success", "eval/success_ever", "eval/step_completion")}
+        return {k: out[k][0] for k in GOAL_METRICS}
 
+    return _over_goals(one)
+
+
+GOAL_METRICS = ("eval/success", "eval/success_ever", "eval/step_completion")
+
+
+def _over_goals(one: Callable) -> Callable:
+    """Jitted (policies [K], goals [K], key) -> one(policy k, goal k, k-th of split(key, K)) stacked [K]: the
+    member-per-goal evaluation behind `make_goal_evaluator` (a relay policy, `rollout.evaluate`'s scan that records
+    no trajectory) and `make_goal_eval` (any method's rollout function, scored from its `Rollout`)."""
     return jax.jit(lambda p, g, k: jax.vmap(one)(p, g, jax.random.split(k, g.state.shape[0])))
 
 
@@ -157,9 +167,9 @@ def make_goal_eval(rollout: Callable, num_rollouts: int) -> Callable:
     def one(policy, goal, key):
         ro = rollout(policy, key, jax.tree.map(lambda x: jnp.broadcast_to(x, (num_rollouts,) + x.shape), goal))
         out = BL.episode_metrics(ro, "eval")
-        return {k: out[k] for k in ("eval/success", "eval/success_ever", "eval/step_completion")}
+        return {k: out[k] for k in GOAL_METRICS}
 
-    return jax.jit(lambda p, g, k: jax.vmap(one)(p, g, jax.random.split(k, g.state.shape[0])))
+    return _over_goals(one)
 
 
 def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
@@ -169,7 +179,6 @@ def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
         keys = jax.random.split(key, goals.state.shape[0])
         rows = [evaluate_act_c(env, act, jax.device_get(MG.index_tree(policies, i)), k_i,
                                MG.stack_trees([MG.index_tree(goals, i)]), num_rollouts) for i, k_i in enumerate(keys)]
-        return {name: np.concatenate([r[name] for r in rows])
-                for name in ("eval/success", "eval/success_ever", "eval/step_completion")}
+        return {name: np.concatenate([r[name] for r in rows]) for name in GOAL_METRICS}
 
     return evaluate
