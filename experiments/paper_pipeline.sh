@@ -3,16 +3,28 @@
 # MJX's Warp engine; docs/paper_at_scale.md has the costs): `experiments.rpl_all --preset paper` trains RIL on 400
 # scripted play demos, fine-tunes the 17 goals at once for $ITERATIONS iterations and distils them into one policy.
 #
-#   RUN=runs/paper_dapg BUDGET=540 bash experiments/paper_pipeline.sh     # again and again until "pipeline done"
+#   BUDGET=540 bash experiments/paper_pipeline.sh     # again and again until "pipeline done"
+#
+# SCENE=stock (the default) trains on gymnasium-robotics' FrankaKitchen-v1 scene itself, unedited, at 0.008 s x 10
+# substeps with NEWTON 8/16 (the physics chosen by speed: BENCHMARKS.md, "The stock scene on the Warp engine"), on
+# play made on that scene (C MuJoCo, FrankaKitchen-v1's own physics); SCENE=edited trains on the package's edited
+# model (faster on MJX's JAX engine, but its policies do not transfer to FrankaKitchen-v1: BENCHMARKS.md, "Trained
+# policies in FrankaKitchen-v1 itself"). The run goes to $RUN (runs/paper_dapg_<scene>), the play data to $DATA.
 #
 # Each invocation makes the play data if $DATA is missing (C MuJoCo on every core), then starts the run or goes on
 # from its newest checkpoint (--resume), and is ended by SIGTERM at the budget: rpl_all then prints one line, keeps
 # its newest checkpoint (every 10 iterations) and exits 143. Copy $RUN along to go on elsewhere: keep the same
 # relative $DATA path (the run's settings name it) or the same play data (made again from its seed, the same file).
-# PRESET=tiny ITERATIONS=2 NUM_DEMOS=23 runs the same steps at the tests' size (a smoke run on a CPU, ~3 minutes).
+# PRESET=tiny ITERATIONS=2 NUM_DEMOS=23 runs the same steps at the tests' size (a smoke run on a CPU, ~3-9 minutes).
 set -u -o pipefail
-RUN=${RUN:-runs/paper_dapg}
-DATA=${DATA:-runs/play400.npz}
+SCENE=${SCENE:-stock}
+case "$SCENE" in
+  stock) PHYSICS_FLAGS="--env.model.scene stock --env.model.timestep 0.008 --env.model.iterations 8 --env.model.ls_iterations 16" ;;
+  edited) PHYSICS_FLAGS="" ;;
+  *) echo "SCENE must be one of stock, edited; got '$SCENE'" >&2; exit 2 ;;
+esac
+RUN=${RUN:-runs/paper_dapg_$SCENE}
+DATA=${DATA:-runs/play400_$SCENE.npz}
 BUDGET=${BUDGET:-540}
 PRESET=${PRESET:-paper}
 VARIANT=${VARIANT:-dapg}
@@ -26,7 +38,8 @@ if [ -f "$RUN/all_goals.json" ]; then
 fi
 if [ ! -f "$DATA" ]; then
   mkdir -p "$(dirname "$DATA")"
-  python -m experiments.make_play_data --num "$NUM_DEMOS" --seed 0 --workers 0 --out "$DATA" | tail -1 || exit
+  python -m experiments.make_play_data --num "$NUM_DEMOS" --seed 0 --scene "$SCENE" --workers 0 --out "$DATA" \
+    | tail -1 || exit
 fi
 resume=()
 if [ -n "$(ls -A "$RUN/checkpoints" 2>/dev/null)" ]; then resume=(--resume); fi
@@ -35,7 +48,7 @@ left=$(( BUDGET - ($(date +%s) - start) ))
 # shellcheck disable=SC2086
 timeout --signal=TERM "$left" python -m experiments.rpl_all --preset "$PRESET" --variant "$VARIANT" \
   --iterations "$ITERATIONS" --data.dataset "$DATA" --run-dir "$RUN" --out-dir "$OUT_DIR" --no-progress \
-  ${EXTRA:-} "${resume[@]}"
+  $PHYSICS_FLAGS ${EXTRA:-} "${resume[@]}"
 rc=$?
 if [ "$rc" -eq 0 ]; then
   echo "pipeline done: $RUN/all_goals.md"

@@ -342,3 +342,13 @@ def test_last_train_metrics_from_the_metrics_rows(tmp_path):
         common.append_metrics(tmp_path / "metrics.jsonl", row)
     assert rpl.last_train_metrics(tmp_path, 2) == {"iteration": 2, "npg/kl": 0.2}
     assert rpl.last_train_metrics(tmp_path, 3) == {}
+
+
+def test_paper_pipeline_refuses_an_unknown_scene(tmp_path):
+    """experiments/paper_pipeline.sh with a mistyped SCENE: exit 2, one line naming the choices, nothing created."""
+    env = {**os.environ, "SCENE": "stok", "RUN": str(tmp_path / "run"), "DATA": str(tmp_path / "play.npz")}
+    out = subprocess.run(["bash", str(REPO / "experiments" / "paper_pipeline.sh")], env=env, cwd=tmp_path,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines() == ["SCENE must be one of stock, edited; got 'stok'"]
+    assert list(tmp_path.iterdir()) == []
