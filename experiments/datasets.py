@@ -30,10 +30,6 @@ from rpl_jax.relabel import make_relay_data
 DEFAULT_CACHE = Path(os.environ.get("RPL_CACHE", Path.home() / ".cache" / "rpl_jax"))
 
 
-PlayPhysics = Physics
-PLAY_PHYSICS = PHYSICS
-
-
 GoalState = Literal["play", "init"]
 GOAL_STATES = get_args(GoalState)
 Scene = Literal["edited", "stock"]
@@ -73,13 +69,13 @@ class DataConfig:
     cache_dir: str = str(DEFAULT_CACHE)
     w_low: int = 30
     w_high: int = 260
-    physics: PlayPhysics = "auto"
+    physics: Physics = "auto"
     goal_state: GoalState = "play"
     scene: Scene = "edited"
 
     def __post_init__(self):
-        if self.physics not in PLAY_PHYSICS:
-            raise ValueError(f"--data.physics must be one of {list(PLAY_PHYSICS)}, got {self.physics!r}")
+        if self.physics not in PHYSICS:
+            raise ValueError(f"--data.physics must be one of {list(PHYSICS)}, got {self.physics!r}")
         if self.scene not in SCENES:
             raise ValueError(f"--data.scene must be one of {list(SCENES)}, got {self.scene!r}")
         if self.goal_state not in GOAL_STATES:
@@ -88,8 +84,8 @@ class DataConfig:
 
 def resolve_play_physics(physics: str) -> str:
     """"auto" -> "mjx" on an accelerator (closed loop in the training physics), "c" on a CPU (MJX is too slow there)."""
-    if physics not in PLAY_PHYSICS:
-        raise ValueError(f"play-data physics must be one of {list(PLAY_PHYSICS)}, got {physics!r}")
+    if physics not in PHYSICS:
+        raise ValueError(f"play-data physics must be one of {list(PHYSICS)}, got {physics!r}")
     return resolve_physics(physics)
 
 

@@ -24,6 +24,9 @@ from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenEnv
 from rpl_jax.rollout import score_worlds
 
+# The per-goal metrics of the member-per-goal evaluations (`make_goal_evaluator`, `make_goal_eval`, `_c`).
+GOAL_METRICS = ("eval/success", "eval/success_ever", "eval/step_completion")
+
 
 @functools.lru_cache(maxsize=4)
 def _compiled_c_step(hierarchical: bool, high_period: int = 30):
@@ -105,9 +108,6 @@ def make_goal_evaluator(env, rollouts: int, steps: int, high_period: int):
     return _over_goals(one)
 
 
-GOAL_METRICS = ("eval/success", "eval/success_ever", "eval/step_completion")
-
-
 def _over_goals(one: Callable) -> Callable:
     """Jitted (policies [K], goals [K], key) -> one(policy k, goal k, k-th of split(key, K)) stacked [K]: the
     member-per-goal evaluation behind `make_goal_evaluator` (a relay policy, `rollout.evaluate`'s scan that records
@@ -174,7 +174,7 @@ def make_goal_eval(rollout: Callable, num_rollouts: int) -> Callable:
 
 def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
     """`make_goal_eval` in C MuJoCo: (policies [K], goals [K], key) -> the same metrics [K] as numpy, member k
-    evaluated by `evaluation.evaluate_act_c` with the k-th of split(key, K) (so the seeds differ from MJX's)."""
+    evaluated by `evaluate_act_c` with the k-th of split(key, K) (so the seeds differ from MJX's)."""
     def evaluate(policies, goals, key):
         keys = jax.random.split(key, goals.state.shape[0])
         rows = [evaluate_act_c(env, act, jax.device_get(MG.index_tree(policies, i)), k_i,

@@ -279,7 +279,7 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
         bar.update(config.iters_per_chunk, now)
         if not config.progress:  # a log's line per chunk instead of the bar
             log(f"iteration {it}/{config.iterations}: training success {now['success']:.3f}, step completion "
-                f"{now['step_completion']:.2f} (mean of {k} goals), {seconds / config.iters_per_chunk:.2f} s per "
+                f"{now['step_completion']:.2f} (mean of {k} goals), {chunk_times[-1]:.2f} s per "
                 "iteration")
         if checkpoint:
             ckpt.save(it, ril_params, {**meta, "iteration": it},
