@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from rpl_jax.networks import HierarchicalParams, clamp_log_std, gaussian_kl, policy_apply
+from rpl_jax.networks import HierarchicalParams, fit_step, gaussian_kl, policy_apply
 
 
 @dataclasses.dataclass(frozen=True)
@@ -186,8 +186,7 @@ def make_distill(config: DistillConfig) -> DistillFunctions:
                      ("state", "goal", "subgoal", "low_mean", "low_log_std", "high_mean", "high_log_std",
                       "valid")}
             grads, metrics = jax.grad(distill_loss, has_aux=True)(state.params, batch, config.high_weight)
-            updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-            params = clamp_log_std(optax.apply_updates(state.params, updates))
+            params, opt_state = fit_step(optimizer, state.params, state.opt_state, grads)
             return DistillState(params=params, opt_state=opt_state, step=state.step + 1), metrics
 
         state, metrics = jax.lax.scan(step, state, jax.random.split(key, num_steps))

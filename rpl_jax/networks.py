@@ -31,6 +31,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import optax
 from flax import struct
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -231,6 +232,13 @@ def set_log_std(params: PolicyParams, log_std: float) -> PolicyParams:
     net["log_std"] = jnp.full_like(net["log_std"], log_std)
     # Keep the container type (FrozenDict or dict): lax.scan carries need the treedef unchanged.
     return clamp_log_std(params.replace(net=net if isinstance(params.net, dict) else type(params.net)(net)))
+
+
+def fit_step(optimizer: optax.GradientTransformation, params, opt_state: optax.OptState, grads):
+    """One step of a supervised policy fit (RIL's imitation, the distillation): the optimizer's update, then
+    mjrl's projection of log-std onto its floor (`clamp_log_std`). Returns (params, opt_state)."""
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return clamp_log_std(optax.apply_updates(params, updates)), opt_state
 
 
 def clamp_log_std(params: PolicyParams | HierarchicalParams) -> PolicyParams | HierarchicalParams:

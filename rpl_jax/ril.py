@@ -33,8 +33,8 @@ from rpl_jax.networks import (
     HierarchicalParams,
     PolicyConfig,
     PolicyParams,
-    clamp_log_std,
     fit_normalizer,
+    fit_step,
     gaussian_log_prob,
     high_level_config,
     identity_normalizer,
@@ -207,9 +207,7 @@ def make_ril(config: RILConfig, policy_config: PolicyConfig, sampler=None) -> RI
         def step(state, key):
             batches = sample(key, data)
             grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params, batches)
-            updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-            # mjrl's projection of log-std onto its floor after every update.
-            params = clamp_log_std(optax.apply_updates(state.params, updates))
+            params, opt_state = fit_step(optimizer, state.params, state.opt_state, grads)
             return TrainState(params=params, opt_state=opt_state, step=state.step + 1), metrics
 
         state, metrics = jax.lax.scan(step, state, jax.random.split(key, num_steps))

@@ -13,6 +13,7 @@ from rpl_jax.networks import (
     PolicyConfig,
     clamp_log_std,
     fit_normalizer,
+    fit_step,
     gaussian_entropy,
     gaussian_kl,
     gaussian_log_prob,
@@ -88,6 +89,21 @@ def test_min_log_std_floor_and_projection():
     bi = HierarchicalParams(low=params, high=params)
     clamped = clamp_log_std(bi)
     np.testing.assert_allclose(clamped.high.net["log_std"], [-3.0, -1.0, 0.5])
+
+
+def test_fit_step_is_the_optimizer_step_then_the_projection():
+    """RIL's and the distillation's step: an SGD step of lr 1 that would put log-std at -5 leaves it on its floor
+    (-3), parameters without gradient stay put, and the optimizer state advances."""
+    import optax
+
+    params = init_policy(jax.random.key(0), SMALL)
+    grads = jax.tree.map(jnp.zeros_like, params)
+    grads = grads.replace(net={**grads.net, "log_std": jnp.full(3, 5.0) + params.net["log_std"]})
+    optimizer = optax.chain(optax.sgd(1.0), optax.scale_by_schedule(lambda n: 1.0 + 0.0 * n))
+    new, opt_state = fit_step(optimizer, params, optimizer.init(params), grads)
+    np.testing.assert_allclose(new.net["log_std"], [-3.0, -3.0, -3.0])
+    chex.assert_trees_all_equal(new.net["mean"], params.net["mean"])
+    assert int(opt_state[1].count) == 1
 
 
 def test_normalizer_fit_and_apply():
