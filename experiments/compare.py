@@ -74,7 +74,7 @@ from rpl_jax import baselines as BL
 from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
-from rpl_jax.npg import NPGConfig
+from rpl_jax.pg import NPGConfig
 from rpl_jax.rrf import LOW_REWARDS, RRFConfig
 
 # Settings a --resume may change; every other one must be the run's own (`fingerprint`).

@@ -61,7 +61,7 @@ from experiments.physics import resolve as resolve_physics
 from experiments.training import compiled_rrf, host_rrf, open_run, ril_initialisation
 from rpl_jax import goals as G
 from rpl_jax.env_mjx import KitchenConfig
-from rpl_jax.npg import NPGConfig
+from rpl_jax.pg import NPGConfig
 from rpl_jax.rrf import VARIANTS, RRFConfig
 from rpl_jax.rrf_store import stored_state
 from rpl_jax.train import DriverState, run_chunks

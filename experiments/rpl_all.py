@@ -45,7 +45,7 @@ from rpl_jax import goals as G
 from rpl_jax import multigoal as MG
 from rpl_jax.distill import DistillConfig, add_samples, empty_buffer, label_goals, make_distill
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
-from rpl_jax.npg import NPGConfig
+from rpl_jax.pg import NPGConfig
 from rpl_jax.rollout import hierarchical_rollout
 from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf
 from rpl_jax.rrf_store import stored_state

@@ -21,8 +21,8 @@ _EXPORTS = {
     "networks": ("HierarchicalParams", "PolicyConfig", "PolicyParams", "gaussian_kl", "gaussian_log_prob",
                  "gaussian_sample", "hierarchical_act", "hierarchical_sample", "init_hierarchical", "init_policy",
                  "policy_act", "policy_apply", "policy_sample"),
-    "npg": ("NPGConfig", "conjugate_gradient", "dapg_lambda", "gae", "make_fisher_vector_product", "npg_update",
-            "whiten"),
+    "pg": ("NPGConfig", "ValueConfig", "ValueState", "conjugate_gradient", "dapg_lambda", "gae",
+           "make_fisher_vector_product", "make_value", "npg_update", "whiten"),
     "relabel": ("RelayBatch", "RelayData", "append_rollouts", "make_relay_data", "sample_gcbc", "sample_high",
                 "sample_low"),
     "ril": ("RILConfig", "TrainState", "make_ril"),
@@ -30,7 +30,6 @@ _EXPORTS = {
     "rrf": ("RRFConfig", "RRFState", "make_rrf"),
     "distill": ("DistillConfig", "make_distill"),
     "multigoal": ("goal_mesh", "init_goals", "make_goal_batched", "shard_goals"),
-    "value": ("ValueConfig", "ValueState", "make_value"),
 }
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
 _SUBMODULES = ("baselines", "pg")  # re-exported as modules

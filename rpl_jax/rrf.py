@@ -48,16 +48,18 @@ from flax import struct
 
 from rpl_jax.goals import Goal
 from rpl_jax.networks import HierarchicalParams, PolicyParams, set_log_std
-from rpl_jax.npg import NPGConfig
 from rpl_jax.pg import (
     HIGH_REWARDS,
+    LOW_REWARDS,
+    LOW_REWARD_TIMINGS,
+    Functions,
     HighReward,
     LevelSettings,
     LowReward,
     LowRewardTiming,
-    LOW_REWARD_TIMINGS,
-    LOW_REWARDS,
-    Functions,
+    NPGConfig,
+    ValueConfig,
+    ValueState,
     batch_goal,
     check_choice,
     check_sizes,
@@ -68,6 +70,7 @@ from rpl_jax.pg import (
     high_level_metrics,
     level_update,
     low_reward,
+    make_value,
     mean_return,
     mean_reward,
     mean_segment_return,
@@ -78,7 +81,6 @@ from rpl_jax.pg import (
 )
 from rpl_jax.relabel import RelayData, append_rollouts, make_relay_data, sample_high, sample_low
 from rpl_jax.rollout import Rollout, hierarchical_rollout
-from rpl_jax.value import ValueConfig, ValueState, make_value
 
 Variant = Literal["npg", "dapg", "iril"]
 Finetune = Literal["low", "both"]

@@ -30,10 +30,9 @@ from rpl_jax.networks import (
     init_policy,
     policy_apply,
 )
-from rpl_jax.npg import NPGConfig
+from rpl_jax.pg import NPGConfig, ValueConfig
 from rpl_jax.relabel import make_relay_data
 from rpl_jax.ril import RILConfig
-from rpl_jax.value import ValueConfig
 
 B, T = 16, 60
 ITERS = 40

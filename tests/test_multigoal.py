@@ -15,7 +15,7 @@ import pytest
 from rpl_jax import multigoal as MG
 from rpl_jax.goals import stack_goals
 from rpl_jax.networks import PolicyConfig, init_hierarchical
-from rpl_jax.npg import NPGConfig
+from rpl_jax.pg import NPGConfig
 from rpl_jax.rrf import RRFConfig, make_rrf
 
 sys.path.insert(0, str(Path(__file__).parent))

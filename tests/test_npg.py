@@ -1,4 +1,4 @@
-"""Tests of rpl_jax.npg: GAE, whitening, Fisher-vector product, CG, the NPG step size and DAPG."""
+"""Tests of rpl_jax.pg's NPG / DAPG step: GAE, whitening, Fisher-vector product, CG, the step size and DAPG."""
 
 import functools
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from rpl_jax import npg
+from rpl_jax import pg
 
 
 class TinyPolicy(nn.Module):
@@ -88,14 +88,14 @@ def test_gae_matches_python_loop_with_dones_truncations_and_bootstrap():
     dones[-1, 0] = 1.0  # a path terminated exactly at the array end: no bootstrap
     gamma, lam = 0.9, 0.8
 
-    gae_fn = jax.jit(lambda r, v, d, tr: npg.gae(r, v, d, gamma, lam, truncations=tr))
+    gae_fn = jax.jit(lambda r, v, d, tr: pg.gae(r, v, d, gamma, lam, truncations=tr))
     adv, ret = gae_fn(rewards, values, dones, truncs)
     ref_adv, ref_ret = _gae_reference(rewards, values, dones, truncs, gamma, lam)
     np.testing.assert_allclose(adv, ref_adv, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(ret, ref_ret, rtol=1e-5, atol=1e-5)
 
     # Without truncations (the RPL case: fixed 280-step paths), the default argument.
-    adv2, _ = npg.gae(rewards, values, dones, gamma, lam)
+    adv2, _ = pg.gae(rewards, values, dones, gamma, lam)
     ref_adv2, _ = _gae_reference(rewards, values, dones, np.zeros_like(dones), gamma, lam)
     np.testing.assert_allclose(adv2, ref_adv2, rtol=1e-5, atol=1e-5)
     assert adv.dtype == jnp.float32 and ret.dtype == jnp.float32
@@ -103,7 +103,7 @@ def test_gae_matches_python_loop_with_dones_truncations_and_bootstrap():
 
 def test_gae_lambda_one_zero_values_is_discounted_return():
     rewards = jnp.ones((4, 1))
-    adv, ret = npg.gae(rewards, jnp.zeros((5, 1)), jnp.zeros((4, 1)), gamma=0.5, lam=1.0)
+    adv, ret = pg.gae(rewards, jnp.zeros((5, 1)), jnp.zeros((4, 1)), gamma=0.5, lam=1.0)
     expected = jnp.array([[1.875], [1.75], [1.5], [1.0]])
     np.testing.assert_allclose(adv, expected, rtol=1e-6)
     np.testing.assert_allclose(ret, expected, rtol=1e-6)
@@ -112,10 +112,10 @@ def test_gae_lambda_one_zero_values_is_discounted_return():
 def test_whiten_with_mask_ignores_padding():
     x = jnp.array([1.0, 2.0, 3.0, 1000.0])
     mask = jnp.array([1.0, 1.0, 1.0, 0.0])
-    w = npg.whiten(x, mask)
+    w = pg.whiten(x, mask)
     np.testing.assert_allclose(w[:3], np.array([-1.0, 0.0, 1.0]) * np.sqrt(1.5), rtol=1e-5)
     assert w[3] == 0.0
-    w_full = npg.whiten(x[:3])
+    w_full = pg.whiten(x[:3])
     np.testing.assert_allclose(w_full, w[:3], rtol=1e-6)
 
 
@@ -136,7 +136,7 @@ def test_fvp_matches_gauss_newton_fisher_and_cg_matches_dense_solve():
     p_dim = flat.shape[0]
 
     def make_fvp(p, o, w):
-        return npg.make_fisher_vector_product(apply_fn, p, o, w, damping)
+        return pg.make_fisher_vector_product(apply_fn, p, o, w, damping)
 
     # Rows F e_i; F is symmetric. Built under jit: eager linearize is slow.
     fisher = jax.jit(lambda p, o, w: jax.vmap(make_fvp(p, o, w))(jnp.eye(p_dim)))(params, batch["obs"], mask)
@@ -161,7 +161,7 @@ def test_fvp_matches_gauss_newton_fisher_and_cg_matches_dense_solve():
     # CG against a dense solve of the explicit Fisher.
     @functools.partial(jax.jit, static_argnums=0)
     def solve(iters, p, o, w, b):
-        return npg.conjugate_gradient(make_fvp(p, o, w), b, iters=iters, residual_tol=1e-12)
+        return pg.conjugate_gradient(make_fvp(p, o, w), b, iters=iters, residual_tol=1e-12)
 
     g = jax.random.normal(jax.random.PRNGKey(2), (p_dim,))
     dense = jnp.linalg.solve(fisher, g)
@@ -183,16 +183,16 @@ def test_cg_converges_in_n_steps_and_stops_on_tolerance():
     q, _ = jnp.linalg.qr(jax.random.normal(jax.random.PRNGKey(0), (n, n)))
     a = q @ jnp.diag(jnp.linspace(1.0, 5.0, n)) @ q.T
     b = jax.random.normal(jax.random.PRNGKey(1), (n,))
-    x, info = npg.conjugate_gradient(lambda v: a @ v, b, iters=10)
+    x, info = pg.conjugate_gradient(lambda v: a @ v, b, iters=10)
     np.testing.assert_allclose(x, jnp.linalg.solve(a, b), rtol=1e-4, atol=1e-5)
     assert int(info["iters"]) <= 10
     assert float(info["residual_sq"]) < 1e-10
     # Identity: exact after one step, then the tolerance stops the loop.
-    x1, info1 = npg.conjugate_gradient(lambda v: v, b, iters=10)
+    x1, info1 = pg.conjugate_gradient(lambda v: v, b, iters=10)
     np.testing.assert_allclose(x1, b, rtol=1e-6)
     assert int(info1["iters"]) == 1
     # Starting from the right-hand side (mjrl's x_0 = g) reaches the same solution.
-    x2, _ = npg.conjugate_gradient(lambda v: a @ v, b, iters=10, x0=b)
+    x2, _ = pg.conjugate_gradient(lambda v: a @ v, b, iters=10, x0=b)
     np.testing.assert_allclose(x2, jnp.linalg.solve(a, b), rtol=1e-4, atol=1e-5)
 
 
@@ -205,8 +205,8 @@ def test_kl_after_step_close_to_half_delta(delta):
     obs_dim, action_dim = 4, 2
     apply_fn, params = _policy(obs_dim, action_dim, hidden=16)
     batch = _on_policy_batch(apply_fn, params, jax.random.PRNGKey(3), 512, obs_dim)
-    config = npg.NPGConfig(delta=delta)
-    new_params, metrics = jax.jit(functools.partial(npg.npg_update, config, apply_fn))(
+    config = pg.NPGConfig(delta=delta)
+    new_params, metrics = jax.jit(functools.partial(pg.npg_update, config, apply_fn))(
         params, batch, jnp.int32(0)
     )
     kl = float(metrics["npg/kl"])
@@ -231,8 +231,8 @@ def test_masked_samples_do_not_change_the_update():
     batch = _on_policy_batch(apply_fn, params, jax.random.PRNGKey(4), m, obs_dim)
     padded = {k: jnp.concatenate([v, 1e3 * jnp.ones((pad,) + v.shape[1:])]) for k, v in batch.items()}
     padded["mask"] = jnp.concatenate([jnp.ones(m), jnp.zeros(pad)])
-    config = npg.NPGConfig(delta=0.05)
-    step = jax.jit(functools.partial(npg.npg_update, config, apply_fn))
+    config = pg.NPGConfig(delta=0.05)
+    step = jax.jit(functools.partial(pg.npg_update, config, apply_fn))
     p1, m1 = step(params, batch, 0)
     p2, m2 = step(params, padded, 0)
     # Only float32 summation order differs (CG amplifies it a little).
@@ -243,12 +243,12 @@ def test_masked_samples_do_not_change_the_update():
 def test_npg_update_traces_once():
     obs_dim, action_dim = 3, 2
     apply_fn, params = _policy(obs_dim, action_dim)
-    config = npg.NPGConfig(dapg_lambda1=0.95)
+    config = pg.NPGConfig(dapg_lambda1=0.95)
 
     @jax.jit
     @chex.assert_max_traces(n=1)
     def step(params, batch, demo_batch, iteration):
-        return npg.npg_update(config, apply_fn, params, batch, iteration, demo_batch)
+        return pg.npg_update(config, apply_fn, params, batch, iteration, demo_batch)
 
     demo = {"obs": jnp.ones((16, obs_dim)), "actions": jnp.ones((16, action_dim))}
     for i in range(3):
@@ -284,13 +284,13 @@ def _point_mass_rollout(apply_fn, params, key, deterministic):
 
 def test_npg_improves_return_on_point_mass():
     apply_fn, params = _policy(4, 2, hidden=32)
-    config = npg.NPGConfig(delta=0.05)
+    config = pg.NPGConfig(delta=0.05)
 
     @jax.jit
     def train_iter(params, key, iteration):
         obs, actions, rewards = _point_mass_rollout(apply_fn, params, key, deterministic=False)
         # Zero baseline: GAE is then a discounted reward-to-go, whitened inside the update.
-        adv, _ = npg.gae(
+        adv, _ = pg.gae(
             rewards, jnp.zeros((_T + 1, _B)), jnp.zeros((_T, _B)), config.gamma, config.gae_lambda
         )
         batch = {
@@ -298,7 +298,7 @@ def test_npg_improves_return_on_point_mass():
             "actions": actions.reshape(_T * _B, -1),
             "advantages": adv.reshape(-1),
         }
-        params, metrics = npg.npg_update(config, apply_fn, params, batch, iteration)
+        params, metrics = pg.npg_update(config, apply_fn, params, batch, iteration)
         return params, metrics, jnp.mean(jnp.sum(rewards, axis=0))
 
     @jax.jit
@@ -335,7 +335,7 @@ def test_dapg_term_pulls_policy_toward_demo_actions():
         return float(jnp.mean(jnp.sum(jnp.square(mean - demo_actions), axis=-1)))
 
     def run(config, with_demo):
-        step = jax.jit(functools.partial(npg.npg_update, config, apply_fn))
+        step = jax.jit(functools.partial(pg.npg_update, config, apply_fn))
         params = params0
         for i in range(8):
             batch = _on_policy_batch(apply_fn, params, jax.random.PRNGKey(100 + i), 256, obs_dim)
@@ -345,8 +345,8 @@ def test_dapg_term_pulls_policy_toward_demo_actions():
         return params, metrics
 
     start = demo_error(params0)
-    p_npg, _ = run(npg.NPGConfig(delta=0.05), with_demo=False)
-    p_dapg, metrics = run(npg.NPGConfig(delta=0.05, dapg_lambda0=1.0), with_demo=True)
+    p_npg, _ = run(pg.NPGConfig(delta=0.05), with_demo=False)
+    p_dapg, metrics = run(pg.NPGConfig(delta=0.05, dapg_lambda0=1.0), with_demo=True)
     assert demo_error(p_dapg) < 0.3 * start, (start, demo_error(p_dapg))
     assert demo_error(p_dapg) < 0.5 * demo_error(p_npg), (demo_error(p_npg), demo_error(p_dapg))
     assert "npg/demo_log_prob" in metrics
@@ -362,16 +362,16 @@ def test_dapg_weighting_modes_and_schedule():
         "mask": jnp.concatenate([jnp.ones(16), jnp.zeros(16)]),
     }
     # mjrl weights the demo mean by lambda_k * N_demo / N_on: 16 valid demos, 64 on-policy samples.
-    mjrl_cfg = npg.NPGConfig(dapg_lambda0=0.4, dapg_lambda1=0.5, dapg_weighting="mjrl")
-    mean_cfg = npg.NPGConfig(dapg_lambda0=0.4 * 16 / 64, dapg_lambda1=0.5, dapg_weighting="mean")
-    p_mjrl, m_mjrl = jax.jit(functools.partial(npg.npg_update, mjrl_cfg, apply_fn))(params, batch, 2, demo)
-    p_mean, _ = jax.jit(functools.partial(npg.npg_update, mean_cfg, apply_fn))(params, batch, 2, demo)
+    mjrl_cfg = pg.NPGConfig(dapg_lambda0=0.4, dapg_lambda1=0.5, dapg_weighting="mjrl")
+    mean_cfg = pg.NPGConfig(dapg_lambda0=0.4 * 16 / 64, dapg_lambda1=0.5, dapg_weighting="mean")
+    p_mjrl, m_mjrl = jax.jit(functools.partial(pg.npg_update, mjrl_cfg, apply_fn))(params, batch, 2, demo)
+    p_mean, _ = jax.jit(functools.partial(pg.npg_update, mean_cfg, apply_fn))(params, batch, 2, demo)
     chex.assert_trees_all_close(p_mjrl, p_mean, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(m_mjrl["npg/dapg_lambda"], 0.4 * 0.25, rtol=1e-6)
-    np.testing.assert_allclose(npg.dapg_lambda(npg.NPGConfig(), 7), 1e-4, rtol=1e-6)
+    np.testing.assert_allclose(pg.dapg_lambda(pg.NPGConfig(), 7), 1e-4, rtol=1e-6)
     # lambda_0 = 0 is plain NPG whether or not demos are passed.
-    p_a, _ = jax.jit(functools.partial(npg.npg_update, npg.NPGConfig(dapg_lambda0=0.0), apply_fn))(
+    p_a, _ = jax.jit(functools.partial(pg.npg_update, pg.NPGConfig(dapg_lambda0=0.0), apply_fn))(
         params, batch, 0, demo
     )
-    p_b, _ = jax.jit(functools.partial(npg.npg_update, npg.NPGConfig(), apply_fn))(params, batch, 0)
+    p_b, _ = jax.jit(functools.partial(pg.npg_update, pg.NPGConfig(), apply_fn))(params, batch, 0)
     chex.assert_trees_all_close(p_a, p_b)

@@ -15,9 +15,8 @@ from test_rollout import S
 
 from rpl_jax import pg
 from rpl_jax.networks import PolicyConfig, init_policy
-from rpl_jax.npg import NPGConfig
+from rpl_jax.pg import NPGConfig, ValueConfig, make_value
 from rpl_jax.rollout import Rollout
-from rpl_jax.value import ValueConfig, make_value
 
 EPISODE_KEYS = {"success", "success_ever", "step_completion", "env_return", "invalid", "episodes_done_early"}
 NPG_KEYS = {"npg/kl", "npg/kl_mean", "npg/log_std", "npg/alpha", "npg/surr_improvement", "npg/grad_norm",

@@ -22,12 +22,10 @@ from test_rollout import _P, GOAL_A, GOAL_B, S, ToyKitchen
 
 from rpl_jax import goals as G
 from rpl_jax.networks import PolicyConfig, init_hierarchical
-from rpl_jax.npg import NPGConfig, gae
-from rpl_jax.pg import low_reward, segment_layout, segment_rewards
+from rpl_jax.pg import NPGConfig, ValueConfig, gae, low_reward, segment_layout, segment_rewards
 from rpl_jax.relabel import make_relay_data
 from rpl_jax.rollout import hierarchical_rollout
 from rpl_jax.rrf import RRFConfig, RRFState, make_rrf, rollout_key
-from rpl_jax.value import ValueConfig
 
 POLICY = PolicyConfig(hidden=(32, 32), init_log_std=-1.0)
 B, T, H = 16, 60, 30

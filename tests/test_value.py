@@ -1,21 +1,21 @@
-"""Tests of rpl_jax.value: mjrl-style features and the minibatch Adam fit of the value baseline."""
+"""Tests of the value baseline of rpl_jax.pg: mjrl-style features and the minibatch Adam fit."""
 
 import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rpl_jax import value
+from rpl_jax import pg
 
 
 def test_features_clip_and_time_powers():
-    config = value.ValueConfig()
+    config = pg.ValueConfig()
     obs = jnp.array([[20.0, -3.0, 0.5]])
     t = jnp.array([500])
-    feats = value.value_features(config, obs, t)
+    feats = pg.value_features(config, obs, t)
     np.testing.assert_allclose(feats, [[1.0, -0.3, 0.05, 0.5, 0.25, 0.125, 0.0625]], rtol=1e-6)
     # Time-major rollouts [T, B, O] work as well.
-    assert value.value_features(config, jnp.zeros((5, 3, 4)), jnp.zeros((5, 3))).shape == (5, 3, 8)
+    assert pg.value_features(config, jnp.zeros((5, 3, 4)), jnp.zeros((5, 3))).shape == (5, 3, 8)
 
 
 def _data(key, m, obs_dim, horizon=50):
@@ -29,7 +29,7 @@ def _data(key, m, obs_dim, horizon=50):
 
 
 def test_fit_reduces_loss_ignores_padding_and_traces_once():
-    fns = value.make_value(value.ValueConfig())  # mjrl sizes: 128 x 128, batch 64, 2 epochs
+    fns = pg.make_value(pg.ValueConfig())  # mjrl sizes: 128 x 128, batch 64, 2 epochs
     m, pad, obs_dim = 512, 64, 4
     obs, t, returns = _data(jax.random.PRNGKey(0), m, obs_dim)
     # Padding with absurd targets: a leak would blow the loss up.
@@ -62,7 +62,7 @@ def test_fit_reduces_loss_ignores_padding_and_traces_once():
 
 
 def test_fit_with_all_padding_is_a_no_op():
-    fns = value.make_value(value.ValueConfig(hidden_sizes=(8,), batch_size=16))
+    fns = pg.make_value(pg.ValueConfig(hidden_sizes=(8,), batch_size=16))
     state = fns.init(jax.random.PRNGKey(0), 3)
     obs, t, returns = _data(jax.random.PRNGKey(1), 32, 4)
     new_state, _ = jax.jit(fns.fit)(state, jax.random.PRNGKey(2), obs[:, :3], t, returns, jnp.zeros(32))
@@ -71,7 +71,7 @@ def test_fit_with_all_padding_is_a_no_op():
 
 def test_rel_error_with_all_zero_returns_is_the_mse():
     """Sparse rewards often give a batch of zero returns: the relative error then falls back to the MSE."""
-    fns = value.make_value(value.ValueConfig())
+    fns = pg.make_value(pg.ValueConfig())
     obs, t, _ = _data(jax.random.PRNGKey(3), 128, 4)
     state = fns.init(jax.random.PRNGKey(4), 4)
     _, metrics = fns.fit(state, jax.random.PRNGKey(5), obs, t, jnp.zeros(128), jnp.ones(128))

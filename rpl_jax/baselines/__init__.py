@@ -1,7 +1,7 @@
 """The fine-tuning baselines of paper Section 5 (Fig. 5) and Appendix C, built from RPL's own pieces.
 
 Every baseline runs in the same env with the same rollouts (`rollout`), the same policy-gradient level update,
-rewards, batches and metrics as RRF (`pg`), the same value baselines (`value`) and relay data (`relabel`); only what
+value baselines, rewards, batches and metrics as RRF (`pg`) and the same relay data (`relabel`); only what
 makes the baseline a baseline is in this package, one module per family:
 
 * `flat`: flat fine-tuning, BC + NPG, GCBC + NPG, DAPG-BC, DAPG-GCBC (`make_flat_finetune`).

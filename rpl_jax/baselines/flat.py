@@ -19,10 +19,12 @@ from flax import struct
 
 from rpl_jax.goals import Goal
 from rpl_jax.networks import PolicyParams, set_log_std
-from rpl_jax.npg import NPGConfig
 from rpl_jax.pg import (
     GOAL_REWARDS,
     Functions,
+    NPGConfig,
+    ValueConfig,
+    ValueState,
     batch_goal,
     check_choice,
     check_sizes,
@@ -30,6 +32,7 @@ from rpl_jax.pg import (
     episode_metrics,
     goal_reward,
     level_update,
+    make_value,
     mean_return,
     mean_reward,
     rollout_key,
@@ -37,7 +40,6 @@ from rpl_jax.pg import (
 )
 from rpl_jax.relabel import RelayData, sample_gcbc
 from rpl_jax.rollout import Rollout, flat_rollout
-from rpl_jax.value import ValueConfig, ValueState, make_value
 
 FLAT_VARIANTS = ("npg", "dapg")
 

@@ -26,12 +26,14 @@ from flax import struct
 
 from rpl_jax.goals import Goal
 from rpl_jax.networks import HierarchicalParams, init_policy, policy_sample
-from rpl_jax.npg import NPGConfig
 from rpl_jax.pg import (
-    LevelSettings,
     GOAL_REWARDS,
     LOW_REWARDS,
     Functions,
+    LevelSettings,
+    NPGConfig,
+    ValueConfig,
+    ValueState,
     batch_goal,
     check_choice,
     check_sizes,
@@ -41,6 +43,7 @@ from rpl_jax.pg import (
     goal_reward,
     high_level_metrics,
     level_update,
+    make_value,
     mean_return,
     mean_reward,
     mean_segment_return,
@@ -50,7 +53,6 @@ from rpl_jax.pg import (
     segment_rewards,
 )
 from rpl_jax.rollout import ActFn, Rollout, act_rollout, hierarchical_rollout
-from rpl_jax.value import ValueConfig, ValueState, make_value
 
 HRL_FINETUNE = ("both", "high")
 
