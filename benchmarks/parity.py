@@ -49,7 +49,7 @@ SETTINGS = {
 
 def demo_elements(model, data) -> float:
     """Fraction of the demos' goal elements done at the end of an open-loop replay of their actions in `model`."""
-    from rpl_jax import goals as G
+    from rpl_jax import kitchen_rules as KR
     from rpl_jax import scripted
 
     done_n = total = 0
@@ -58,7 +58,7 @@ def demo_elements(model, data) -> float:
         sim = kitchen_c.CKitchen(model, robot_noise_ratio=0.01, object_noise_ratio=0.0005, seed=i)
         done = scripted.element_done(sim.rollout(np.asarray(data.actions[i, :n])))
         for e in data.sequences[i]:
-            done_n += int(done[-1, G.ELEMENTS.index(e)])
+            done_n += int(done[-1, KR.ELEMENTS.index(e)])
             total += 1
     return done_n / max(total, 1)
 

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import kitchen_c, kitchen_model, play_generation, scripted
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 
@@ -37,7 +37,7 @@ def _score(qpos: np.ndarray, data) -> dict:
         done = scripted.element_done(qpos[i, :n])
         kept += int(scripted.completed_in_order(done, tuple(data.sequences[i])))
         for e in data.sequences[i]:
-            done_n += int(done[-1, G.ELEMENTS.index(e)])
+            done_n += int(done[-1, KR.ELEMENTS.index(e)])
             total += 1
     return {"kept": kept, "demos": data.num, "elements_done": done_n, "elements": total,
             "element_fraction": done_n / max(total, 1)}
@@ -81,13 +81,13 @@ def main():
     keys = jax.random.split(jax.random.PRNGKey(args.seed), data.num)
     qpos = np.asarray(jax.jit(jax.vmap(rollout))(keys, jnp.asarray(data.actions)))
     seconds = time.time() - t0
-    kept, element_ok = [], {e: [0, 0] for e in G.ELEMENTS}
+    kept, element_ok = [], {e: [0, 0] for e in KR.ELEMENTS}
     for i in range(data.num):
         n = int(data.lengths[i])
         done = scripted.element_done(qpos[i, :n])
         kept.append(scripted.completed_in_order(done, tuple(data.sequences[i])))
         for e in data.sequences[i]:
-            element_ok[e][0] += int(done[-1, G.ELEMENTS.index(e)])
+            element_ok[e][0] += int(done[-1, KR.ELEMENTS.index(e)])
             element_ok[e][1] += 1
     out = {"c_gate_kept": report["kept"], "c_gate_generated": report["generated"], "mjx_replayed": data.num,
            "mjx_kept": int(np.sum(kept)), "mjx_kept_fraction": float(np.mean(kept)),

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rpl_jax.goals import BONUS_THRESH
+from rpl_jax.kitchen_rules import BONUS_THRESH
 from rpl_jax.rrf import LOW_REWARDS, low_reward
 
 ARM = 9  # qpos[0:9]: 7 arm joints and 2 fingers; the rest are the scene elements

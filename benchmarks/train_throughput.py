@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from benchmarks.env_throughput import time_c
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.kitchen_model import KitchenModelConfig
@@ -51,7 +51,7 @@ def _timed(fn, *args, repeats: int = 1):
 
 def synthetic_relay_data(num_demos: int, length: int, seed: int = 0, capacity: int = 0, horizon=None):
     rng = np.random.default_rng(seed)
-    states = np.asarray(G.INIT_QPOS, np.float32) + 0.1 * rng.standard_normal((num_demos, length, 30), np.float32)
+    states = np.asarray(KR.INIT_QPOS, np.float32) + 0.1 * rng.standard_normal((num_demos, length, 30), np.float32)
     actions = rng.uniform(-1, 1, (num_demos, length, 9)).astype(np.float32)
     return make_relay_data(states, actions, np.full(num_demos, length), capacity=capacity, horizon=horizon)
 
@@ -71,7 +71,7 @@ def bench_ril(data, steps: int) -> list[dict]:
 
 
 def bench_eval(env, params, num_goals: int, rollouts: int, steps: int) -> dict:
-    goals = G.stack_goals([G.make_goal(g) for g in G.EVAL_GOALS[:num_goals]])
+    goals = KR.stack_goals([KR.make_goal(g) for g in KR.EVAL_GOALS[:num_goals]])
     fn = jax.jit(lambda p, k: evaluate(env, p, k, goals, rollouts, num_steps=steps))
     first, run, out = _timed(fn, params, jax.random.PRNGKey(2))
     worlds = num_goals * rollouts
@@ -92,7 +92,7 @@ def _chunk(train_iteration, n: int):
 
 
 def bench_rrf(env, params, data, config: RRFConfig, iterations: int) -> dict:
-    goal = G.make_goal(G.PAPER_GOAL_A)
+    goal = KR.make_goal(KR.PAPER_GOAL_A)
     init, train_iteration, _ = make_rrf(env, config, goal)
     state = init(jax.random.PRNGKey(3), params, data)
     first, run, _ = _timed(_chunk(train_iteration, iterations), state, jax.random.PRNGKey(4))
@@ -103,7 +103,7 @@ def bench_rrf(env, params, data, config: RRFConfig, iterations: int) -> dict:
 
 def bench_multigoal(env, params, data, config: RRFConfig, num_goals: int, iterations: int) -> dict:
     init, train_iteration, _ = make_rrf(env, config)
-    goals = G.stack_goals([G.make_goal(g) for g in G.EVAL_GOALS[:num_goals]])
+    goals = KR.stack_goals([KR.make_goal(g) for g in KR.EVAL_GOALS[:num_goals]])
     states = MG.init_goals(init, jax.random.PRNGKey(5), params, goals, data)
     mesh = MG.goal_mesh()
     states, _ = MG.shard_goals(states, mesh)

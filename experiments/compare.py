@@ -71,7 +71,7 @@ from experiments.datasets import DataConfig, load_relay_data, make_goals
 from experiments.training import host_chunk
 from rpl_jax.train import DriverState, make_chunk, run_chunks
 from rpl_jax import baselines as BL
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.pg import NPGConfig
@@ -169,7 +169,7 @@ PRESETS: dict[str, CompareConfig] = {
 
 
 def goal_names(config: CompareConfig) -> list[tuple[str, ...]]:
-    names = [G.parse_goal(g) for g in config.goals] if config.goals else [tuple(g) for g in G.EVAL_GOALS]
+    names = [KR.parse_goal(g) for g in config.goals] if config.goals else [tuple(g) for g in KR.EVAL_GOALS]
     return names[: config.num_goals] if config.num_goals else names
 
 

@@ -22,7 +22,7 @@ import numpy as np
 from experiments.training import train_imitation
 from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import multigoal as MG
 from rpl_jax.networks import init_hierarchical
 from rpl_jax.relabel import make_relay_data
@@ -135,7 +135,7 @@ class Runner:
 class Context:
     """What the runners share within one `main`: env, goals, data, and the imitation initialisations."""
 
-    def __init__(self, config: Any, env: Any, goals: G.Goal, relay, play, log=print):
+    def __init__(self, config: Any, env: Any, goals: KR.Goal, relay, play, log=print):
         self.config, self.env, self.goals, self.play, self.log = config, env, goals, play, log
         self._relay = {config.data.w_low: relay}
         self._imitation: dict = {}
@@ -179,7 +179,7 @@ class Context:
         return self._imitation[key]
 
 
-def _stack_inits(init, key: jax.Array, goals: G.Goal, *args) -> Any:
+def _stack_inits(init, key: jax.Array, goals: KR.Goal, *args) -> Any:
     """K states init(fold_in(key, k), *args, goal=goal k), stacked (as multigoal.init_goals)."""
     k = goals.state.shape[0]
     return MG.stack_trees([init(jax.random.fold_in(key, i), *args, goal=MG.index_tree(goals, i)) for i in range(k)])

@@ -23,7 +23,7 @@ import numpy as np
 
 from experiments.physics import PHYSICS, Physics
 from experiments.physics import resolve as resolve_physics
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax.relabel import make_relay_data
 
 
@@ -50,8 +50,8 @@ class DataConfig:
       w_low: W_l, low-level relabelling window (30 in the paper).
       w_high: W_h, high-level window (260 in the paper).
       goal_state: the goal state handed to the policies for a compound goal: "play" is the mean final state of
-        the play demos that did it (`goals.play_goal`; the initial-state goal for one no demo did), "init" the
-        initial state with the goal's elements at their targets (`goals.make_goal`). Success is judged on the
+        the play demos that did it (`kitchen_rules.play_goal`; the initial-state goal for one no demo did), "init" the
+        initial state with the goal's elements at their targets (`kitchen_rules.make_goal`). Success is judged on the
         element targets either way; "play" is what relabelled training goals look like (measured: BENCHMARKS.md,
         "Why Table 1 was 0 %").
       physics: where generated play is made: "mjx" runs the controller closed loop in KitchenEnv (the training
@@ -207,14 +207,14 @@ def load_relay_data(data_config: DataConfig, capacity: int = 0, horizon: int | N
     return relay, play, play_data_version(play), source
 
 
-def make_goals(goal_names: list[tuple[str, ...]], play, goal_state: str = "play", log=print) -> G.Goal:
-    """[K] stacked `Goal`s for the policies: `DataConfig.goal_state` "play" (`goals.play_goal` on the play data,
-    falling back to `goals.make_goal` for a compound goal that no demo did, with one log line) or "init"."""
+def make_goals(goal_names: list[tuple[str, ...]], play, goal_state: str = "play", log=print) -> KR.Goal:
+    """[K] stacked `Goal`s for the policies: `DataConfig.goal_state` "play" (`kitchen_rules.play_goal` on the play data,
+    falling back to `kitchen_rules.make_goal` for a compound goal that no demo did, with one log line) or "init"."""
     out = []
     for names in goal_names:
-        goal = G.play_goal(names, play.states, play.lengths, play.sequences) if goal_state == "play" else None
+        goal = KR.play_goal(names, play.states, play.lengths, play.sequences) if goal_state == "play" else None
         if goal is None and goal_state == "play":
             log(f"goal {','.join(names)}: no play demo did it; its goal state is the initial state with the "
                 "elements at their targets")
-        out.append(G.make_goal(names) if goal is None else goal)
-    return G.stack_goals(out)
+        out.append(KR.make_goal(names) if goal is None else goal)
+    return KR.stack_goals(out)

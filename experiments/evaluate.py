@@ -36,7 +36,7 @@ from experiments.evaluation import evaluate_policy, evaluate_replay
 from experiments.physics import EVAL_PHYSICS, EvalPhysics
 from experiments.physics import resolve as resolve_physics
 from rpl_jax import baselines as BL
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax.relabel import make_relay_data
 from rpl_jax.env_mjx import KitchenConfig
 
@@ -88,7 +88,7 @@ def validate(config: EvaluateConfig) -> None:
         f"--reset-noise needs one or more levels >= 0, got {list(config.reset_noise)}")
     if config.checkpoint == NEAREST:
         req(bool(config.goal), "nearest neighbour needs --goal (comma-separated element names)")
-        G.parse_goal(config.goal)
+        KR.parse_goal(config.goal)
     else:
         found = common.checkpoint_meta(config.checkpoint, strict=True)  # a damaged one: one line naming it
         if found is None:
@@ -115,10 +115,10 @@ def goal_list(config: EvaluateConfig, meta: dict) -> list[tuple[str, ...]]:
     """The goals to evaluate: --goal, else the checkpoint's goal, else all of its goals (a distilled multi-goal
     policy, `experiments.rpl_all`'s student/, stores the list)."""
     if config.goal:
-        return [G.parse_goal(config.goal)]
+        return [KR.parse_goal(config.goal)]
     if meta.get("goal"):
-        return [G.parse_goal(meta["goal"])]
-    return [G.parse_goal(g) for g in meta["goals"]]
+        return [KR.parse_goal(meta["goal"])]
+    return [KR.parse_goal(g) for g in meta["goals"]]
 
 
 def run_env_config(meta: dict) -> KitchenConfig:
@@ -131,7 +131,7 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
     common.git_commit()  # the commit of the code this process imported (read once)
     nearest = config.checkpoint == NEAREST
     if nearest:
-        params, meta = None, {"goal": list(G.parse_goal(config.goal)), "physics": "-", "iteration": None}
+        params, meta = None, {"goal": list(KR.parse_goal(config.goal)), "physics": "-", "iteration": None}
     else:
         params, meta = common.load_policy(config.checkpoint)
     stored = meta.get("config", {})

@@ -19,7 +19,7 @@ import numpy as np
 
 from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenEnv
 from rpl_jax.rollout import score_worlds
@@ -41,7 +41,7 @@ def c_scorer(env: KitchenEnv):
     return jax.jit(c_rollout.scorer(env))
 
 
-def evaluate_act_c(env: KitchenEnv, act, policy: Any, key: jax.Array, goals: G.Goal,
+def evaluate_act_c(env: KitchenEnv, act, policy: Any, key: jax.Array, goals: KR.Goal,
                    num_rollouts: int, reference: bool = False) -> dict[str, np.ndarray]:
     """`c_rollout.evaluate_c` of `act` (a policy step or `c_rollout.replay_act`) in the env's MjModel with its
     episode length, noise, start perturbation and scorer, seeded from `key` as every C evaluation of the drivers
@@ -51,7 +51,7 @@ def evaluate_act_c(env: KitchenEnv, act, policy: Any, key: jax.Array, goals: G.G
                                 score=c_scorer(env), reference=reference)
 
 
-def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: G.Goal,
+def evaluate_policy(env: KitchenEnv, params: Any, key: jax.Array, goals: KR.Goal,
                     num_rollouts: int, physics: str = "mjx", high_period: int = 30) -> dict[str, np.ndarray]:
     """`rollout.evaluate`'s metrics over the [K] stacked `goals` (policy means, the env's episode length) on the
     host: "eval/..." arrays. physics "mjx": KitchenEnv (`make_evaluator`); "c": `c_rollout.evaluate_c`
@@ -115,7 +115,7 @@ def _over_goals(one: Callable) -> Callable:
     return jax.jit(lambda p, g, k: jax.vmap(one)(p, g, jax.random.split(k, g.state.shape[0])))
 
 
-def make_run_evaluator(env: KitchenEnv, physics: str, goals: G.Goal, num_rollouts: int, num_steps: int,
+def make_run_evaluator(env: KitchenEnv, physics: str, goals: KR.Goal, num_rollouts: int, num_steps: int,
                        high_period: int, key_of: Callable[[int], jax.Array], num_threads: int = 0):
     """The evaluation a fine-tuning run repeats, of a relay policy on [K] stacked `goals` (policy means,
     `num_rollouts` worlds per goal): (params, iteration) -> (metrics as `make_evaluator`'s, observed states
@@ -152,7 +152,7 @@ def _replay_evaluator(env, num_rollouts: int, num_steps: int):
     return jax.jit(run)
 
 
-def evaluate_replay(env, actions, key, goals: G.Goal, num_rollouts: int, physics: str) -> dict[str, np.ndarray]:
+def evaluate_replay(env, actions, key, goals: KR.Goal, num_rollouts: int, physics: str) -> dict[str, np.ndarray]:
     """`evaluate_policy` for open-loop replay of `actions` [T', A] (the nearest-neighbour baseline; one goal, the
     same key use; physics "mjx", "c" or "reference")."""
     if physics in ("c", "reference"):

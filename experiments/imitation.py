@@ -37,7 +37,7 @@ from experiments.physics import PHYSICS as EVAL_PHYSICS
 from experiments.physics import Physics
 from experiments.physics import resolve as resolve_physics
 from experiments.training import train_imitation
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax.env_mjx import KitchenConfig
 from rpl_jax.networks import PolicyConfig
 from rpl_jax.ril import RILConfig
@@ -49,8 +49,8 @@ PAPER_TABLE1 = {
 }
 METHODS = ("ril", "gcbc_relabel", "gcbc")
 PHYSICS_NAMES = {"mjx": "KitchenEnv (MJX)", "c": "C MuJoCo (the same MjModel, `c_rollout.evaluate_c`)"}
-GOAL_STATE_NAMES = {"play": "mean final state of the play demos of each goal (`goals.play_goal`)",
-                    "init": "initial state with the goal elements at their targets (`goals.make_goal`)"}
+GOAL_STATE_NAMES = {"play": "mean final state of the play demos of each goal (`kitchen_rules.play_goal`)",
+                    "init": "initial state with the goal elements at their targets (`kitchen_rules.make_goal`)"}
 METHOD_NAMES = {"ril": "RIL (ours)", "gcbc_relabel": "GCBC relabeling", "gcbc": "GCBC no relabeling"}
 
 
@@ -104,7 +104,7 @@ class ImitationConfig:
 
 def eval_goal_names(goals: tuple[str, ...]) -> list[tuple[str, ...]]:
     """CLI goals -> canonical element tuples (ValueError naming the valid names on a bad one)."""
-    return [G.parse_goal(g) for g in goals] if goals else [tuple(g) for g in G.EVAL_GOALS]
+    return [KR.parse_goal(g) for g in goals] if goals else [tuple(g) for g in KR.EVAL_GOALS]
 
 
 def high_period(config: ImitationConfig) -> int:
@@ -316,7 +316,7 @@ def _run(config: ImitationConfig, progress: dict) -> dict:
 
 PRESETS: dict[str, ImitationConfig] = {
     "paper": ImitationConfig(),
-    "tiny": ImitationConfig(steps=200, chunk_steps=100, eval_rollouts=2, goals=(",".join(G.PAPER_GOAL_A),),
+    "tiny": ImitationConfig(steps=200, chunk_steps=100, eval_rollouts=2, goals=(",".join(KR.PAPER_GOAL_A),),
                             data=DataConfig(num_demos=23), env=KitchenConfig(episode_length=60)),
 }
 

@@ -7,7 +7,7 @@ Each GIF shows one primitive of `rpl_jax.scripted` performed from the reference 
 env's physics model; the frames are rendered offscreen (`mujoco.Renderer`) from the render model
 (`kitchen_model.build_model(render=True)`, all visual geoms), its qpos set to the physics run's qpos step by step.
 The two models are checked to share the qpos layout (joint names, types and addresses) before anything is drawn.
-The plot shows, for one full demo of `goals.SEQUENCES[--sequence]`, every element's distance to its goal over the
+The plot shows, for one full demo of `kitchen_rules.SEQUENCES[--sequence]`, every element's distance to its goal over the
 control steps (the four goal elements solid, the done threshold 0.3 dashed) and whether the demo passes the open-loop
 C MuJoCo replay gate.
 
@@ -111,17 +111,17 @@ def plot_distances(qpos: np.ndarray, sequence: tuple[str, ...], kept: bool, path
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from rpl_jax import goals as G
+    from rpl_jax import kitchen_rules as KR
 
     fig, ax = plt.subplots(figsize=(7.5, 3.8), dpi=100)
     t = np.arange(1, len(qpos) + 1)
-    for name in sequence + tuple(e for e in G.ELEMENTS if e not in sequence):
-        d = np.linalg.norm(qpos[:, list(G.ELEMENT_INDICES[name])] - np.asarray(G.ELEMENT_GOALS[name]), axis=-1)
+    for name in sequence + tuple(e for e in KR.ELEMENTS if e not in sequence):
+        d = np.linalg.norm(qpos[:, list(KR.ELEMENT_INDICES[name])] - np.asarray(KR.ELEMENT_GOALS[name]), axis=-1)
         if name in sequence:
             ax.plot(t, d, lw=2, label=f"{sequence.index(name) + 1}. {name}")
         else:
             ax.plot(t, d, lw=1, ls=":", color="0.6")
-    ax.axhline(G.BONUS_THRESH, color="k", ls="--", lw=1, label=f"done < {G.BONUS_THRESH}")
+    ax.axhline(KR.BONUS_THRESH, color="k", ls="--", lw=1, label=f"done < {KR.BONUS_THRESH}")
     ax.set_xlabel("control step (0.08 s)")
     ax.set_ylabel("distance to goal")
     ax.set_xlim(0, 280)
@@ -145,15 +145,15 @@ def main(cfg: Config) -> list[Path]:
     # The video helpers from their own module: experiments.common is the training runs' plumbing.
     from experiments import video
 
-    from rpl_jax import goals as G
+    from rpl_jax import kitchen_rules as KR
     from rpl_jax import kitchen_model
     from rpl_jax import scripted as S
 
-    unknown = [e for e in cfg.elements if e not in G.ELEMENTS]
+    unknown = [e for e in cfg.elements if e not in KR.ELEMENTS]
     if unknown:
-        raise SystemExit(f"render_play: unknown elements {unknown}; valid: {', '.join(G.ELEMENTS)}")
-    if not 0 <= cfg.sequence < len(G.SEQUENCES):
-        raise SystemExit(f"render_play: --sequence must lie in [0, {len(G.SEQUENCES) - 1}], got {cfg.sequence}")
+        raise SystemExit(f"render_play: unknown elements {unknown}; valid: {', '.join(KR.ELEMENTS)}")
+    if not 0 <= cfg.sequence < len(KR.SEQUENCES):
+        raise SystemExit(f"render_play: --sequence must lie in [0, {len(KR.SEQUENCES) - 1}], got {cfg.sequence}")
     physics = kitchen_model.build_model()
     render = kitchen_model.build_model(render=True)
     check_same_layout(physics, render)
@@ -163,14 +163,14 @@ def main(cfg: Config) -> list[Path]:
     except OSError as err:
         raise SystemExit(f"render_play: --out-dir {cfg.out_dir}: cannot create it ({err})") from None
     written = []
-    for name in cfg.elements or G.ELEMENTS:
+    for name in cfg.elements or KR.ELEMENTS:
         demo = S.run_sequence(physics, (name,), cfg.seed)
-        qpos = np.concatenate([G.INIT_QPOS[None], demo.qpos])
+        qpos = np.concatenate([KR.INIT_QPOS[None], demo.qpos])
         frames = video.render_frames(mujoco, render, qpos, _camera(video, mujoco, name), cfg.width, cfg.height)
         path = save_gif(frames, out / f"{name.replace(' ', '_')}.gif", cfg.fps)
         written.append(path)
         print(f"{path}: {len(frames)} frames, {path.stat().st_size / 1e3:.0f} kB, element done: {demo.success}")
-    seq = G.SEQUENCES[cfg.sequence]
+    seq = KR.SEQUENCES[cfg.sequence]
     demo = S.run_sequence(physics, seq, cfg.seed)
     kept = demo.success and S.replay_c(physics, demo.actions, seq, seed=cfg.seed + 7)
     path = plot_distances(demo.qpos, seq, kept, out / "demo_elements.png", cfg.seed)

@@ -59,7 +59,7 @@ from experiments.evaluation import make_run_evaluator
 from experiments.physics import PHYSICS, Physics
 from experiments.physics import resolve as resolve_physics
 from experiments.training import compiled_rrf, host_rrf, open_run, ril_initialisation
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax.env_mjx import KitchenConfig
 from rpl_jax.pg import NPGConfig
 from rpl_jax.rrf import VARIANTS, RRFConfig
@@ -94,7 +94,7 @@ class RPLConfig(FineTuneConfig):
       rrf: fine-tuning settings; its flags have no prefix (--variant, --num-rollouts, --delta, --gamma, ...).
     """
 
-    goal: str = ",".join(G.PAPER_GOAL_A)
+    goal: str = ",".join(KR.PAPER_GOAL_A)
     eval_every: int = 0
     evaluate: bool = True
     video: bool = True
@@ -145,7 +145,7 @@ PAPER_FLAGS = "--preset paper --variant dapg --low-reward-timing segment_end --f
 def run_directory(config: RPLConfig) -> Path:
     if config.run_dir:
         return Path(config.run_dir)
-    return Path("runs/rpl") / f"{G.goal_slug(G.parse_goal(config.goal))}_{config.rrf.variant}_seed{config.seed}"
+    return Path("runs/rpl") / f"{KR.goal_slug(KR.parse_goal(config.goal))}_{config.rrf.variant}_seed{config.seed}"
 
 
 def fingerprint(config: RPLConfig) -> str:
@@ -153,7 +153,7 @@ def fingerprint(config: RPLConfig) -> str:
     fields = {k: v for k, v in common.without_added_defaults(common.to_jsonable(config)).items()
               if k not in _VOLATILE}
     fields["data"] = {k: v for k, v in fields["data"].items() if k not in _VOLATILE_DATA}
-    fields["goal"] = list(G.parse_goal(config.goal))
+    fields["goal"] = list(KR.parse_goal(config.goal))
     # The resolved engine ("auto" must not let a resume on another backend switch engines); left out for MJX, so
     # that runs from before --physics existed keep their fingerprint.
     fields["physics"] = physics_of(config)
@@ -170,7 +170,7 @@ def physics_of(config: RPLConfig) -> str:
 def validate(config: RPLConfig) -> None:
     """Every check that needs no compile: flags, goal names, the run directory, a resume's compatibility."""
     req = common.require
-    G.parse_goal(config.goal)
+    KR.parse_goal(config.goal)
     req(config.rrf.variant in VARIANTS, f"--variant must be one of {', '.join(VARIANTS)}, got {config.rrf.variant!r}")
     req(config.physics in PHYSICS, f"--physics must be one of {', '.join(PHYSICS)}, got {config.physics!r}")
     req(config.physics_threads >= 0, f"--physics-threads must be >= 0, got {config.physics_threads}")
@@ -258,7 +258,7 @@ def last_train_metrics(run_dir: Path, iteration: int) -> dict:
 def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
     """The pipeline of `main` in a locked `run_dir`; `done["iteration"]` follows the iterations done."""
     t_start = time.time()
-    goal_names = G.parse_goal(config.goal)
+    goal_names = KR.parse_goal(config.goal)
     log = print
     jit_cache = common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
     relay, play, version, source = load_relay_data(config.data, log=log)
@@ -285,7 +285,7 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
 
     evaluate = None
     if config.evaluate or config.video:
-        run_eval = make_run_evaluator(env, physics, G.stack_goals([goal]), config.eval_rollouts, config.rrf.num_steps,
+        run_eval = make_run_evaluator(env, physics, KR.stack_goals([goal]), config.eval_rollouts, config.rrf.num_steps,
                                       config.rrf.high_period, lambda i: _eval_key(config, i), config.physics_threads)
 
         def evaluate(params, iteration):
@@ -379,7 +379,7 @@ def preset_of(config: RPLConfig) -> str | None:
 def summary_lines(config: RPLConfig, rows: list[dict], seconds: float) -> list[str]:
     """The few lines a run ends with: what it reached (the evaluations' success from RIL on), what to expect at its
     size, and the command of the paper's size."""
-    goal = G.parse_goal(config.goal)
+    goal = KR.parse_goal(config.goal)
     preset = preset_of(config)
     size = f"preset {preset}'s size" if preset else "custom size"
     lines = [f"summary: {config.rrf.variant}-RPL on {', '.join(goal)}, {config.iterations} iterations of "
@@ -397,8 +397,8 @@ def summary_lines(config: RPLConfig, rows: list[dict], seconds: float) -> list[s
     expected = EXPECTED.get(preset) if preset else None
     if expected is None:
         expected = f"at --preset cpu's size: {EXPECTED['cpu']}"
-    elif preset == "cpu" and (config.rrf.variant, goal) != (PRESETS["cpu"].rrf.variant, G.PAPER_GOAL_A):
-        expected += f" (measured with {PRESETS['cpu'].rrf.variant} on {', '.join(G.PAPER_GOAL_A)})"
+    elif preset == "cpu" and (config.rrf.variant, goal) != (PRESETS["cpu"].rrf.variant, KR.PAPER_GOAL_A):
+        expected += f" (measured with {PRESETS['cpu'].rrf.variant} on {', '.join(KR.PAPER_GOAL_A)})"
     lines.append(f"  expect at this size: {expected}")
     if preset != "paper":
         lines.append(f"  the paper's size (100 rollouts x 280 steps per iteration, 400 demos, 300 iterations; a GPU): "

@@ -41,7 +41,7 @@ from experiments.datasets import DataConfig, load_relay_data, make_goals
 from experiments.evaluation import make_goal_evaluator
 from experiments.training import open_run, ril_initialisation
 from rpl_jax.train import DriverState, make_chunk, run_chunks
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import multigoal as MG
 from rpl_jax.distill import DistillConfig, add_samples, empty_buffer, label_goals, make_distill
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
@@ -94,7 +94,7 @@ PRESETS: dict[str, RPLAllConfig] = {
 
 
 def goal_names(config: RPLAllConfig) -> list[tuple[str, ...]]:
-    names = [G.parse_goal(g) for g in config.goals] if config.goals else [tuple(g) for g in G.EVAL_GOALS]
+    names = [KR.parse_goal(g) for g in config.goals] if config.goals else [tuple(g) for g in KR.EVAL_GOALS]
     return names[: config.num_goals] if config.num_goals else names
 
 
@@ -305,7 +305,7 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
              "data_version": version, "config": common.to_jsonable(config)}
     for j, g in enumerate(names):
         teacher = MG.index_tree(teachers, j)
-        common.save_policy(run_dir / "policies" / G.goal_slug(g), config.iterations, teacher,
+        common.save_policy(run_dir / "policies" / KR.goal_slug(g), config.iterations, teacher,
                            common.policy_meta(teacher, goal=list(g), **saved))
     t_d = time.time()
     student, distill_history = distill_teachers(env, config, teachers, ril_params, goals,

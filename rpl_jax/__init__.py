@@ -15,9 +15,9 @@ pin_openblas_core()  # before numpy loads OpenBLAS: the same play data on every 
 _EXPORTS = {
     "env_mjx": ("REWARDS", "KitchenConfig", "KitchenEnv", "State"),
     "c_rollout": ("evaluate_c", "policy_step"),
-    "goals": ("ELEMENTS", "EVAL_GOALS", "PAPER_GOAL_A", "SEQUENCES", "Goal", "make_goal", "parse_goal", "play_goal",
-              "stack_goals"),
     "kitchen_model": ("KitchenModelConfig", "build_model"),
+    "kitchen_rules": ("ELEMENTS", "EVAL_GOALS", "PAPER_GOAL_A", "SEQUENCES", "Goal", "make_goal", "parse_goal",
+                      "play_goal", "stack_goals"),
     "networks": ("HierarchicalParams", "PolicyConfig", "PolicyParams", "gaussian_kl", "gaussian_log_prob",
                  "gaussian_sample", "hierarchical_act", "hierarchical_sample", "init_hierarchical", "init_policy",
                  "policy_act", "policy_apply", "policy_sample"),

@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 
 from rpl_jax import env_mjx
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 
 try:
     from brax.envs.base import Env as _BraxEnv
@@ -101,15 +101,15 @@ class KitchenBraxEnv(_BraxEnv):
     Args:
       config: the kitchen (physics, reward, eps, noise); its `episode_length` is ignored (Brax's is the limit).
       goal: the compound goal of every episode, CLI form ("microwave", "kettle,light switch") or names, or a
-        `goals.Goal` (e.g. `goals.play_goal`'s state); default: `config.goal`.
+        `kitchen_rules.Goal` (e.g. `kitchen_rules.play_goal`'s state); default: `config.goal`.
     """
 
     def __init__(self, config: env_mjx.KitchenConfig = env_mjx.KitchenConfig(),
-                 goal: str | tuple[str, ...] | list[str] | G.Goal | None = None):
+                 goal: str | tuple[str, ...] | list[str] | KR.Goal | None = None):
         self.kitchen = env_mjx.KitchenEnv(dataclasses.replace(config, episode_length=_NO_TIME_LIMIT))
         if goal is None:
             goal = config.goal
-        self.goal = goal if isinstance(goal, G.Goal) else G.make_goal(goal)
+        self.goal = goal if isinstance(goal, KR.Goal) else KR.make_goal(goal)
         # Called outside jit (one world, eagerly), reset and step run these compiled copies (compiled once, not
         # re-traced op by op on every call); inside Brax's jitted, vmapped programs the plain functions are traced.
         self._jit_reset = jax.jit(self._reset_inner)
@@ -133,7 +133,7 @@ class KitchenBraxEnv(_BraxEnv):
 
         m = self.kitchen.mj_model
         d = mujoco.MjData(m)
-        d.qpos[:] = G.INIT_QPOS
+        d.qpos[:] = KR.INIT_QPOS
         d.ctrl[:] = d.qpos[:9]
         mujoco.mj_forward(m, d)
         c_data = env_mjx.mjx.put_data(m, d)
@@ -164,11 +164,11 @@ class KitchenBraxEnv(_BraxEnv):
 
     @property
     def observation_size(self) -> int:
-        return 2 * G.STATE_SIZE
+        return 2 * KR.STATE_SIZE
 
     @property
     def action_size(self) -> int:
-        return G.ACTION_SIZE
+        return KR.ACTION_SIZE
 
     @property
     def backend(self) -> str:

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax.kitchen_c import CKitchen, ReferenceKitchen
 from rpl_jax.networks import HierarchicalParams, PolicyParams, policy_apply
 from rpl_jax.rollout import Rollout, relay_act_fn, score_worlds, valid_mask
@@ -112,7 +112,7 @@ class CWorlds:
         self._slices = np.array_split(np.arange(num_worlds), n)
         self._pool = ThreadPoolExecutor(n) if n > 1 else None
         self.ok = np.ones(num_worlds, bool)
-        self.states = np.zeros((num_worlds, G.STATE_SIZE), np.float32)
+        self.states = np.zeros((num_worlds, KR.STATE_SIZE), np.float32)
 
     def __len__(self) -> int:
         return len(self.worlds)
@@ -138,7 +138,7 @@ class CWorlds:
             w.rng = np.random.default_rng(int(seed))
             qpos = None
             if self.reset_noise > 0:  # as KitchenEnv.reset; the default start draws nothing
-                qpos = w.rules.start_qpos(np.array(G.INIT_QPOS, np.float64), self.reset_noise,
+                qpos = w.rules.start_qpos(np.array(KR.INIT_QPOS, np.float64), self.reset_noise,
                                           w.rng.uniform(-1.0, 1.0, 7))
             w.reset(qpos)
         self.ok[:] = True
@@ -166,7 +166,7 @@ class CWorlds:
             self._step_slice(self._slices[0], actions)
         else:
             list(self._pool.map(lambda idx: self._step_slice(idx, actions), self._slices))
-        qpos = np.stack([w.data.qpos[:G.STATE_SIZE] for w in self.worlds])
+        qpos = np.stack([w.data.qpos[:KR.STATE_SIZE] for w in self.worlds])
         return self.states.copy(), qpos, self.ok.copy()
 
 
@@ -214,7 +214,7 @@ def scorer(env: Any) -> ScoreFn:
     """The [T, B] scoring of true qpos with env.reward_and_metrics that `hierarchical_rollout_c` and `evaluate_c`
     take as `score`. Pure; jit it once per env and pass that jitted copy to every call with the env."""
     def score(qpos, goal_states, elements):
-        goal = G.Goal(state=goal_states, elements=elements)
+        goal = KR.Goal(state=goal_states, elements=elements)
         per_world = jax.vmap(env.reward_and_metrics)
         r, m = jax.vmap(lambda q: per_world(q, goal))(qpos)
         return r, m["success"], m["step_completion"]
@@ -228,7 +228,7 @@ def hierarchical_rollout_c(
     sample: Callable[..., tuple[jax.Array, ...]],
     params: HierarchicalParams,
     key: jax.Array,
-    goal: G.Goal,
+    goal: KR.Goal,
     num_steps: int = 280,
     high_period: int = 30,
     *,
@@ -262,12 +262,12 @@ def hierarchical_rollout_c(
         raise ValueError(f"goal has {goal_states.shape[0]} worlds, worlds has {b}")
     k_reset, k_steps = jax.random.split(key)
     seeds = np.asarray(jax.random.randint(k_reset, (b,), 0, np.iinfo(np.int32).max))
-    states = np.empty((num_steps + 1, b, G.STATE_SIZE), np.float32)
-    qpos = np.empty((num_steps + 1, b, G.STATE_SIZE), np.float32)
+    states = np.empty((num_steps + 1, b, KR.STATE_SIZE), np.float32)
+    qpos = np.empty((num_steps + 1, b, KR.STATE_SIZE), np.float32)
     ok = np.empty((num_steps, b), bool)
     out: dict[str, list] = {"actions": [], "subgoals": [], "log_probs": [], "high_log_probs": []}
     states[0] = worlds.reset(seeds)
-    qpos[0] = np.stack([w.data.qpos[:G.STATE_SIZE] for w in worlds.worlds])
+    qpos[0] = np.stack([w.data.qpos[:KR.STATE_SIZE] for w in worlds.worlds])
     subgoal = jnp.zeros_like(goal_states)  # ignored at t = 0 (a high step)
     for t, k in enumerate(jax.random.split(k_steps, num_steps)):
         action, subgoal, logp, high_logp = sample(params, k, jnp.asarray(states[t]), goal_states, jnp.int32(t),
@@ -305,7 +305,7 @@ def evaluate_c(
     act: ActFn,
     params: HierarchicalParams | PolicyParams,
     env: Any,
-    goals: G.Goal,
+    goals: KR.Goal,
     num_rollouts: int,
     num_steps: int = 280,
     seed: int = 0,
@@ -349,7 +349,7 @@ def evaluate_c(
     goal_states = np.repeat(np.asarray(goals.state, np.float32), num_rollouts, axis=0)  # [B, S]
     elements = np.repeat(np.asarray(goals.elements, np.float32), num_rollouts, axis=0)  # [B, 7]
     k, b = goals.state.shape[0], goal_states.shape[0]
-    qpos = np.zeros((num_steps, b, G.STATE_SIZE), np.float32)
+    qpos = np.zeros((num_steps, b, KR.STATE_SIZE), np.float32)
     invalid = np.zeros((num_steps, b), np.float32)
     with CWorlds(env.mj_model, b, robot, obj, num_threads, arm, reference=reference) as worlds:
         states = worlds.reset([np.random.SeedSequence([seed, i]).generate_state(1)[0] for i in range(b)])

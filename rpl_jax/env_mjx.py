@@ -32,9 +32,8 @@ import numpy as np
 from flax import struct
 
 from rpl_jax import engine as E
-from rpl_jax import goals as G
 from rpl_jax import kitchen_model
-from rpl_jax.kitchen_rules import Rules
+from rpl_jax import kitchen_rules as KR
 
 mjx = E.import_mjx()
 
@@ -64,7 +63,7 @@ class KitchenConfig:
     model: kitchen_model.KitchenModelConfig = kitchen_model.KitchenModelConfig()
     goal: str = "microwave,kettle,light switch,slide cabinet"
     reward: str = "sparse"
-    eps: float = G.BONUS_THRESH
+    eps: float = KR.BONUS_THRESH
     episode_length: int = 280
     robot_noise_ratio: float = 0.01
     object_noise_ratio: float = 0.0005
@@ -77,7 +76,7 @@ class KitchenConfig:
             raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
         if not self.reset_noise >= 0:
             raise ValueError(f"reset_noise must be >= 0, got {self.reset_noise}")
-        G.parse_goal(self.goal)
+        KR.parse_goal(self.goal)
 
 
 @struct.dataclass
@@ -145,9 +144,9 @@ class KitchenEnv:
                 self.mjx_model = mjx.put_model(self.mj_model)
             self.naconmax = self.njmax = None
         self.n_substeps = model_cfg.substeps
-        self.rules = Rules(jnp, self.mj_model.nq, config.robot_noise_ratio, config.object_noise_ratio)
-        self.default_goal = G.make_goal(config.goal)
-        self._init_qpos = jnp.asarray(G.INIT_QPOS, jnp.float32)
+        self.rules = KR.Rules(jnp, self.mj_model.nq, config.robot_noise_ratio, config.object_noise_ratio)
+        self.default_goal = KR.make_goal(config.goal)
+        self._init_qpos = jnp.asarray(KR.INIT_QPOS, jnp.float32)
 
     @property
     def mjx_model(self):
@@ -178,11 +177,11 @@ class KitchenEnv:
 
     @property
     def observation_size(self) -> dict:
-        return {"state": (G.STATE_SIZE,), "goal": (G.STATE_SIZE,)}
+        return {"state": (KR.STATE_SIZE,), "goal": (KR.STATE_SIZE,)}
 
     @property
     def action_size(self) -> int:
-        return G.ACTION_SIZE
+        return KR.ACTION_SIZE
 
     @functools.cached_property
     def render_model(self) -> mujoco.MjModel:
@@ -198,7 +197,7 @@ class KitchenEnv:
         u_objects = jax.random.uniform(k_obj, qpos[9:].shape, minval=-1.0, maxval=1.0)
         return self.rules.observe(qpos, u_robot, u_objects)
 
-    def reset(self, rng: jax.Array, goal: G.Goal | None = None) -> State:
+    def reset(self, rng: jax.Array, goal: KR.Goal | None = None) -> State:
         """Reference initial state (qvel 0), the arm perturbed by `reset_noise` if set. `goal` defaults to the
         config's compound goal."""
         goal = self.default_goal if goal is None else goal
@@ -252,7 +251,7 @@ class KitchenEnv:
         data = new_data.where(~ok, state.data)
         rng, k_obs = jax.random.split(state.info["rng"])
         obs_state, robot = self._observe(k_obs, data.qpos)
-        goal = G.Goal(state=state.obs["goal"], elements=state.info["goal_elements"])
+        goal = KR.Goal(state=state.obs["goal"], elements=state.info["goal_elements"])
         reward, metrics = self.reward_and_metrics(data.qpos, goal)
         invalid = jnp.maximum(state.metrics["invalid"], 1.0 - ok.astype(jnp.float32))
         metrics["invalid"] = invalid
@@ -268,13 +267,13 @@ class KitchenEnv:
         return state.replace(data=data, obs={"state": obs_state, "goal": state.obs["goal"]},
                              reward=jnp.where(ok, reward, 0.0), done=done, metrics=metrics, info=info)
 
-    def reward_and_metrics(self, qpos: jax.Array, goal: G.Goal) -> tuple[jax.Array, dict]:
+    def reward_and_metrics(self, qpos: jax.Array, goal: KR.Goal) -> tuple[jax.Array, dict]:
         """Reward and metrics ("success", "step_completion", "element/...") of true qpos [nq] for one goal
         (also scores rollouts stepped by C MuJoCo: `c_rollout`)."""
         # Completion is judged on the true qpos (as the reference's compute_reward does), not the noisy observation,
         # and against the fixed element targets, as the reference does: goal.state is only the policy's input and
         # may be any state (goals.play_goal: a play demo's mean final state, whose elements are near, not on, them).
-        done_fixed = G.element_goal_distances(qpos) < self.config.eps
+        done_fixed = KR.element_goal_distances(qpos) < self.config.eps
         done_e = done_fixed.astype(jnp.float32)
         n_goal = jnp.maximum(goal.elements.sum(), 1.0)
         completed = (done_e * goal.elements).sum()
@@ -284,10 +283,10 @@ class KitchenEnv:
         elif self.config.reward == "elementwise":
             reward = completed
         else:
-            entry_mask = goal.elements @ jnp.asarray(G.element_index_mask())
-            reward = -jnp.sqrt((entry_mask * (qpos[:G.STATE_SIZE] - jnp.asarray(G.target_state())) ** 2).sum())
+            entry_mask = goal.elements @ jnp.asarray(KR.element_index_mask())
+            reward = -jnp.sqrt((entry_mask * (qpos[:KR.STATE_SIZE] - jnp.asarray(KR.target_state())) ** 2).sum())
         metrics = {"success": success, "step_completion": completed}
         # Per-element completion, whatever the compound goal is.
-        for k, e in enumerate(G.ELEMENTS):
+        for k, e in enumerate(KR.ELEMENTS):
             metrics[f"element/{e.replace(' ', '_')}"] = done_fixed[k].astype(jnp.float32)
         return reward.astype(jnp.float32), metrics

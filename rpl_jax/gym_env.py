@@ -25,11 +25,11 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector.utils import batch_space
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 
 ENV_ID = "rpl_jax/FrankaKitchenMJX-v0"
-TASKS = G.ELEMENTS  # FrankaKitchen-v1's task names, in its order (OBS_ELEMENT_GOALS)
+TASKS = KR.ELEMENTS  # FrankaKitchen-v1's task names, in its order (OBS_ELEMENT_GOALS)
 MAX_EPISODE_STEPS = 280  # FrankaKitchen-v1's registered time limit
 _NO_LIMIT = 2**31 - 1  # KitchenConfig.episode_length here: the time limit is an argument of the program
 OBS_SIZE = 59  # robot qpos 9 + robot qvel 9 + object qpos 21 + object qvel 20
@@ -87,7 +87,7 @@ def _programs(config: KitchenConfig, terminate_on_tasks_completed: bool, remove_
 
         qpos, qvel = state.data.qpos, state.data.qvel
         goal = state.info["goal_elements"] > 0  # [N, 7]
-        complete = G.element_goal_distances(qpos[:, :G.STATE_SIZE]) < config.eps  # judged on the true qpos
+        complete = KR.element_goal_distances(qpos[:, :KR.STATE_SIZE]) < config.eps  # judged on the true qpos
         remaining = jnp.where(reset_mask[:, None], goal, carry["remaining"])
         episode = carry["episode"] & ~reset_mask[:, None]
         step_done = complete & (remaining if remove_task_when_completed else goal) & step_mask[:, None]
@@ -179,16 +179,16 @@ class FrankaKitchenMJXVectorEnv(gymnasium.vector.VectorEnv):
                                             bool(remove_task_when_completed))
         self._seed = seed
 
-        goal_space = spaces.Dict({t: spaces.Box(-np.inf, np.inf, shape=(len(G.ELEMENT_INDICES[t]),),
+        goal_space = spaces.Dict({t: spaces.Box(-np.inf, np.inf, shape=(len(KR.ELEMENT_INDICES[t]),),
                                                 dtype="float64") for t in self.tasks})
         self.single_observation_space = spaces.Dict(dict(
             desired_goal=goal_space, achieved_goal=goal_space,
             observation=spaces.Box(-np.inf, np.inf, shape=(OBS_SIZE,), dtype="float64")))
-        self.single_action_space = spaces.Box(low=-1.0, high=1.0, shape=(G.ACTION_SIZE,), dtype=np.float64)
+        self.single_action_space = spaces.Box(low=-1.0, high=1.0, shape=(KR.ACTION_SIZE,), dtype=np.float64)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._desired = {t: np.broadcast_to(np.asarray(G.ELEMENT_GOALS[t], np.float64),
-                                            (self.num_envs, len(G.ELEMENT_INDICES[t]))) for t in self.tasks}
+        self._desired = {t: np.broadcast_to(np.asarray(KR.ELEMENT_GOALS[t], np.float64),
+                                            (self.num_envs, len(KR.ELEMENT_INDICES[t]))) for t in self.tasks}
         self._carry = None
         self._rng = None  # numpy Generator of the reset keys and the noise key
         self._autoreset = np.zeros(self.num_envs, bool)
@@ -204,11 +204,11 @@ class FrankaKitchenMJXVectorEnv(gymnasium.vector.VectorEnv):
         out = jax.device_get(out)
         qpos = np.asarray(out["qpos"], np.float64)
         obs = {"observation": np.asarray(out["observation"], np.float64),
-               "achieved_goal": {t: qpos[:, list(G.ELEMENT_INDICES[t])] for t in self.tasks},
+               "achieved_goal": {t: qpos[:, list(KR.ELEMENT_INDICES[t])] for t in self.tasks},
                "desired_goal": {t: v.copy() for t, v in self._desired.items()}}
         infos: dict = {}
         for i in range(self.num_envs):
-            pick = lambda m: [t for t in self.tasks if m[i, G.ELEMENTS.index(t)]]  # noqa: E731
+            pick = lambda m: [t for t in self.tasks if m[i, KR.ELEMENTS.index(t)]]  # noqa: E731
             infos = self._add_info(infos, {"tasks_to_complete": pick(out["remaining"]),
                                            "step_task_completions": pick(out["step_done"]),
                                            "episode_task_completions": pick(out["episode"])}, i)
@@ -228,7 +228,7 @@ class FrankaKitchenMJXVectorEnv(gymnasium.vector.VectorEnv):
         if self._carry is None:
             state = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype),
                                            _state_shapes(self.env, self.num_envs))
-            lanes = jnp.zeros((self.num_envs, len(G.ELEMENTS)), bool)
+            lanes = jnp.zeros((self.num_envs, len(KR.ELEMENTS)), bool)
             self._carry = {"kitchen": state, "remaining": lanes, "episode": lanes,
                            "key": jax.random.PRNGKey(0)}
             mask = np.ones(self.num_envs, bool)

@@ -15,9 +15,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from rpl_jax import goals as G
 from rpl_jax import kitchen_model
-from rpl_jax.kitchen_rules import CONTROL_DT, Rules
+from rpl_jax import kitchen_rules as KR
 
 
 
@@ -34,14 +33,14 @@ class CKitchen:
                  seed: int = 0):
         self.model = model
         self.data = mujoco.MjData(model)
-        self.n_substeps = int(round(CONTROL_DT / model.opt.timestep))
-        self.rules = Rules(np, model.nq, robot_noise_ratio, object_noise_ratio)
+        self.n_substeps = int(round(KR.CONTROL_DT / model.opt.timestep))
+        self.rules = KR.Rules(np, model.nq, robot_noise_ratio, object_noise_ratio)
         self.rng = np.random.default_rng(seed)
         self.reset()
 
     def reset(self, qpos: np.ndarray | None = None) -> np.ndarray:
         mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[:] = G.INIT_QPOS if qpos is None else qpos
+        self.data.qpos[:] = KR.INIT_QPOS if qpos is None else qpos
         self.data.ctrl[:] = self.data.qpos[:9]
         mujoco.mj_forward(self.model, self.data)
         return self.observe()
@@ -116,14 +115,14 @@ class ReferenceKitchen:
     def __init__(self, robot_noise_ratio: float = 0.01, object_noise_ratio: float = 0.0005, seed: int = 0):
         self.env = make_reference_env(robot_noise_ratio, object_noise_ratio)
         self.model, self.data = self.env.robot_env.model, self.env.robot_env.data
-        self.rules = Rules(np, self.model.nq, robot_noise_ratio, object_noise_ratio)  # start and validity only
+        self.rules = KR.Rules(np, self.model.nq, robot_noise_ratio, object_noise_ratio)  # start and validity only
         self.rng = np.random.default_rng(seed)
         self._obs = None
         self.reset()
 
     def _state(self, obs: dict) -> np.ndarray:
         o = obs["observation"]  # robot qpos [9], robot qvel [9], object qpos [21], object qvel [20]
-        return np.concatenate([o[:9], o[18:18 + G.STATE_SIZE - 9]])
+        return np.concatenate([o[:9], o[18:18 + KR.STATE_SIZE - 9]])
 
     def reset(self, qpos: np.ndarray | None = None) -> np.ndarray:
         """The env's reset (its fixed start), its noise seeded from `rng`; `qpos` [nq] moves the start there (the
@@ -185,7 +184,7 @@ def reach_action(model: mujoco.MjModel, data: mujoco.MjData, target: np.ndarray,
     jac = jacp[:, :7]
     qdot = jac.T @ np.linalg.solve(jac @ jac.T + damping ** 2 * np.eye(3), vel)
     action = np.zeros(9)
-    action[:7] = qdot / 2.0 + data.qfrc_bias[:7] / (model.actuator_gainprm[:7, 0] * 2.0 * CONTROL_DT)
+    action[:7] = qdot / 2.0 + data.qfrc_bias[:7] / (model.actuator_gainprm[:7, 0] * 2.0 * KR.CONTROL_DT)
     scale = np.abs(action[:7]).max()
     if scale > 1.0:
         action[:7] /= scale

@@ -36,7 +36,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from rpl_jax.goals import Goal
+from rpl_jax.kitchen_rules import Goal
 from rpl_jax.networks import HierarchicalParams
 from rpl_jax.relabel import RelayData
 
@@ -66,7 +66,7 @@ def init_goals(init: Callable, key: jax.Array, ril_params: HierarchicalParams, g
       init: `make_rrf(...).init`.
       key: PRNG key.
       ril_params: the RIL `HierarchicalParams` every goal starts from.
-      goals: `Goal` with a leading [K] axis (`goals.stack_goals`).
+      goals: `Goal` with a leading [K] axis (`kitchen_rules.stack_goals`).
       relay_data: demos for DAPG/IRIL (shared, copied into each goal's state).
 
     Returns:

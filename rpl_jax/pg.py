@@ -83,7 +83,7 @@ import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
-from rpl_jax.goals import ELEMENT_INDICES, ELEMENTS, Goal
+from rpl_jax.kitchen_rules import ELEMENTS, ELEMENT_INDICES, Goal
 from rpl_jax.networks import PolicyParams, clamp_log_std, policy_apply
 from rpl_jax.relabel import RelayBatch
 from rpl_jax.rollout import Rollout

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax.files import atomic_open
 
 FORMAT_VERSION = 1
@@ -69,10 +69,10 @@ class PlayData:
 def validate(data: PlayData) -> None:
     """Raise ValueError naming the first inconsistency in shapes, dtypes or contents."""
     s, a, n = np.asarray(data.states), np.asarray(data.actions), np.asarray(data.lengths)
-    if s.ndim != 3 or s.shape[-1] != G.STATE_SIZE:
-        raise ValueError(f"states must be [N, T, {G.STATE_SIZE}], got shape {s.shape}")
-    if a.ndim != 3 or a.shape[-1] != G.ACTION_SIZE:
-        raise ValueError(f"actions must be [N, T, {G.ACTION_SIZE}], got shape {a.shape}")
+    if s.ndim != 3 or s.shape[-1] != KR.STATE_SIZE:
+        raise ValueError(f"states must be [N, T, {KR.STATE_SIZE}], got shape {s.shape}")
+    if a.ndim != 3 or a.shape[-1] != KR.ACTION_SIZE:
+        raise ValueError(f"actions must be [N, T, {KR.ACTION_SIZE}], got shape {a.shape}")
     if a.shape[:2] != s.shape[:2]:
         raise ValueError(f"actions {a.shape[:2]} and states {s.shape[:2]} disagree on [N, T]")
     if n.shape != (s.shape[0],):
@@ -83,7 +83,7 @@ def validate(data: PlayData) -> None:
         raise ValueError(f"sequences has {len(data.sequences)} entries for {s.shape[0]} demos")
     for seq in data.sequences:
         for name in seq:
-            if name not in G.ELEMENTS:
+            if name not in KR.ELEMENTS:
                 raise ValueError(f"unknown element {name!r} in sequence {seq}")
     if not (np.isfinite(s).all() and np.isfinite(a).all()):
         raise ValueError("states/actions contain NaN or inf")
@@ -102,11 +102,11 @@ def make_play_data(states: list[np.ndarray], actions: list[np.ndarray], sequence
     if len(lengths) and lengths.max() > t:
         raise ValueError(f"a demo has {lengths.max()} steps, more than the horizon {t}")
     n = len(states)
-    s_out = np.zeros((n, t, G.STATE_SIZE), np.float32)
-    a_out = np.zeros((n, t, G.ACTION_SIZE), np.float32)
+    s_out = np.zeros((n, t, KR.STATE_SIZE), np.float32)
+    a_out = np.zeros((n, t, KR.ACTION_SIZE), np.float32)
     for i, (x, u) in enumerate(zip(states, actions)):
         x, u = np.asarray(x, np.float32), np.asarray(u, np.float32)
-        if x.ndim != 2 or x.shape[1] != G.STATE_SIZE or u.ndim != 2 or u.shape[1] != G.ACTION_SIZE:
+        if x.ndim != 2 or x.shape[1] != KR.STATE_SIZE or u.ndim != 2 or u.shape[1] != KR.ACTION_SIZE:
             raise ValueError(f"demo {i}: states {x.shape} / actions {u.shape}, expected [T, 30] / [T, 9]")
         s_out[i, :len(x)], s_out[i, len(x):] = x, x[-1]
         a_out[i, :len(u)] = u
@@ -181,10 +181,10 @@ def load_play_data(path: str | Path) -> PlayData:
 
 def _split_episodes(obs: np.ndarray, actions: np.ndarray, ends: np.ndarray, source: str,
                     generator: str) -> PlayData:
-    if obs.ndim != 2 or obs.shape[1] < G.STATE_SIZE:
+    if obs.ndim != 2 or obs.shape[1] < KR.STATE_SIZE:
         raise ValueError(f"{source}: observations must be [T, >=30] (first 30 columns the state), got {obs.shape}")
-    if actions.ndim != 2 or actions.shape[1] != G.ACTION_SIZE:
-        raise ValueError(f"{source}: actions must be [T, {G.ACTION_SIZE}], got {actions.shape}")
+    if actions.ndim != 2 or actions.shape[1] != KR.ACTION_SIZE:
+        raise ValueError(f"{source}: actions must be [T, {KR.ACTION_SIZE}], got {actions.shape}")
     if len(actions) != len(obs) or len(ends) != len(obs):
         raise ValueError(f"{source}: observations ({len(obs)}), actions ({len(actions)}) and "
                          f"terminals/timeouts ({len(ends)}) differ in length")
@@ -194,7 +194,7 @@ def _split_episodes(obs: np.ndarray, actions: np.ndarray, ends: np.ndarray, sour
     ends[-1] = True
     cut = np.flatnonzero(ends) + 1
     starts = np.concatenate([[0], cut[:-1]])
-    states = [obs[a:b, :G.STATE_SIZE] for a, b in zip(starts, cut)]
+    states = [obs[a:b, :KR.STATE_SIZE] for a, b in zip(starts, cut)]
     acts = [actions[a:b] for a, b in zip(starts, cut)]
     return make_play_data(states, acts, [()] * len(states), generator=generator, seed=-1)
 
@@ -333,12 +333,12 @@ def _minari_states(obs, shown: str, i: int) -> np.ndarray:
                              f"{sorted(obs)}); expected FrankaKitchen-v1's observation dict")
         obs = obs["observation"]
     obs = np.asarray(obs)
-    if obs.ndim != 2 or obs.shape[1] < G.STATE_SIZE:
+    if obs.ndim != 2 or obs.shape[1] < KR.STATE_SIZE:
         raise ValueError(f"{shown}: episode {i}'s observations must be [T+1, 59] (FrankaKitchen-v1) or [T+1, >=30] "
                          f"(first 30 columns the state), got {obs.shape}")
     if obs.shape[1] == OBS_SIZE:
         return np.concatenate([obs[:, :9], obs[:, 18:39]], axis=1)
-    return obs[:, :G.STATE_SIZE]
+    return obs[:, :KR.STATE_SIZE]
 
 
 def load_minari(dataset: str | Path) -> PlayData:
@@ -367,8 +367,8 @@ def load_minari(dataset: str | Path) -> PlayData:
     for i, (ep, em) in enumerate(zip(episodes, episode_meta)):
         s = _minari_states(ep.observations, shown, i)
         a = np.asarray(ep.actions)
-        if a.ndim != 2 or a.shape[1] != G.ACTION_SIZE:
-            raise ValueError(f"{shown}: episode {i}'s actions must be [T, {G.ACTION_SIZE}], got {a.shape}")
+        if a.ndim != 2 or a.shape[1] != KR.ACTION_SIZE:
+            raise ValueError(f"{shown}: episode {i}'s actions must be [T, {KR.ACTION_SIZE}], got {a.shape}")
         if len(a) == 0 or len(s) != len(a) + 1:
             raise ValueError(f"{shown}: episode {i} has {len(s)} observations for {len(a)} actions; expected T + 1 "
                              "for T >= 1")
@@ -388,11 +388,11 @@ def minari_spaces():
     has them: {"observation": Box(59), "achieved_goal"/"desired_goal": {task: Box(k)}}, actions Box(-1, 1, (9,))."""
     from gymnasium import spaces
 
-    goal_space = spaces.Dict({t: spaces.Box(-np.inf, np.inf, shape=(len(G.ELEMENT_INDICES[t]),), dtype="float64")
-                              for t in G.ELEMENTS})
+    goal_space = spaces.Dict({t: spaces.Box(-np.inf, np.inf, shape=(len(KR.ELEMENT_INDICES[t]),), dtype="float64")
+                              for t in KR.ELEMENTS})
     obs_space = spaces.Dict({"desired_goal": goal_space, "achieved_goal": goal_space,
                              "observation": spaces.Box(-np.inf, np.inf, shape=(OBS_SIZE,), dtype="float64")})
-    return obs_space, spaces.Box(low=-1.0, high=1.0, shape=(G.ACTION_SIZE,), dtype=np.float64)
+    return obs_space, spaces.Box(low=-1.0, high=1.0, shape=(KR.ACTION_SIZE,), dtype=np.float64)
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -433,21 +433,21 @@ def minari_observations(states: np.ndarray) -> dict:
     obs = np.concatenate([obs, obs[-1:]], axis=0)
     q = np.concatenate([q, q[-1:]], axis=0)
     return {"observation": obs,
-            "achieved_goal": {t: q[:, list(G.ELEMENT_INDICES[t])] for t in G.ELEMENTS},
-            "desired_goal": {t: np.broadcast_to(np.asarray(G.ELEMENT_GOALS[t], np.float64),
-                                                (len(q), len(G.ELEMENT_GOALS[t]))).copy() for t in G.ELEMENTS}}
+            "achieved_goal": {t: q[:, list(KR.ELEMENT_INDICES[t])] for t in KR.ELEMENTS},
+            "desired_goal": {t: np.broadcast_to(np.asarray(KR.ELEMENT_GOALS[t], np.float64),
+                                                (len(q), len(KR.ELEMENT_GOALS[t]))).copy() for t in KR.ELEMENTS}}
 
 
 def minari_rewards(states: np.ndarray, sequence: tuple) -> np.ndarray:
     """[T] FrankaKitchen-v1's reward with tasks_to_complete = `sequence`: the tasks of it first within
-    `goals.BONUS_THRESH` of their targets in the state after each action (each counts once), judged on the
+    `kitchen_rules.BONUS_THRESH` of their targets in the state after each action (each counts once), judged on the
     recorded states (the last action's on the last state)."""
     q = np.asarray(states, np.float64)
     after = np.concatenate([q[1:], q[-1:]], axis=0)
     rewards = np.zeros(len(q))
     for task in sequence:
-        dist = np.linalg.norm(after[:, list(G.ELEMENT_INDICES[task])] - np.asarray(G.ELEMENT_GOALS[task]), axis=-1)
-        hits = np.flatnonzero(dist < G.BONUS_THRESH)
+        dist = np.linalg.norm(after[:, list(KR.ELEMENT_INDICES[task])] - np.asarray(KR.ELEMENT_GOALS[task]), axis=-1)
+        hits = np.flatnonzero(dist < KR.BONUS_THRESH)
         if hits.size:
             rewards[hits[0]] += 1.0
     return rewards

@@ -19,7 +19,7 @@ from typing import Any, NamedTuple
 import mujoco
 import numpy as np
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import play_data, scripted
 
 
@@ -108,7 +108,7 @@ class MJXPlay(NamedTuple):
 
 def _attempt_slot(model: mujoco.MjModel, tuning, i: int, seed: int, max_tries: int, max_steps: int):
     """(the first attempt of slot i that passes the controller and the C replay gate, or None; attempts made)."""
-    seq = G.SEQUENCES[i % len(G.SEQUENCES)]
+    seq = KR.SEQUENCES[i % len(KR.SEQUENCES)]
     for attempt in range(max_tries):
         demo_seed = (seed * 1_000_003 + i) * max_tries + attempt
         demo = scripted.run_sequence(model, seq, demo_seed, max_steps=max_steps, tuning=tuning)
@@ -178,12 +178,12 @@ def generate_play_data(num: int, seed: int, model: mujoco.MjModel | None = None,
     t0 = time.time()
     states, actions, seqs = [], [], []
     generated = 0
-    per_seq = {",".join(q): 0 for q in G.SEQUENCES}
+    per_seq = {",".join(q): 0 for q in KR.SEQUENCES}
     for i, (demo, attempts) in enumerate(_slot_results(num, seed, model, scene, max_tries, max_steps, workers, log,
                                                         t0)):
         generated += attempts
         if demo is not None:
-            seq = G.SEQUENCES[i % len(G.SEQUENCES)]
+            seq = KR.SEQUENCES[i % len(KR.SEQUENCES)]
             states.append(demo.states)
             actions.append(demo.actions)
             seqs.append(seq)

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rpl_jax.goals import Goal
+from rpl_jax.kitchen_rules import Goal
 from rpl_jax.networks import HierarchicalParams, PolicyParams, hierarchical_sample, policy_sample
 
 

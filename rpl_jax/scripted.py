@@ -1,7 +1,7 @@
 """Scripted kitchen play: a differential-IK controller performing the seven manipulations, chained in the 23 orders.
 
 The paper learns from ~400 unstructured VR play sequences (Section 5), each manipulating four elements in one of the
-23 orders of `goals.SEQUENCES`. Those demos are not obtainable, so this module produces play with a scripted
+23 orders of `kitchen_rules.SEQUENCES`. Those demos are not obtainable, so this module produces play with a scripted
 controller driving C MuJoCo (`kitchen_c.CKitchen`) on the env's own physics model, through the env's exact action
 mapping (a in [-1, 1]^9 -> velocity 2a -> target = observed robot qpos + 2a * 0.08 -> position actuators).
 
@@ -73,21 +73,21 @@ import itertools
 import mujoco
 import numpy as np
 
-from rpl_jax import goals as G
-from rpl_jax.kitchen_c import CONTROL_DT, CKitchen
+from rpl_jax import kitchen_rules as KR
+from rpl_jax.kitchen_c import CKitchen
 
 GENERATOR_VERSION = "scripted-v2"
 MAX_STEPS = 280
 _EE_SITE = "end_effector"
 # The initial hand orientation (columns: world z, x, y): gripper pointing forward, fingers closing along world x.
-_ELEMENT_IDX = [list(G.ELEMENT_INDICES[e]) for e in G.ELEMENTS]
-_ELEMENT_GOAL = [np.asarray(G.ELEMENT_GOALS[e]) for e in G.ELEMENTS]
+_ELEMENT_IDX = [list(KR.ELEMENT_INDICES[e]) for e in KR.ELEMENTS]
+_ELEMENT_GOAL = [np.asarray(KR.ELEMENT_GOALS[e]) for e in KR.ELEMENTS]
 
 
 def element_done(qpos: np.ndarray) -> np.ndarray:
-    """[..., 30] qpos -> [..., 7] bool: each element of G.ELEMENTS within BONUS_THRESH of its goal."""
+    """[..., 30] qpos -> [..., 7] bool: each element of KR.ELEMENTS within BONUS_THRESH of its goal."""
     qpos = np.asarray(qpos)
-    return np.stack([np.linalg.norm(qpos[..., i] - g, axis=-1) < G.BONUS_THRESH
+    return np.stack([np.linalg.norm(qpos[..., i] - g, axis=-1) < KR.BONUS_THRESH
                      for i, g in zip(_ELEMENT_IDX, _ELEMENT_GOAL)], axis=-1)
 
 
@@ -96,7 +96,7 @@ def completed_in_order(done: np.ndarray, sequence: tuple[str, ...]) -> bool:
     done = np.asarray(done, bool)
     first = []
     for name in sequence:
-        col = done[:, G.ELEMENTS.index(name)]
+        col = done[:, KR.ELEMENTS.index(name)]
         if not col[-1] or not col.any():
             return False
         first.append(int(np.argmax(col)))
@@ -236,8 +236,8 @@ class _Arm:
         self.style, self.rng, self.config, self.max_steps = style, rng, config, max_steps
         self.site = self.m.site(_EE_SITE).id
         self.kp_act = self.m.actuator_gainprm[:7, 0].copy()
-        self.vel_ratio = self.kp_act * CONTROL_DT / (self.kp_act * CONTROL_DT + self.m.dof_damping[:7])
-        self.q_rest = G.INIT_QPOS[:7].copy()
+        self.vel_ratio = self.kp_act * KR.CONTROL_DT / (self.kp_act * KR.CONTROL_DT + self.m.dof_damping[:7])
+        self.q_rest = KR.INIT_QPOS[:7].copy()
         self.q_lo = self.m.jnt_range[:7, 0] + 0.05
         self.q_hi = self.m.jnt_range[:7, 1] - 0.05
         self.obs = obs
@@ -297,7 +297,7 @@ class _Arm:
         # The position servo needs ctrl - q = tau / kp to hold against gravity: 2 a dt = qfrc_bias / kp.
         # The servo's lead 2 a dt against joint damping b moves a joint at only kp dt / (kp dt + b) of the commanded
         # 2a (0.41 for joints 1-4, 0.49 for 5-7): scale so that qd is what the joints actually do.
-        a[:7] = qd / (2.0 * self.vel_ratio) + self.d.qfrc_bias[:7] / (2.0 * self.kp_act * CONTROL_DT)
+        a[:7] = qd / (2.0 * self.vel_ratio) + self.d.qfrc_bias[:7] / (2.0 * self.kp_act * KR.CONTROL_DT)
         if self.style.noise > 0:
             a[:7] += self.style.noise * self.rng.standard_normal(7)
         s = np.abs(a[:7]).max()
@@ -370,7 +370,7 @@ def _yaw(quat: np.ndarray) -> float:
 
 
 def _k(name: str) -> int:
-    return G.ELEMENTS.index(name)
+    return KR.ELEMENTS.index(name)
 
 
 def _follow(arm: _Arm, body: str, qadr: int, center: np.ndarray, r0: np.ndarray, th_end: float,
@@ -439,7 +439,7 @@ def kettle(arm: _Arm) -> None:
     k = _k("kettle")
     o, dep = arm.style.offset[k], arm.style.depth[k]
     pos = arm.d.qpos[23:26].copy()
-    goal = np.asarray(G.ELEMENT_GOALS["kettle"][:3])
+    goal = np.asarray(KR.ELEMENT_GOALS["kettle"][:3])
     r = _rot(_Z, arm.tune.kettle_yaw + 2.0 * o[1]) @ _rot(_X, -0.8) @ arm.r_home
     z = pos[2] + 0.04 + o[2] + arm.tune.kettle_dz
     back = np.array([pos[0] + o[0], pos[1] - 0.172, z])
@@ -451,7 +451,7 @@ def kettle(arm: _Arm) -> None:
         arm.move(end, r, _OPEN, steps=25, tol=0.01, v_max=0.55)
     else:
         # Closed loop on the kettle's yaw: pushing left of its centre turns it clockwise, right of it anticlockwise.
-        psi_goal = _yaw(np.asarray(G.ELEMENT_GOALS["kettle"][3:]))
+        psi_goal = _yaw(np.asarray(KR.ELEMENT_GOALS["kettle"][3:]))
         for _ in range(25):
             shift = np.clip(t.kettle_steer * (_yaw(arm.d.qpos[26:30]) - psi_goal), -t.kettle_steer_max,
                             t.kettle_steer_max)

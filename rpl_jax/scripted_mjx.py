@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import scripted
 
 
@@ -61,7 +61,7 @@ class LockstepBatch:
         self.num_worlds = num_worlds
         self._step = fns.step
         self.state = fns.reset(jax.random.split(key, num_worlds))
-        self.actions = np.zeros((num_worlds, G.ACTION_SIZE), np.float32)
+        self.actions = np.zeros((num_worlds, KR.ACTION_SIZE), np.float32)
         self.live = set(range(num_worlds))
         self.arrived: set[int] = set()
         self.generation = 0
@@ -183,7 +183,7 @@ def generate_play_data_mjx(env, fns: BatchFns, num: int, seed: int, max_tries: i
     from rpl_jax.play_data import make_play_data
 
     t0 = time.time()
-    slots = {i: G.SEQUENCES[i % len(G.SEQUENCES)] for i in range(num)}
+    slots = {i: KR.SEQUENCES[i % len(KR.SEQUENCES)] for i in range(num)}
     kept: dict[int, scripted.Demo] = {}
     generated, waves = 0, []
     for attempt in range(max_tries):
@@ -203,7 +203,7 @@ def generate_play_data_mjx(env, fns: BatchFns, num: int, seed: int, max_tries: i
     if not kept:
         raise RuntimeError(f"no demo completed its sequence in MJX in {generated} attempts")
     order = sorted(kept)
-    per_seq = {",".join(q): 0 for q in G.SEQUENCES}
+    per_seq = {",".join(q): 0 for q in KR.SEQUENCES}
     for i in order:
         per_seq[",".join(slots[i])] += 1
     data = make_play_data([kept[i].states for i in order], [kept[i].actions for i in order],

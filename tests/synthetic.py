@@ -11,7 +11,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import play_data
 from rpl_jax.play_data import PlayData, save_play_data
 
@@ -37,10 +37,10 @@ def write_random_walk_play(path: Path, num: int, horizon: int, step: float, seed
     """`num` full-length demos of `horizon` steps: states a random walk of `step` per step from INIT_QPOS, actions
     uniform in [-1, 1], sequences the first `num` of the 23 (cycled). Writes and returns `path`."""
     rng = np.random.default_rng(seed)
-    states = np.asarray(G.INIT_QPOS, np.float32) + np.cumsum(step * rng.standard_normal((num, horizon, 30)), 1)
+    states = np.asarray(KR.INIT_QPOS, np.float32) + np.cumsum(step * rng.standard_normal((num, horizon, 30)), 1)
     actions = rng.uniform(-1, 1, (num, horizon, 9)).astype(np.float32)
     data = PlayData(states=states.astype(np.float32), actions=actions, lengths=np.full(num, horizon, np.int32),
-                    sequences=tuple(G.SEQUENCES[i % len(G.SEQUENCES)] for i in range(num)),
+                    sequences=tuple(KR.SEQUENCES[i % len(KR.SEQUENCES)] for i in range(num)),
                     generator="test-synthetic", seed=seed)
     save_play_data(path, data)
     return path
@@ -52,10 +52,10 @@ def synthetic_play_data(path: Path, num: int = 4, horizon: int = 80, seed: int =
     states, actions = [], []
     for i in range(num):
         n = horizon - 10 * (i % 2)
-        walk = np.cumsum(rng.normal(0.0, 0.01, (n, G.STATE_SIZE)), axis=0)
-        states.append((G.INIT_QPOS[None] + walk).astype(np.float32))
-        actions.append(rng.uniform(-0.5, 0.5, (n, G.ACTION_SIZE)).astype(np.float32))
-    seqs = [G.SEQUENCES[i % len(G.SEQUENCES)] for i in range(num)]
+        walk = np.cumsum(rng.normal(0.0, 0.01, (n, KR.STATE_SIZE)), axis=0)
+        states.append((KR.INIT_QPOS[None] + walk).astype(np.float32))
+        actions.append(rng.uniform(-0.5, 0.5, (n, KR.ACTION_SIZE)).astype(np.float32))
+    seqs = [KR.SEQUENCES[i % len(KR.SEQUENCES)] for i in range(num)]
     data = play_data.make_play_data(states, actions, seqs, generator="synthetic-test", seed=seed, horizon=horizon)
     play_data.save_play_data(path, data)
     return path

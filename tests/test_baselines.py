@@ -21,7 +21,7 @@ from test_rollout import _P, GOAL_A, GOAL_B, S, ToyKitchen, batch_goal
 from test_rrf import DEMO_KEYS, NPG_KEYS, POLICY, VALUE_KEYS, _high, assert_finite_scalars, changed, toy_demos
 
 from rpl_jax import baselines as BL
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax.multigoal import index_tree
 from rpl_jax.networks import (
     HierarchicalParams,
@@ -369,7 +369,7 @@ def test_hrl_config_and_init_errors(env):
 
 
 def test_nearest_neighbour_compares_goal_elements_only():
-    goal = G.make_goal("microwave,slide cabinet")
+    goal = KR.make_goal("microwave,slide cabinet")
     g = np.asarray(goal.state)
     s = np.zeros((2, 5, S), np.float32) + g
     s[0, -1, :9] += 5.0  # demo 0 ends with its goal elements nearly right (0.1 off) but the arm far away
@@ -402,7 +402,7 @@ def test_nearest_neighbour_replay_reaches_its_demo_goal(env):
         bs[t], ba[t], x = x @ _P, a, x + 0.1 * a
     data = make_relay_data(np.concatenate([demo_s, bs[None]]), np.concatenate([demo_a, ba[None]]),
                            np.array([40, 30, 40]))
-    goals = G.stack_goals([GOAL_A, GOAL_B])
+    goals = KR.stack_goals([GOAL_A, GOAL_B])
     actions, index = jax.vmap(lambda g: BL.nearest_neighbour_actions(data, g))(goals)
     assert int(index[1]) == 2 and int(index[0]) in (0, 1)
     fn = jax.jit(BL.replay_rollout, static_argnums=(0, 4))

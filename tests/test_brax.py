@@ -22,7 +22,7 @@ pytest.importorskip("brax")
 
 from brax.envs.wrappers import training as brax_training  # noqa: E402
 
-from rpl_jax import goals as G  # noqa: E402
+from rpl_jax import kitchen_rules as KR  # noqa: E402
 from rpl_jax.brax_env import _STATE_FIELDS, KitchenBraxEnv  # noqa: E402
 from rpl_jax.env_mjx import KitchenConfig  # noqa: E402
 
@@ -86,7 +86,7 @@ def test_reset_and_step_equal_kitchen_env(env, actions):
     assert state.obs.shape == (60,) and state.obs.dtype == jnp.float32
     assert state.reward.shape == () and state.done.shape == ()
     _assert_tree_close(state.obs, jnp.concatenate([obs["state"], obs["goal"]]))
-    np.testing.assert_array_equal(state.obs[30:], G.make_goal(GOAL).state)
+    np.testing.assert_array_equal(state.obs[30:], KR.make_goal(GOAL).state)
     _assert_tree_close((state.reward, state.done), (reward, done))
     _assert_tree_close({k: state.metrics[k] for k in metrics if k != "overflow_bits"},
                        {k: v for k, v in metrics.items() if k != "overflow_bits"})

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import scripted as S
 from rpl_jax.c_rollout import CWorlds, evaluate_c, hierarchical_rollout_c, policy_step, sample_step, scorer
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
@@ -17,7 +17,7 @@ from rpl_jax.networks import PolicyConfig, gaussian_log_prob, hierarchical_act, 
     policy_apply
 from rpl_jax.rrf import RRFConfig, make_rrf
 
-SEQ = G.SEQUENCES[15]  # top burner, bottom burner, light switch, slide cabinet
+SEQ = KR.SEQUENCES[15]  # top burner, bottom burner, light switch, slide cabinet
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,7 @@ def test_a_completed_demo_is_judged_a_success(kitchen):
     demo = S.run_sequence(kitchen.mj_model, SEQ, 0)
     assert demo.success
     # Noise-free replay of the demo's own actions reaches its four elements; the goal's state is arbitrary.
-    goals = G.stack_goals([G.make_goal(SEQ), G.make_goal(SEQ).replace(state=jnp.zeros(30)), G.make_goal("kettle")])
+    goals = KR.stack_goals([KR.make_goal(SEQ), KR.make_goal(SEQ).replace(state=jnp.zeros(30)), KR.make_goal("kettle")])
     m = evaluate_c(_replay(demo.actions), None, kitchen, goals, num_rollouts=1, num_steps=len(demo.actions),
                    robot_noise_ratio=0.0, object_noise_ratio=0.0, score=_score(kitchen))
     np.testing.assert_array_equal(m["eval/success"], [1.0, 1.0, 0.0])
@@ -51,7 +51,7 @@ def test_a_completed_demo_is_judged_a_success(kitchen):
     np.testing.assert_array_equal(m["eval/invalid"], 0.0)
     assert m["eval/mean_success"] == pytest.approx(2 / 3)
     # Cut short, before the last element: not a success, 3 elements.
-    done_at = int(np.argmax(S.element_done(demo.qpos)[:, G.ELEMENTS.index(SEQ[-1])]))
+    done_at = int(np.argmax(S.element_done(demo.qpos)[:, KR.ELEMENTS.index(SEQ[-1])]))
     m = evaluate_c(_replay(demo.actions), None, kitchen, goals, 1, num_steps=done_at - 1, robot_noise_ratio=0.0,
                    object_noise_ratio=0.0, score=_score(kitchen))
     np.testing.assert_array_equal(m["eval/step_completion"], [3.0, 3.0, 0.0])
@@ -93,7 +93,7 @@ def test_policy_step_matches_hierarchical_act():
 def test_evaluate_c_shapes_and_seeds(kitchen):
     params = init_hierarchical(jax.random.PRNGKey(2), PolicyConfig(hidden=(16, 16)))
     act = jax.jit(policy_step(True))
-    goals = G.stack_goals([G.make_goal(SEQ), G.make_goal(G.PAPER_GOAL_A)])
+    goals = KR.stack_goals([KR.make_goal(SEQ), KR.make_goal(KR.PAPER_GOAL_A)])
     a = evaluate_c(act, params, kitchen, goals, num_rollouts=2, num_steps=4, seed=1, score=_score(kitchen))
     b = evaluate_c(act, params, kitchen, goals, num_rollouts=2, num_steps=4, seed=1, score=_score(kitchen))
     for name in ("success", "success_ever", "step_completion", "step_completion_std", "invalid"):
@@ -109,7 +109,7 @@ def test_a_diverging_world_is_frozen_and_marked_invalid(kitchen):
             a[0] = np.nan
         return a, subgoals
 
-    goals = G.stack_goals([G.make_goal(SEQ)])
+    goals = KR.stack_goals([KR.make_goal(SEQ)])
     m = evaluate_c(act, None, kitchen, goals, num_rollouts=2, num_steps=5, score=_score(kitchen))
     np.testing.assert_allclose(m["eval/invalid"], [0.5])
     assert m["eval/mean_invalid"] == pytest.approx(0.5)
@@ -117,14 +117,14 @@ def test_a_diverging_world_is_frozen_and_marked_invalid(kitchen):
 
 def _c_rollout(env, params, key, num_worlds=3, num_steps=7, high_period=3, num_threads=2, act_of=None):
     worlds = CWorlds(env.mj_model, num_worlds, num_threads=num_threads)
-    goals = G.stack_goals([G.make_goal(G.PAPER_GOAL_A)] * num_worlds)
+    goals = KR.stack_goals([KR.make_goal(KR.PAPER_GOAL_A)] * num_worlds)
     sample = jax.jit(sample_step(high_period, act_of))
     return hierarchical_rollout_c(env, worlds, sample, params, key, goals, num_steps, high_period, score=_score(env))
 
 
 def test_worlds_close_stops_the_threads_and_keeps_stepping():
     env = KitchenEnv(KitchenConfig(episode_length=3))
-    actions = np.random.default_rng(0).uniform(-1, 1, (2, 4, G.ACTION_SIZE))
+    actions = np.random.default_rng(0).uniform(-1, 1, (2, 4, KR.ACTION_SIZE))
     with CWorlds(env.mj_model, 4, num_threads=2) as closed:
         closed.reset([1, 2, 3, 4])
         closed.step(actions[0])
@@ -177,7 +177,7 @@ def test_rrf_update_trains_on_a_c_rollout():
     env = KitchenEnv(KitchenConfig(episode_length=6))
     params = init_hierarchical(jax.random.PRNGKey(4), PolicyConfig(hidden=(16, 16)))
     config = RRFConfig(variant="npg", num_rollouts=3, num_steps=6, high_period=3, low_reward="euclidean")
-    init, _, update = make_rrf(env, config, G.make_goal(G.PAPER_GOAL_A))
+    init, _, update = make_rrf(env, config, KR.make_goal(KR.PAPER_GOAL_A))
     state = init(jax.random.PRNGKey(0), params)
     ro = _c_rollout(env, params, jax.random.PRNGKey(7), num_steps=6)
     new, metrics = jax.jit(update)(state, ro, jax.random.PRNGKey(8))
@@ -203,7 +203,7 @@ def test_c_training_rollout_marks_a_diverging_world(monkeypatch):
         return step(actions)
 
     monkeypatch.setattr(worlds, "step", bad_step)
-    goals = G.stack_goals([G.make_goal(G.PAPER_GOAL_A)] * 2)
+    goals = KR.stack_goals([KR.make_goal(KR.PAPER_GOAL_A)] * 2)
     ro = hierarchical_rollout_c(env, worlds, jax.jit(sample_step(3)), params, jax.random.PRNGKey(0), goals, 5, 3,
                                 score=_score(env))
     np.testing.assert_array_equal(ro.invalid[:, 1], [0, 0, 1, 1, 1])
@@ -220,7 +220,7 @@ def test_c_rollouts_of_the_baselines_policies_feed_their_updates():
 
     env = KitchenEnv(KitchenConfig(episode_length=6))
     config = PolicyConfig(hidden=(16, 16))
-    goal = G.make_goal(G.PAPER_GOAL_A)
+    goal = KR.make_goal(KR.PAPER_GOAL_A)
     flat = init_policy(jax.random.PRNGKey(1), config)
     ro = _c_rollout(env, flat, jax.random.PRNGKey(2), num_steps=6, high_period=0,
                     act_of=lambda p: BL.act_fn("flat", p))
@@ -260,7 +260,7 @@ def test_c_rollouts_of_the_baselines_policies_feed_their_updates():
 def test_sample_step_high_mean_proposes_the_mean_and_samples_the_low_level():
     params = init_hierarchical(jax.random.PRNGKey(7), PolicyConfig(hidden=(16, 16)))
     states = jax.random.normal(jax.random.PRNGKey(8), (4, 30))
-    goals = jnp.broadcast_to(G.make_goal(G.PAPER_GOAL_A).state, (4, 30))
+    goals = jnp.broadcast_to(KR.make_goal(KR.PAPER_GOAL_A).state, (4, 30))
     sub0 = jnp.zeros((4, 30))
     mean_high = jax.vmap(lambda s, g: policy_apply(params.high, s, g)[0])(states, goals)
     actions, subgoals, _, _ = jax.jit(sample_step(3, high_mean=True))(params, jax.random.PRNGKey(9), states, goals,

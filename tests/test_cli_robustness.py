@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from experiments import common, rpl
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 
 from synthetic import one_error_line, snapshot, synthetic_play_data, tiny_rpl_work  # noqa: E402
 
@@ -130,7 +130,7 @@ def _hdf5(path: Path, **datasets) -> None:
             f[k] = v
 
 
-_NAN_STATES = np.full((4, 80, G.STATE_SIZE), np.nan, np.float32)
+_NAN_STATES = np.full((4, 80, KR.STATE_SIZE), np.nan, np.float32)
 BAD_FILES = {
     "random_bytes.npz": (lambda p: p.write_bytes(np.random.default_rng(0).bytes(100)), ("not a play-data .npz",)),
     "truncated.npz": (_truncated_npz, ("not a play-data .npz",)),

@@ -17,7 +17,7 @@ from test_rollout import ToyKitchen
 
 from experiments import compare, compare_methods, compare_report
 from rpl_jax import baselines as BL
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import multigoal as MG
 from rpl_jax.networks import init_hierarchical, init_policy
 from rpl_jax.rrf import RRFConfig
@@ -162,7 +162,7 @@ def test_every_method_builds_and_its_iteration_traces(tmp_path):
 
     relay, play, _, _ = load_relay_data(config.data, log=lambda *_: None)
     env = ToyKitchen()
-    goals = G.stack_goals([G.make_goal(g) for g in GOALS])
+    goals = KR.stack_goals([KR.make_goal(g) for g in GOALS])
     ctx = compare.Context(config, env, goals, relay, play, log=lambda *_: None)
     ctx.imitation = _fake_imitation(ctx)
     # rpl_npg and pretrain_low run in the smoke test; the ablations differ from rpl_npg in settings only.
@@ -331,7 +331,7 @@ def test_every_kind_of_method_in_c_mujoco(tmp_path, monkeypatch):
         assert np.all(np.asarray(r["step_completion"]) >= 0) and np.all(np.asarray(r["step_completion"]) <= 2)
     # Nearest neighbour at iteration 0, member 1 (seed 1): the same numbers by hand.
     relay, play, _, _ = compare.load_relay_data(config.data)
-    goals = compare.make_goals([G.parse_goal(GOALS[0])], play, config.data.goal_state)
+    goals = compare.make_goals([KR.parse_goal(GOALS[0])], play, config.data.goal_state)
     actions, _ = BL.nearest_neighbour_actions(relay, MG.index_tree(goals, 0))
     key = jax.random.split(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(0), 0x5EED), 0), 2)[1]
     ev = evaluate_act_c(env, c_rollout.replay_act, np.asarray(actions), key, goals, config.eval_rollouts)
@@ -458,7 +458,7 @@ def test_a_checkpoint_restores_every_kind_of_training_state_whole(tmp_path, meth
     # the restored state is the saved one, leaf for leaf. A seed group's end is a checkpoint of its own.
     config = _config(tmp_path, methods=(method,), batch_seeds=False)
     relay, play, _, _ = compare.load_relay_data(config.data, log=lambda *_: None)
-    goals = G.stack_goals([G.make_goal(g) for g in GOALS])
+    goals = KR.stack_goals([KR.make_goal(g) for g in GOALS])
     ctx = compare.Context(config, ToyKitchen(), goals, relay, play, log=lambda *_: None)
     ctx.imitation = _fake_imitation(ctx)
     runner = compare.build_runner(method, ctx, seed=0)

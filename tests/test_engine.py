@@ -155,7 +155,7 @@ def test_overflow_bits_reach_the_evaluation_and_the_progress_line(capsys):
 
 
 def test_too_many_worlds_for_the_warp_pool_is_one_line(jax_env):
-    from rpl_jax import goals as G
+    from rpl_jax import kitchen_rules as KR
     from rpl_jax.networks import PolicyConfig, init_hierarchical
     from rpl_jax.rollout import evaluate
 
@@ -165,7 +165,7 @@ def test_too_many_worlds_for_the_warp_pool_is_one_line(jax_env):
     env.config = dataclasses.replace(env.config, model=dataclasses.replace(env.config.model, max_worlds=4))
     env.check_worlds(4)
     params = init_hierarchical(jax.random.PRNGKey(0), PolicyConfig(hidden=(8,)))
-    goals = G.stack_goals([G.make_goal("kettle")] * 3)
+    goals = KR.stack_goals([KR.make_goal("kettle")] * 3)
     with pytest.raises(ValueError, match=r"6 worlds in one call exceed KitchenModelConfig.max_worlds=4 .*"
                                          r"--env.model.max-worlds"):
         evaluate(env, params, jax.random.PRNGKey(1), goals, num_rollouts=2, num_steps=2)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import kitchen_c, kitchen_model
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 
@@ -37,7 +37,7 @@ def test_model_edits_keep_dynamics():
     mats = []
     for m in (model, stock):
         d = mujoco.MjData(m)
-        d.qpos[:] = G.INIT_QPOS
+        d.qpos[:] = KR.INIT_QPOS
         mujoco.mj_forward(m, d)
         full = np.zeros((m.nv, m.nv))
         mujoco.mj_fullM(m, d, full)
@@ -95,7 +95,7 @@ def test_parity_random_actions(reference, seed, robot_tol):
 def test_parity_contact(reference, contact_actions, name):
     actions = contact_actions[name]
     ref = kitchen_c.reference_rollout(reference, actions)
-    moved = np.abs(ref[-1, 9:] - G.INIT_QPOS[9:]).max()
+    moved = np.abs(ref[-1, 9:] - KR.INIT_QPOS[9:]).max()
     if name != "microwave":
         assert moved > 0.05  # the sequence really pushes its element
     for config, robot_tol, obj_tol in [
@@ -152,7 +152,7 @@ def test_mjx_and_c_see_the_same_contacts(env):
     m = env.mj_model
     assert np.all(m.geom_margin == 0.0)  # MJX's convex colliders ignore margins: none anywhere
     d = mujoco.MjData(m)
-    d.qpos[:], d.ctrl[:] = G.INIT_QPOS, G.INIT_QPOS[:9]
+    d.qpos[:], d.ctrl[:] = KR.INIT_QPOS, KR.INIT_QPOS[:9]
     for _ in range(300):  # the kettle settles onto the stove
         mujoco.mj_step(m, d)
     c_contacts = {tuple(sorted((int(c.geom1), int(c.geom2)))): c.dist for c in d.contact[:d.ncon]}
@@ -181,11 +181,11 @@ def test_nan_world_is_isolated(env, batched):
 
 
 def test_rewards_and_metrics():
-    goal = G.make_goal("microwave,kettle,light,slider")
-    qpos = jnp.asarray(G.INIT_QPOS, jnp.float32)
+    goal = KR.make_goal("microwave,kettle,light,slider")
+    qpos = jnp.asarray(KR.INIT_QPOS, jnp.float32)
     done_qpos = qpos
     for e in ("microwave", "kettle", "light switch", "slide cabinet"):
-        done_qpos = done_qpos.at[np.asarray(G.ELEMENT_INDICES[e])].set(jnp.asarray(G.ELEMENT_GOALS[e]))
+        done_qpos = done_qpos.at[np.asarray(KR.ELEMENT_INDICES[e])].set(jnp.asarray(KR.ELEMENT_GOALS[e]))
     partial = qpos.at[22].set(-0.75)
     for reward, expect in [("sparse", (0.0, 0.0, 1.0)), ("elementwise", (0.0, 1.0, 4.0))]:
         env = KitchenEnv.__new__(KitchenEnv)
@@ -203,13 +203,13 @@ def test_rewards_and_metrics():
 def test_success_is_judged_on_the_element_targets_not_the_goal_state():
     # goal.state is only what the policy sees: any state (here a play-style one) gives the same judgement.
     names = "microwave,kettle,light,slider"
-    goal = G.make_goal(names)
+    goal = KR.make_goal(names)
     other = goal.replace(state=goal.state + 0.2 * jax.random.normal(jax.random.PRNGKey(0), (30,)))
-    qpos = jnp.asarray(G.target_state())
+    qpos = jnp.asarray(KR.target_state())
     env = KitchenEnv.__new__(KitchenEnv)
     for reward in ("sparse", "elementwise", "euclidean"):
         env.config = KitchenConfig(reward=reward)
-        for q in (jnp.asarray(G.INIT_QPOS, jnp.float32), qpos.at[22].set(-0.5), qpos):
+        for q in (jnp.asarray(KR.INIT_QPOS, jnp.float32), qpos.at[22].set(-0.5), qpos):
             (r0, m0), (r1, m1) = env.reward_and_metrics(q, goal), env.reward_and_metrics(q, other)
             assert float(r0) == pytest.approx(float(r1)) and float(m0["success"]) == float(m1["success"])
     assert float(env.reward_and_metrics(qpos, other)[1]["step_completion"]) == 4.0
@@ -218,32 +218,32 @@ def test_success_is_judged_on_the_element_targets_not_the_goal_state():
 def test_every_reward_traces_under_jit_with_the_goal_made_inside():
     # make_goal's arrays are traced under jit; the euclidean reward's target must stay a host constant.
     env = KitchenEnv.__new__(KitchenEnv)
-    qpos = jnp.asarray(G.target_state())
+    qpos = jnp.asarray(KR.target_state())
     for reward in ("sparse", "elementwise", "euclidean"):
         env.config = KitchenConfig(reward=reward)
-        jitted = jax.jit(lambda q: env.reward_and_metrics(q, G.make_goal("microwave,kettle"))[0])
-        assert float(jitted(qpos)) == pytest.approx(float(env.reward_and_metrics(qpos, G.make_goal("microwave,kettle"))[0]))
-    assert G.target_state().dtype == np.float32 and G.target_state().shape == (30,)
+        jitted = jax.jit(lambda q: env.reward_and_metrics(q, KR.make_goal("microwave,kettle"))[0])
+        assert float(jitted(qpos)) == pytest.approx(float(env.reward_and_metrics(qpos, KR.make_goal("microwave,kettle"))[0]))
+    assert KR.target_state().dtype == np.float32 and KR.target_state().shape == (30,)
 
 
 def test_play_goal_is_the_mean_final_state_of_the_demos_that_did_it():
     rng = np.random.default_rng(0)
     n, t = 6, 12
-    states = np.tile(np.asarray(G.INIT_QPOS, np.float32), (n, t, 1)) + rng.normal(0, 0.01, (n, t, 30)).astype(
+    states = np.tile(np.asarray(KR.INIT_QPOS, np.float32), (n, t, 1)) + rng.normal(0, 0.01, (n, t, 30)).astype(
         np.float32)
     lengths = np.array([12, 10, 8, 12, 9, 11])
     seq_a, seq_b = ("microwave", "kettle"), ("kettle", "microwave")
     sequences = [seq_a, seq_b, seq_a, (), (), ()]
     for i in range(n):  # every demo ends with the microwave and the kettle at their targets
         states[i, lengths[i] - 1, 22] = -0.7
-        states[i, lengths[i] - 1, 23:30] = G.ELEMENT_GOALS["kettle"]
-    goal = G.play_goal("microwave,kettle", states, lengths, sequences)
+        states[i, lengths[i] - 1, 23:30] = KR.ELEMENT_GOALS["kettle"]
+    goal = KR.play_goal("microwave,kettle", states, lengths, sequences)
     np.testing.assert_allclose(goal.state, (states[0, 11] + states[2, 7]) / 2, rtol=1e-6)
-    np.testing.assert_array_equal(goal.elements, G.make_goal(seq_a).elements)
+    np.testing.assert_array_equal(goal.elements, KR.make_goal(seq_a).elements)
     # Without sequence labels: every demo whose final state completes exactly {microwave, kettle}.
-    unlabelled = G.play_goal("kettle,microwave", states, lengths, None)
+    unlabelled = KR.play_goal("kettle,microwave", states, lengths, None)
     np.testing.assert_allclose(unlabelled.state, states[np.arange(n), lengths - 1].mean(0), rtol=1e-5)
-    assert G.play_goal("kettle", states, lengths, sequences) is None  # no demo ends with the kettle alone
+    assert KR.play_goal("kettle", states, lengths, sequences) is None  # no demo ends with the kettle alone
     # The drivers fall back to make_goal for it, saying so in one line.
     from experiments.datasets import make_goals
     from rpl_jax.play_data import PlayData
@@ -253,26 +253,26 @@ def test_play_goal_is_the_mean_final_state_of_the_demos_that_did_it():
     lines = []
     goals = make_goals([seq_a, ("kettle",)], play, "play", log=lines.append)
     np.testing.assert_allclose(goals.state[0], goal.state)
-    np.testing.assert_allclose(goals.state[1], G.make_goal("kettle").state)
+    np.testing.assert_allclose(goals.state[1], KR.make_goal("kettle").state)
     assert len(lines) == 1 and "kettle" in lines[0]
-    np.testing.assert_allclose(make_goals([seq_a], play, "init").state[0], G.make_goal(seq_a).state)
+    np.testing.assert_allclose(make_goals([seq_a], play, "init").state[0], KR.make_goal(seq_a).state)
 
 
 def test_goal_parsing():
-    assert G.parse_goal("microwave,kettle,light,slider") == G.PAPER_GOAL_A
-    assert G.parse_goal("topknob, bottomknob,switch,hinge") == (
+    assert KR.parse_goal("microwave,kettle,light,slider") == KR.PAPER_GOAL_A
+    assert KR.parse_goal("topknob, bottomknob,switch,hinge") == (
         "top burner", "bottom burner", "light switch", "hinge cabinet")
-    assert G.parse_goal(["Slide Cabinet", "bottom_burner"]) == ("slide cabinet", "bottom burner")
+    assert KR.parse_goal(["Slide Cabinet", "bottom_burner"]) == ("slide cabinet", "bottom burner")
     with pytest.raises(ValueError, match="valid names:.*microwave"):
-        G.parse_goal("microwave,toaster")
+        KR.parse_goal("microwave,toaster")
     with pytest.raises(ValueError, match="twice"):
-        G.parse_goal("light,switch")
+        KR.parse_goal("light,switch")
     with pytest.raises(ValueError, match="empty goal"):
-        G.parse_goal(" , ")
-    goal = G.make_goal("kettle")
+        KR.parse_goal(" , ")
+    goal = KR.make_goal("kettle")
     assert goal.state.shape == (30,) and float(goal.elements.sum()) == 1.0
-    np.testing.assert_allclose(goal.state[23:30], G.ELEMENT_GOALS["kettle"], atol=1e-6)
-    assert len(G.SEQUENCES) == 23 and len(G.EVAL_GOALS) == 17 and len(set(G.SEQUENCES)) == 23
+    np.testing.assert_allclose(goal.state[23:30], KR.ELEMENT_GOALS["kettle"], atol=1e-6)
+    assert len(KR.SEQUENCES) == 23 and len(KR.EVAL_GOALS) == 17 and len(set(KR.SEQUENCES)) == 23
 
 
 def test_reset_noise_perturbs_the_arm_only():
@@ -280,7 +280,7 @@ def test_reset_noise_perturbs_the_arm_only():
         KitchenConfig(reset_noise=-0.1)
     env = KitchenEnv(KitchenConfig(reset_noise=0.1, robot_noise_ratio=0.0, object_noise_ratio=0.0))
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 3))
-    qpos, init = np.asarray(states.data.qpos), np.asarray(G.INIT_QPOS, np.float32)
+    qpos, init = np.asarray(states.data.qpos), np.asarray(KR.INIT_QPOS, np.float32)
     arm = qpos[:, :7] - init[:7]
     assert np.abs(arm).max() <= 0.1 + 1e-6 and np.abs(arm).min(axis=1).max() > 0.0
     assert not np.allclose(arm[0], arm[1])  # each key its own start

@@ -10,7 +10,7 @@ import numpy as np
 
 from experiments import evaluation
 from rpl_jax import c_rollout
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax.networks import PolicyConfig, init_hierarchical, init_policy
 
 
@@ -22,7 +22,7 @@ def test_make_evaluator_is_rollout_evaluate_for_both_policy_kinds():
     from rpl_jax import rollout
 
     env = ToyKitchen()
-    goals = G.stack_goals([toy_goal(np.full(9, 0.2)), toy_goal(np.full(9, -0.3))])
+    goals = KR.stack_goals([toy_goal(np.full(9, 0.2)), toy_goal(np.full(9, -0.3))])
     key = jax.random.PRNGKey(4)
     for hierarchical in (True, False):
         small = PolicyConfig(hidden=(8,))

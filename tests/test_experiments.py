@@ -43,7 +43,7 @@ import pytest
 from experiments import common, datasets, evaluate, evaluation, imitation, rpl
 from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import play_data
 from rpl_jax.networks import HierarchicalParams, PolicyConfig, PolicyParams
 from rpl_jax.relabel import make_relay_data
@@ -172,7 +172,7 @@ def test_full_run_outputs(full_run):
     on_disk = json.loads((run_dir / "summary.json").read_text())
     assert on_disk["final_eval"] == summary["final_eval"] == {k: v for k, v in rows[-1].items()
                                                               if k.startswith("eval/")}
-    assert on_disk["iterations"] == 2 and on_disk["goal"] == list(G.PAPER_GOAL_A) and on_disk["variant"] == "npg"
+    assert on_disk["iterations"] == 2 and on_disk["goal"] == list(KR.PAPER_GOAL_A) and on_disk["variant"] == "npg"
     assert json.loads((run_dir / "config.json").read_text())["fingerprint"] == on_disk["fingerprint"]
     assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == [f"{1:012d}", f"{2:012d}"]
     # The video: written, or skipped with one line saying why.
@@ -304,7 +304,7 @@ def test_evaluate_checkpoint_in_c_mujoco(full_run, tmp_path):
             f"--num-steps={STEPS}", "--reset-noise", "0", "0.1", "--seed=5"]
     result, stdout, _ = run_in_process(evaluate.cli, args + [f"--out={out}"])
     assert json.loads(out.read_text())["rows"] == result["rows"] and "reset noise 0.1 rad" in stdout
-    assert result["goal"] == list(G.PAPER_GOAL_A) and result["iteration"] == 2 and result["physics"] == "c"
+    assert result["goal"] == list(KR.PAPER_GOAL_A) and result["iteration"] == 2 and result["physics"] == "c"
     assert result["high_period"] == 30  # the run's (rrf.high_period in the checkpoint's config)
     assert [r["reset_noise"] for r in result["rows"]] == [0.0, 0.1]
     assert [[s["seed"] for s in r["per_seed"]] for r in result["rows"]] == [[5, 6], [5, 6]]
@@ -316,7 +316,7 @@ def test_evaluate_checkpoint_in_c_mujoco(full_run, tmp_path):
     assert numbers(again) == numbers(result)
     params, meta = common.load_policy(full_run["dir"] / "checkpoints")
     play = play_data.load_play_data(meta["config"]["data"]["dataset"])
-    goals = datasets.make_goals([G.PAPER_GOAL_A], play, "play")
+    goals = datasets.make_goals([KR.PAPER_GOAL_A], play, "play")
     for row in result["rows"]:
         env = common.kitchen_env(dataclasses.replace(evaluate.run_env_config(meta), episode_length=STEPS,
                                                      reset_noise=row["reset_noise"]))
@@ -350,7 +350,7 @@ def test_evaluate_nearest_neighbour_in_c_mujoco(work):
     assert "nearest neighbour (demo" in stdout and result["iteration"] is None
     play = play_data.load_play_data(work["dataset"])
     relay = make_relay_data(play.states, play.actions, play.lengths, w_low=30, w_high=260)
-    goals = datasets.make_goals([G.PAPER_GOAL_A], play, "play")
+    goals = datasets.make_goals([KR.PAPER_GOAL_A], play, "play")
     actions, demo = BL.nearest_neighbour_actions(relay, jax.tree.map(lambda x: x[0], goals))
     assert result["demo"] == int(demo)
     env = common.kitchen_env(dataclasses.replace(evaluate.run_env_config({}), episode_length=STEPS, reset_noise=0.05))

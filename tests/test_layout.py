@@ -9,7 +9,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "rpl_jax"
 LAYERS = (  # README, "Layout"
-    ("_blas", "goals", "kitchen_model", "engine", "kitchen_rules", "env_mjx", "kitchen_c", "gym_env", "brax_env"),
+    ("_blas", "kitchen_model", "engine", "kitchen_rules", "env_mjx", "kitchen_c", "gym_env", "brax_env"),
     ("scripted", "scripted_mjx", "play_data", "play_generation", "files"),
     ("networks", "relabel", "ril", "rollout", "c_rollout", "pg", "rrf", "rrf_store", "multigoal", "distill"),
     ("baselines",),
@@ -66,7 +66,7 @@ def test_library_imports_no_driver_or_benchmark():
 
 def test_the_import_parser_sees_imports():
     """Guards the checks above against a parser that finds nothing."""
-    assert {"rpl_jax.env_mjx", "rpl_jax.goals", "gymnasium", "jax"} <= _imports(ROOT / "gym_env.py")
+    assert {"rpl_jax.env_mjx", "rpl_jax.kitchen_rules", "gymnasium", "jax"} <= _imports(ROOT / "gym_env.py")
     assert "rpl_jax.pg" in _imports(ROOT / "rrf.py")
 
 

@@ -22,7 +22,7 @@ from synthetic import synthetic_play_data
 
 from experiments import datasets, rpl
 from experiments import make_play_data as M
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import play_data as P
 
 
@@ -69,9 +69,9 @@ class ReplayKitchen(gymnasium.Env):
     def _obs(self):
         q = self.data.states[self.i, min(self.t, self.data.lengths[self.i] - 1)].astype(np.float64)
         v = self.rng.normal(size=29)
-        goal = {t: q[list(G.ELEMENT_INDICES[t])] for t in G.ELEMENTS}
+        goal = {t: q[list(KR.ELEMENT_INDICES[t])] for t in KR.ELEMENTS}
         return {"observation": np.concatenate([q[:9], v[:9], q[9:], v[9:]]), "achieved_goal": goal,
-                "desired_goal": {t: np.asarray(G.ELEMENT_GOALS[t], np.float64) for t in G.ELEMENTS}}
+                "desired_goal": {t: np.asarray(KR.ELEMENT_GOALS[t], np.float64) for t in KR.ELEMENTS}}
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -129,7 +129,7 @@ def test_make_play_data_format_minari_round_trip(root, demos, tmp_path, monkeypa
         np.testing.assert_array_equal(obs[n], obs[n - 1])  # no state after the last action: the last repeated
         np.testing.assert_array_equal(ep.actions, data.actions[i, :n])
         np.testing.assert_array_equal(ep.observations["achieved_goal"]["kettle"][:n], data.states[i, :n, 23:])
-        np.testing.assert_array_equal(ep.observations["desired_goal"]["microwave"][0], G.ELEMENT_GOALS["microwave"])
+        np.testing.assert_array_equal(ep.observations["desired_goal"]["microwave"][0], KR.ELEMENT_GOALS["microwave"])
         assert ep.truncations[-1] and not ep.truncations[:-1].any() and not ep.terminations.any()
     assert [m["tasks_to_complete"] for m in ds.storage.get_episode_metadata(range(4))] == \
         ["|".join(q) for q in data.sequences]
@@ -160,7 +160,7 @@ def test_observation_layout_is_frankakitchen_v1s():
     # joint (quaternion) included.
     model = kitchen_model.build_model()
     rng = np.random.default_rng(0)
-    q = G.INIT_QPOS + 0.05 * rng.standard_normal((3, 30))
+    q = KR.INIT_QPOS + 0.05 * rng.standard_normal((3, 30))
     q[:, 26:30] /= np.linalg.norm(q[:, 26:30], axis=1, keepdims=True)
     v = P.state_velocities(q)
     np.testing.assert_array_equal(v[0], 0.0)
@@ -171,8 +171,8 @@ def test_observation_layout_is_frankakitchen_v1s():
     obs = P.minari_observations(q.astype(np.float32))
     np.testing.assert_allclose(obs["observation"][:3, 9:18], v[:, :9], atol=1e-5)
     # Rewards as FrankaKitchen-v1's: a task counts once, on the step whose next state completes it.
-    states = np.repeat(G.INIT_QPOS[None], 5, 0)
-    states[3:, 22] = G.ELEMENT_GOALS["microwave"][0]
+    states = np.repeat(KR.INIT_QPOS[None], 5, 0)
+    states[3:, 22] = KR.ELEMENT_GOALS["microwave"][0]
     np.testing.assert_array_equal(P.minari_rewards(states, ("microwave", "kettle")), [0, 0, 1, 0, 0])
 
 

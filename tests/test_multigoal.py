@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from rpl_jax import multigoal as MG
-from rpl_jax.goals import stack_goals
+from rpl_jax.kitchen_rules import stack_goals
 from rpl_jax.networks import PolicyConfig, init_hierarchical
 from rpl_jax.pg import NPGConfig
 from rpl_jax.rrf import RRFConfig, make_rrf

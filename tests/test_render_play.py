@@ -72,15 +72,15 @@ def test_check_same_layout():
 def test_save_gif_and_plot(tmp_path):
     from PIL import Image
 
-    from rpl_jax import goals as G
+    from rpl_jax import kitchen_rules as KR
 
     frames = [np.full((12, 16, 3), 40 * i, np.uint8) for i in range(5)]
     path = R.save_gif(frames, tmp_path / "a.gif", fps=12)
     with Image.open(path) as im:
         assert im.n_frames == 5 and im.size == (16, 12)
         assert abs(im.info["duration"] - 1000 / 12) < 10  # GIF delays are whole centiseconds
-    qpos = np.tile(G.INIT_QPOS, (40, 1))
-    png = R.plot_distances(qpos, G.SEQUENCES[0], True, tmp_path / "d.png", seed=3)
+    qpos = np.tile(KR.INIT_QPOS, (40, 1))
+    png = R.plot_distances(qpos, KR.SEQUENCES[0], True, tmp_path / "d.png", seed=3)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gif", "d.png"]  # no temporaries left
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from flax import struct
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax.networks import (
     PolicyConfig,
     hierarchical_act,
@@ -46,7 +46,7 @@ class ToyKitchen:
         self.proj = jnp.asarray(_P)
 
     def _metrics(self, pos, goal_state, elements):
-        done_e = (G.element_distances(pos, goal_state) < self.eps).astype(jnp.float32)
+        done_e = (KR.element_distances(pos, goal_state) < self.eps).astype(jnp.float32)
         completed = jnp.sum(done_e * elements)
         success = (completed >= jnp.maximum(elements.sum(), 1.0)).astype(jnp.float32)
         return success, {"success": success, "step_completion": completed}
@@ -72,12 +72,12 @@ class ToyKitchen:
                              done=done, metrics=metrics, info=dict(state.info, step=step))
 
 
-def toy_goal(c, elements=("slide cabinet", "microwave")) -> G.Goal:
+def toy_goal(c, elements=("slide cabinet", "microwave")) -> KR.Goal:
     """A reachable goal state c [9] @ _P and the element mask of `elements`."""
-    mask = np.zeros(len(G.ELEMENTS), np.float32)
+    mask = np.zeros(len(KR.ELEMENTS), np.float32)
     for e in elements:
-        mask[G.ELEMENTS.index(e)] = 1.0
-    return G.Goal(state=jnp.asarray(np.asarray(c, np.float32) @ _P), elements=jnp.asarray(mask))
+        mask[KR.ELEMENTS.index(e)] = 1.0
+    return KR.Goal(state=jnp.asarray(np.asarray(c, np.float32) @ _P), elements=jnp.asarray(mask))
 
 
 # slide cabinet is entry 19 (action 1), microwave entry 22 (action 4).
@@ -225,7 +225,7 @@ def test_valid_mask_after_done():
 def test_evaluate_on_toy(env):
     # A goal at the start state is met by a near-zero policy; GOAL_A is 1.6 away and is not.
     start = toy_goal(np.zeros(9))
-    goals = G.stack_goals([start, GOAL_A, start])
+    goals = KR.stack_goals([start, GOAL_A, start])
     params = init_hierarchical(jax.random.PRNGKey(10), small_config())
     fn = jax.jit(chex.assert_max_traces(
         lambda p, k: evaluate(env, p, k, goals, num_rollouts=4, num_steps=6, high_period=3), n=1))
@@ -238,7 +238,7 @@ def test_evaluate_on_toy(env):
     np.testing.assert_allclose(m["eval/mean_success"], 2 / 3, rtol=1e-6)
     assert m["eval/std_step_completion"] > 0.9  # completions 2, 0, 2 over the worlds
     # Same worlds as a deterministic rollout over the tiled goals, with the same key.
-    goals2 = G.stack_goals([GOAL_A, GOAL_B])
+    goals2 = KR.stack_goals([GOAL_A, GOAL_B])
     m2 = jax.jit(lambda k: evaluate(env, params, k, goals2, num_rollouts=4, num_steps=6, high_period=3))(
         jax.random.PRNGKey(13))
     ro = hierarchical_rollout(env, params, jax.random.PRNGKey(13), jax.tree.map(
@@ -249,7 +249,7 @@ def test_evaluate_on_toy(env):
 
 def test_evaluate_flat_and_type_errors(env):
     flat = init_policy(jax.random.PRNGKey(14), small_config())
-    goals = G.stack_goals([GOAL_A, GOAL_B])
+    goals = KR.stack_goals([GOAL_A, GOAL_B])
     m = evaluate(env, flat, jax.random.PRNGKey(0), goals, 2, num_steps=3, hierarchical=False)
     chex.assert_shape(m["eval/success"], (2,))
     with pytest.raises(ValueError, match="HierarchicalParams"):

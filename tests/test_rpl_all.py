@@ -135,14 +135,14 @@ def test_final_policies_evaluate_alone(runs, tmp_path):
     """Each goal's fine-tuned policy (policies/<goal>/) and the distilled one (student/) are plain policy
     checkpoints that experiments.evaluate loads alone: the fine-tuned one on its goal, the student on all goals."""
     from experiments import common, evaluate
-    from rpl_jax import goals as G
+    from rpl_jax import kitchen_rules as KR
 
     full_dir, full, *_ = runs
-    names = [G.parse_goal(r["goal"]) for r in full["rows"]]
+    names = [KR.parse_goal(r["goal"]) for r in full["rows"]]
     folders = sorted(p.name for p in (full_dir / "run" / "policies").iterdir())
-    assert folders == sorted(G.goal_slug(g) for g in names)
+    assert folders == sorted(KR.goal_slug(g) for g in names)
     args = ["--physics=c", "--eval-rollouts=2", "--seeds=1", "--num-steps=12"]
-    one = evaluate.cli([str(full_dir / "run" / "policies" / G.goal_slug(names[1]))] + args)
+    one = evaluate.cli([str(full_dir / "run" / "policies" / KR.goal_slug(names[1]))] + args)
     assert one["goals"] == [list(names[1])] and one["iteration"] == 4
     assert len(one["rows"][0]["per_goal_success_mean"]) == 1
     both = evaluate.cli([str(full_dir / "run" / "student")] + args + [f"--out={tmp_path / 'student.json'}"])

@@ -20,7 +20,7 @@ import pytest
 from jax.flatten_util import ravel_pytree
 from test_rollout import _P, GOAL_A, GOAL_B, S, ToyKitchen
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax.networks import PolicyConfig, init_hierarchical
 from rpl_jax.pg import NPGConfig, ValueConfig, gae, low_reward, segment_layout, segment_rewards
 from rpl_jax.relabel import make_relay_data
@@ -50,7 +50,7 @@ def _high(keys):
     return {k.replace("npg/", "npg_high/").replace("value/", "value_high/") for k in keys}
 
 
-def oracle_params(seed: int, goal: G.Goal = GOAL_A):
+def oracle_params(seed: int, goal: KR.Goal = GOAL_A):
     """Random low level; high level whose subgoal is `goal` (mean out_shift, std 1e-3)."""
     p = init_hierarchical(jax.random.PRNGKey(seed), POLICY)
     norm = p.high.normalizer.replace(out_shift=goal.state, out_scale=jnp.full((S,), 1e-3))

@@ -5,14 +5,14 @@ import itertools
 import numpy as np
 import pytest
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import kitchen_model
 from rpl_jax import play_generation as PG
 from rpl_jax import scripted as S
 from rpl_jax.kitchen_c import CKitchen
 
 # Every consecutive pair of elements in the 23 sequences (20 transitions).
-TRANSITIONS = sorted({pair for seq in G.SEQUENCES for pair in itertools.pairwise(seq)})
+TRANSITIONS = sorted({pair for seq in KR.SEQUENCES for pair in itertools.pairwise(seq)})
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def _arm(model, seed):
 
 
 def _done(qpos, name):
-    return bool(S.element_done(qpos)[G.ELEMENTS.index(name)])
+    return bool(S.element_done(qpos)[KR.ELEMENTS.index(name)])
 
 
 def _replay(model, actions, seed):
@@ -37,7 +37,7 @@ def _replay(model, actions, seed):
     return sim.rollout(np.asarray(actions, np.float64))[-1]
 
 
-@pytest.mark.parametrize("name", G.ELEMENTS)
+@pytest.mark.parametrize("name", KR.ELEMENTS)
 def test_primitive_from_initial_state(model, name):
     for seed in range(2):
         arm = _arm(model, seed)
@@ -62,7 +62,7 @@ def test_chain_of_four_within_280(model):
     observation noise) keeps nearly all: ~3 % of demos drop over 400 (BENCHMARKS.md), here 21 of 23 at seed 0,
     mostly a grasp missed late in a chain."""
     replayed = []
-    for seq in G.SEQUENCES:
+    for seq in KR.SEQUENCES:
         demo = S.run_sequence(model, seq, 0)
         assert len(demo.actions) <= S.MAX_STEPS and demo.states.shape == (len(demo.actions), 30)
         assert demo.success, seq
@@ -71,9 +71,9 @@ def test_chain_of_four_within_280(model):
 
 
 def test_demos_of_one_sequence_differ(model):
-    a = S.run_sequence(model, G.SEQUENCES[15], 0)
-    b = S.run_sequence(model, G.SEQUENCES[15], 1)
-    c = S.run_sequence(model, G.SEQUENCES[15], 0)
+    a = S.run_sequence(model, KR.SEQUENCES[15], 0)
+    b = S.run_sequence(model, KR.SEQUENCES[15], 1)
+    c = S.run_sequence(model, KR.SEQUENCES[15], 0)
     n = min(len(a.actions), len(b.actions))
     assert np.abs(a.actions[:n] - b.actions[:n]).mean() > 1e-2
     np.testing.assert_array_equal(a.actions, c.actions)
@@ -82,11 +82,11 @@ def test_demos_of_one_sequence_differ(model):
 def test_completed_in_order():
     done = np.zeros((4, 7), bool)
     seq = ("kettle", "light switch")
-    done[1:, G.ELEMENTS.index("kettle")] = True
-    done[3:, G.ELEMENTS.index("light switch")] = True
+    done[1:, KR.ELEMENTS.index("kettle")] = True
+    done[3:, KR.ELEMENTS.index("light switch")] = True
     assert S.completed_in_order(done, seq)
     assert not S.completed_in_order(done, seq[::-1])
-    done[3, G.ELEMENTS.index("kettle")] = False
+    done[3, KR.ELEMENTS.index("kettle")] = False
     assert not S.completed_in_order(done, seq)
 
 
@@ -119,7 +119,7 @@ def test_mjx_gated_keeps_passing_demos_with_their_mjx_states(monkeypatch):
     from rpl_jax import play_data as P
 
     rng = np.random.default_rng(0)
-    seqs = [G.SEQUENCES[0], G.SEQUENCES[1], G.SEQUENCES[2]]
+    seqs = [KR.SEQUENCES[0], KR.SEQUENCES[1], KR.SEQUENCES[2]]
     data = P.make_play_data([rng.normal(size=(5, 30)).astype(np.float32) for _ in seqs],
                             [rng.uniform(-1, 1, (5, 9)).astype(np.float32) for _ in seqs], seqs, "test-v0", 3)
     mjx_states = rng.normal(size=data.states.shape).astype(np.float32)
@@ -141,7 +141,7 @@ def test_make_play_data_from_existing_file(tmp_path):
     from rpl_jax import play_data as P
 
     rng = np.random.default_rng(1)
-    seqs = [G.SEQUENCES[3], G.SEQUENCES[4]]
+    seqs = [KR.SEQUENCES[3], KR.SEQUENCES[4]]
     data = P.make_play_data([rng.normal(size=(4, 30)).astype(np.float32) for _ in seqs],
                             [rng.uniform(-1, 1, (4, 9)).astype(np.float32) for _ in seqs], seqs, "test-v0", 5)
     src, dst = tmp_path / "in.npz", tmp_path / "out.npz"

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import play_generation as PG
 from rpl_jax import scripted as S
 from rpl_jax import scripted_mjx as SM
@@ -23,7 +23,7 @@ def fns(env):
 
 
 def test_lockstep_batch_records_kitchenenv_trajectories(env, fns):
-    jobs = [(G.SEQUENCES[0], 11), (G.SEQUENCES[5], 12)]
+    jobs = [(KR.SEQUENCES[0], 11), (KR.SEQUENCES[5], 12)]
     t = 3
     demos, info = SM.run_batch(env, fns, jobs, jax.random.PRNGKey(4), max_steps=t)
     assert info["errors"] == [] and info["steps"] == t  # both worlds stepped together, once per control step
@@ -67,7 +67,7 @@ def test_a_failing_controller_does_not_hang_the_batch(env, fns, monkeypatch):
         return None
 
     monkeypatch.setattr(S, "run_sequence", run_sequence)
-    demos, info = SM.run_batch(env, fns, [(G.SEQUENCES[0], 1), (G.SEQUENCES[1], 2)], jax.random.PRNGKey(0),
+    demos, info = SM.run_batch(env, fns, [(KR.SEQUENCES[0], 1), (KR.SEQUENCES[1], 2)], jax.random.PRNGKey(0),
                                max_steps=2)
     assert len(info["errors"]) == 1 and "boom" in info["errors"][0]
     assert calls == [2, 2] and info["steps"] == 2
@@ -81,7 +81,7 @@ def test_generate_play_data_mjx_retries_failed_slots(monkeypatch):
         waves.append(jobs)
         demos = []
         for seq, seed in jobs:
-            ok = seed % 3 == 1 or seq == G.SEQUENCES[0]  # slot 1 fails at attempt 0, passes at attempt 1
+            ok = seed % 3 == 1 or seq == KR.SEQUENCES[0]  # slot 1 fails at attempt 0, passes at attempt 1
             t = 4 + seed % 2
             demos.append(S.Demo(sequence=seq, seed=seed, states=np.full((t, 30), seed, np.float32),
                                 actions=np.zeros((t, 9), np.float32), qpos=np.zeros((t, 30)), success=ok))
@@ -92,6 +92,6 @@ def test_generate_play_data_mjx_retries_failed_slots(monkeypatch):
     # seeds (seed * 1_000_003 + i) * max_tries + attempt, as scripted.generate_play_data draws them
     assert [[s for _, s in w] for w in waves] == [[0, 3], [4]]
     assert report["generated"] == 3 and report["kept"] == 2 and data.num == 2
-    assert data.sequences == (G.SEQUENCES[0], G.SEQUENCES[1])
+    assert data.sequences == (KR.SEQUENCES[0], KR.SEQUENCES[1])
     np.testing.assert_array_equal(data.states[:, 0, 0], [0, 4])
-    assert data.generator.endswith("+mjx") and report["per_sequence"][",".join(G.SEQUENCES[1])] == 1
+    assert data.generator.endswith("+mjx") and report["per_sequence"][",".join(KR.SEQUENCES[1])] == 1

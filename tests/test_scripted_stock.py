@@ -7,7 +7,7 @@ The stock model steps ~10x slower than the edited one (~400 env steps/s on one c
 import numpy as np
 import pytest
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import kitchen_model
 from rpl_jax import play_generation as PG
 from rpl_jax import scripted as S
@@ -35,10 +35,10 @@ def test_edited_tuning_is_the_default():
         PG.generate_play_data(1, 0, scene="bogus")
 
 
-@pytest.mark.parametrize("name", G.ELEMENTS)
+@pytest.mark.parametrize("name", KR.ELEMENTS)
 def test_stock_primitive_from_initial_state(stock, name):
     """Each primitive completes its element on the stock model, closed loop and in open-loop replay."""
-    k = G.ELEMENTS.index(name)
+    k = KR.ELEMENTS.index(name)
     for seed in range(2):
         rng = np.random.default_rng(seed)
         sim = CKitchen(stock, 0.01, 0.0005, seed)
@@ -52,7 +52,7 @@ def test_stock_primitive_from_initial_state(stock, name):
 def test_stock_chain_replays_in_stock_model(stock, i):
     """A chain of four made on the stock model completes in order, closed loop and replayed open loop in the stock
     model with fresh observation noise (slot i of `generate_play_data(seed=0)`, first attempt)."""
-    seq, seed = G.SEQUENCES[i], i * 3
+    seq, seed = KR.SEQUENCES[i], i * 3
     demo = S.run_sequence(stock, seq, seed, tuning=STOCK)
     assert demo.success, seq
     assert S.replay_c(stock, demo.actions, seq, seed=seed + 7), seq
@@ -70,7 +70,7 @@ def test_c_stepping_equals_frankakitchen(stock):
     pytest.importorskip("gymnasium_robotics")
     from rpl_jax import kitchen_c
 
-    demo = S.run_sequence(stock, G.SEQUENCES[4], 12, tuning=STOCK, max_steps=60)
+    demo = S.run_sequence(stock, KR.SEQUENCES[4], 12, tuning=STOCK, max_steps=60)
     actions = demo.actions.astype(np.float64)
     sim = CKitchen(stock)
     sim.reset()
@@ -85,7 +85,7 @@ def test_reference_worlds_are_frankakitchen_itself(stock):
     pytest.importorskip("gymnasium_robotics")
     from rpl_jax.c_rollout import CWorlds
 
-    actions = S.run_sequence(stock, G.SEQUENCES[4], 12, tuning=STOCK, max_steps=40).actions.astype(np.float64)
+    actions = S.run_sequence(stock, KR.SEQUENCES[4], 12, tuning=STOCK, max_steps=40).actions.astype(np.float64)
     with CWorlds(None, 2, 0.0, 0.0, num_threads=2, reference=True) as ref, CWorlds(stock, 2, 0.0, 0.0) as ours:
         np.testing.assert_array_equal(ref.reset([1, 2]), ours.reset([1, 2]))
         for a in actions[:20]:
@@ -97,9 +97,9 @@ def test_reference_worlds_are_frankakitchen_itself(stock):
     with CWorlds(None, 2, 0.01, 0.0005, reference=True, reset_noise=0.1) as noisy:
         start = noisy.reset([3, 4])
         qpos = np.stack([w.data.qpos[:30] for w in noisy.worlds])
-        arm = np.abs(qpos[:, :7] - np.asarray(G.INIT_QPOS)[:7])
+        arm = np.abs(qpos[:, :7] - np.asarray(KR.INIT_QPOS)[:7])
         assert (arm <= 0.1 + 1e-9).all() and arm.max() > 0.01 and not np.allclose(qpos[0], qpos[1])
-        np.testing.assert_allclose(qpos[:, 7:], np.broadcast_to(np.asarray(G.INIT_QPOS)[7:], (2, 23)), atol=1e-9)
+        np.testing.assert_allclose(qpos[:, 7:], np.broadcast_to(np.asarray(KR.INIT_QPOS)[7:], (2, 23)), atol=1e-9)
         assert 0 < np.abs(start - qpos).max() < 0.05  # the env's own observation noise
         again = CWorlds(None, 2, 0.01, 0.0005, reference=True, reset_noise=0.1)
         np.testing.assert_array_equal(again.reset([3, 4]), start)  # seeded: the same start and noise
@@ -117,12 +117,12 @@ def test_a_stock_demo_succeeds_in_the_reference_through_evaluate_c(stock):
     from rpl_jax.c_rollout import evaluate_c, replay_act, scorer
     from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 
-    seq = G.SEQUENCES[15]
+    seq = KR.SEQUENCES[15]
     demo = S.run_sequence(stock, seq, 0, tuning=STOCK)
     assert demo.success
     env = KitchenEnv(KitchenConfig())  # only its judge and noise settings are used
     score = jax.jit(scorer(env))
-    goals = G.stack_goals([G.make_goal(seq), G.make_goal(seq).replace(state=jnp.zeros(30))])
+    goals = KR.stack_goals([KR.make_goal(seq), KR.make_goal(seq).replace(state=jnp.zeros(30))])
     m = evaluate_c(replay_act, np.asarray(demo.actions), env, goals, 1, len(demo.actions), robot_noise_ratio=0.0,
                    object_noise_ratio=0.0, score=score, reference=True)
     np.testing.assert_array_equal(m["eval/success"], [1.0, 1.0])

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from experiments import common, rpl
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 
 from synthetic import REPO  # noqa: E402
 
@@ -21,7 +21,7 @@ from synthetic import REPO  # noqa: E402
 def test_video_skipped_in_one_line_without_gl(monkeypatch, tmp_path):
     monkeypatch.setattr(common, "find_gl_backend", lambda *a, **k: (None, "egl: no display; osmesa: missing"))
     lines = []
-    assert rpl.record_video(np.zeros((3, G.STATE_SIZE)), tmp_path, None, log=lines.append) is None
+    assert rpl.record_video(np.zeros((3, KR.STATE_SIZE)), tmp_path, None, log=lines.append) is None
     assert len(lines) == 1 and lines[0].startswith("video skipped") and "\n" not in lines[0]
     assert list(tmp_path.iterdir()) == []
 
@@ -31,7 +31,7 @@ def test_video_skipped_in_one_line_without_gl(monkeypatch, tmp_path):
     monkeypatch.setattr(common, "find_gl_backend", lambda *a, **k: ("egl", ""))
     monkeypatch.setattr(common, "save_video", broken)
     lines.clear()
-    assert rpl.record_video(np.zeros((3, G.STATE_SIZE)), tmp_path, None, log=lines.append) is None
+    assert rpl.record_video(np.zeros((3, KR.STATE_SIZE)), tmp_path, None, log=lines.append) is None
     assert len(lines) == 1 and lines[0].startswith("video skipped") and "\n" not in lines[0]
 
 
@@ -41,7 +41,7 @@ def test_save_video_relative_path(tmp_path, monkeypatch):
     if backend is None:
         pytest.skip(f"no MuJoCo GL backend: {why}")
     monkeypatch.chdir(tmp_path)
-    path = common.save_video(np.tile(G.INIT_QPOS, (3, 1)), Path("out") / "rollout", backend, size=(64, 48))
+    path = common.save_video(np.tile(KR.INIT_QPOS, (3, 1)), Path("out") / "rollout", backend, size=(64, 48))
     assert path.parent == tmp_path / "out" and path.stat().st_size > 0
 
 

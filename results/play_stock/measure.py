@@ -2,7 +2,7 @@
 
 Two modes (run from the repository root):
   python results/play_stock/measure.py --num 16 --seed 0 --gym [--out rows.json]
-      slot i of seed s: sequence G.SEQUENCES[i % 23], demo seed (s * 1_000_003 + i) * 3 (the first attempt of
+      slot i of seed s: sequence KR.SEQUENCES[i % 23], demo seed (s * 1_000_003 + i) * 3 (the first attempt of
       `generate_play_data`; no retry, no gate). Each demo is made closed loop on each scene (`--scenes`) with that
       scene's `SCENE_TUNINGS`, then its actions are replayed open loop in the stock model by C MuJoCo (`CKitchen`,
       fresh observation noise, seeded demo seed + 7, as `replay_c` does) and, with --gym, through
@@ -23,14 +23,14 @@ import time
 
 import numpy as np
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax import kitchen_c, kitchen_model, play_data
 from rpl_jax import scripted as S
 
 
 def elements_done(qpos: np.ndarray, seq) -> int:
     done = S.element_done(qpos[-1])
-    return int(sum(done[G.ELEMENTS.index(e)] for e in seq))
+    return int(sum(done[KR.ELEMENTS.index(e)] for e in seq))
 
 
 def replay_rows(stock, gym, acts, seq, noise_seed) -> dict:
@@ -93,7 +93,7 @@ def main() -> None:
             model = S.scene_model(scene)
             t0 = time.time()
             for i in range(args.num):
-                seq = G.SEQUENCES[i % len(G.SEQUENCES)]
+                seq = KR.SEQUENCES[i % len(KR.SEQUENCES)]
                 seed = (args.seed * 1_000_003 + i) * 3
                 demo = S.run_sequence(model, seq, seed, tuning=S.SCENE_TUNINGS[scene])
                 row = {"group": f"made on {scene}", "i": i, "seq": seq, "seed": seed, "T": len(demo.actions),

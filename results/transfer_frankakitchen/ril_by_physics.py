@@ -5,11 +5,11 @@ import json, sys, time
 import jax
 from experiments import common, datasets
 from experiments.evaluation import evaluate_policy
-from rpl_jax import goals as G, play_data
+from rpl_jax import kitchen_rules as KR, play_data
 from rpl_jax.env_mjx import KitchenConfig
 from rpl_jax.kitchen_model import KitchenModelConfig as KMC
 
-goal = G.parse_goal("microwave,kettle,light,slider")
+goal = KR.parse_goal("microwave,kettle,light,slider")
 cases = {
     "stock": ("/root/.cache/rpl_jax/ril/scripted-v2+stock-seed0-n399-337f3f19a3-3bd7bf84285d/checkpoints", "runs/play400_stock.npz",
               [("stock 0.008x10 8/16", KMC(scene="stock", iterations=8, ls_iterations=16), "c"),

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rpl_jax.goals import Goal
+from rpl_jax.kitchen_rules import Goal
 from rpl_jax.networks import PolicyParams, set_log_std
 from rpl_jax.pg import (
     GOAL_REWARDS,

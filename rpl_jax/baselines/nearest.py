@@ -9,7 +9,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from rpl_jax.goals import Goal, element_index_mask
+from rpl_jax.kitchen_rules import Goal, element_index_mask
 from rpl_jax.relabel import RelayData
 from rpl_jax.rollout import Rollout, act_rollout
 

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from rpl_jax.goals import ELEMENT_INDICES, ELEMENTS
+from rpl_jax.kitchen_rules import ELEMENTS, ELEMENT_INDICES
 from rpl_jax.networks import PolicyConfig
 from rpl_jax.relabel import RelayBatch, RelayData, sample_gcbc, sample_high
 from rpl_jax.ril import RILConfig, RILFunctions, TrainState, make_ril
