@@ -28,7 +28,7 @@ from experiments import common
 from experiments import compare as C
 from experiments.datasets import load_relay_data, make_goals
 from experiments.evaluation import evaluate_act_c
-from rpl_jax import multigoal as MG
+from rpl_jax import train
 from rpl_jax.env_mjx import KitchenEnv
 from rpl_jax.networks import hierarchical_act, policy_apply
 from rpl_jax.rrf import with_log_std  # RRF's own init step: the low level samples exactly as in training
@@ -82,7 +82,7 @@ def main(config: C.CompareConfig, env=None) -> dict:
         eval_root = jax.random.fold_in(jax.random.PRNGKey(seed), 0x5EED)
         std = high_std(params, probe)
         for k, name in enumerate(names):
-            goal = MG.stack_trees([MG.index_tree(goals, k)])
+            goal = train.stack_trees([train.index_tree(goals, k)])
             row = {"seed": seed, "goal": ", ".join(name), "high_std": std}
             for m, act in acts.items():
                 policy = (params, jax.random.fold_in(jax.random.PRNGKey(seed), 1000 + k))

@@ -7,7 +7,7 @@ Each jitted function is called once to compile (reported separately) and then ti
 wall clock after `block_until_ready`. Sizes (paper): RIL batch 128 per level with 400 x 280-step demos; the
 evaluation is 17 goals x 100 rollouts x 280 steps in one call; an RRF iteration is 100 rollouts x 280 steps
 plus relabelling, advantages, value fit and the NPG/DAPG update (`rrf.make_rrf`), timed as a `lax.scan` chunk
-of iterations divided by their number; the 17-goal iteration is `multigoal.make_goal_batched` over K = 17.
+of iterations divided by their number; the 17-goal iteration is `train.make_goal_batched` over K = 17.
 The demos are synthetic (random states and actions of the right shapes): speed does not depend on them.
 
 Reference in the same run: C MuJoCo FrankaKitchen-v1 physics (stock model, reference control law) stepping
@@ -28,7 +28,7 @@ import numpy as np
 
 from benchmarks.env_throughput import time_c
 from rpl_jax import kitchen_rules as KR
-from rpl_jax import multigoal as MG
+from rpl_jax import train
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.kitchen_model import KitchenModelConfig
 from rpl_jax.networks import PolicyConfig
@@ -104,10 +104,10 @@ def bench_rrf(env, params, data, config: RRFConfig, iterations: int) -> dict:
 def bench_multigoal(env, params, data, config: RRFConfig, num_goals: int, iterations: int) -> dict:
     init, train_iteration, _ = make_rrf(env, config)
     goals = KR.stack_goals([KR.make_goal(g) for g in KR.EVAL_GOALS[:num_goals]])
-    states = MG.init_goals(init, jax.random.PRNGKey(5), params, goals, data)
-    mesh = MG.goal_mesh()
-    states, _ = MG.shard_goals(states, mesh)
-    step = MG.make_goal_batched(train_iteration, mesh if mesh.size > 1 else None)
+    states = train.init_goals(init, jax.random.PRNGKey(5), params, goals, data)
+    mesh = train.goal_mesh()
+    states, _ = train.shard_goals(states, mesh)
+    step = train.make_goal_batched(train_iteration, mesh if mesh.size > 1 else None)
 
     def run(s, key):
         def body(s, k):

@@ -12,7 +12,7 @@ rollouts of `--num-steps` steps per goal, the RRF flags being the shared setting
 (open-loop replay for nearest neighbour) on `--eval-rollouts` worlds per goal every `--eval-every` iterations, with
 the same evaluation keys for every method. Per (method, seed) the imitation initialisation is trained once
 (`experiments.training.train_imitation`, or `baselines.make_oracle_ril`) and shared by the goals, which are
-fine-tuned at once (`multigoal.make_goal_batched`, one jitted chunk of `--eval-every` iterations).
+fine-tuned at once (`train.make_goal_batched`, one jitted chunk of `--eval-every` iterations).
 
 Methods (`METHODS`): the RPL variants (rpl_npg, rpl_dapg, rpl_iril); flat fine-tuning (bc_npg, gcbc_npg,
 dapg_bc, dapg_gcbc); oracle-segmentation hierarchical imitation + RRF (oracle); on-policy HIRO from scratch
@@ -69,10 +69,9 @@ from experiments.compare_report import (_VOLATILE, _info, _results_of, _union, a
 from experiments.finetune_config import ExperimentConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
 from experiments.training import host_chunk
-from rpl_jax.train import DriverState, make_chunk, run_chunks
+from rpl_jax.train import DriverState, make_chunk, make_goal_batched, run_chunks
 from rpl_jax import baselines as BL
 from rpl_jax import kitchen_rules as KR
-from rpl_jax import multigoal as MG
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.pg import NPGConfig
 from rpl_jax.rrf import LOW_REWARDS, RRFConfig
@@ -622,7 +621,7 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...], saved: MethodChe
     if name not in ctx.programs:
         chunk = None
         if runner.iteration is not None:
-            chunk = jax.jit(make_chunk(MG.make_goal_batched(runner.iteration), c.eval_every), donate_argnums=0)
+            chunk = jax.jit(make_chunk(make_goal_batched(runner.iteration), c.eval_every), donate_argnums=0)
         ctx.programs[name] = (chunk, make_goal_eval(runner.rollout, c.eval_rollouts))
     chunk, evaluate = ctx.programs[name]
     eval_root = jax.random.fold_in(jax.random.PRNGKey(seeds[0]), 0x5EED)  # the same keys for every method

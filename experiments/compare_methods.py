@@ -23,7 +23,7 @@ from experiments.training import train_imitation
 from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
 from rpl_jax import kitchen_rules as KR
-from rpl_jax import multigoal as MG
+from rpl_jax import train
 from rpl_jax.networks import init_hierarchical
 from rpl_jax.relabel import make_relay_data
 from rpl_jax.rollout import flat_rollout, hierarchical_rollout
@@ -180,9 +180,9 @@ class Context:
 
 
 def _stack_inits(init, key: jax.Array, goals: KR.Goal, *args) -> Any:
-    """K states init(fold_in(key, k), *args, goal=goal k), stacked (as multigoal.init_goals)."""
+    """K states init(fold_in(key, k), *args, goal=goal k), stacked (as train.init_goals)."""
     k = goals.state.shape[0]
-    return MG.stack_trees([init(jax.random.fold_in(key, i), *args, goal=MG.index_tree(goals, i)) for i in range(k)])
+    return train.stack_trees([init(jax.random.fold_in(key, i), *args, goal=train.index_tree(goals, i)) for i in range(k)])
 
 
 def build_runner(name: str, ctx: Context, seed: int) -> Runner:

@@ -20,7 +20,7 @@ import numpy as np
 from rpl_jax import baselines as BL
 from rpl_jax import c_rollout
 from rpl_jax import kitchen_rules as KR
-from rpl_jax import multigoal as MG
+from rpl_jax import train
 from rpl_jax.env_mjx import KitchenEnv
 from rpl_jax.rollout import score_worlds
 
@@ -177,8 +177,8 @@ def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
     evaluated by `evaluate_act_c` with the k-th of split(key, K) (so the seeds differ from MJX's)."""
     def evaluate(policies, goals, key):
         keys = jax.random.split(key, goals.state.shape[0])
-        rows = [evaluate_act_c(env, act, jax.device_get(MG.index_tree(policies, i)), k_i,
-                               MG.stack_trees([MG.index_tree(goals, i)]), num_rollouts) for i, k_i in enumerate(keys)]
+        rows = [evaluate_act_c(env, act, jax.device_get(train.index_tree(policies, i)), k_i,
+                               train.stack_trees([train.index_tree(goals, i)]), num_rollouts) for i, k_i in enumerate(keys)]
         return {name: np.concatenate([r[name] for r in rows]) for name in GOAL_METRICS}
 
     return evaluate

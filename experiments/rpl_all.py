@@ -6,8 +6,8 @@
 
 1. The RIL initialisation is shared with experiments.rpl (same cache: same data and imitation settings give
    the same cached policy).
-2. Fine-tuning: `multigoal.make_goal_batched` vmaps `rrf.train_iteration` over the K goals (each with its own
-   policy, baselines and IRIL buffer), the goal axis sharded over all local devices (`multigoal.goal_mesh`;
+2. Fine-tuning: `train.make_goal_batched` vmaps `rrf.train_iteration` over the K goals (each with its own
+   policy, baselines and IRIL buffer), the goal axis sharded over all local devices (`train.goal_mesh`;
    K padded to a multiple of the device count, padded goals dropped from every report). `iters_per_chunk`
    iterations per jitted `lax.scan`; per-goal training metrics to metrics.jsonl after every chunk;
    checkpoints (the whole goal-batched state and the PRNG key) every `checkpoint_every` iterations.
@@ -40,9 +40,18 @@ from experiments.finetune_config import FineTuneConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
 from experiments.evaluation import make_goal_evaluator
 from experiments.training import open_run, ril_initialisation
-from rpl_jax.train import DriverState, make_chunk, run_chunks
+from rpl_jax.train import (
+    DriverState,
+    goal_mesh,
+    index_tree,
+    init_goals,
+    make_chunk,
+    make_goal_batched,
+    pad_goals,
+    run_chunks,
+    shard_goals,
+)
 from rpl_jax import kitchen_rules as KR
-from rpl_jax import multigoal as MG
 from rpl_jax.distill import DistillConfig, add_samples, empty_buffer, label_goals, make_distill
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.pg import NPGConfig
@@ -243,22 +252,22 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
     k = len(names)
     init, train_iteration, _ = make_rrf(env, config.rrf)
     root = jax.random.PRNGKey(config.seed)
-    states = MG.init_goals(init, jax.random.fold_in(root, 1), ril_params, goals, relay)
-    mesh = MG.goal_mesh(jax.local_devices())
-    padded, valid = MG.pad_goals(states, mesh.size)
+    states = init_goals(init, jax.random.fold_in(root, 1), ril_params, goals, relay)
+    mesh = goal_mesh(jax.local_devices())
+    padded, valid = pad_goals(states, mesh.size)
     state = DriverState(rrf=padded, key=jax.random.fold_in(root, 2))  # rrf: the [K'] goal-batched states
 
     ckpt, start, state = open_run(run_dir, state, config.rrf, config.resume, config.keep_checkpoints, log)
     metrics_path = run_dir / "metrics.jsonl"
     done.update(iteration=start, start=start, stage="fine-tuning")
     metrics_log = logging_tb.MetricsLog(metrics_path, "iteration", tensorboard=config.tensorboard)
-    state = state.replace(rrf=MG.shard_goals(state.rrf, mesh)[0])
+    state = state.replace(rrf=shard_goals(state.rrf, mesh)[0])
     meta = {"kind": "goal_batched_rrf", "goals": [list(g) for g in names], "variant": config.rrf.variant,
             "fingerprint": fingerprint(config), "data_version": version, "ril_init": ril_source,
             "config": common.to_jsonable(config)}
     common.write_json(run_dir / "config.json", {**meta, "command": common.command_line()})
 
-    iteration = MG.make_goal_batched(train_iteration, mesh if mesh.size > 1 else None)
+    iteration = make_goal_batched(train_iteration, mesh if mesh.size > 1 else None)
     chunk = jax.jit(make_chunk(iteration, config.iters_per_chunk), donate_argnums=0)
     bar = common.Progress(config.iterations, desc=f"rpl_all {config.rrf.variant} x{k}", initial=start,
                           disable=not config.progress)
@@ -298,13 +307,13 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
     finetune_seconds = time.time() - t_ft
     done["stage"] = "distillation"
 
-    teachers = MG.index_tree(jax.device_get(state.rrf.params), slice(0, k))
+    teachers = index_tree(jax.device_get(state.rrf.params), slice(0, k))
     # Every final policy as a plain policy checkpoint that `experiments.evaluate` loads alone (goal, data, env and
     # H from its meta): the fine-tuned one of each goal, policies/<goal>/, and the distilled one, student/.
     saved = {"variant": config.rrf.variant, "physics": "mjx", "iteration": config.iterations,
              "data_version": version, "config": common.to_jsonable(config)}
     for j, g in enumerate(names):
-        teacher = MG.index_tree(teachers, j)
+        teacher = index_tree(teachers, j)
         common.save_policy(run_dir / "policies" / KR.goal_slug(g), config.iterations, teacher,
                            common.policy_meta(teacher, goal=list(g), **saved))
     t_d = time.time()

@@ -29,7 +29,7 @@ _EXPORTS = {
     "rollout": ("Rollout", "evaluate", "flat_rollout", "hierarchical_rollout"),
     "rrf": ("RRFConfig", "RRFState", "make_rrf"),
     "distill": ("DistillConfig", "make_distill"),
-    "multigoal": ("goal_mesh", "init_goals", "make_goal_batched", "shard_goals"),
+    "train": ("goal_mesh", "init_goals", "make_goal_batched", "shard_goals"),
 }
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
 _SUBMODULES = ("baselines", "pg")  # re-exported as modules

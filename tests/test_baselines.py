@@ -22,7 +22,7 @@ from test_rrf import DEMO_KEYS, NPG_KEYS, POLICY, VALUE_KEYS, _high, assert_fini
 
 from rpl_jax import baselines as BL
 from rpl_jax import kitchen_rules as KR
-from rpl_jax.multigoal import index_tree
+from rpl_jax.train import index_tree
 from rpl_jax.networks import (
     HierarchicalParams,
     high_level_config,

@@ -18,7 +18,7 @@ from test_rollout import ToyKitchen
 from experiments import compare, compare_methods, compare_report
 from rpl_jax import baselines as BL
 from rpl_jax import kitchen_rules as KR
-from rpl_jax import multigoal as MG
+from rpl_jax import train
 from rpl_jax.networks import init_hierarchical, init_policy
 from rpl_jax.rrf import RRFConfig
 
@@ -175,7 +175,7 @@ def test_every_method_builds_and_its_iteration_traces(tmp_path):
         ro = jax.eval_shape(runner.rollout, one, jax.random.PRNGKey(0), goal)
         assert ro.states.shape == (13, 2, 30), name
         if name in traced:
-            states, metrics = jax.eval_shape(MG.make_goal_batched(runner.iteration), runner.states,
+            states, metrics = jax.eval_shape(train.make_goal_batched(runner.iteration), runner.states,
                                              jax.random.PRNGKey(0))
             assert metrics[runner.train_success].shape == (2,), name
             assert jax.tree.structure(states) == jax.tree.structure(runner.states), name
@@ -332,7 +332,7 @@ def test_every_kind_of_method_in_c_mujoco(tmp_path, monkeypatch):
     # Nearest neighbour at iteration 0, member 1 (seed 1): the same numbers by hand.
     relay, play, _, _ = compare.load_relay_data(config.data)
     goals = compare.make_goals([KR.parse_goal(GOALS[0])], play, config.data.goal_state)
-    actions, _ = BL.nearest_neighbour_actions(relay, MG.index_tree(goals, 0))
+    actions, _ = BL.nearest_neighbour_actions(relay, train.index_tree(goals, 0))
     key = jax.random.split(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(0), 0x5EED), 0), 2)[1]
     ev = evaluate_act_c(env, c_rollout.replay_act, np.asarray(actions), key, goals, config.eval_rollouts)
     assert saved["methods"]["nearest"]["step_completion"][1][0] == pytest.approx(float(ev["eval/step_completion"][0]))

@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1] / "rpl_jax"
 LAYERS = (  # README, "Layout"
     ("_blas", "kitchen_model", "engine", "kitchen_rules", "env_mjx", "kitchen_c", "gym_env", "brax_env"),
     ("scripted", "scripted_mjx", "play_data", "play_generation", "files"),
-    ("networks", "relabel", "ril", "rollout", "c_rollout", "pg", "rrf", "rrf_store", "multigoal", "distill"),
+    ("networks", "relabel", "ril", "rollout", "c_rollout", "pg", "rrf", "rrf_store", "distill"),
     ("baselines",),
     ("train",),
 )

@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from rpl_jax import multigoal as MG
+from rpl_jax import train
 from rpl_jax.kitchen_rules import stack_goals
 from rpl_jax.networks import PolicyConfig, init_hierarchical
 from rpl_jax.pg import NPGConfig
@@ -39,7 +39,7 @@ def _setup():
     env = ToyKitchen()
     init, train_iteration, _ = make_rrf(env, CONFIG)
     params = init_hierarchical(jax.random.PRNGKey(0), PolicyConfig(hidden=(16, 16)))
-    states = MG.init_goals(init, jax.random.PRNGKey(1), params, stack_goals(GOALS))
+    states = train.init_goals(init, jax.random.PRNGKey(1), params, stack_goals(GOALS))
     return init, train_iteration, params, states
 
 
@@ -50,39 +50,39 @@ def setup():
 
 def test_init_goals_shapes_and_keys(setup):
     init, _, params, states = setup
-    assert MG.num_goals(states) == 3
+    assert train.num_goals(states) == 3
     np.testing.assert_array_equal(states.goal.state[1], GOAL_B.state)
     # goal 1's state is what init gives with fold_in(key, 1) on its own
     alone = init(jax.random.fold_in(jax.random.PRNGKey(1), 1), params, None, GOAL_B)
-    for a, b in zip(jax.tree.leaves(MG.index_tree(states, 1)), jax.tree.leaves(alone)):
+    for a, b in zip(jax.tree.leaves(train.index_tree(states, 1)), jax.tree.leaves(alone)):
         np.testing.assert_array_equal(a, b)
 
 
 def test_batched_equals_separate_and_padding(setup):
     _, train_iteration, _, states = setup
     key = jax.random.PRNGKey(7)
-    batched = jax.jit(MG.make_goal_batched(train_iteration))
+    batched = jax.jit(train.make_goal_batched(train_iteration))
     new, metrics = batched(states, key)
     assert metrics["rrf/success"].shape == (3,)
     single = jax.jit(train_iteration)
     for k in range(3):
-        want, want_m = single(MG.index_tree(states, k), jax.random.fold_in(key, k))
-        _close(MG.index_tree(new, k), want, MG.index_tree(states, k))
+        want, want_m = single(train.index_tree(states, k), jax.random.fold_in(key, k))
+        _close(train.index_tree(new, k), want, train.index_tree(states, k))
         np.testing.assert_allclose(metrics["npg/kl"][k], want_m["npg/kl"], rtol=1e-2)
     # padded to 4 goals: the 3 real goals are unchanged, the pad is flagged
-    padded, valid = MG.pad_goals(states, 2)
+    padded, valid = train.pad_goals(states, 2)
     np.testing.assert_array_equal(valid, [True, True, True, False])
     new_p, _ = batched(padded, key)
-    _close(MG.index_tree(new_p, 2), MG.index_tree(new, 2), MG.index_tree(states, 2))
+    _close(train.index_tree(new_p, 2), train.index_tree(new, 2), train.index_tree(states, 2))
 
 
 def test_single_device_mesh_is_plain_vmap(setup):
     _, train_iteration, _, states = setup
-    mesh = MG.goal_mesh(jax.devices()[:1])
-    sharded, valid = MG.shard_goals(states, mesh)
+    mesh = train.goal_mesh(jax.devices()[:1])
+    sharded, valid = train.shard_goals(states, mesh)
     assert valid.all()
-    a, ma = jax.jit(MG.make_goal_batched(train_iteration, mesh))(sharded, jax.random.PRNGKey(3))
-    b, mb = jax.jit(MG.make_goal_batched(train_iteration))(states, jax.random.PRNGKey(3))
+    a, ma = jax.jit(train.make_goal_batched(train_iteration, mesh))(sharded, jax.random.PRNGKey(3))
+    b, mb = jax.jit(train.make_goal_batched(train_iteration))(states, jax.random.PRNGKey(3))
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(x, y)
 
@@ -92,17 +92,17 @@ _SHARDED_SCRIPT = textwrap.dedent("""
     import jax, numpy as np
     sys.path.insert(0, {tests!r})
     from test_multigoal import _setup
-    from rpl_jax import multigoal as MG
+    from rpl_jax import train
     assert jax.device_count() == 2, jax.devices()
     _, train_iteration, _, states = _setup()
-    mesh = MG.goal_mesh()
-    sharded, valid = MG.shard_goals(states, mesh)
+    mesh = train.goal_mesh()
+    sharded, valid = train.shard_goals(states, mesh)
     assert len(sharded.iteration.sharding.device_set) == 2
-    fn = jax.jit(MG.make_goal_batched(train_iteration, mesh))
+    fn = jax.jit(train.make_goal_batched(train_iteration, mesh))
     key = jax.random.PRNGKey(11)
     for i in range(2):
         sharded, metrics = fn(sharded, jax.random.fold_in(key, i))
-    out = MG.index_tree(jax.device_get(sharded), slice(0, 3))
+    out = train.index_tree(jax.device_get(sharded), slice(0, 3))
     np.savez({out!r}, *[np.asarray(x) for x in jax.tree.leaves(out)])
     print(json.dumps({{"valid": valid.tolist(), "success": np.asarray(metrics["rrf/success"]).tolist()}}))
 """)
@@ -118,7 +118,7 @@ def test_sharded_over_two_cpu_devices_equals_single_device(setup, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["valid"] == [True, True, True, False]
-    fn = jax.jit(MG.make_goal_batched(train_iteration))
+    fn = jax.jit(train.make_goal_batched(train_iteration))
     key = jax.random.PRNGKey(11)
     start = states
     for i in range(2):
