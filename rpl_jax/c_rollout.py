@@ -4,7 +4,7 @@ MJX on a CPU takes seconds per batched kitchen step (BENCHMARKS.md, "Env through
 `rollout.evaluate` of 17 goals x 100 rollouts x 280 steps is a GPU job. Here the same protocol runs on the host: B
 `kitchen_c.CKitchen` worlds (the env's own MjModel, control law and observation noise) step under `mujoco.mj_step`,
 and the policy acts on all B observations at once through `policy_step`, which the caller jits. Success and step
-completion are judged by `KitchenEnv.reward_and_metrics` itself (true qpos, fixed element targets, eps; `scorer`,
+completion are judged by `kitchen_rules.reward_and_metrics` itself (true qpos, fixed element targets, eps; `scorer`,
 which the caller jits once per env), as in training rollouts, and the scores come from `rollout.score_worlds`, so
 both evaluations report the same keys. The
 physics is C MuJoCo's, not MJX's: the two engines agree to ~1e-4 over a few steps on this model (tests/test_env.py),
@@ -13,7 +13,7 @@ world by world.
 
 The same host stepping makes training rollouts: `hierarchical_rollout_c` returns the `rollout.Rollout` that
 `rollout.hierarchical_rollout` makes in MJX (sampled actions, log-probabilities, subgoals, rewards and metrics
-scored by `KitchenEnv.reward_and_metrics`, the same key use), for `rrf.make_rrf(...).update`: relay fine-tuning
+scored by `kitchen_rules.reward_and_metrics`, the same key use), for `rrf.make_rrf(...).update`: relay fine-tuning
 with C MuJoCo physics on a CPU (`experiments.rpl --physics c`). `CWorlds` steps the B worlds on a thread pool
 (`mj_step` releases the GIL), one slice of worlds per thread, so the result does not depend on the thread count.
 
@@ -38,8 +38,8 @@ import numpy as np
 
 from rpl_jax import kitchen_rules as KR
 from rpl_jax.kitchen_c import CKitchen, ReferenceKitchen
-from rpl_jax.networks import HierarchicalParams, PolicyParams, policy_apply
-from rpl_jax.rollout import Rollout, relay_act_fn, score_worlds, valid_mask
+from rpl_jax.networks import HierarchicalParams, PolicyParams, policy_apply, relay_act_fn
+from rpl_jax.rollout import Rollout, score_worlds
 
 # act(params, states [B, S], goals [B, G], t [], subgoals [B, G]) -> (actions [B, A], subgoals [B, G])
 ActFn = Callable[..., tuple[jax.Array, jax.Array]]
@@ -177,7 +177,7 @@ def sample_step(high_period: int = 30, act_of: Callable | None = None,
 
     Args:
       high_period: H of the relay policy.
-      act_of: params -> one world's act in `rollout`'s protocol (e.g. `baselines.act_fn("flat", p)`) to sample
+      act_of: params -> one world's act in the rollouts' protocol (`networks.ActFn`, e.g. `baselines.act_fn("flat", p)`) to sample
         another kind of policy with the same key use; None: the relay policy's.
       high_mean: the relay policy's high level proposes its mean (as `rollout.hierarchical_rollout(high_mean=True)`).
 
@@ -194,7 +194,7 @@ def sample_step(high_period: int = 30, act_of: Callable | None = None,
 
 
 def mean_step(act_of: Callable) -> ActFn:
-    """`evaluate_c`'s act protocol from a deterministic act of `rollout`'s (params -> (key, state, goal, t,
+    """`evaluate_c`'s act protocol from a deterministic act of the rollouts' protocol (`networks.ActFn`; params -> (key, state, goal, t,
     subgoal) -> (action, subgoal, ...), e.g. `baselines.act_fn("relative", p, 10, deterministic=True)`), for
     the policies `policy_step` does not cover (HIRO's relative goals). Pure; jit it once."""
     def act(params, states, goals, t, subgoals):
@@ -211,11 +211,14 @@ ScoreFn = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array
 
 
 def scorer(env: Any) -> ScoreFn:
-    """The [T, B] scoring of true qpos with env.reward_and_metrics that `hierarchical_rollout_c` and `evaluate_c`
-    take as `score`. Pure; jit it once per env and pass that jitted copy to every call with the env."""
+    """The [T, B] scoring of true qpos with `kitchen_rules.reward_and_metrics` (the env's reward kind and eps, as
+    `KitchenEnv.reward_and_metrics`) that `hierarchical_rollout_c` and `evaluate_c` take as `score`. Pure; jit it
+    once per env and pass that jitted copy to every call with the env."""
+    reward, eps = env.config.reward, env.config.eps
+
     def score(qpos, goal_states, elements):
         goal = KR.Goal(state=goal_states, elements=elements)
-        per_world = jax.vmap(env.reward_and_metrics)
+        per_world = jax.vmap(lambda q, g: KR.reward_and_metrics(q, g, reward, eps))
         r, m = jax.vmap(lambda q: per_world(q, goal))(qpos)
         return r, m["success"], m["step_completion"]
 
@@ -241,8 +244,8 @@ def hierarchical_rollout_c(
     when a world's physics diverges (it then stays frozen, marked invalid), as in KitchenEnv.
 
     Args:
-      env: the `KitchenEnv` whose mj_model the worlds step and whose reward_and_metrics scores them (eps,
-        reward kind, episode_length).
+      env: the `KitchenEnv` whose mj_model the worlds step and whose config gives the episode length (its
+        reward kind and eps score the worlds through `score`).
       worlds: `CWorlds` of B worlds.
       sample: `sample_step(high_period)`, jitted by the caller.
       params: `HierarchicalParams`.
@@ -291,7 +294,7 @@ def hierarchical_rollout_c(
         high_steps=(jnp.arange(num_steps) % max(high_period, 1) == 0).astype(jnp.float32) * (high_period > 0),
         rewards=reward[1:] * (1.0 - first_bad),
         dones=dones,
-        valid=valid_mask(dones),
+        valid=KR.valid_mask(dones),
         success=success[1:],
         step_completion=completion[1:],
         invalid=invalid,
@@ -323,7 +326,7 @@ def evaluate_c(
     Args:
       act: `policy_step(...)`, jitted by the caller.
       params: the policy `act` is called with.
-      env: the `KitchenEnv` whose mj_model the worlds step and whose `reward_and_metrics` judges every step
+      env: the `KitchenEnv` whose mj_model the worlds step and whose reward kind and eps judge every step
         (through `score`, as in `hierarchical_rollout_c`: eps and element targets as KitchenEnv's).
       goals: `Goal` with a leading [K] axis (world i evaluates goal i // R).
       num_rollouts: R per goal.

@@ -268,25 +268,5 @@ class KitchenEnv:
                              reward=jnp.where(ok, reward, 0.0), done=done, metrics=metrics, info=info)
 
     def reward_and_metrics(self, qpos: jax.Array, goal: KR.Goal) -> tuple[jax.Array, dict]:
-        """Reward and metrics ("success", "step_completion", "element/...") of true qpos [nq] for one goal
-        (also scores rollouts stepped by C MuJoCo: `c_rollout`)."""
-        # Completion is judged on the true qpos (as the reference's compute_reward does), not the noisy observation,
-        # and against the fixed element targets, as the reference does: goal.state is only the policy's input and
-        # may be any state (goals.play_goal: a play demo's mean final state, whose elements are near, not on, them).
-        done_fixed = KR.element_goal_distances(qpos) < self.config.eps
-        done_e = done_fixed.astype(jnp.float32)
-        n_goal = jnp.maximum(goal.elements.sum(), 1.0)
-        completed = (done_e * goal.elements).sum()
-        success = (completed >= n_goal).astype(jnp.float32)
-        if self.config.reward == "sparse":
-            reward = success
-        elif self.config.reward == "elementwise":
-            reward = completed
-        else:
-            entry_mask = goal.elements @ jnp.asarray(KR.element_index_mask())
-            reward = -jnp.sqrt((entry_mask * (qpos[:KR.STATE_SIZE] - jnp.asarray(KR.target_state())) ** 2).sum())
-        metrics = {"success": success, "step_completion": completed}
-        # Per-element completion, whatever the compound goal is.
-        for k, e in enumerate(KR.ELEMENTS):
-            metrics[f"element/{e.replace(' ', '_')}"] = done_fixed[k].astype(jnp.float32)
-        return reward.astype(jnp.float32), metrics
+        """`kitchen_rules.reward_and_metrics` of true qpos [nq] for one goal with this env's reward kind and eps."""
+        return KR.reward_and_metrics(qpos, goal, self.config.reward, self.config.eps)

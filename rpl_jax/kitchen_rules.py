@@ -6,11 +6,12 @@ FrankaKitchen-v1's task (gymnasium-robotics `KitchenEnv`, `FrankaRobot.step`), i
   `make_goal`, `play_goal`, `stack_goals`;
 * the judge and the distances it reads: `element_goal_distances` (`BONUS_THRESH`), `element_distances`,
   `target_state`, `element_index_mask`;
+* the reward and metrics of a compound goal (`reward_and_metrics`), which every engine's rollouts are scored
+  with, and the steps of an episode that count (`valid_mask`);
 * the control law, observation noise, start perturbation and validity (`Rules`), as functions of arrays that take
   the array module (`numpy` for C MuJoCo, `jax.numpy` for MJX's engines), so that `env_mjx.KitchenEnv` (MJX, JAX
   or Warp engine), `kitchen_c.CKitchen` and `c_rollout.CWorlds` (C MuJoCo) differ only in how they advance the
-  physics and where their random numbers come from. The reward and the metrics are `KitchenEnv.reward_and_metrics`,
-  which the C paths call too.
+  physics and where their random numbers come from.
 
 Goals. A compound goal is an ordered tuple of four element names. Whether it is reached is judged, as
 FrankaKitchen-v1 does, on the fixed element targets `ELEMENT_GOALS` (`element_goal_distances` < 0.3 for every goal
@@ -217,6 +218,52 @@ def element_index_mask() -> np.ndarray:
     for k, e in enumerate(ELEMENTS):
         mask[k, list(ELEMENT_INDICES[e])] = 1.0
     return mask
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Reward and metrics of a compound goal, and the steps of an episode that count
+
+
+def reward_and_metrics(qpos: jnp.ndarray, goal: Goal, reward: str, eps: float) -> tuple[jnp.ndarray, dict]:
+    """Reward [] and metrics ("success", "step_completion", "element/<name>", each []) of true qpos [nq] for one
+    goal: what every engine's rollouts are scored with (`env_mjx.KitchenEnv.step`, `c_rollout.scorer`).
+
+    Completion is judged on the true qpos (as the reference's compute_reward does), not the noisy observation, and
+    against the fixed element targets, as the reference does: goal.state is only the policy's input and may be any
+    state (`play_goal`: a play demo's mean final state, whose elements are near, not on, them).
+
+    Args:
+      qpos: [nq] true joint positions (the first STATE_SIZE entries are read).
+      goal: one `Goal` (state [S], elements [7]).
+      reward: "sparse" (1 when every goal element is done), "elementwise" (the number done) or "euclidean" (minus
+        the distance of the goal elements' entries to their targets).
+      eps: an element is done within eps of its target.
+    """
+    done_fixed = element_goal_distances(qpos) < eps
+    done_e = done_fixed.astype(jnp.float32)
+    n_goal = jnp.maximum(goal.elements.sum(), 1.0)
+    completed = (done_e * goal.elements).sum()
+    success = (completed >= n_goal).astype(jnp.float32)
+    if reward == "sparse":
+        value = success
+    elif reward == "elementwise":
+        value = completed
+    else:
+        entry_mask = goal.elements @ jnp.asarray(element_index_mask())
+        value = -jnp.sqrt((entry_mask * (qpos[:STATE_SIZE] - jnp.asarray(target_state())) ** 2).sum())
+    metrics = {"success": success, "step_completion": completed}
+    # Per-element completion, whatever the compound goal is.
+    for k, e in enumerate(ELEMENTS):
+        metrics[f"element/{e.replace(' ', '_')}"] = done_fixed[k].astype(jnp.float32)
+    return value.astype(jnp.float32), metrics
+
+
+def valid_mask(dones: jnp.ndarray) -> jnp.ndarray:
+    """[T, B] dones -> [T, B] 1 up to and including the first done: the steps of an episode that count. A done
+    kitchen stays done (a diverged world is frozen at its last good state, an episode past its length is over), so
+    rollouts that keep stepping it (no reset inside a scan) mask what follows."""
+    before = jnp.cumsum(dones, axis=0) - dones
+    return (before < 0.5).astype(jnp.float32)
 
 
 # ---------------------------------------------------------------------------------------------------------

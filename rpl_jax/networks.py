@@ -19,13 +19,16 @@ normaliser goes through `stop_gradient`, so its gradient is exactly zero: Adam l
 NPG's natural direction has no component along it. Train or fine-tune `PolicyParams` as a whole.
 
 All functions are written for one example ([S], [G] -> [A]); leading batch axes broadcast through the
-network, but callers that need per-example keys should `vmap`.
+network, but callers that need per-example keys should `vmap`. `relay_act_fn` and `flat_act_fn` give either kind
+of policy as one world's act in the rollouts' protocol (`ActFn`), which the MJX rollouts (`rollout`) and the C
+MuJoCo ones (`c_rollout`) step.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any
 
 import flax.linen as nn
@@ -388,3 +391,30 @@ def hierarchical_act(
     """
     # Not `hierarchical_sample`: outside jit that would compute both unused log-probabilities eagerly.
     return _relay_draw(params, key, state, goal, t, current_subgoal, high_period, deterministic)[0]
+
+
+# act(key, state [S], goal [G], t [], subgoal [G]) -> (action [A], subgoal [G], log_prob [], high_log_prob [])
+ActFn = Callable[[jax.Array, jax.Array, jax.Array, jax.Array, jax.Array], tuple[jax.Array, ...]]
+
+
+def relay_act_fn(params: HierarchicalParams, high_period: int, deterministic: bool = False,
+                 high_mean: bool = False) -> ActFn:
+    """One world's act of the relay policy in the rollouts' act protocol (`ActFn`, the one `rollout`'s MJX
+    rollouts and `c_rollout.sample_step` step): a new subgoal at t % high_period == 0, the low level acting on the
+    subgoal in force; high_mean: the high level proposes its mean while the low level samples."""
+    def act(key, state, goal, t, subgoal):
+        # `hierarchical_sample`, so acting here and through `hierarchical_act` is one function.
+        return hierarchical_sample(params, key, state, goal, t, subgoal, high_period,
+                                   (deterministic or high_mean, deterministic))
+
+    return act
+
+
+def flat_act_fn(params: PolicyParams, deterministic: bool = False) -> ActFn:
+    """One world's act of a flat goal-conditioned policy in the rollouts' act protocol; its subgoal is the goal."""
+    def act(key, state, goal, t, subgoal):
+        del t, subgoal
+        action, logp = policy_sample(params, key, state, goal, deterministic)
+        return action, goal, logp, jnp.zeros((), jnp.float32)
+
+    return act

@@ -8,7 +8,8 @@ next H steps, exactly as `networks.hierarchical_act` (same key use, so the same 
 does the same for a flat goal-conditioned policy (the BC/GCBC baselines), whose "subgoal" is the goal.
 
 Episodes are not reset inside the scan: an env that reports `done` (physics diverged, or its own time
-limit is shorter than T) keeps being stepped, and `Rollout.valid` masks every step after the first done.
+limit is shorter than T) keeps being stepped, and `Rollout.valid` masks every step after the first done
+(`kitchen_rules.valid_mask`).
 
 `evaluate` scores K goals x R rollouts in one vmapped call, without storing trajectories.
 Nothing here is jitted; callers jit (with `env`, sizes and flags static).
@@ -16,7 +17,6 @@ Nothing here is jitted; callers jit (with `env`, sizes and flags static).
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import chex
@@ -24,8 +24,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rpl_jax.kitchen_rules import Goal
-from rpl_jax.networks import HierarchicalParams, PolicyParams, hierarchical_sample, policy_sample
+from rpl_jax.kitchen_rules import Goal, valid_mask
+from rpl_jax.networks import ActFn, HierarchicalParams, PolicyParams, flat_act_fn, relay_act_fn
 
 
 @struct.dataclass
@@ -72,30 +72,7 @@ class Rollout:
     overflow_bits: jax.Array | None = None
 
 
-# act(key, state [S], goal [G], t [], subgoal [G]) -> (action [A], subgoal [G], log_prob [], high_log_prob [])
-_ActFn = Callable[[jax.Array, jax.Array, jax.Array, jax.Array, jax.Array], tuple[jax.Array, ...]]
-
-
-def _hierarchical_act(params: HierarchicalParams, high_period: int, deterministic: bool,
-                      high_mean: bool = False) -> _ActFn:
-    def act(key, state, goal, t, subgoal):
-        # `networks.hierarchical_sample`, so acting here and through `networks.hierarchical_act` is one function.
-        return hierarchical_sample(params, key, state, goal, t, subgoal, high_period,
-                                   (deterministic or high_mean, deterministic))
-
-    return act
-
-
-def _flat_act(params: PolicyParams, deterministic: bool) -> _ActFn:
-    def act(key, state, goal, t, subgoal):
-        del t, subgoal
-        action, logp = policy_sample(params, key, state, goal, deterministic)
-        return action, goal, logp, jnp.zeros((), jnp.float32)
-
-    return act
-
-
-def _scan(env: Any, act: _ActFn, key: jax.Array, goal: Goal, num_steps: int, record: bool):
+def _scan(env: Any, act: ActFn, key: jax.Array, goal: Goal, num_steps: int, record: bool):
     """Shared scan. Returns (per-step outputs [T, B, ...] dict, final obs state [B, S], reset completion [B])."""
     chex.assert_rank([goal.state, goal.elements], 2)
     b = goal.state.shape[0]
@@ -135,15 +112,6 @@ def _scan(env: Any, act: _ActFn, key: jax.Array, goal: Goal, num_steps: int, rec
     return out, final.obs["state"], env_state.metrics["step_completion"].astype(jnp.float32)
 
 
-def valid_mask(dones: jax.Array) -> jax.Array:
-    """[T, B] dones -> [T, B] 1 up to and including the first done."""
-    before = jnp.cumsum(dones, axis=0) - dones
-    return (before < 0.5).astype(jnp.float32)
-
-
-_valid_mask = valid_mask  # the module's own spelling
-
-
 def _to_rollout(out: dict, final_state: jax.Array, goal: Goal, init_completion: jax.Array,
                 high_steps: jax.Array) -> Rollout:
     return Rollout(
@@ -154,7 +122,7 @@ def _to_rollout(out: dict, final_state: jax.Array, goal: Goal, init_completion: 
         high_steps=high_steps,
         rewards=out["rewards"],
         dones=out["dones"],
-        valid=_valid_mask(out["dones"]),
+        valid=valid_mask(out["dones"]),
         success=out["success"],
         step_completion=out["step_completion"],
         invalid=out["invalid"],
@@ -164,21 +132,6 @@ def _to_rollout(out: dict, final_state: jax.Array, goal: Goal, init_completion: 
         solver_limit=out["solver_limit"],
         overflow_bits=out["overflow_bits"],
     )
-
-
-ActFn = _ActFn
-
-
-def relay_act_fn(params: HierarchicalParams, high_period: int, deterministic: bool = False,
-                 high_mean: bool = False) -> ActFn:
-    """One world's act of the relay policy in this module's act protocol (the one `hierarchical_rollout` steps):
-    a new subgoal at t % high_period == 0, the low level acting on the subgoal in force."""
-    return _hierarchical_act(params, high_period, deterministic, high_mean)
-
-
-def flat_act_fn(params: PolicyParams, deterministic: bool = False) -> ActFn:
-    """One world's act of a flat goal-conditioned policy (the one `flat_rollout` steps); its subgoal is the goal."""
-    return _flat_act(params, deterministic)
 
 
 def act_rollout(env: Any, act: ActFn, key: jax.Array, goal: Goal, num_steps: int, high_steps: jax.Array) -> Rollout:
@@ -225,7 +178,7 @@ def hierarchical_rollout(
     """
     if high_period < 1:
         raise ValueError(f"high_period must be >= 1, got {high_period}")
-    act = _hierarchical_act(params, high_period, deterministic, high_mean)
+    act = relay_act_fn(params, high_period, deterministic, high_mean)
     out, final, init_completion = _scan(env, act, key, goal, num_steps, record=True)
     high_steps = (jnp.arange(num_steps) % high_period == 0).astype(jnp.float32)
     return _to_rollout(out, final, goal, init_completion, high_steps)
@@ -252,7 +205,7 @@ def flat_rollout(
     Returns:
       `Rollout` with high_steps all 0 and high_log_probs 0.
     """
-    act = _flat_act(params, deterministic)
+    act = flat_act_fn(params, deterministic)
     out, final, init_completion = _scan(env, act, key, goal, num_steps, record=True)
     return _to_rollout(out, final, goal, init_completion, jnp.zeros((num_steps,), jnp.float32))
 
@@ -301,13 +254,13 @@ def evaluate(
     if hierarchical:
         if not isinstance(params, HierarchicalParams):
             raise ValueError("hierarchical=True needs HierarchicalParams")
-        act = _hierarchical_act(params, high_period, deterministic)
+        act = relay_act_fn(params, high_period, deterministic)
     else:
         if not isinstance(params, PolicyParams):
             raise ValueError("hierarchical=False needs the flat policy's PolicyParams")
-        act = _flat_act(params, deterministic)
+        act = flat_act_fn(params, deterministic)
     out, _, _ = _scan(env, act, key, tiled, num_steps, record=False)
-    return score_worlds(out["success"], _valid_mask(out["dones"]), out["step_completion"], out["invalid"], k,
+    return score_worlds(out["success"], valid_mask(out["dones"]), out["step_completion"], out["invalid"], k,
                         num_rollouts, out["solver_limit"], out["overflow_bits"])
 
 

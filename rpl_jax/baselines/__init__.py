@@ -65,12 +65,12 @@ from rpl_jax.pg import (
     rollout_key,
     semi_mdp_rewards,
 )
-from rpl_jax.rollout import ActFn, flat_act_fn, relay_act_fn
+from rpl_jax.networks import ActFn, flat_act_fn, relay_act_fn
 
 
 def act_fn(kind: str, params: Any, high_period: int = 0, deterministic: bool = False) -> ActFn:
-    """One world's act of a baseline's policy in `rollout`'s protocol, (key, state, goal, t, carried subgoal)
-    -> (action, subgoal, log_prob, high_log_prob): kind "flat", "hierarchical" (absolute subgoals every
+    """One world's act of a baseline's policy in the rollouts' protocol (`networks.ActFn`), (key, state, goal, t,
+    carried subgoal) -> (action, subgoal, log_prob, high_log_prob): kind "flat", "hierarchical" (absolute subgoals every
     high_period steps, RPL's) or "relative" (HIRO's goal transition; the carried subgoal is the absolute
     target). For stepping the same policy outside MJX (`c_rollout.sample_step(act_of=...)`)."""
     if kind == "flat":

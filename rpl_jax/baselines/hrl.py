@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rpl_jax.kitchen_rules import Goal
-from rpl_jax.networks import HierarchicalParams, init_policy, policy_sample
+from rpl_jax.networks import ActFn, HierarchicalParams, init_policy, policy_sample
 from rpl_jax.pg import (
     GOAL_REWARDS,
     LOW_REWARDS,
@@ -52,7 +52,7 @@ from rpl_jax.pg import (
     segment_layout,
     segment_rewards,
 )
-from rpl_jax.rollout import ActFn, Rollout, act_rollout, hierarchical_rollout
+from rpl_jax.rollout import Rollout, act_rollout, hierarchical_rollout
 
 HRL_FINETUNE = ("both", "high")
 
