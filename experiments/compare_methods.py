@@ -182,7 +182,8 @@ class Context:
 def _stack_inits(init, key: jax.Array, goals: KR.Goal, *args) -> Any:
     """K states init(fold_in(key, k), *args, goal=goal k), stacked (as train.init_goals)."""
     k = goals.state.shape[0]
-    return train.stack_trees([init(jax.random.fold_in(key, i), *args, goal=train.index_tree(goals, i)) for i in range(k)])
+    return train.stack_trees([init(jax.random.fold_in(key, i), *args, goal=train.index_tree(goals, i))
+                              for i in range(k)])
 
 
 def build_runner(name: str, ctx: Context, seed: int) -> Runner:

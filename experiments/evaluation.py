@@ -178,7 +178,8 @@ def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
     def evaluate(policies, goals, key):
         keys = jax.random.split(key, goals.state.shape[0])
         rows = [evaluate_act_c(env, act, jax.device_get(train.index_tree(policies, i)), k_i,
-                               train.stack_trees([train.index_tree(goals, i)]), num_rollouts) for i, k_i in enumerate(keys)]
+                               train.stack_trees([train.index_tree(goals, i)]), num_rollouts)
+                for i, k_i in enumerate(keys)]
         return {name: np.concatenate([r[name] for r in rows]) for name in GOAL_METRICS}
 
     return evaluate

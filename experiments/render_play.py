@@ -7,9 +7,9 @@ Each GIF shows one primitive of `rpl_jax.scripted` performed from the reference 
 env's physics model; the frames are rendered offscreen (`mujoco.Renderer`) from the render model
 (`kitchen_model.build_model(render=True)`, all visual geoms), its qpos set to the physics run's qpos step by step.
 The two models are checked to share the qpos layout (joint names, types and addresses) before anything is drawn.
-The plot shows, for one full demo of `kitchen_rules.SEQUENCES[--sequence]`, every element's distance to its goal over the
-control steps (the four goal elements solid, the done threshold 0.3 dashed) and whether the demo passes the open-loop
-C MuJoCo replay gate.
+The plot shows, for one full demo of `kitchen_rules.SEQUENCES[--sequence]`, every element's distance to its goal
+over the control steps (the four goal elements solid, the done threshold 0.3 dashed) and whether the demo passes the
+open-loop C MuJoCo replay gate.
 
 Rendering needs an offscreen OpenGL: MUJOCO_GL=egl (libEGL) or MUJOCO_GL=osmesa. Without MUJOCO_GL set, each is
 probed in a child process (a broken GL stack can abort the process that tries it) and the first that renders is

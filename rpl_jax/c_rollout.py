@@ -177,8 +177,9 @@ def sample_step(high_period: int = 30, act_of: Callable | None = None,
 
     Args:
       high_period: H of the relay policy.
-      act_of: params -> one world's act in the rollouts' protocol (`networks.ActFn`, e.g. `baselines.act_fn("flat", p)`) to sample
-        another kind of policy with the same key use; None: the relay policy's.
+      act_of: params -> one world's act in the rollouts' protocol (`networks.ActFn`, e.g.
+        `baselines.act_fn("flat", p)`) to sample another kind of policy with the same key use; None: the relay
+        policy's.
       high_mean: the relay policy's high level proposes its mean (as `rollout.hierarchical_rollout(high_mean=True)`).
 
     Returns:
@@ -194,9 +195,10 @@ def sample_step(high_period: int = 30, act_of: Callable | None = None,
 
 
 def mean_step(act_of: Callable) -> ActFn:
-    """`evaluate_c`'s act protocol from a deterministic act of the rollouts' protocol (`networks.ActFn`; params -> (key, state, goal, t,
-    subgoal) -> (action, subgoal, ...), e.g. `baselines.act_fn("relative", p, 10, deterministic=True)`), for
-    the policies `policy_step` does not cover (HIRO's relative goals). Pure; jit it once."""
+    """`evaluate_c`'s act protocol from a deterministic act of the rollouts' protocol (`networks.ActFn`; params ->
+    (key, state, goal, t, subgoal) -> (action, subgoal, ...), e.g. `baselines.act_fn("relative", p, 10,
+    deterministic=True)`), for the policies `policy_step` does not cover (HIRO's relative goals). Pure; jit it
+    once."""
     def act(params, states, goals, t, subgoals):
         keys = jax.random.split(jax.random.PRNGKey(0), states.shape[0])  # unused: the act is deterministic
         actions, subgoals, _, _ = jax.vmap(act_of(params), in_axes=(0, 0, 0, None, 0))(keys, states, goals, t,
