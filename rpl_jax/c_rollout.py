@@ -4,7 +4,7 @@ MJX on a CPU takes seconds per batched kitchen step (BENCHMARKS.md, "Env through
 `rollout.evaluate` of 17 goals x 100 rollouts x 280 steps is a GPU job. Here the same protocol runs on the host: B
 `kitchen_c.CKitchen` worlds (the env's own MjModel, control law and observation noise) step under `mujoco.mj_step`,
 and the policy acts on all B observations at once through `policy_step`, which the caller jits. Success and step
-completion are judged by `KitchenEnv.reward_and_metrics` itself (true qpos, fixed element targets, eps; `scorer`,
+completion are judged by `kitchen_rules.reward_and_metrics` itself (true qpos, fixed element targets, eps; `scorer`,
 which the caller jits once per env), as in training rollouts, and the scores come from `rollout.score_worlds`, so
 both evaluations report the same keys. The
 physics is C MuJoCo's, not MJX's: the two engines agree to ~1e-4 over a few steps on this model (tests/test_env.py),
@@ -13,7 +13,7 @@ world by world.
 
 The same host stepping makes training rollouts: `hierarchical_rollout_c` returns the `rollout.Rollout` that
 `rollout.hierarchical_rollout` makes in MJX (sampled actions, log-probabilities, subgoals, rewards and metrics
-scored by `KitchenEnv.reward_and_metrics`, the same key use), for `rrf.make_rrf(...).update`: relay fine-tuning
+scored by `kitchen_rules.reward_and_metrics`, the same key use), for `rrf.make_rrf(...).update`: relay fine-tuning
 with C MuJoCo physics on a CPU (`experiments.rpl --physics c`). `CWorlds` steps the B worlds on a thread pool
 (`mj_step` releases the GIL), one slice of worlds per thread, so the result does not depend on the thread count.
 
@@ -36,10 +36,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from rpl_jax import goals as G
+from rpl_jax import kitchen_rules as KR
 from rpl_jax.kitchen_c import CKitchen, ReferenceKitchen
-from rpl_jax.networks import HierarchicalParams, PolicyParams, policy_apply
-from rpl_jax.rollout import Rollout, relay_act_fn, score_worlds, valid_mask
+from rpl_jax.networks import HierarchicalParams, PolicyParams, policy_apply, relay_act_fn
+from rpl_jax.rollout import Rollout, score_worlds
 
 # act(params, states [B, S], goals [B, G], t [], subgoals [B, G]) -> (actions [B, A], subgoals [B, G])
 ActFn = Callable[..., tuple[jax.Array, jax.Array]]
@@ -112,7 +112,7 @@ class CWorlds:
         self._slices = np.array_split(np.arange(num_worlds), n)
         self._pool = ThreadPoolExecutor(n) if n > 1 else None
         self.ok = np.ones(num_worlds, bool)
-        self.states = np.zeros((num_worlds, G.STATE_SIZE), np.float32)
+        self.states = np.zeros((num_worlds, KR.STATE_SIZE), np.float32)
 
     def __len__(self) -> int:
         return len(self.worlds)
@@ -138,7 +138,7 @@ class CWorlds:
             w.rng = np.random.default_rng(int(seed))
             qpos = None
             if self.reset_noise > 0:  # as KitchenEnv.reset; the default start draws nothing
-                qpos = w.rules.start_qpos(np.array(G.INIT_QPOS, np.float64), self.reset_noise,
+                qpos = w.rules.start_qpos(np.array(KR.INIT_QPOS, np.float64), self.reset_noise,
                                           w.rng.uniform(-1.0, 1.0, 7))
             w.reset(qpos)
         self.ok[:] = True
@@ -166,7 +166,7 @@ class CWorlds:
             self._step_slice(self._slices[0], actions)
         else:
             list(self._pool.map(lambda idx: self._step_slice(idx, actions), self._slices))
-        qpos = np.stack([w.data.qpos[:G.STATE_SIZE] for w in self.worlds])
+        qpos = np.stack([w.data.qpos[:KR.STATE_SIZE] for w in self.worlds])
         return self.states.copy(), qpos, self.ok.copy()
 
 
@@ -177,8 +177,9 @@ def sample_step(high_period: int = 30, act_of: Callable | None = None,
 
     Args:
       high_period: H of the relay policy.
-      act_of: params -> one world's act in `rollout`'s protocol (e.g. `baselines.act_fn("flat", p)`) to sample
-        another kind of policy with the same key use; None: the relay policy's.
+      act_of: params -> one world's act in the rollouts' protocol (`networks.ActFn`, e.g.
+        `baselines.act_fn("flat", p)`) to sample another kind of policy with the same key use; None: the relay
+        policy's.
       high_mean: the relay policy's high level proposes its mean (as `rollout.hierarchical_rollout(high_mean=True)`).
 
     Returns:
@@ -194,9 +195,10 @@ def sample_step(high_period: int = 30, act_of: Callable | None = None,
 
 
 def mean_step(act_of: Callable) -> ActFn:
-    """`evaluate_c`'s act protocol from a deterministic act of `rollout`'s (params -> (key, state, goal, t,
-    subgoal) -> (action, subgoal, ...), e.g. `baselines.act_fn("relative", p, 10, deterministic=True)`), for
-    the policies `policy_step` does not cover (HIRO's relative goals). Pure; jit it once."""
+    """`evaluate_c`'s act protocol from a deterministic act of the rollouts' protocol (`networks.ActFn`; params ->
+    (key, state, goal, t, subgoal) -> (action, subgoal, ...), e.g. `baselines.act_fn("relative", p, 10,
+    deterministic=True)`), for the policies `policy_step` does not cover (HIRO's relative goals). Pure; jit it
+    once."""
     def act(params, states, goals, t, subgoals):
         keys = jax.random.split(jax.random.PRNGKey(0), states.shape[0])  # unused: the act is deterministic
         actions, subgoals, _, _ = jax.vmap(act_of(params), in_axes=(0, 0, 0, None, 0))(keys, states, goals, t,
@@ -211,11 +213,14 @@ ScoreFn = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array
 
 
 def scorer(env: Any) -> ScoreFn:
-    """The [T, B] scoring of true qpos with env.reward_and_metrics that `hierarchical_rollout_c` and `evaluate_c`
-    take as `score`. Pure; jit it once per env and pass that jitted copy to every call with the env."""
+    """The [T, B] scoring of true qpos with `kitchen_rules.reward_and_metrics` (the env's reward kind and eps, as
+    `KitchenEnv.reward_and_metrics`) that `hierarchical_rollout_c` and `evaluate_c` take as `score`. Pure; jit it
+    once per env and pass that jitted copy to every call with the env."""
+    reward, eps = env.config.reward, env.config.eps
+
     def score(qpos, goal_states, elements):
-        goal = G.Goal(state=goal_states, elements=elements)
-        per_world = jax.vmap(env.reward_and_metrics)
+        goal = KR.Goal(state=goal_states, elements=elements)
+        per_world = jax.vmap(lambda q, g: KR.reward_and_metrics(q, g, reward, eps))
         r, m = jax.vmap(lambda q: per_world(q, goal))(qpos)
         return r, m["success"], m["step_completion"]
 
@@ -228,7 +233,7 @@ def hierarchical_rollout_c(
     sample: Callable[..., tuple[jax.Array, ...]],
     params: HierarchicalParams,
     key: jax.Array,
-    goal: G.Goal,
+    goal: KR.Goal,
     num_steps: int = 280,
     high_period: int = 30,
     *,
@@ -241,8 +246,8 @@ def hierarchical_rollout_c(
     when a world's physics diverges (it then stays frozen, marked invalid), as in KitchenEnv.
 
     Args:
-      env: the `KitchenEnv` whose mj_model the worlds step and whose reward_and_metrics scores them (eps,
-        reward kind, episode_length).
+      env: the `KitchenEnv` whose mj_model the worlds step and whose config gives the episode length (its
+        reward kind and eps score the worlds through `score`).
       worlds: `CWorlds` of B worlds.
       sample: `sample_step(high_period)`, jitted by the caller.
       params: `HierarchicalParams`.
@@ -262,12 +267,12 @@ def hierarchical_rollout_c(
         raise ValueError(f"goal has {goal_states.shape[0]} worlds, worlds has {b}")
     k_reset, k_steps = jax.random.split(key)
     seeds = np.asarray(jax.random.randint(k_reset, (b,), 0, np.iinfo(np.int32).max))
-    states = np.empty((num_steps + 1, b, G.STATE_SIZE), np.float32)
-    qpos = np.empty((num_steps + 1, b, G.STATE_SIZE), np.float32)
+    states = np.empty((num_steps + 1, b, KR.STATE_SIZE), np.float32)
+    qpos = np.empty((num_steps + 1, b, KR.STATE_SIZE), np.float32)
     ok = np.empty((num_steps, b), bool)
     out: dict[str, list] = {"actions": [], "subgoals": [], "log_probs": [], "high_log_probs": []}
     states[0] = worlds.reset(seeds)
-    qpos[0] = np.stack([w.data.qpos[:G.STATE_SIZE] for w in worlds.worlds])
+    qpos[0] = np.stack([w.data.qpos[:KR.STATE_SIZE] for w in worlds.worlds])
     subgoal = jnp.zeros_like(goal_states)  # ignored at t = 0 (a high step)
     for t, k in enumerate(jax.random.split(k_steps, num_steps)):
         action, subgoal, logp, high_logp = sample(params, k, jnp.asarray(states[t]), goal_states, jnp.int32(t),
@@ -291,7 +296,7 @@ def hierarchical_rollout_c(
         high_steps=(jnp.arange(num_steps) % max(high_period, 1) == 0).astype(jnp.float32) * (high_period > 0),
         rewards=reward[1:] * (1.0 - first_bad),
         dones=dones,
-        valid=valid_mask(dones),
+        valid=KR.valid_mask(dones),
         success=success[1:],
         step_completion=completion[1:],
         invalid=invalid,
@@ -305,7 +310,7 @@ def evaluate_c(
     act: ActFn,
     params: HierarchicalParams | PolicyParams,
     env: Any,
-    goals: G.Goal,
+    goals: KR.Goal,
     num_rollouts: int,
     num_steps: int = 280,
     seed: int = 0,
@@ -323,7 +328,7 @@ def evaluate_c(
     Args:
       act: `policy_step(...)`, jitted by the caller.
       params: the policy `act` is called with.
-      env: the `KitchenEnv` whose mj_model the worlds step and whose `reward_and_metrics` judges every step
+      env: the `KitchenEnv` whose mj_model the worlds step and whose reward kind and eps judge every step
         (through `score`, as in `hierarchical_rollout_c`: eps and element targets as KitchenEnv's).
       goals: `Goal` with a leading [K] axis (world i evaluates goal i // R).
       num_rollouts: R per goal.
@@ -349,7 +354,7 @@ def evaluate_c(
     goal_states = np.repeat(np.asarray(goals.state, np.float32), num_rollouts, axis=0)  # [B, S]
     elements = np.repeat(np.asarray(goals.elements, np.float32), num_rollouts, axis=0)  # [B, 7]
     k, b = goals.state.shape[0], goal_states.shape[0]
-    qpos = np.zeros((num_steps, b, G.STATE_SIZE), np.float32)
+    qpos = np.zeros((num_steps, b, KR.STATE_SIZE), np.float32)
     invalid = np.zeros((num_steps, b), np.float32)
     with CWorlds(env.mj_model, b, robot, obj, num_threads, arm, reference=reference) as worlds:
         states = worlds.reset([np.random.SeedSequence([seed, i]).generate_state(1)[0] for i in range(b)])

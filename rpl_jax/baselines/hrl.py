@@ -24,14 +24,16 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rpl_jax.goals import Goal
-from rpl_jax.networks import HierarchicalParams, init_policy, policy_sample
-from rpl_jax.npg import NPGConfig
+from rpl_jax.kitchen_rules import Goal
+from rpl_jax.networks import ActFn, HierarchicalParams, init_policy, policy_sample
 from rpl_jax.pg import (
-    LevelSettings,
     GOAL_REWARDS,
     LOW_REWARDS,
     Functions,
+    LevelSettings,
+    NPGConfig,
+    ValueConfig,
+    ValueState,
     batch_goal,
     check_choice,
     check_sizes,
@@ -41,6 +43,7 @@ from rpl_jax.pg import (
     goal_reward,
     high_level_metrics,
     level_update,
+    make_value,
     mean_return,
     mean_reward,
     mean_segment_return,
@@ -49,8 +52,7 @@ from rpl_jax.pg import (
     segment_layout,
     segment_rewards,
 )
-from rpl_jax.rollout import ActFn, Rollout, act_rollout, hierarchical_rollout
-from rpl_jax.value import ValueConfig, ValueState, make_value
+from rpl_jax.rollout import Rollout, act_rollout, hierarchical_rollout
 
 HRL_FINETUNE = ("both", "high")
 
