@@ -58,13 +58,13 @@ from experiments.datasets import DataConfig, load_relay_data, make_goals
 from experiments.evaluation import make_run_evaluator
 from experiments.physics import PHYSICS, Physics
 from experiments.physics import resolve as resolve_physics
-from experiments.training import compiled_rrf, host_rrf, open_run, ril_initialisation
+from experiments.training import compiled_rrf, host_rrf, open_run, ril_initialisation, run_finetuning
 from rpl_jax import kitchen_rules as KR
 from rpl_jax.env_mjx import KitchenConfig
 from rpl_jax.pg import NPGConfig
 from rpl_jax.rrf import VARIANTS, RRFConfig
 from rpl_jax.rrf_store import stored_state
-from rpl_jax.train import DriverState, run_chunks
+from rpl_jax.train import DriverState
 
 # Settings that do not change a run's result; a resumed run must agree on all the others.
 _VOLATILE = ("resume", "progress", "video", "stop_after", "keep_checkpoints", "iterations", "run_dir",
@@ -318,17 +318,11 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
             ckpt.save(it, state.rrf.params, common.policy_meta(state.rrf.params, **meta, iteration=it),
                       train_state=state.replace(rrf=stored_state(state.rrf, config.rrf)))
 
-    try:
-        state, it, stopped = run_chunks(chunk, state, start, config.iterations, config.iters_per_chunk, on_chunk,
-                                        checkpoint_every=config.checkpoint_every, stop_after=config.stop_after)
-    finally:  # an interruption too: the bar's line ends before the message, the manager's threads stop
-        bar.close()
-        ckpt.close()
+    state, it, stopped = run_finetuning(chunk, state, start, config, on_chunk, close=(bar.close, ckpt.close), log=log)
     if not last and start > 0:  # a resume at the final checkpoint: no iteration trained here
         last = last_train_metrics(run_dir, start)
     if stopped:
         metrics_log.close()
-        log(f"stopped after iteration {it} (--stop-after {config.stop_after}); continue with --resume")
         return {"stopped_at": it}
 
     final, states = {}, None

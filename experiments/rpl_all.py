@@ -39,7 +39,7 @@ from experiments import common, logging_tb
 from experiments.finetune_config import FineTuneConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
 from experiments.evaluation import make_goal_evaluator
-from experiments.training import open_run, ril_initialisation
+from experiments.training import open_run, ril_initialisation, run_finetuning
 from rpl_jax.train import (
     DriverState,
     goal_mesh,
@@ -48,7 +48,6 @@ from rpl_jax.train import (
     make_chunk,
     make_goal_batched,
     pad_goals,
-    run_chunks,
     shard_goals,
 )
 from rpl_jax import kitchen_rules as KR
@@ -294,15 +293,9 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
             ckpt.save(it, ril_params, {**meta, "iteration": it},
                       train_state=jax.device_get(state.replace(rrf=stored_state(state.rrf, config.rrf))))
 
-    try:
-        state, it, stopped = run_chunks(chunk, state, start, config.iterations, config.iters_per_chunk, on_chunk,
-                                        checkpoint_every=config.checkpoint_every, stop_after=config.stop_after)
-    finally:  # an interruption too: the bar's line ends before the message, the manager's threads stop
-        bar.close()
-        ckpt.close()
-        metrics_log.close()
+    state, it, stopped = run_finetuning(chunk, state, start, config, on_chunk,
+                                        close=(bar.close, ckpt.close, metrics_log.close), log=log)
     if stopped:
-        log(f"stopped after iteration {it} (--stop-after {config.stop_after}); continue with --resume")
         return {"stopped_at": it}
     finetune_seconds = time.time() - t_ft
     done["stage"] = "distillation"

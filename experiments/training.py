@@ -10,6 +10,7 @@ import os
 import shutil
 import time
 import uuid
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,7 @@ from rpl_jax.networks import PolicyConfig
 from rpl_jax.ril import RILConfig, make_ril
 from rpl_jax.rrf import RRFConfig, make_rrf, rollout_key
 from rpl_jax.rrf_store import restored_state, stored_state
-from rpl_jax.train import DriverState, make_chunk, make_host_chunk
+from rpl_jax.train import DriverState, make_chunk, make_host_chunk, run_chunks
 
 
 @functools.lru_cache(maxsize=8)
@@ -211,3 +212,20 @@ def _stores_whole_relay_data(ckpt: common.Checkpointer) -> bool:
     `rrf_store.stored_state` left out the demos and tables (or all of DAPG's relay data)."""
     paths = ckpt.stored_paths() or []
     return any("'relay_data', 'cum_low'" in p for p in paths)
+
+
+def run_finetuning(chunk: Callable, state: Any, start: int, config: Any, on_chunk: Callable,
+                   close: Sequence[Callable[[], Any]], log=print) -> tuple[Any, int, bool]:
+    """A fine-tuning driver's loop (`train.run_chunks` over `config`'s iterations, chunk size, checkpoint spacing and
+    --stop-after), then `close` (progress bar, checkpoint manager, ...) whatever ends it, an interruption too: the
+    bar's line ends before any message and the manager's threads stop. A --stop-after stop logs how to go on.
+    Returns (state, iterations done, stopped)."""
+    try:
+        state, it, stopped = run_chunks(chunk, state, start, config.iterations, config.iters_per_chunk, on_chunk,
+                                        checkpoint_every=config.checkpoint_every, stop_after=config.stop_after)
+    finally:
+        for fn in close:
+            fn()
+    if stopped:
+        log(f"stopped after iteration {it} (--stop-after {config.stop_after}); continue with --resume")
+    return state, it, stopped
