@@ -1,4 +1,4 @@
-"""Which files of the library one RRF iteration of `experiments.rpl` runs (issue 36: at most 8).
+"""Which files of the library one RRF iteration of `experiments.rpl` runs (the README, "Layout": at most 8).
 
     python -m benchmarks.trace_files                                   # C and MJX physics, NPG and DAPG
     python -m benchmarks.trace_files --physics c --variants dapg       # one combination

@@ -1,4 +1,4 @@
-"""The rough edges of `python -m experiments.rpl` (issue 37) and what it shares in experiments.common: --resume with
+"""The rough edges of `python -m experiments.rpl` and what it shares in experiments.common: --resume with
 nothing to resume, corrupted data files, Ctrl-C and SIGTERM, two runs in one run directory, unbounded sizes, and a
 resume that trains no iteration.
 

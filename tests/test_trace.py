@@ -1,4 +1,4 @@
-"""Issue 36's bound on the library files one RRF iteration runs: one DAPG iteration of `experiments.rpl` with C
+"""The README's bound on the library files one RRF iteration runs: one DAPG iteration of `experiments.rpl` with C
 MuJoCo physics (`benchmarks.trace_files`, on synthetic play data and a short RIL) runs at most 8 of them, and neither
 MJX engine file (`env_mjx`, `rollout`): the C path shares only the kitchen's rules, the policies and the update."""
 
