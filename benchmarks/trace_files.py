@@ -47,7 +47,7 @@ def traced_files(rpl_args: list[str]) -> list[str]:
     the repository root, sorted) whose Python functions were called during its first chunk."""
     import jax
 
-    from experiments import rpl
+    from experiments import rpl, training
 
     seen: set[str] = set()
     lock = threading.Lock()
@@ -59,7 +59,7 @@ def traced_files(rpl_args: list[str]) -> list[str]:
                 with lock:
                     seen.add(name)
 
-    inner_run_chunks = rpl.run_chunks
+    inner_run_chunks = training.run_chunks  # the loop rpl's run_finetuning calls
     traced = [False]
 
     def run_chunks(chunk, state, *args, **kwargs):
@@ -75,11 +75,11 @@ def traced_files(rpl_args: list[str]) -> list[str]:
 
         return inner_run_chunks(first_traced, state, *args, **kwargs)
 
-    rpl.run_chunks = run_chunks
+    training.run_chunks = run_chunks
     try:
         rpl.cli(rpl_args)
     finally:
-        rpl.run_chunks = inner_run_chunks
+        training.run_chunks = inner_run_chunks
     out = []
     for name in seen:
         try:
