@@ -8,7 +8,9 @@ Runs docs/brax.md's example (the same PPO settings) at the sizes given, on the p
 records every evaluation `ppo.train` makes (its `progress_fn`): env steps so far, wall seconds since the start,
 the eval success rate (`eval/episode_first_success`: the fraction of eval episodes that met the goal at some step),
 `eval/episode_reward` (summed over an episode) and the step completion (its mean per step). Training throughput is env steps/s between the first and
-the last evaluation (so the compile before the first is left out; `compile_s` is the time to the first).
+the last evaluation (so the compile before the first is left out; `compile_s` is the time to the first). With
+`--out` the record is rewritten after every evaluation (`complete` false until ppo.train returns), so a run that a
+wall-clock limit ends keeps its curve.
 
 Reference in the same run: C MuJoCo with FrankaKitchen-v1's physics (stock model, its control loop) on every CPU
 core, the env steps/s that mjrl-style CPU training would have (`--c-steps 0` skips it). MJX's JAX engine cannot run
@@ -58,14 +60,34 @@ def kitchen_config(args: argparse.Namespace, worlds: int) -> KitchenConfig:
     return KitchenConfig(model=model, reward=args.reward)
 
 
-def run(args: argparse.Namespace) -> dict:
+def run(args: argparse.Namespace, write=None) -> dict:
+    """ppo.train as `args` say; returns the record. `write(record)` is called after every evaluation with the
+    record so far (`complete` false), so a run cut short by a wall-clock limit still leaves its curve."""
     from brax.training.agents.ppo import train as ppo
 
     from rpl_jax.brax_env import KitchenBraxEnv
 
     cfg = ppo_config(args)
+    reference = time_c(True, args.c_steps, os.cpu_count() or 1) if args.c_steps > 0 else None
     env = KitchenBraxEnv(kitchen_config(args, max(cfg["num_envs"], cfg["num_eval_envs"])), goal=args.goal)
     curve = []
+
+    def record(complete: bool) -> dict:
+        out = {"goal": args.goal, "device": str(jax.devices()[0].device_kind), "engine": env.kitchen.engine,
+               "physics": dataclasses.asdict(env.kitchen.config.model), "reward": args.reward, "seed": args.seed,
+               "ppo": cfg, "curve": list(curve), "complete": complete,
+               "commit": os.environ.get("RPL_COMMIT", "unknown"), "date": time.strftime("%Y-%m-%d")}
+        if curve:
+            out["compile_s"] = curve[0]["wall_s"]
+            out["final_success"] = curve[-1].get("first_success")
+        if len(curve) >= 2:
+            first, last = curve[0], curve[-1]
+            out["train_env_steps_per_s"] = round((last["env_steps"] - first["env_steps"])
+                                                 / max(last["wall_s"] - first["wall_s"], 1e-9))
+        if reference is not None:
+            out["c_mujoco_fk_v1"] = reference
+        return out
+
     t0 = time.perf_counter()
 
     def progress(step, metrics):
@@ -78,24 +100,23 @@ def run(args: argparse.Namespace) -> dict:
             row["step_completion"] /= cfg["episode_length"]
         curve.append(row)
         print(json.dumps(row), flush=True)
+        if write is not None:
+            write(record(False))
 
     _, params, _ = ppo.train(env, seed=args.seed, progress_fn=progress, **cfg)
     jax.block_until_ready(params)
     total = time.perf_counter() - t0
-    out = {"goal": args.goal, "device": str(jax.devices()[0].device_kind), "engine": env.kitchen.engine,
-           "physics": dataclasses.asdict(env.kitchen.config.model), "reward": args.reward, "seed": args.seed,
-           "ppo": cfg, "curve": curve, "total_s": round(total, 1),
-           "commit": os.environ.get("RPL_COMMIT", "unknown"),
-           "date": time.strftime("%Y-%m-%d")}
-    if len(curve) >= 2:
-        first, last = curve[0], curve[-1]
-        out["compile_s"] = first["wall_s"]
-        out["train_env_steps_per_s"] = round((last["env_steps"] - first["env_steps"])
-                                             / max(last["wall_s"] - first["wall_s"], 1e-9))
-        out["final_success"] = last.get("first_success")
-    if args.c_steps > 0:
-        out["c_mujoco_fk_v1"] = time_c(True, args.c_steps, os.cpu_count() or 1)
-    return out
+    return dict(record(True), total_s=round(total, 1))
+
+
+def _writer(path: str):
+    """Writes a record to `path` atomically (a temporary file renamed over it)."""
+    def write(record: dict) -> None:
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(record, f, indent=1)
+        os.replace(tmp, path)
+    return write
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -114,13 +135,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--c-steps", type=int, default=2000, help="C MuJoCo reference steps per core (0: skip)")
     p.add_argument("--out", default=None, help="write the result as JSON here")
     args = p.parse_args(argv)
-    out = run(args)
+    write = _writer(args.out) if args.out else None
+    out = run(args, write)
     print(json.dumps({k: v for k, v in out.items() if k != "curve"}, indent=1))
-    if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(out, f, indent=1)
-        os.replace(tmp, args.out)
+    if write is not None:
+        write(out)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ from benchmarks import ppo_kitchen as P  # noqa: E402
 def _args(*argv):
     parsed = {}
 
-    def capture(args):
+    def capture(args, write=None):
         parsed["args"] = args
         return {"curve": []}
 
@@ -52,7 +52,8 @@ def test_bad_choice_is_one_line_naming_the_choices(capsys):
 
 def test_curve_and_throughput_from_progress_calls(monkeypatch, tmp_path):
     """A stand-in ppo.train makes two evaluations 4,000 env steps and 2 s apart: the record holds both rows, the
-    success rate, the step completion per step, 2,000 env steps/s between them and the time to the first."""
+    success rate, the step completion per step, 2,000 env steps/s between them and the time to the first; the file
+    already holds the first row, marked incomplete, when the second evaluation starts."""
     import brax.training.agents.ppo.train as ppo_train
 
     import rpl_jax.brax_env as BE
@@ -65,20 +66,24 @@ def test_curve_and_throughput_from_progress_calls(monkeypatch, tmp_path):
             self.kitchen = types.SimpleNamespace(engine="jax", config=config)
             self.goal = goal
 
+    out_path = tmp_path / "ppo.json"
+
     def fake_train(env, seed, progress_fn, **cfg):
         assert env.goal == "microwave" and cfg["episode_length"] == 4
         progress_fn(0, {"eval/episode_first_success": np.float32(0.0), "eval/episode_step_completion": 0.0})
+        partial = json.loads(out_path.read_text())  # a run cut here keeps its curve so far
+        assert partial["complete"] is False and len(partial["curve"]) == 1 and partial["compile_s"] == 1.0
         progress_fn(4000, {"eval/episode_first_success": np.float32(0.5), "eval/episode_step_completion": 2.0,
                            "eval/episode_reward": 2.0})
         return None, {"w": np.zeros(2)}, {}
 
     monkeypatch.setattr(BE, "KitchenBraxEnv", FakeEnv)
     monkeypatch.setattr(ppo_train, "train", fake_train)
-    out_path = tmp_path / "ppo.json"
     P.main(["--small", "--scene", "edited", "--c-steps", "0", "--out", str(out_path)])
     out = json.loads(out_path.read_text())
     assert [r["env_steps"] for r in out["curve"]] == [0, 4000]
     assert out["curve"][1]["first_success"] == 0.5 and out["curve"][1]["step_completion"] == 0.5
     assert out["compile_s"] == 1.0 and out["train_env_steps_per_s"] == 2000 and out["final_success"] == 0.5
-    assert out["physics"]["scene"] == "edited" and "c_mujoco_fk_v1" not in out
+    assert out["physics"]["scene"] == "edited" and "c_mujoco_fk_v1" not in out and out["complete"] is True
+    assert out["total_s"] == 3.5
     assert not list(tmp_path.glob("*.tmp"))
