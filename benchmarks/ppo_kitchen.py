@@ -27,7 +27,6 @@ import os
 import time
 
 import jax
-import numpy as np
 
 from benchmarks.env_throughput import time_c
 from rpl_jax.env_mjx import KitchenConfig
@@ -143,5 +142,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    np.set_printoptions(precision=3)
     main()
