@@ -15,6 +15,9 @@
 # from its newest checkpoint (--resume), and is ended by SIGTERM at the budget: rpl_all then prints one line, keeps
 # its newest checkpoint (every 10 iterations) and exits 143. Copy $RUN along to go on elsewhere: keep the same
 # relative $DATA path (the run's settings name it) or the same play data (made again from its seed, the same file).
+# SETTINGS=tuned (the default) fine-tunes with the three departures from the paper measured to help at its size on goal
+# (a) (results/README.md): the low level's subgoal reward paid at segment ends, its log-std starting at mjrl's floor
+# (-3) and the high level proposing its mean in the training rollouts; SETTINGS=paper runs the Appendix's settings.
 # PRESET=tiny ITERATIONS=2 NUM_DEMOS=23 runs the same steps at the tests' size (a smoke run on a CPU, ~3-9 minutes).
 set -u -o pipefail
 SCENE=${SCENE:-stock}
@@ -22,6 +25,12 @@ case "$SCENE" in
   stock) PHYSICS_FLAGS="--env.model.scene stock --env.model.timestep 0.008 --env.model.iterations 8 --env.model.ls_iterations 16" ;;
   edited) PHYSICS_FLAGS="" ;;
   *) echo "SCENE must be one of stock, edited; got '$SCENE'" >&2; exit 2 ;;
+esac
+SETTINGS=${SETTINGS:-tuned}
+case "$SETTINGS" in
+  tuned) SETTING_FLAGS="--low-reward-timing segment_end --finetune-log-std -3 --high-rollout mean" ;;
+  paper) SETTING_FLAGS="" ;;
+  *) echo "SETTINGS must be one of tuned, paper; got '$SETTINGS'" >&2; exit 2 ;;
 esac
 RUN=${RUN:-runs/paper_dapg_$SCENE}
 DATA=${DATA:-runs/play400_$SCENE.npz}
@@ -48,7 +57,7 @@ left=$(( BUDGET - ($(date +%s) - start) ))
 # shellcheck disable=SC2086
 timeout --signal=TERM "$left" python -m experiments.rpl_all --preset "$PRESET" --variant "$VARIANT" \
   --iterations "$ITERATIONS" --data.dataset "$DATA" --run-dir "$RUN" --out-dir "$OUT_DIR" --no-progress \
-  $PHYSICS_FLAGS ${EXTRA:-} "${resume[@]}"
+  $PHYSICS_FLAGS $SETTING_FLAGS ${EXTRA:-} "${resume[@]}"
 rc=$?
 if [ "$rc" -eq 0 ]; then
   echo "pipeline done: $RUN/all_goals.md"

@@ -344,11 +344,16 @@ def test_last_train_metrics_from_the_metrics_rows(tmp_path):
     assert rpl.last_train_metrics(tmp_path, 3) == {}
 
 
-def test_paper_pipeline_refuses_an_unknown_scene(tmp_path):
-    """experiments/paper_pipeline.sh with a mistyped SCENE: exit 2, one line naming the choices, nothing created."""
-    env = {**os.environ, "SCENE": "stok", "RUN": str(tmp_path / "run"), "DATA": str(tmp_path / "play.npz")}
+@pytest.mark.parametrize("var, value, line", [
+    ("SCENE", "stok", "SCENE must be one of stock, edited; got 'stok'"),
+    ("SETTINGS", "papr", "SETTINGS must be one of tuned, paper; got 'papr'"),
+])
+def test_paper_pipeline_refuses_an_unknown_choice(tmp_path, var, value, line):
+    """experiments/paper_pipeline.sh with a mistyped SCENE or SETTINGS: exit 2, one line naming the choices, nothing
+    created."""
+    env = {**os.environ, var: value, "RUN": str(tmp_path / "run"), "DATA": str(tmp_path / "play.npz")}
     out = subprocess.run(["bash", str(REPO / "experiments" / "paper_pipeline.sh")], env=env, cwd=tmp_path,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
-    assert out.stderr.strip().splitlines() == ["SCENE must be one of stock, edited; got 'stok'"]
+    assert out.stderr.strip().splitlines() == [line]
     assert list(tmp_path.iterdir()) == []
