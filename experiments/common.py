@@ -537,7 +537,7 @@ def run_locked(run_dir: str | Path, body: Callable[[], Any], interrupted: Callab
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
     try:
-        with lock, sigterm_raises():
+        with lock, signals_raise():
             remove_stale_temporaries(run_dir)  # left by a run killed mid-write (benchmarks/kill_trials.py)
             return body()
     except KeyboardInterrupt as err:
@@ -555,16 +555,41 @@ class Terminated(KeyboardInterrupt):
         self.signum = signum
 
 
+# Python code that native code calls and that an exception must not leave: MJX's Warp engine runs every `mjx.step`
+# through warp's FFI handler, a ctypes callback whose `except Exception` lets a KeyboardInterrupt through; ctypes
+# then hands XLA an undefined return value and the process aborts (`free(): invalid size`, seen on an H100 when
+# `timeout` ended a pipeline piece). A signal that lands there is delivered again once the callback has returned.
+NATIVE_CALLBACK_FILES = (os.path.join("warp", "_src", "jax", "ffi.py"),)
+
+
+def in_native_callback(frame) -> bool:
+    """Whether `frame` or a frame that called it is one of `NATIVE_CALLBACK_FILES`."""
+    while frame is not None:
+        if frame.f_code.co_filename.endswith(NATIVE_CALLBACK_FILES):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _deliver_later(signum: int):
+    threading.Timer(0.05, os.kill, (os.getpid(), signum)).start()
+
+
 @contextlib.contextmanager
-def sigterm_raises():
-    """Within it, SIGTERM raises `Terminated` (in the main thread; elsewhere it changes nothing) instead of ending
-    the process at once, so that a driver can say where it stopped; the previous handler comes back after."""
+def signals_raise():
+    """Within it, Ctrl-C raises KeyboardInterrupt and SIGTERM raises `Terminated` (in the main thread; elsewhere it
+    changes nothing) instead of ending the process at once, so that a driver can say where it stopped; the previous
+    handlers come back after. Neither is raised inside a native callback (`in_native_callback`): there the signal is
+    delivered again 50 ms later, until it lands where an exception can unwind."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def handler(signum, frame):
-        raise Terminated(signum)
+        if in_native_callback(frame):
+            _deliver_later(signum)
+            return
+        raise Terminated(signum) if signum == signal.SIGTERM else KeyboardInterrupt()
 
     # A signal that lands while Python runs a callback whose exceptions are "ignored" (e.g. jax's GC callback)
     # would be swallowed there and the run would go on: deliver it again, to be raised once that callback returns.
@@ -572,17 +597,19 @@ def sigterm_raises():
 
     def redeliver(unraisable):
         if isinstance(unraisable.exc_value, KeyboardInterrupt):
-            signum = getattr(unraisable.exc_value, "signum", signal.SIGINT)
-            threading.Timer(0.05, os.kill, (os.getpid(), signum)).start()  # after the callback has returned
+            _deliver_later(getattr(unraisable.exc_value, "signum", signal.SIGINT))  # after the callback has returned
             return
         previous_hook(unraisable)
 
-    previous = signal.signal(signal.SIGTERM, handler)
+    # SIGINT ignored (a background job of a non-interactive shell) stays ignored.
+    signums = [signal.SIGTERM] + ([signal.SIGINT] if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN else [])
+    previous = {signum: signal.signal(signum, handler) for signum in signums}
     sys.unraisablehook = redeliver
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for signum, old in previous.items():
+            signal.signal(signum, old)
         sys.unraisablehook = previous_hook
 
 

@@ -690,7 +690,7 @@ def main(config: CompareConfig, env: Any = None) -> dict:
         raise SystemExit(2) from None
     finished, position = [], Position()
     try:
-        with lock, common.sigterm_raises():
+        with lock, common.signals_raise():
             if config.merge:
                 return merge(config)
             return _run(config, env, finished, position)

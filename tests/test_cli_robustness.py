@@ -256,6 +256,36 @@ def test_interrupt_is_one_line_with_the_signal_status(signum, status, work, fini
     assert rpl.cli(args + [f"--run-dir={run_dir}", "--resume"]) == "validated"
 
 
+@pytest.mark.parametrize("signum, raised", [(signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, common.Terminated)])
+def test_a_signal_inside_a_native_callback_is_raised_after_it(signum, raised):
+    """MJX's Warp engine steps through warp's FFI handler, a ctypes callback that lets a KeyboardInterrupt escape (and
+    ctypes then hands XLA an undefined result: the process aborts). A signal landing in code of that file is raised
+    only once the callback has returned; elsewhere at once."""
+    namespace = {}
+    fake = os.path.join(os.sep, "site", *common.NATIVE_CALLBACK_FILES)
+    exec(compile("def callback(body):\n    return body()\n", fake, "exec"), namespace)
+
+    def spin(seconds):
+        t0 = time.time()
+        while time.time() - t0 < seconds:
+            pass
+        return "returned"
+
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    with common.signals_raise():
+        def body():
+            os.kill(os.getpid(), signum)
+            return spin(0.3)  # the handler runs here, inside the "callback", and defers
+
+        assert namespace["callback"](body) == "returned"
+        with pytest.raises(raised):
+            spin(2.0)  # redelivered 50 ms after, outside it
+        with pytest.raises(raised):
+            os.kill(os.getpid(), signum)
+            spin(2.0)
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
+
+
 def test_interrupted_message_says_how_to_go_on():
     msg = common.interrupted_message
     assert msg(7, 7) == "interrupted after iteration 7; continue with --resume"
