@@ -256,34 +256,50 @@ def test_interrupt_is_one_line_with_the_signal_status(signum, status, work, fini
     assert rpl.cli(args + [f"--run-dir={run_dir}", "--resume"]) == "validated"
 
 
-@pytest.mark.parametrize("signum, raised", [(signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, common.Terminated)])
+NATIVE_CALLBACK_CHILD = """
+import os, signal, sys, time
+from experiments import common
+signum = int(sys.argv[1])
+raised = common.Terminated if signum == signal.SIGTERM else KeyboardInterrupt
+namespace = {}
+fake = os.path.join(os.sep, "site", *common.NATIVE_CALLBACK_FILES)
+exec(compile("def callback(body):\\n    return body()\\n", fake, "exec"), namespace)
+
+def spin(seconds):
+    t0 = time.time()
+    while time.time() - t0 < seconds:
+        pass
+    return "returned"
+
+def body():
+    os.kill(os.getpid(), signum)
+    return spin(0.3)  # the handler runs here, inside the "callback", and defers
+
+def outcome(f):
+    try:
+        return f()
+    except KeyboardInterrupt as err:
+        return type(err).__name__
+
+before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+with common.signals_raise():
+    print(outcome(lambda: namespace["callback"](body)))
+    print(outcome(lambda: spin(5.0)))  # redelivered 50 ms after the callback returned
+    print(outcome(lambda: (os.kill(os.getpid(), signum), spin(5.0))))  # outside a callback: at once
+print((signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before)
+"""
+
+
+@pytest.mark.parametrize("signum, raised", [(signal.SIGINT, "KeyboardInterrupt"), (signal.SIGTERM, "Terminated")])
 def test_a_signal_inside_a_native_callback_is_raised_after_it(signum, raised):
     """MJX's Warp engine steps through warp's FFI handler, a ctypes callback that lets a KeyboardInterrupt escape (and
     ctypes then hands XLA an undefined result: the process aborts). A signal landing in code of that file is raised
-    only once the callback has returned; elsewhere at once."""
-    namespace = {}
-    fake = os.path.join(os.sep, "site", *common.NATIVE_CALLBACK_FILES)
-    exec(compile("def callback(body):\n    return body()\n", fake, "exec"), namespace)
-
-    def spin(seconds):
-        t0 = time.time()
-        while time.time() - t0 < seconds:
-            pass
-        return "returned"
-
-    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
-    with common.signals_raise():
-        def body():
-            os.kill(os.getpid(), signum)
-            return spin(0.3)  # the handler runs here, inside the "callback", and defers
-
-        assert namespace["callback"](body) == "returned"
-        with pytest.raises(raised):
-            spin(2.0)  # redelivered 50 ms after, outside it
-        with pytest.raises(raised):
-            os.kill(os.getpid(), signum)
-            spin(2.0)
-    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
+    only once the callback has returned; elsewhere at once. In a child process, so that no stray signal can reach
+    the test runner."""
+    out = subprocess.run([sys.executable, "-c", NATIVE_CALLBACK_CHILD, str(int(signum))], cwd=REPO,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.split() == ["returned", raised, raised, "True"], out.stdout + out.stderr[-3000:]
 
 
 def test_interrupted_message_says_how_to_go_on():
