@@ -257,10 +257,9 @@ def test_interrupt_is_one_line_with_the_signal_status(signum, status, work, fini
 
 
 NATIVE_CALLBACK_CHILD = """
-import os, signal, sys, time
+import os, signal, sys, time, traceback
 from experiments import common
 signum = int(sys.argv[1])
-raised = common.Terminated if signum == signal.SIGTERM else KeyboardInterrupt
 namespace = {}
 fake = os.path.join(os.sep, "site", *common.NATIVE_CALLBACK_FILES)
 exec(compile("def callback(body):\\n    return body()\\n", fake, "exec"), namespace)
@@ -269,23 +268,23 @@ def spin(seconds):
     t0 = time.time()
     while time.time() - t0 < seconds:
         pass
-    return "returned"
 
 def body():
     os.kill(os.getpid(), signum)
-    return spin(0.3)  # the handler runs here, inside the "callback", and defers
+    spin(0.3)  # the handler runs here, inside the "callback", and defers
 
-def outcome(f):
+def where(f):
     try:
-        return f()
+        f()
     except KeyboardInterrupt as err:
-        return type(err).__name__
+        inside = any(frame.filename == fake for frame in traceback.extract_tb(err.__traceback__))
+        return ("inside" if inside else "after") + "-" + type(err).__name__
+    return "never"
 
 before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
 with common.signals_raise():
-    print(outcome(lambda: namespace["callback"](body)))
-    print(outcome(lambda: spin(5.0)))  # redelivered 50 ms after the callback returned
-    print(outcome(lambda: (os.kill(os.getpid(), signum), spin(5.0))))  # outside a callback: at once
+    print(where(lambda: (namespace["callback"](body), spin(5.0))))  # raised once the callback has returned
+    print(where(lambda: (os.kill(os.getpid(), signum), spin(5.0))))  # outside a callback: at once
 print((signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before)
 """
 
@@ -299,7 +298,7 @@ def test_a_signal_inside_a_native_callback_is_raised_after_it(signum, raised):
     out = subprocess.run([sys.executable, "-c", NATIVE_CALLBACK_CHILD, str(int(signum))], cwd=REPO,
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.split() == ["returned", raised, raised, "True"], out.stdout + out.stderr[-3000:]
+    assert out.stdout.split() == [f"after-{raised}", f"after-{raised}", "True"], out.stdout + out.stderr[-3000:]
 
 
 def test_interrupted_message_says_how_to_go_on():
