@@ -30,6 +30,7 @@ import jax
 
 from benchmarks.env_throughput import time_c
 from rpl_jax.env_mjx import KitchenConfig
+from rpl_jax.files import atomic_write_bytes
 from rpl_jax.kitchen_model import KitchenModelConfig
 
 # docs/brax.md's example settings; --small cuts the sizes to a CPU smoke run (tests/test_brax.py's).
@@ -109,13 +110,8 @@ def run(args: argparse.Namespace, write=None) -> dict:
 
 
 def _writer(path: str):
-    """Writes a record to `path` atomically (a temporary file renamed over it)."""
-    def write(record: dict) -> None:
-        tmp = path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(record, f, indent=1)
-        os.replace(tmp, path)
-    return write
+    """Writes a record to `path` as JSON, atomically (rpl_jax.files)."""
+    return lambda record: atomic_write_bytes(path, json.dumps(record, indent=1).encode())
 
 
 def main(argv: list[str] | None = None) -> None:
