@@ -24,6 +24,7 @@ import subprocess
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.env_throughput import time_c
@@ -35,7 +36,7 @@ from rpl_jax.networks import PolicyConfig
 from rpl_jax.relabel import SEARCH_METHODS, make_relay_data
 from rpl_jax.ril import RILConfig, make_ril
 from rpl_jax.rollout import evaluate
-from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf
+from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf, training_rollout
 
 
 def _timed(fn, *args, repeats: int = 1):
@@ -101,8 +102,9 @@ def bench_rrf(env, params, data, config: RRFConfig, iterations: int) -> dict:
             "env_steps_per_s": config.num_rollouts * config.num_steps * iterations / run}
 
 
-def bench_multigoal(env, params, data, config: RRFConfig, num_goals: int, iterations: int) -> dict:
-    init, train_iteration, _ = make_rrf(env, config)
+def bench_multigoal(env, params, data, config: RRFConfig, num_goals: int, iterations: int,
+                    split: bool = False) -> dict:
+    init, train_iteration, update = make_rrf(env, config)
     goals = KR.stack_goals([KR.make_goal(g) for g in KR.EVAL_GOALS[:num_goals]])
     states = train.init_goals(init, jax.random.PRNGKey(5), params, goals, data)
     mesh = train.goal_mesh()
@@ -117,9 +119,43 @@ def bench_multigoal(env, params, data, config: RRFConfig, num_goals: int, iterat
         return jax.lax.scan(body, s, jax.random.split(key, iterations))
 
     first, t, _ = _timed(jax.jit(run), states, jax.random.PRNGKey(6))
-    return {"variant": config.variant, "goals": num_goals, "devices": mesh.size, "rollouts_per_goal":
-            config.num_rollouts, "compile_s": first - t, "seconds_per_iteration": t / iterations,
-            "env_steps_per_s": num_goals * config.num_rollouts * config.num_steps * iterations / t}
+    out = {"variant": config.variant, "goals": num_goals, "devices": mesh.size, "rollouts_per_goal":
+           config.num_rollouts, "compile_s": first - t, "seconds_per_iteration": t / iterations,
+           "env_steps_per_s": num_goals * config.num_rollouts * config.num_steps * iterations / t}
+    if split:
+        out.update(_multigoal_split(env, config, update, states, num_goals))
+    return out
+
+
+def _multigoal_split(env, config: RRFConfig, update, states, num_goals: int) -> dict:
+    """Where a 17-goal iteration's time goes: its K training rollouts alone, then its K updates alone on them
+    (the same functions the iteration composes, `rrf.training_rollout` and `rrf.update`, vmapped over goals)."""
+    def keys(key):
+        return jax.vmap(jax.random.fold_in, (None, 0))(key, jnp.arange(num_goals, dtype=jnp.uint32))
+
+    rollouts = jax.jit(lambda s, key: jax.vmap(lambda s_, k: training_rollout(env, config, s_, k))(s, keys(key)))
+    updates = jax.jit(lambda s, ro, key: jax.vmap(update)(s, ro, keys(key)))
+    key = jax.random.PRNGKey(7)
+    first_r, t_r, ro = _timed(rollouts, states, key, repeats=2)
+    first_u, t_u, _ = _timed(updates, states, ro, key, repeats=2)
+    return {"rollouts_seconds": t_r, "rollouts_compile_s": first_r - t_r, "update_seconds": t_u,
+            "update_compile_s": first_u - t_u}
+
+
+def _parse_physics(text: str) -> tuple[float, int, int] | None:
+    """"TIMESTEP,ITERATIONS,LS_ITERATIONS" -> (float, int, int); "" -> None; anything else a one-line error."""
+    if not text:
+        return None
+    parts = text.split(",")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        timestep, iterations, ls_iterations = float(parts[0]), int(parts[1]), int(parts[2])
+        if timestep <= 0 or iterations < 1 or ls_iterations < 1:
+            raise ValueError
+    except ValueError:
+        raise SystemExit(f"--physics must be TIMESTEP,ITERATIONS,LS_ITERATIONS (e.g. 0.008,8,16), got '{text}'")
+    return timestep, iterations, ls_iterations
 
 
 def main():
@@ -131,6 +167,14 @@ def main():
     p.add_argument("--skip", default="", help="comma list of ril,eval,rrf,multigoal,c to skip")
     p.add_argument("--multigoal-iterations", type=int, default=0,
                    help="iterations per timed call of the 17-goal program (0: the size's default)")
+    p.add_argument("--physics", default="",
+                   help="TIMESTEP,ITERATIONS,LS_ITERATIONS of the model (e.g. 0.008,8,16, the stock pipeline's); "
+                        "empty: the scene's default (stock: the reference's 0.002,100,50)")
+    p.add_argument("--split", action="store_true",
+                   help="also time the 17-goal iteration's rollouts alone and its updates alone")
+    p.add_argument("--tuned", action="store_true",
+                   help="the 17-goal iteration with paper_pipeline.sh's SETTINGS=tuned (segment-end subgoal reward, "
+                        "high-level mean in the rollouts)")
     p.add_argument("--out", default="train_throughput.json")
     args = p.parse_args()
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)  # before the run, not after it
@@ -140,6 +184,7 @@ def main():
         raise SystemExit(f"unknown variant(s) {bad}; valid: {list(VARIANTS)}")
     if args.multigoal_iterations < 0:
         raise SystemExit(f"--multigoal-iterations must be >= 0, got {args.multigoal_iterations}")
+    physics = _parse_physics(args.physics)
     skip = set(args.skip.split(","))
     if args.small:
         demos, length, ril_steps, rollouts, steps, goals, iters, eval_rollouts = 8, 40, 50, 2, 12, 2, 1, 2
@@ -168,8 +213,12 @@ def main():
         save()
     # The Warp contact pool holds the largest call's worlds: the 17-goal program's K x rollouts.
     model = KitchenModelConfig(engine=args.engine, scene=args.scene, max_worlds=goals * max(rollouts, eval_rollouts))
-    if args.scene == "stock":
+    if physics:
+        model = dataclasses.replace(model, timestep=physics[0], iterations=physics[1], ls_iterations=physics[2])
+    elif args.scene == "stock":
         model = dataclasses.replace(model, timestep=0.002, iterations=100, ls_iterations=50)
+    res["physics"] = {"timestep": model.timestep, "iterations": model.iterations,
+                      "ls_iterations": model.ls_iterations}
     env = KitchenEnv(KitchenConfig(model=model, episode_length=steps))
     res["engine"], res["scene"] = env.engine, args.scene
     data = synthetic_relay_data(demos, length)
@@ -192,9 +241,11 @@ def main():
             print("RRF", res["rrf"][-1], flush=True)
             save()
     if "multigoal" not in skip:
-        cfg = RRFConfig(variant="dapg", num_rollouts=rollouts, num_steps=steps)
+        tuned = {"low_reward_timing": "segment_end", "high_rollout": "mean"} if args.tuned else {}
+        cfg = RRFConfig(variant="dapg", num_rollouts=rollouts, num_steps=steps, **tuned)
         n_iter = args.multigoal_iterations or max(1, iters - 1)
-        res["multigoal"] = bench_multigoal(env, params, data, cfg, goals, n_iter)
+        res["multigoal"] = bench_multigoal(env, params, data, cfg, goals, n_iter, split=args.split)
+        res["multigoal"]["settings"] = "tuned" if args.tuned else "paper"
         print("17-goal", res["multigoal"], flush=True)
         save()
     save()

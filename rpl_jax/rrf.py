@@ -346,13 +346,17 @@ def update(config: RRFConfig, state: RRFState, ro: Rollout, key: jax.Array) -> t
     return new_state, metrics
 
 
+def training_rollout(env: Any, config: RRFConfig, state: RRFState, key: jax.Array) -> Rollout:
+    """Step 1: B relay rollouts of T steps on the state's goal from `rollout_key(key)` (key: the iteration's)."""
+    return hierarchical_rollout(env, state.params, rollout_key(key), batch_goal(state.goal, config.num_rollouts),
+                                config.num_steps, config.high_period, deterministic=False,
+                                high_mean=config.high_rollout == "mean")
+
+
 def train_iteration(env: Any, config: RRFConfig, state: RRFState,
                     key: jax.Array) -> tuple[RRFState, dict[str, jax.Array]]:
-    """Step 1 (B relay rollouts of T steps on the state's goal, from `rollout_key(key)`), then `update`."""
-    ro = hierarchical_rollout(env, state.params, rollout_key(key), batch_goal(state.goal, config.num_rollouts),
-                              config.num_steps, config.high_period, deterministic=False,
-                              high_mean=config.high_rollout == "mean")
-    return update(config, state, ro, key)
+    """Step 1 (`training_rollout`), then `update` (steps 2-4)."""
+    return update(config, state, training_rollout(env, config, state, key), key)
 
 
 def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> Functions:
@@ -397,6 +401,6 @@ def make_rrf(env: Any, config: RRFConfig, goal: Goal | None = None) -> Functions
 __all__ = [
     "FINETUNE", "HIGH_REWARDS", "HIGH_ROLLOUTS", "LOW_REWARDS", "LOW_REWARD_TIMINGS", "VARIANTS", "RRFConfig",
     "RRFFunctions", "RRFState", "append_iril_rollouts", "init_state", "low_reward", "make_rrf",
-    "rollout_key", "sample_demos", "segment_rewards", "train_iteration", "update", "update_high",
-    "update_low", "with_log_std",
+    "rollout_key", "sample_demos", "segment_rewards", "train_iteration", "training_rollout", "update",
+    "update_high", "update_low", "with_log_std",
 ]

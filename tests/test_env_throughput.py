@@ -68,3 +68,8 @@ def test_train_throughput_small_ril_and_c_rows(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "benchmarks.train_throughput", "--variants", "ppo", "--out",
                           str(tmp_path / "x.json")], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and bad.stderr.strip().splitlines()[-1].startswith("unknown variant(s) ['ppo']")
+    bad = subprocess.run([sys.executable, "-m", "benchmarks.train_throughput", "--physics", "0.008,8", "--out",
+                          str(tmp_path / "y.json")], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    last = bad.stderr.strip().splitlines()[-1]
+    assert bad.returncode != 0 and last.startswith("--physics must be TIMESTEP,ITERATIONS,LS_ITERATIONS")
+    assert not (tmp_path / "y.json").exists()
