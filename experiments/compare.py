@@ -157,7 +157,7 @@ class CompareConfig(ExperimentConfig):
 
 
 _PAPER = CompareConfig(
-    methods=FIG5, num_goals=0, seeds=(0, 1), iterations=200, eval_every=10, eval_rollouts=100,
+    methods=FIG5, num_goals=0, seeds=(0, 1), iterations=300, eval_every=10, eval_rollouts=100,
     imitation_steps=20_000, imitation_chunk_steps=1_000, data=DataConfig(num_demos=400), env=KitchenConfig(),
     rrf=RRFConfig(npg=NPGConfig(delta=0.05)))
 PRESETS: dict[str, CompareConfig] = {

@@ -153,3 +153,79 @@ def test_final_policies_evaluate_alone(runs, tmp_path):
     common.save_policy(again, 4, params, meta)
     common.save_policy(again, 4, params, {**meta, "note": "second"})
     assert common.load_policy(again)[1]["note"] == "second"
+
+
+def test_transfer_check_of_every_final_policy(runs, tmp_path, capsys):
+    """experiments.transfer evaluates each fine-tuned policy and the student in two physics (C MuJoCo on the run's
+    model, FrankaKitchen-v1 itself), one file per pair, and tables them; run again it keeps what it wrote, and a
+    file of other settings or a bad flag is a one-line error that writes nothing."""
+    from experiments import transfer
+
+    full_dir, full, *_ = runs
+    run, out = full_dir / "run", tmp_path / "transfer"
+    args = [str(run), "--physics", "c", "reference", "--eval-rollouts=2", "--seeds=1", "--num-steps=12",
+            "--reset-noise", "0", "0.1", f"--out-dir={out}"]
+    summary = transfer.cli(args)
+    files = sorted(p.name for p in out.iterdir())
+    names = sorted(p.name for p in (run / "policies").iterdir()) + ["student"]
+    assert files == sorted([f"{n}.{p}.json" for n in names for p in ("c", "reference")]
+                           + ["transfer.json", "transfer.md"])
+    assert len(summary["rows"]) == 2 * 2 * 2  # (fine-tuned, distilled) x 2 goals x 2 starts
+    assert {(m["policy"], m["reset_noise"]) for m in summary["means"]} == {
+        (k, n) for k in ("fine-tuned", "distilled") for n in (0.0, 0.1)}
+    for r in summary["rows"]:
+        assert set(r["success"]) == {"c", "reference"} and all(0 <= v <= 100 for v in r["success"].values())
+        assert r["ratio"] is None or r["ratio"] == r["success"]["reference"] / r["success"]["c"]
+    text = (out / "transfer.md").read_text()
+    assert "| fine-tuned | fixed |" in text and "| distilled | 0.1 rad |" in text
+    stamps = {p.name: p.stat().st_mtime_ns for p in out.glob("*.*.json")}
+    capsys.readouterr()
+    again = transfer.cli(args)
+    assert again["rows"] == summary["rows"] and "evaluated before, kept" in capsys.readouterr().out
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.*.json")} == stamps
+
+    bad_cases = [
+        (args[:-1] + ["--eval-rollouts=3", f"--out-dir={out}"], "was evaluated with other settings"),
+        ([str(run), "--physics", "c", "warp", f"--out-dir={tmp_path / 'n1'}"], "--physics must be two or more of"),
+        ([str(run), "--physics", "c", f"--out-dir={tmp_path / 'n2'}"], "needs two or more different choices"),
+        ([str(tmp_path), f"--out-dir={tmp_path / 'n3'}"], "not a finished experiments.rpl_all run"),
+    ]
+    for bad, needle in bad_cases:
+        with pytest.raises(SystemExit) as exc:
+            transfer.cli(bad)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exc.value.code == 2 and len(err) == 1 and needle in err[0], err
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.*.json")} == stamps
+    assert not any((tmp_path / n).exists() for n in ("n1", "n2", "n3"))
+
+
+def test_transfer_table_ratios(tmp_path):
+    """transfer.summarise on made-up evaluations: per-goal ratio last / first physics, None where the first is 0,
+    means over the goals and the count of goals at >= 0.9x."""
+    from experiments import transfer
+
+    run = tmp_path / "run"
+    for g in ("a", "b"):
+        (run / "policies" / g).mkdir(parents=True)
+    (run / "student").mkdir()
+    config = transfer.TransferConfig(run_dir=str(run), physics=("c", "reference"), reset_noise=(0.0, 0.1))
+
+    def result(goals, per_noise):  # per_noise: [noise level][goal] success %
+        return {"goals": goals, "rows": [{"per_goal_success_mean": row} for row in per_noise]}
+
+    results = {("a", "c"): result([["kettle"]], [[80.0], [40.0]]),
+               ("a", "reference"): result([["kettle"]], [[76.0], [20.0]]),
+               ("b", "c"): result([["microwave"]], [[0.0], [10.0]]),
+               ("b", "reference"): result([["microwave"]], [[5.0], [10.0]]),
+               ("student", "c"): result([["kettle"], ["microwave"]], [[50.0, 50.0], [20.0, 0.0]]),
+               ("student", "reference"): result([["kettle"], ["microwave"]], [[50.0, 40.0], [10.0, 0.0]])}
+    s = transfer.summarise(config, results)
+    by = {(r["policy"], tuple(r["goal"]), r["reset_noise"]): r["ratio"] for r in s["rows"]}
+    assert by[("fine-tuned", ("kettle",), 0.0)] == 0.95 and by[("fine-tuned", ("kettle",), 0.1)] == 0.5
+    assert by[("fine-tuned", ("microwave",), 0.0)] is None and by[("fine-tuned", ("microwave",), 0.1)] == 1.0
+    assert by[("distilled", ("microwave",), 0.0)] == 0.8 and by[("distilled", ("microwave",), 0.1)] is None
+    means = {(m["policy"], m["reset_noise"]): m for m in s["means"]}
+    assert means[("fine-tuned", 0.0)]["success"] == {"c": 40.0, "reference": 40.5}
+    assert means[("fine-tuned", 0.0)]["goals_at_target"] == 1 and means[("fine-tuned", 0.1)]["goals_at_target"] == 1
+    assert means[("distilled", 0.0)]["ratio"] == 0.9 and means[("distilled", 0.0)]["goals_at_target"] == 1
+    assert "| distilled | fixed | 50 % | 45 % | 0.90 | 1 of 2 |" in transfer.markdown(s)
