@@ -44,6 +44,8 @@ SETTINGS = {
                                                                            ls_iterations=16),
     "stock scene, 0.004x20, newton 8/16": kitchen_model.KitchenModelConfig(scene="stock", timestep=0.004,
                                                                            iterations=8, ls_iterations=16),
+    "stock scene, 0.016x5, newton 8/16": kitchen_model.KitchenModelConfig(scene="stock", timestep=0.016,
+                                                                          iterations=8, ls_iterations=16),
 }
 
 
