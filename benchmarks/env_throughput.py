@@ -63,6 +63,9 @@ VARIANTS = {
     "profile_no_collisions": (KMC(), False),
     # Warp only: the default physics with another CUDA-graph capture mode (KitchenModelConfig.warp_graph_mode).
     **{f"default_graph_{m}": (KMC(warp_graph_mode=m), True) for m in ("jax", "none", "warp_staged")},
+    # The same on the stock scene at the stock pipeline's physics.
+    **{f"stock_graph_{m}": (KMC(scene="stock", timestep=0.008, iterations=8, ls_iterations=16, warp_graph_mode=m),
+                            True) for m in ("jax", "none", "warp_staged")},
 }
 
 
@@ -112,7 +115,7 @@ def plan(args) -> list[dict]:
     rows = []
     for engine in args.engines.split(","):
         for name in args.variants.split(","):
-            if engine == "jax" and (VARIANTS[name][0].scene == "stock" or name.startswith("default_graph_")):
+            if engine == "jax" and (VARIANTS[name][0].scene == "stock" or "_graph_" in name):
                 continue  # MJX's JAX engine rejects the stock scene's meshes and has no graph modes
             batches = args.batches if name == DEFAULT else args.variant_batches
             if engine == "warp" and name == DEFAULT and args.warp_batches:

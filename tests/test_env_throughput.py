@@ -30,6 +30,10 @@ def test_plan_engines_and_the_stock_scene_on_warp_only():
     assert ("jax", E.STOCK_REF, 100) not in rows  # MJX's JAX engine rejects the stock meshes
     assert {("jax", E.DEFAULT, 100), ("warp", E.DEFAULT, 100), ("warp", E.DEFAULT, 32768),
             ("warp", E.STOCK_REF, 100)} == set(rows)
+    args.variants = "default_graph_jax,stock_graph_none"  # capture modes exist on Warp only
+    assert {(r["engine"], r["variant"]) for r in E.plan(args)} == {("warp", "default_graph_jax"),
+                                                                  ("warp", "stock_graph_none")}
+    assert E.VARIANTS["stock_graph_none"][0].warp_graph_mode == "none"
 
 
 def test_strip_removes_flags_and_values():
