@@ -6,7 +6,8 @@
 #   OUT=results/engines bash benchmarks/engine_suite.sh core     # one call: DAPG training sizes on Warp, then
 #                                                                # env steps/s on Warp and the JAX engine at 100
 #   OUT=results/engines bash benchmarks/engine_suite.sh graph    # Warp's CUDA-graph modes and fewer substeps
-#   OUT=results/engines bash benchmarks/engine_suite.sh graph_stock  # the graph modes on the stock pipeline's physics
+#   OUT=results/engines bash benchmarks/engine_suite.sh stock_knobs  # the stock pipeline's physics: graph modes,
+#                                                                # buffer sizes, solver iterations, CG
 # Each part writes its JSON and log under $OUT and fits one 10-minute call (the first Warp call also builds
 # MuJoCo Warp's kernels: ~1 min for the edited model, ~5 min for the stock scene; cached in ~/.cache/warp).
 set -u -o pipefail
@@ -46,10 +47,11 @@ case "${1:-env}" in
     timeout ${T_GRAPH_CB:-150} python -m benchmarks.env_throughput --engines warp --no-c --variants $D,default_graph_jax \
       --batches 100 --variant-batches 100 --steps 56 --variant-steps 56 --out "$OUT/env_graph_cmdbuf.json" 2>&1 | quiet \
       | tee "$OUT/env_graph_cmdbuf.log" ;;
-  graph_stock)  # the same capture modes at the stock pipeline's physics and batch (1,700 worlds: 17 goals x 100)
-    G=stock_0.008x10_newton8/16,stock_graph_jax,stock_graph_none,stock_graph_warp_staged
-    timeout ${T_GRAPH:-250} python -m benchmarks.env_throughput --engines warp --no-c --variants $G --batches 1700 \
-      --variant-batches 100,1700 --steps 56 --variant-steps 56 --out "$OUT/env_graph_stock.json" 2>&1 | quiet \
-      | tee "$OUT/env_graph_stock.log" ;;
-  *) echo "usage: engine_suite.sh env|train|stock|core|graph|graph_stock" >&2; exit 2 ;;
+  stock_knobs)  # the stock pipeline's physics at its batch (1,700 worlds: 17 goals x 100) and at 100, knob by knob
+    G=stock_0.008x10_newton8/16,stock_graph_jax,stock_graph_none,stock_graph_warp_staged,stock_cap_c16_j256
+    G=$G,stock_cap_c32_j384,stock_0.008x10_newton4/8,stock_0.008x10_cg16/16
+    timeout ${T_KNOBS:-300} python -m benchmarks.env_throughput --engines warp --no-c --variants $G --batches 1700 \
+      --variant-batches 1700,100 --steps 56 --variant-steps 56 --check --check-variants $G \
+      --out "$OUT/env_stock_knobs.json" 2>&1 | quiet | tee "$OUT/env_stock_knobs.log" ;;
+  *) echo "usage: engine_suite.sh env|train|stock|core|graph|stock_knobs" >&2; exit 2 ;;
 esac

@@ -66,6 +66,14 @@ VARIANTS = {
     # The same on the stock scene at the stock pipeline's physics.
     **{f"stock_graph_{m}": (KMC(scene="stock", timestep=0.008, iterations=8, ls_iterations=16, warp_graph_mode=m),
                             True) for m in ("jax", "none", "warp_staged")},
+    # The stock pipeline's physics with smaller Warp buffers (contact slots / constraint rows per world; defaults
+    # 64 / 512), fewer solver iterations, or the CG solver: what each knob is worth in speed.
+    **{f"stock_cap_c{c}_j{j}": (KMC(scene="stock", timestep=0.008, iterations=8, ls_iterations=16,
+                                    contacts_per_world=c, constraints_per_world=j), True)
+       for c, j in ((16, 256), (32, 384))},
+    "stock_0.008x10_newton4/8": (KMC(scene="stock", timestep=0.008, iterations=4, ls_iterations=8), True),
+    "stock_0.008x10_cg16/16": (KMC(scene="stock", timestep=0.008, solver="cg", iterations=16, ls_iterations=16),
+                               True),
 }
 
 
