@@ -46,6 +46,10 @@ SETTINGS = {
                                                                            iterations=8, ls_iterations=16),
     "stock scene, 0.016x5, newton 8/16": kitchen_model.KitchenModelConfig(scene="stock", timestep=0.016,
                                                                           iterations=8, ls_iterations=16),
+    "stock scene, 0.008x10, newton 4/8": kitchen_model.KitchenModelConfig(scene="stock", iterations=4,
+                                                                          ls_iterations=8),
+    "stock scene, 0.008x10, cg 16/16": kitchen_model.KitchenModelConfig(scene="stock", solver="cg", iterations=16,
+                                                                        ls_iterations=16),
 }
 
 
