@@ -7,7 +7,7 @@
 #                                                                # env steps/s on Warp and the JAX engine at 100
 #   OUT=results/engines bash benchmarks/engine_suite.sh graph    # Warp's CUDA-graph modes and fewer substeps
 #   OUT=results/engines bash benchmarks/engine_suite.sh stock_knobs  # the stock pipeline's physics: graph modes,
-#                                                                # buffer sizes, solver iterations, CG
+#                                                                # buffer sizes, solver iterations
 # Each part writes its JSON and log under $OUT and fits one 10-minute call (the first Warp call also builds
 # MuJoCo Warp's kernels: ~1 min for the edited model, ~5 min for the stock scene; cached in ~/.cache/warp).
 set -u -o pipefail
@@ -49,7 +49,7 @@ case "${1:-env}" in
       | tee "$OUT/env_graph_cmdbuf.log" ;;
   stock_knobs)  # the stock pipeline's physics at its batch (1,700 worlds: 17 goals x 100) and at 100, knob by knob
     G=stock_0.008x10_newton8/16,stock_graph_jax,stock_graph_none,stock_graph_warp_staged,stock_cap_c16_j256
-    G=$G,stock_cap_c32_j384,stock_0.008x10_newton4/8,stock_0.008x10_cg16/16
+    G=$G,stock_cap_c32_j384,stock_0.008x10_newton4/8
     timeout ${T_KNOBS:-300} python -m benchmarks.env_throughput --engines warp --no-c --variants $G --batches 1700 \
       --variant-batches 1700,100 --steps 56 --variant-steps 56 --check --check-variants $G \
       --out "$OUT/env_stock_knobs.json" 2>&1 | quiet | tee "$OUT/env_stock_knobs.log" ;;

@@ -67,13 +67,12 @@ VARIANTS = {
     **{f"stock_graph_{m}": (KMC(scene="stock", timestep=0.008, iterations=8, ls_iterations=16, warp_graph_mode=m),
                             True) for m in ("jax", "none", "warp_staged")},
     # The stock pipeline's physics with smaller Warp buffers (contact slots / constraint rows per world; defaults
-    # 64 / 512), fewer solver iterations, or the CG solver: what each knob is worth in speed.
+    # 64 / 512) or fewer solver iterations: what each knob is worth in speed. (CG 16/16 keeps 0.42 of the stock
+    # demos' elements in C MuJoCo against NEWTON 8/16's 0.91: BENCHMARKS.md, "Parity"; not worth timing.)
     **{f"stock_cap_c{c}_j{j}": (KMC(scene="stock", timestep=0.008, iterations=8, ls_iterations=16,
                                     contacts_per_world=c, constraints_per_world=j), True)
        for c, j in ((16, 256), (32, 384))},
     "stock_0.008x10_newton4/8": (KMC(scene="stock", timestep=0.008, iterations=4, ls_iterations=8), True),
-    "stock_0.008x10_cg16/16": (KMC(scene="stock", timestep=0.008, solver="cg", iterations=16, ls_iterations=16),
-                               True),
 }
 
 
