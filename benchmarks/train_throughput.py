@@ -24,7 +24,6 @@ import subprocess
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.env_throughput import time_c
@@ -123,21 +122,19 @@ def bench_multigoal(env, params, data, config: RRFConfig, num_goals: int, iterat
            config.num_rollouts, "compile_s": first - t, "seconds_per_iteration": t / iterations,
            "env_steps_per_s": num_goals * config.num_rollouts * config.num_steps * iterations / t}
     if split:
-        out.update(_multigoal_split(env, config, update, states, num_goals))
+        out.update(_multigoal_split(env, config, update, states))
     return out
 
 
-def _multigoal_split(env, config: RRFConfig, update, states, num_goals: int) -> dict:
+def _multigoal_split(env, config: RRFConfig, update, states) -> dict:
     """Where a 17-goal iteration's time goes: its K training rollouts alone, then its K updates alone on them
-    (the same functions the iteration composes, `rrf.training_rollout` and `rrf.update`, vmapped over goals)."""
-    def keys(key):
-        return jax.vmap(jax.random.fold_in, (None, 0))(key, jnp.arange(num_goals, dtype=jnp.uint32))
-
-    rollouts = jax.jit(lambda s, key: jax.vmap(lambda s_, k: training_rollout(env, config, s_, k))(s, keys(key)))
-    updates = jax.jit(lambda s, ro, key: jax.vmap(update)(s, ro, keys(key)))
+    (the two halves of `rrf.train_iteration`, `rrf.training_rollout` and `rrf.update`, batched over the goals as
+    the iteration is, by `train.make_goal_batched`: goal k gets fold_in(key, k))."""
+    rollouts = jax.jit(train.make_goal_batched(lambda s, k: training_rollout(env, config, s, k)))
+    updates = jax.jit(train.make_goal_batched(lambda s_ro, k: update(s_ro[0], s_ro[1], k)))
     key = jax.random.PRNGKey(7)
     first_r, t_r, ro = _timed(rollouts, states, key, repeats=2)
-    first_u, t_u, _ = _timed(updates, states, ro, key, repeats=2)
+    first_u, t_u, _ = _timed(updates, (states, ro), key, repeats=2)
     return {"rollouts_seconds": t_r, "rollouts_compile_s": first_r - t_r, "update_seconds": t_u,
             "update_compile_s": first_u - t_u}
 

@@ -108,9 +108,10 @@ def validate(config: TransferConfig) -> None:
         f"got {' '.join(config.physics) or 'none'}")
     req(not (out_dir(config).exists() and not out_dir(config).is_dir()), f"--out-dir {out_dir(config)} is a file")
     for name, checkpoint in policies(config):
+        # The checkpoint and its play data once per policy (evaluate's own checks; the physics are checked above).
+        EV.validate(evaluate_config(config, checkpoint, config.physics[0], out_dir(config) / "x.json"))
         for physics in config.physics:
             path = out_dir(config) / f"{name}.{physics}.json"
-            EV.validate(evaluate_config(config, checkpoint, physics, path))
             if path.exists():
                 try:
                     have = _settings(json.loads(path.read_text()))
