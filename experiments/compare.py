@@ -24,7 +24,10 @@ segment's last step, `RRFConfig.low_reward_timing`; not in the paper).
 Writes `<out-dir>/compare_<tag>.md` (summary table), `.png` (success and step completion vs iteration: mean and
 +- one std over goals x seeds) and `.json` (every curve), each with the command and the commit, after every
 method (a run killed part-way keeps the methods it finished). Methods run in separate processes or on separate
-machines (same goals, seeds, budget, evaluation and data) are combined into one report by `--merge`.
+machines (same goals, seeds, budget, evaluation and data) are combined into one report by `--merge`. Each
+finished method's final policies go to `<out-dir>/compare_<tag>.policies/<method>/seed<S>/<goal>/`, one plain
+policy checkpoint per (seed, goal) that `experiments.evaluate` loads alone (e.g. `--physics reference`: the
+transfer check in FrankaKitchen-v1), for the methods it runs as compare does (`SAVED_KINDS`: RPL, oracle, flat).
 
 Resuming. Within a method, every `--checkpoint-every` iterations (default: every chunk) the method's training
 state (the stacked (seed, goal) `DriverState` its chunk carries, PRNG key included) and the curves it has so far go
@@ -69,7 +72,7 @@ from experiments.compare_report import (_VOLATILE, _info, _results_of, _union, a
 from experiments.finetune_config import ExperimentConfig
 from experiments.datasets import DataConfig, load_relay_data, make_goals
 from experiments.training import host_chunk
-from rpl_jax.train import DriverState, make_chunk, make_goal_batched, run_chunks
+from rpl_jax.train import DriverState, index_tree, make_chunk, make_goal_batched, run_chunks
 from rpl_jax import baselines as BL
 from rpl_jax import kitchen_rules as KR
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
@@ -232,6 +235,36 @@ def checkpoint_root(config: CompareConfig) -> Path:
     """`<out-dir>/compare_<tag>.checkpoints/`: a folder per method in progress (`MethodCheckpoints`), beside the
     report; removed once every method is in the report."""
     return Path(config.out_dir) / f"{output_stem(config)}.checkpoints"
+
+
+def policies_root(config: CompareConfig) -> Path:
+    """`<out-dir>/compare_<tag>.policies/`: each finished method's final policies as plain policy checkpoints,
+    `<method>/seed<S>/<goal slug>/` (`save_final_policies`), beside the report."""
+    return Path(config.out_dir) / f"{output_stem(config)}.policies"
+
+
+# The method kinds whose policies `experiments.evaluate` runs as compare evaluates them (the relay policy step with
+# the method's H, or the flat one): their final policies are saved for the transfer check in other physics. HRL
+# baselines (their own action rule) and nearest neighbour (replayed demos: `experiments.evaluate nearest`) are not.
+SAVED_KINDS = ("rpl", "oracle", "flat")
+
+
+def save_final_policies(config: CompareConfig, name: str, seeds: tuple[int, ...], policies: Any,
+                        high_period: int) -> None:
+    """Method `name`'s final policies of the seed group `seeds`, [S K] seed-major, one plain checkpoint per (seed,
+    goal) under `policies_root` that `experiments.evaluate` loads alone: its meta names the goal, method, seed,
+    physics and this run's settings, with the method's H as rrf.high_period."""
+    names = goal_names(config)
+    stored = common.to_jsonable(config)
+    stored["rrf"] = {**stored["rrf"], "high_period": high_period}
+    host = jax.device_get(policies)
+    for i, seed in enumerate(seeds):
+        for j, goal in enumerate(names):
+            member = index_tree(host, i * len(names) + j)
+            common.save_policy(policies_root(config) / name / f"seed{seed}" / KR.goal_slug(goal), config.iterations,
+                               member, common.policy_meta(member, goal=list(goal), method=name, seed=seed,
+                                                          variant=METHODS[name].variant, physics=config.physics,
+                                                          iteration=config.iterations, config=stored))
 
 
 def fingerprint(fields: dict) -> str:
@@ -670,6 +703,9 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...], saved: MethodChe
     seconds = (before + time.time() - t0) / len(seeds)
     results = [{"points": points, "curves": {key: v[i * k:(i + 1) * k] for key, v in curves.items()},
                 "seconds": seconds, "info": r.info} for i, r in enumerate(runners)]
+    if METHODS[name].kind in SAVED_KINDS:
+        save_final_policies(c, name, tuple(seeds), policy(states if ds is None else ds.rrf),
+                            runner.high_period or c.rrf.high_period)
     if saved is not None and chunk is not None:
         saved.finish_group(group, seeds, policy(ds.rrf), results)
     return results

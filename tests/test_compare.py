@@ -337,6 +337,22 @@ def test_every_kind_of_method_in_c_mujoco(tmp_path, monkeypatch):
     ev = evaluate_act_c(env, c_rollout.replay_act, np.asarray(actions), key, goals, config.eval_rollouts)
     assert saved["methods"]["nearest"]["step_completion"][1][0] == pytest.approx(float(ev["eval/step_completion"][0]))
 
+    # The final policies of the methods experiments.evaluate runs as compare does, one plain checkpoint per (seed,
+    # goal); HIRO (its own action rule) and nearest neighbour (no policy) have none. experiments.evaluate reads one
+    # alone (goal, play data, env and H from its meta).
+    from experiments import checkpoint_eval
+    root = compare.policies_root(config)
+    assert sorted(p.name for p in root.iterdir()) == ["dapg_gcbc", "rpl_npg"]
+    slug = KR.goal_slug(KR.parse_goal(GOALS[0]))
+    for name, kind in (("rpl_npg", "hierarchical"), ("dapg_gcbc", "flat")):
+        assert sorted(p.name for p in (root / name).iterdir()) == ["seed0", "seed1"]
+        params, meta = compare.common.load_policy(root / name / "seed1" / slug)
+        assert (compare.common.policy_kind(params), meta["goal"], meta["method"], meta["seed"], meta["iteration"],
+                meta["physics"]) == (kind, list(KR.parse_goal(GOALS[0])), name, 1, 1, "c")
+    result = checkpoint_eval.main(checkpoint_eval.EvaluateConfig(
+        checkpoint=str(root / "rpl_npg" / "seed0" / slug), physics="c", eval_rollouts=2, seeds=1, num_steps=12))
+    assert result["goal"] == list(KR.parse_goal(GOALS[0])) and result["high_period"] == 4
+
 
 def test_table_reports_each_members_change_from_its_own_iteration_0():
     # Two members: one starts high and loses 10 points, the other starts at 0 and gains 30: +10 +- 20 points, while
@@ -491,3 +507,28 @@ def test_a_checkpoint_restores_every_kind_of_training_state_whole(tmp_path, meth
     last = compare.MethodCheckpoints(dataclasses.replace(config, resume=True), method, "fp", position)
     assert last.first_group() == 1 and not last.resumes(1) and len(last.done) == 1
     np.testing.assert_array_equal(last.done[0]["curves"]["success"], np.zeros((2, 2)))
+
+
+def test_final_policies_are_the_trained_ones(tmp_path, monkeypatch):
+    """Seeds one after another (--no-batch-seeds): seed 0's saved final policies are bitwise the policies of the
+    checkpoint written at its end (kept here), and seed 1's differ from them."""
+    import orbax.checkpoint as ocp
+    monkeypatch.setattr(compare.common, "git_commit", lambda: "abc1234")
+    monkeypatch.setattr(compare.MethodCheckpoints, "remove", lambda self: self.close())  # keep them to compare
+    config = _config(tmp_path, methods=("rpl_npg", "dapg_gcbc", "nearest"), batch_seeds=False, tag="final")
+    compare.main(config, env=ToyKitchen())
+    root, k = compare.policies_root(config), len(GOALS)
+    for name in ("rpl_npg", "dapg_gcbc"):
+        step = compare.checkpoint_root(config) / name / f"{config.iterations:012d}"  # group 0 (seed 0) done
+        assert compare.common.checkpoint_meta(step)[1]["seeds"] == [0]
+        slugs = [KR.goal_slug(KR.parse_goal(g)) for g in GOALS]
+        seed0 = [compare.common.load_policy(root / name / "seed0" / s)[0] for s in slugs]
+        seed1 = [compare.common.load_policy(root / name / "seed1" / s)[0] for s in slugs]
+        template = jax.tree.map(ocp.utils.to_shape_dtype_struct, train.stack_trees(seed0))
+        at_end = ocp.StandardCheckpointer().restore(step / "policy", template)  # [K] members of seed 0
+        for j in range(k):
+            for a, b in zip(jax.tree.leaves(seed0[j]), jax.tree.leaves(train.index_tree(at_end, j)), strict=True):
+                np.testing.assert_array_equal(a, b)
+            assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(seed0[j]),
+                                                               jax.tree.leaves(seed1[j]), strict=True))
+    assert not (root / "nearest").exists()
