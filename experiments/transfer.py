@@ -4,6 +4,7 @@ fixed start and from perturbed starts, in one table.
 
     python -m experiments.transfer runs/paper_dapg_stock                      # C MuJoCo on this machine's cores
     python -m experiments.transfer runs/paper_dapg_stock --physics mjx reference --seeds 2
+    python -m experiments.transfer results/compare_fig5.policies/gcbc_npg/seed0 --no-student   # a baseline's
 
 Each (policy, physics) pair is one `experiments.evaluate` call (`--physics`, `--reset-noise`, `--seeds`,
 `--eval-rollouts` passed on) written to `<out-dir>/<policy>.<physics>.json` when it is done; the student is one
@@ -40,7 +41,9 @@ STUDENT = "student"
 @dataclasses.dataclass(frozen=True)
 class TransferConfig:
     """Attributes:
-      run_dir: a finished `experiments.rpl_all` run (its policies/<goal>/ and student/ checkpoints).
+      run_dir: a finished `experiments.rpl_all` run (its policies/<goal>/ and student/ checkpoints), or a folder
+        of per-goal policy checkpoints (one seed of `experiments.compare`'s final policies,
+        <tag>.policies/<method>/seed<S>/; with --no-student).
       physics: two or more of mjx, c, reference; the first is the ratio's denominator, the last its numerator.
       reset_noise: arm-joint noise levels at reset, radians (0: FrankaKitchen-v1's fixed start).
       seeds: evaluation seeds per (policy, physics, noise level).
@@ -64,11 +67,18 @@ def out_dir(config: TransferConfig) -> Path:
     return Path(config.out_dir) if config.out_dir else Path(config.run_dir) / "transfer"
 
 
+def goal_policy_root(run: Path) -> Path:
+    """The folder of per-goal policy checkpoints: an rpl_all run's policies/, else `run` itself (a folder of them,
+    e.g. one seed of `experiments.compare`'s final policies, <tag>.policies/<method>/seed<S>/)."""
+    return run / "policies" if (run / "policies").is_dir() else run
+
+
 def policies(config: TransferConfig) -> list[tuple[str, Path]]:
-    """(name, checkpoint) of every policy to evaluate: policies/<goal slug>/ sorted, then student/."""
+    """(name, checkpoint) of every policy to evaluate: the per-goal checkpoints sorted, then student/."""
     run = Path(config.run_dir)
-    found = sorted((p.name, p) for p in (run / "policies").iterdir() if p.is_dir()) \
-        if (run / "policies").is_dir() else []
+    root = goal_policy_root(run)
+    found = sorted((p.name, p) for p in root.iterdir() if p.is_dir() and p.name != STUDENT) \
+        if root.is_dir() else []
     if config.student:
         found.append((STUDENT, run / STUDENT))
     return found
@@ -94,9 +104,12 @@ def validate(config: TransferConfig) -> None:
     req = common.require
     run = Path(config.run_dir)
     req(run.is_dir(), f"{config.run_dir}: no such run folder")
-    req((run / "policies").is_dir() and any(p.is_dir() for p in (run / "policies").iterdir()),
+    goal_dirs = [path for name, path in policies(config) if name != STUDENT]
+    req(bool(goal_dirs) and (goal_policy_root(run) != run
+                             or any(common.checkpoint_meta(path) is not None for path in goal_dirs)),
         f"{config.run_dir} has no policies/<goal>/ checkpoints: not a finished experiments.rpl_all run "
-        f"(it writes them after fine-tuning)")
+        f"(it writes them after fine-tuning), nor a folder of per-goal policy checkpoints (experiments.compare's "
+        f"<tag>.policies/<method>/seed<S>/)")
     if config.student:
         req((run / STUDENT).is_dir(), f"{config.run_dir} has no {STUDENT}/ (the distillation has not run): "
                                       f"pass --no-student to check the fine-tuned policies alone")

@@ -3,6 +3,7 @@ bit-for-bit, and one-line errors before any compile. The MJX kitchen path of the
 `main` builds when no env is given (covered by test_env, test_experiments and the GPU runs)."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -197,6 +198,16 @@ def test_transfer_check_of_every_final_policy(runs, tmp_path, capsys):
         assert exc.value.code == 2 and len(err) == 1 and needle in err[0], err
     assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.*.json")} == stamps
     assert not any((tmp_path / n).exists() for n in ("n1", "n2", "n3"))
+
+    # A folder of per-goal checkpoints alone (experiments.compare's <tag>.policies/<method>/seed<S>/ layout): the
+    # fine-tuned rows only, the same numbers for the same policies.
+    seed_dir = tmp_path / "compare_x.policies" / "method" / "seed0"
+    shutil.copytree(run / "policies", seed_dir)
+    alone = transfer.cli([str(seed_dir), "--no-student"] + args[1:-1] + [f"--out-dir={tmp_path / 'alone'}"])
+    assert [r for r in alone["rows"]] == [r for r in summary["rows"] if r["policy"] == "fine-tuned"]
+    with pytest.raises(SystemExit):
+        transfer.cli([str(seed_dir)] + args[1:-1] + [f"--out-dir={tmp_path / 'n4'}"])
+    assert "has no student/" in capsys.readouterr().err and not (tmp_path / "n4").exists()
 
 
 def test_transfer_table_ratios(tmp_path):
