@@ -703,11 +703,11 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...], saved: MethodChe
     seconds = (before + time.time() - t0) / len(seeds)
     results = [{"points": points, "curves": {key: v[i * k:(i + 1) * k] for key, v in curves.items()},
                 "seconds": seconds, "info": r.info} for i, r in enumerate(runners)]
+    final = policy(states if ds is None else ds.rrf)
     if METHODS[name].kind in SAVED_KINDS:
-        save_final_policies(c, name, tuple(seeds), policy(states if ds is None else ds.rrf),
-                            runner.high_period or c.rrf.high_period)
+        save_final_policies(c, name, tuple(seeds), final, runner.high_period or c.rrf.high_period)
     if saved is not None and chunk is not None:
-        saved.finish_group(group, seeds, policy(ds.rrf), results)
+        saved.finish_group(group, seeds, final, results)
     return results
 
 

@@ -77,8 +77,9 @@ def policies(config: TransferConfig) -> list[tuple[str, Path]]:
     """(name, checkpoint) of every policy to evaluate: the per-goal checkpoints sorted, then student/."""
     run = Path(config.run_dir)
     root = goal_policy_root(run)
-    found = sorted((p.name, p) for p in root.iterdir() if p.is_dir() and p.name != STUDENT) \
-        if root.is_dir() else []
+    out = out_dir(config).absolute()  # a folder of per-goal checkpoints holds the default out-dir, transfer/
+    found = sorted((p.name, p) for p in root.iterdir()
+                   if p.is_dir() and p.name != STUDENT and p.absolute() != out) if root.is_dir() else []
     if config.student:
         found.append((STUDENT, run / STUDENT))
     return found

@@ -205,6 +205,10 @@ def test_transfer_check_of_every_final_policy(runs, tmp_path, capsys):
     shutil.copytree(run / "policies", seed_dir)
     alone = transfer.cli([str(seed_dir), "--no-student"] + args[1:-1] + [f"--out-dir={tmp_path / 'alone'}"])
     assert [r for r in alone["rows"]] == [r for r in summary["rows"] if r["policy"] == "fine-tuned"]
+    # its default out-dir, <folder>/transfer/, is not taken for a goal's policy when run again
+    for _ in range(2):
+        default = transfer.cli([str(seed_dir), "--no-student"] + args[1:-1])
+        assert default["rows"] == alone["rows"]
     with pytest.raises(SystemExit):
         transfer.cli([str(seed_dir)] + args[1:-1] + [f"--out-dir={tmp_path / 'n4'}"])
     assert "has no student/" in capsys.readouterr().err and not (tmp_path / "n4").exists()
