@@ -194,7 +194,9 @@ def plot_curves(rows: Sequence[Mapping[str, Any]], keys: Sequence[str], path: st
 def plot_runs_curves(runs: Sequence[tuple[str, Sequence[Mapping[str, Any]]]], keys: Sequence[str],
                      path: str | Path, x: str = "step", title: str = "") -> list[str]:
     """Curves of `keys` (one panel each, a line per (label, rows) run, a legend when the runs are labelled)
-    against `x` as a PNG; a key no run logged gets no panel. Returns the keys plotted ([] writes nothing)."""
+    against `x` as a PNG; a key no run logged gets no panel. A key whose values are lists (one per goal, as
+    rpl_all logs them) is drawn as a thin line per entry under a bold line of their mean. Returns the keys plotted
+    ([] writes nothing)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -207,9 +209,16 @@ def plot_runs_curves(runs: Sequence[tuple[str, Sequence[Mapping[str, Any]]]], ke
     for ax, k in zip(axes[0], keys):
         for label, rows in runs:
             pts = [(r[x], r[k]) for r in rows if k in r and x in r]
-            if pts:
-                ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o" if len(pts) < 30 else None,
-                        label=label or None)
+            if not pts:
+                continue
+            xs, ys = [p[0] for p in pts], [p[1] for p in pts]
+            marker = "o" if len(pts) < 30 else None
+            if isinstance(ys[0], (list, tuple)):  # one value per goal: each thin, their mean bold
+                line = ax.plot(xs, [sum(y) / len(y) for y in ys], marker=marker, linewidth=2,
+                               label=f"{label} (mean of {len(ys[0])})" if label else None)[0]
+                ax.plot(xs, ys, color=line.get_color(), linewidth=0.6, alpha=0.35)
+            else:
+                ax.plot(xs, ys, marker=marker, label=label or None)
         ax.set_xlabel(x)
         ax.set_title(k)
         ax.grid(alpha=0.3)

@@ -29,6 +29,31 @@ def test_overlays_runs_and_leaves_out_keys_no_run_logged(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not list(out.parent.glob(".*"))
 
 
+def test_per_goal_values_are_plotted_with_their_mean(tmp_path):
+    # rpl_all logs one value per goal: a list per row; the panel gets a bold mean line over a thin line per goal.
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    a = _run(tmp_path / "a.jsonl", [{"iteration": i, "rrf/success": [0.1 * i, 0.3 * i, 0.2 * i]} for i in range(3)])
+    captured = {}
+    close = plt.close
+    plt.close = lambda fig: captured.setdefault("fig", fig)
+    try:
+        keys = plot_runs.main(plot_runs.PlotConfig(runs=(f"{a}:all",), keys=("rrf/success",),
+                                                   out=str(tmp_path / "c.png")))
+    finally:
+        plt.close = close
+    assert keys == ["rrf/success"] and (tmp_path / "c.png").is_file()
+    lines = captured["fig"].axes[0].get_lines()
+    assert len(lines) == 4  # the mean, then one per goal
+    assert lines[0].get_label() == "all (mean of 3)"
+    assert list(lines[0].get_ydata()) == pytest.approx([0.0, 0.2, 0.4])
+    assert list(lines[3].get_ydata()) == pytest.approx([0.0, 0.2, 0.4]) and lines[1].get_linewidth() < 1
+    close(captured["fig"])
+
+
 @pytest.mark.parametrize("args, needle", [
     ([], "no runs given"),
     (["missing.jsonl"], "missing.jsonl: no such metrics file"),
