@@ -346,14 +346,16 @@ def run_preset_cli(main_fn, config_cls, validate_fn, presets: Mapping[str, Any],
     return run_cli(main_fn, config_cls, validate_fn, args=rest, default=presets[preset], description=description)
 
 
-def validate_driver(config: Any, run_dir: Path, fingerprint: str, volatile: Sequence[str],
+def validate_driver(config: Any, run_dir: Path, fingerprint: str | Sequence[str], volatile: Sequence[str],
                     positive: Sequence[str]) -> None:
     """The checks the fine-tuning drivers (experiments.rpl, experiments.rpl_all) share, all before any compile:
     `positive` fields >= 1; iterations, checkpoint_every, eval_every and stop_after in whole chunks; the episode
     covers the RRF path; iterations and the rollout batches of a size this machine can hold; the dataset reads as
     play data; and the run directory: no live process holds its lock, --resume needs an intact checkpoint there, and
     checkpoints there are only continued with --resume, by a run with the same `fingerprint` (only `volatile`
-    settings may change) and not past them."""
+    settings may change; a sequence: the current hash first, then older definitions a run may carry) and not
+    past them."""
+    accepted = (fingerprint,) if isinstance(fingerprint, str) else tuple(fingerprint)
     for name in positive:
         require(getattr(config, name) >= 1, f"--{name.replace('_', '-')} must be >= 1, got {getattr(config, name)}")
     c = config.iters_per_chunk
@@ -394,8 +396,8 @@ def validate_driver(config: Any, run_dir: Path, fingerprint: str, volatile: Sequ
         # The checkpoint the resume restores (Checkpointer.restore_train_state takes the same newest intact one).
         latest = (found.intact.step, found.intact.meta)
         old = latest[1].get("fingerprint")
-        require(old == fingerprint, f"--resume: {run_dir} was started with other settings (fingerprint {old} != "
-                f"{fingerprint}); only {', '.join(volatile)} may change on resume")
+        require(old in accepted, f"--resume: {run_dir} was started with other settings (fingerprint {old} != "
+                f"{accepted[0]}); only {', '.join(volatile)} may change on resume")
         require(latest[0] <= config.iterations, f"--resume: {run_dir} is at iteration {latest[0]}, past "
                 f"--iterations {config.iterations}")
 

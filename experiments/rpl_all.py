@@ -58,7 +58,14 @@ from rpl_jax.rollout import hierarchical_rollout
 from rpl_jax.rrf import VARIANTS, RRFConfig, make_rrf
 from rpl_jax.rrf_store import stored_state
 
-_VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir", "tensorboard")
+# The distillation's settings come after the last checkpoint: a finished run resumed with other --distill.* or
+# --distill-rollouts redoes only the distillation and the evaluations from its fine-tuned teachers (it replaces the
+# run's student/ and all_goals.*: copy the run directory first to keep both).
+# run_dir and the data's cache_dir name places, not settings: a run copied elsewhere goes on there.
+_VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir", "tensorboard",
+             "distill", "distill_rollouts", "run_dir")
+_VOLATILE_DATA = ("cache_dir",)
+_LEGACY_VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir", "tensorboard")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,11 +117,35 @@ def run_directory(config: RPLAllConfig) -> Path:
     return Path(config.run_dir) if config.run_dir else Path("runs/rpl_all") / f"{config.rrf.variant}_seed{config.seed}"
 
 
-def fingerprint(config: RPLAllConfig) -> str:
-    fields = {k: v for k, v in common.without_added_defaults(common.to_jsonable(config)).items()
-              if k not in _VOLATILE}
-    fields["goals"] = [list(g) for g in goal_names(config)]
+def fingerprint(config: RPLAllConfig, legacy: bool = False) -> str:
+    """Hash of the settings a resumed run must share with the run it continues; `legacy`: the hash of runs started
+    before run_dir, the data's cache_dir and the distillation's settings were volatile (such a run still resumes
+    when none of them changed, and its new checkpoints carry the current hash)."""
+    return _fields_hash(common.to_jsonable(config), goal_names(config), legacy)
+
+
+def _fields_hash(config_json: dict, goals, legacy: bool = False) -> str:
+    volatile = _LEGACY_VOLATILE if legacy else _VOLATILE
+    fields = {k: v for k, v in common.without_added_defaults(config_json).items() if k not in volatile}
+    if not legacy:
+        fields["data"] = {k: v for k, v in fields["data"].items() if k not in _VOLATILE_DATA}
+    fields["goals"] = [list(g) for g in goals]
     return common.config_hash(fields)
+
+
+def accepted_fingerprints(config: RPLAllConfig) -> tuple[str, ...]:
+    """The fingerprints a checkpoint in the run directory may carry for `config` to resume it: the current hash,
+    the older definition's, and the checkpoint's own where the settings it stored (its meta's config) hash the
+    current way to ours (an older run moved to another run_dir or distilled again)."""
+    accepted = (fingerprint(config), fingerprint(config, legacy=True))
+    from experiments import checkpoints
+
+    found = checkpoints.scan(run_directory(config) / "checkpoints")
+    meta = found.intact.meta if found.intact is not None else {}
+    if isinstance(meta.get("config"), dict) and "goals" in meta and "fingerprint" in meta:
+        if _fields_hash(meta["config"], meta["goals"]) == accepted[0]:
+            accepted += (meta["fingerprint"],)
+    return accepted
 
 
 def validate(config: RPLAllConfig) -> None:
@@ -130,7 +161,8 @@ def validate(config: RPLAllConfig) -> None:
     req(samples <= config.distill.capacity, f"--distill.capacity ({config.distill.capacity}) must hold one "
         f"round of samples ({len(names)} goals x {config.distill_rollouts} rollouts x {config.rrf.num_steps} steps"
         f" = {samples})")
-    common.validate_driver(config, run_directory(config), fingerprint(config), _VOLATILE,
+    common.validate_driver(config, run_directory(config), accepted_fingerprints(config),
+                           _VOLATILE + _VOLATILE_DATA,
                            ("iterations", "iters_per_chunk", "checkpoint_every", "keep_checkpoints",
                             "eval_rollouts", "distill_rollouts", "ril_steps", "ril_chunk_steps"))
 

@@ -21,8 +21,11 @@ OLD = {  # computed at d55aa95
 
 @pytest.mark.parametrize("driver,preset", sorted(OLD))
 def test_old_runs_keep_their_fingerprint(driver, preset):
+    # rpl_all's hash left out more settings later (its run_dir, cache and distillation): its older definition
+    # (`legacy`, accepted on resume beside the current one) is the one such runs carry.
     mod = {"rpl": rpl, "rpl_all": rpl_all}[driver]
-    assert mod.fingerprint(mod.PRESETS[preset]) == OLD[(driver, preset)]
+    kw = {"legacy": True} if driver == "rpl_all" else {}
+    assert mod.fingerprint(mod.PRESETS[preset], **kw) == OLD[(driver, preset)]
 
 
 def test_a_changed_model_setting_changes_the_fingerprint():

@@ -2,6 +2,7 @@
 bit-for-bit, and one-line errors before any compile. The MJX kitchen path of the same code is the KitchenEnv that
 `main` builds when no env is given (covered by test_env, test_experiments and the GPU runs)."""
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -110,6 +111,58 @@ def test_existing_run_is_not_overwritten(runs):
     with pytest.raises(ValueError, match="--resume"):
         rpl_all.validate(cfg)
     assert sorted(p.name for p in (full_dir / "run" / "checkpoints").iterdir()) == before
+
+
+def test_finished_run_is_distilled_again_from_its_teachers(runs, tmp_path):
+    # A copy of a finished run resumed with other distillation settings redoes only the distillation and the
+    # evaluations: the same teachers and fine-tuned scores, no new iteration, a new student; the original untouched.
+    full_dir, full, *_ = runs
+    copy = tmp_path / "copy"
+    shutil.copytree(full_dir, copy)
+    before = (full_dir / "run" / "student").stat().st_mtime_ns
+    # Another run directory (and cache) is the same run: only the play file's path is kept, as the run names it.
+    cfg = _config(copy, resume=True, run_dir=str(copy / "run"), out_dir=str(copy / "results"),
+                  data=dataclasses.replace(_config(full_dir).data, cache_dir=str(copy / "cache")),
+                  distill=rpl_all.DistillConfig(batch_size=64, capacity=4096, dagger_rounds=2, steps_per_round=40))
+    again = rpl_all.main(cfg, env=ToyKitchen())
+    assert len(again["info"]["distill_history"]) == 3 and len(full["info"]["distill_history"]) == 2
+    assert [r["finetuned_success"] for r in again["rows"]] == [r["finetuned_success"] for r in full["rows"]]
+    assert (copy / "run" / "metrics.jsonl").read_text() == (full_dir / "run" / "metrics.jsonl").read_text()
+    pieces = [json.loads(x) for x in (copy / "run" / "pieces.jsonl").read_text().splitlines()]
+    assert (pieces[-1]["from_iteration"], pieces[-1]["to_iteration"], pieces[-1]["stage"]) == (4, 4, "evaluation")
+    from experiments.common import load_policy
+
+    a, _ = load_policy(full_dir / "run" / "student")
+    b, _ = load_policy(copy / "run" / "student")
+    import jax
+
+    assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert (full_dir / "run" / "student").stat().st_mtime_ns == before
+    # Fine-tuning settings still may not change on resume.
+    with pytest.raises(ValueError, match="other settings"):
+        rpl_all.validate(dataclasses.replace(cfg, seed=5))
+
+
+def test_run_with_the_older_fingerprint_still_resumes(tmp_path, monkeypatch):
+    # Runs started before run_dir, the cache and the distillation's settings were volatile carry the older hash in
+    # their checkpoints' meta: the same settings resume them, other distillation settings are a change of settings.
+    cfg = _config(tmp_path, stop_after=2)
+    current = rpl_all.fingerprint
+    assert current(cfg, legacy=True) != current(cfg)
+    monkeypatch.setattr(rpl_all, "fingerprint", lambda c, legacy=False: current(c, legacy=True))
+    assert rpl_all.main(cfg, env=ToyKitchen()) == {"stopped_at": 2}
+    monkeypatch.undo()
+    resumed = dataclasses.replace(cfg, resume=True, stop_after=0)
+    rpl_all.validate(resumed)
+    # The settings it stored decide: moved to another run_dir and distilled otherwise it still resumes...
+    shutil.copytree(tmp_path / "run", tmp_path / "moved")
+    moved = dataclasses.replace(resumed, run_dir=str(tmp_path / "moved"),
+                                distill=dataclasses.replace(cfg.distill, steps_per_round=7))
+    rpl_all.validate(moved)
+    assert rpl_all.main(moved, env=ToyKitchen())["info"]["pieces"] == 2
+    # ...and a fine-tuning setting changed does not.
+    with pytest.raises(ValueError, match="other settings"):
+        rpl_all.validate(dataclasses.replace(resumed, seed=3))
 
 
 @pytest.mark.parametrize("flag,needle", [("--goals=kettle,lamp", "valid"), ("--variant=ppo", "dapg"),
