@@ -260,6 +260,9 @@ NATIVE_CALLBACK_CHILD = """
 import os, signal, sys, time, traceback
 from experiments import common
 signum = int(sys.argv[1])
+# A background job of a non-interactive shell inherits SIGINT ignored, and signals_raise leaves it so: start from
+# Python's own Ctrl-C handler, as in a terminal, whatever launched the tests.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 namespace = {}
 fake = os.path.join(os.sep, "site", *common.NATIVE_CALLBACK_FILES)
 exec(compile("def callback(body):\\n    return body()\\n", fake, "exec"), namespace)
