@@ -62,10 +62,9 @@ from rpl_jax.rrf_store import stored_state
 # --distill-rollouts redoes only the distillation and the evaluations from its fine-tuned teachers (it replaces the
 # run's student/ and all_goals.*: copy the run directory first to keep both).
 # run_dir and the data's cache_dir name places, not settings: a run copied elsewhere goes on there.
-_VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir", "tensorboard",
-             "distill", "distill_rollouts", "run_dir")
-_VOLATILE_DATA = ("cache_dir",)
 _LEGACY_VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir", "tensorboard")
+_VOLATILE = _LEGACY_VOLATILE + ("distill", "distill_rollouts", "run_dir")
+_VOLATILE_DATA = ("cache_dir",)
 
 
 @dataclasses.dataclass(frozen=True)
