@@ -65,6 +65,8 @@ from rpl_jax.rrf_store import stored_state
 _LEGACY_VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir", "tensorboard")
 _VOLATILE = _LEGACY_VOLATILE + ("distill", "distill_rollouts", "run_dir")
 _VOLATILE_DATA = ("cache_dir",)
+# fold_in(PRNGKey(seed), .) of each stage after fine-tuning (experiments.distill derives them the same way)
+DISTILL_KEY, EVAL_KEY = 3, 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,6 +207,23 @@ def distill_teachers(env, config: RPLAllConfig, teachers, student, goals, key, l
     return state.params, history
 
 
+def evaluate_stages(env, config: RPLAllConfig, names, goals, ril_params, teachers, student, root) -> list[dict]:
+    """Each stage's policy on every goal, policy means, `config.eval_rollouts` worlds per goal and one key
+    (fold_in(root, EVAL_KEY)) for all three: the RIL policy, teacher k on goal k, the student on every goal.
+    Returns one row per goal (`names` [K]): success and step completion of each stage."""
+    k = len(names)
+    evaluate = make_goal_evaluator(env, config.eval_rollouts, config.rrf.num_steps, config.rrf.high_period)
+    k_eval = jax.random.fold_in(root, EVAL_KEY)
+    ev_ril = jax.device_get(evaluate(broadcast_params(ril_params, k), goals, k_eval))
+    ev_ft = jax.device_get(evaluate(teachers, goals, k_eval))
+    ev_st = jax.device_get(evaluate(broadcast_params(student, k), goals, k_eval))
+    return [{"goal": ", ".join(g), "ril_success": float(ev_ril["eval/success"][j]),
+             "finetuned_success": float(ev_ft["eval/success"][j]),
+             "distilled_success": float(ev_st["eval/success"][j]),
+             "finetuned_step_completion": float(ev_ft["eval/step_completion"][j]),
+             "distilled_step_completion": float(ev_st["eval/step_completion"][j])} for j, g in enumerate(names)]
+
+
 def format_table(rows: list[dict], info: dict) -> str:
     lines = ["# RPL on all goals: RIL -> goal-batched fine-tuning -> distillation", "",
              "| goal | RIL success | fine-tuned success | distilled success | iterations to target | "
@@ -342,27 +361,17 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
                            common.policy_meta(teacher, goal=list(g), **saved))
     t_d = time.time()
     student, distill_history = distill_teachers(env, config, teachers, ril_params, goals,
-                                                jax.random.fold_in(root, 3), log=log)
+                                                jax.random.fold_in(root, DISTILL_KEY), log=log)
     distill_seconds = time.time() - t_d
     common.save_policy(run_dir / "student", config.iterations, student,
                        common.policy_meta(student, goals=[list(g) for g in names], **saved))
 
     done["stage"] = "evaluation"
-    evaluate = make_goal_evaluator(env, config.eval_rollouts, config.rrf.num_steps, config.rrf.high_period)
-    k_eval = jax.random.fold_in(root, 4)
-    ev_ril = jax.device_get(evaluate(broadcast_params(ril_params, k), goals, k_eval))
-    ev_ft = jax.device_get(evaluate(teachers, goals, k_eval))
-    ev_st = jax.device_get(evaluate(broadcast_params(student, k), goals, k_eval))
+    rows = evaluate_stages(env, config, names, goals, ril_params, teachers, student, root)
     history = common.read_metrics(metrics_path)
-    rows = []
-    for j, g in enumerate(names):
-        reached = next((r["iteration"] for r in history if r["rrf/success"][j] >= config.success_target), None)
-        rows.append({"goal": ", ".join(g), "ril_success": float(ev_ril["eval/success"][j]),
-                     "finetuned_success": float(ev_ft["eval/success"][j]),
-                     "distilled_success": float(ev_st["eval/success"][j]),
-                     "finetuned_step_completion": float(ev_ft["eval/step_completion"][j]),
-                     "distilled_step_completion": float(ev_st["eval/step_completion"][j]),
-                     "iterations_to_target": reached})
+    for j, row in enumerate(rows):
+        row["iterations_to_target"] = next(
+            (r["iteration"] for r in history if r["rrf/success"][j] >= config.success_target), None)
     earlier = common.read_metrics(pieces)  # the earlier invocations of this run
     info = {"command": common.command_line(), "iterations": config.iterations, "variant": config.rrf.variant,
             "num_rollouts": config.rrf.num_rollouts, "num_steps": config.rrf.num_steps,
