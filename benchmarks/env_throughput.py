@@ -310,7 +310,15 @@ def main():
             with open(path) as f:
                 r = json.load(f)
         else:
-            r = time_row(row)
+            try:
+                r = time_row(row)
+            except Exception as err:  # noqa: BLE001 (one variant that cannot run here, e.g. a CUDA-graph mode the
+                # driver refuses: recorded with its cause, the other rows still measured)
+                cause = " ".join(str(err).split())[:300]
+                result.setdefault("failed", []).append({"row": str(row), "error": f"{type(err).__name__}: {cause}"})
+                print(f"MJX {row}: failed ({type(err).__name__}: {cause})", flush=True)
+                save()
+                continue
         result["mjx"].append(r)
         print(f"MJX {r['engine']:4s} {r['variant']:34s} B={r['batch']:5d} steps {r['steps']:3d} load/compile {r['load_or_compile_s']:6.1f}s "
               f"{r['ms_per_env_step']:7.2f} ms/step {r['steps_per_s']:10.0f} steps/s (280 steps: "
@@ -324,8 +332,11 @@ def main():
             for name in args.check_variants.split(","):
                 if engine == "jax" and VARIANTS[name][0].scene == "stock":
                     continue
-                row = {"engine": engine, "variant": name,
-                       **mjx_vs_c(make_env(name, engine), kitchen_c.scripted_contact_actions("slide", 150))}
+                try:
+                    row = {"engine": engine, "variant": name,
+                           **mjx_vs_c(make_env(name, engine), kitchen_c.scripted_contact_actions("slide", 150))}
+                except Exception as err:  # noqa: BLE001 (as above: recorded, the other variants still checked)
+                    row = {"engine": engine, "variant": name, "error": " ".join(str(err).split())[:300]}
                 result["mjx_vs_c_slide"].append(row)
                 print("MJX vs C MuJoCo (same model), slide contact sequence:", row, flush=True)
         save()

@@ -8,7 +8,7 @@ results/ included): a distillation needs only them, not the run's fine-tuning ch
 from the settings the run stored in the teachers' checkpoints (the environment and its physics, the play data, the
 RIL settings, H and the path length), so the student is what `rpl_all` would have distilled with the
 `--distill.*` and `--distill-rollouts` given here: the same RIL initialisation (from the cache, or trained again
-from the same data, settings and seed), the same stage keys (`rpl_all.DISTILL_KEY`, `EVAL_KEY`), the same rounds
+from the same data, settings and the run's seed), the same stage keys (`rpl_all.DISTILL_KEY`, `EVAL_KEY`), the same rounds
 (`rpl_all.distill_teachers`) and the same evaluation (`rpl_all.evaluate_stages`: RIL, each teacher on its goal,
 the student on every goal, policy means).
 
@@ -47,7 +47,9 @@ class DistillRunConfig:
       distill: the distillation's settings (rpl_all's paper preset by default).
       distill_rollouts: rollouts per goal per round.
       eval_rollouts: evaluation rollouts per goal and stage.
-      seed: the stages' PRNG root (the teachers' run's seed: -1).
+      seed: the PRNG root of the distillation's rollouts and minibatches and of the evaluation (-1: the
+        teachers' run's seed). The student always starts from the teachers' own RIL policy (the run's seed):
+        another RIL seed starts it from an imitation the teachers never saw (low-level KL ~2-3x higher).
       dataset: the play data file (empty: the one the run names).
       cache_dir: the data and RIL cache (empty: the run's).
       progress: a progress bar in RIL training (if it is trained again).
@@ -75,7 +77,8 @@ def teacher_folders(config: DistillRunConfig) -> list[Path]:
 
 
 def run_config(config: DistillRunConfig, metas: list[dict]) -> rpl_all.RPLAllConfig:
-    """The teachers' run's RPLAllConfig with this command's distillation, evaluation, seed and data paths."""
+    """The teachers' run's RPLAllConfig with this command's distillation, evaluation and data paths (its seed
+    stays the run's: it names the RIL initialisation)."""
     stored = [m.get("config") for m in metas]
     common.require(all(isinstance(c, dict) and "distill" in c and "rrf" in c for c in stored),
                    f"the policies in {config.teachers} were not written by experiments.rpl_all (their checkpoints "
@@ -95,7 +98,7 @@ def run_config(config: DistillRunConfig, metas: list[dict]) -> rpl_all.RPLAllCon
         data = dataclasses.replace(data, cache_dir=config.cache_dir)
     return dataclasses.replace(
         base, distill=config.distill, distill_rollouts=config.distill_rollouts, eval_rollouts=config.eval_rollouts,
-        seed=base.seed if config.seed < 0 else config.seed, data=data, progress=config.progress)
+        data=data, progress=config.progress)
 
 
 def validate(config: DistillRunConfig) -> None:
@@ -165,7 +168,8 @@ def main(config: DistillRunConfig, env: Any = None) -> dict:
     env = KitchenEnv(cfg.env) if env is None else env
     goals = make_goals(names, play, cfg.data.goal_state)
     teachers = jax.tree.map(lambda *x: np.stack(x), *[p for p, _ in loaded])  # [K]
-    root = jax.random.PRNGKey(cfg.seed)
+    seed = cfg.seed if config.seed < 0 else config.seed
+    root = jax.random.PRNGKey(seed)
     t_d = time.time()
     student, history = rpl_all.distill_teachers(env, cfg, teachers, ril_params, goals,
                                                 jax.random.fold_in(root, rpl_all.DISTILL_KEY))
@@ -182,7 +186,7 @@ def main(config: DistillRunConfig, env: Any = None) -> dict:
                            common.policy_meta(student, goals=[list(g) for g in names], **saved))
         rows = rpl_all.evaluate_stages(env, cfg, names, goals, ril_params, teachers, student, root)
         info = {"command": common.command_line(), "teachers": str(config.teachers), "variant": cfg.rrf.variant,
-                "iterations": metas[0].get("iteration"), "eval_rollouts": cfg.eval_rollouts, "seed": cfg.seed,
+                "iterations": metas[0].get("iteration"), "eval_rollouts": cfg.eval_rollouts, "seed": seed,
                 "distill": common.to_jsonable(cfg.distill), "distill_rollouts": cfg.distill_rollouts,
                 "distill_history": history, "distill_seconds": distill_seconds, "seconds": time.time() - t_start,
                 "device": jax.devices()[0].device_kind, "data_version": version, "data_source": source,

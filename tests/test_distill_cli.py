@@ -89,3 +89,15 @@ def test_bad_input_fails_in_one_line_and_writes_nothing(run, tmp_path, capsys):
         assert len(lines) == 1 and needle in lines[0], (argv, lines)
     assert (full / "keep.txt").read_text() == "an earlier result"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["full"]
+
+
+def test_another_seed_keeps_the_teachers_imitation(run, tmp_path):
+    # --seed draws other rollouts, minibatches and evaluation worlds; the student still starts from the RIL policy
+    # the teachers were fine-tuned from: no second RIL is trained into the cache, the stored seed is the run's.
+    tmp, report = run
+    before = sorted(p.name for p in (tmp / "cache" / "ril").iterdir())
+    again = distill.main(_distill_config(tmp, tmp_path / "seed5", seed=5), env=ToyKitchen())
+    assert sorted(p.name for p in (tmp / "cache" / "ril").iterdir()) == before and len(before) == 1
+    assert again["info"]["seed"] == 5
+    _, meta = load_policy(tmp_path / "seed5" / "student")
+    assert meta["config"]["seed"] == rpl_all.PRESETS["tiny"].seed
