@@ -19,6 +19,12 @@
 # (a) (results/README.md): the low level's subgoal reward paid at segment ends, its log-std starting at mjrl's floor
 # (-3) and the high level proposing its mean in the training rollouts; SETTINGS=paper runs the Appendix's settings.
 # PRESET=tiny ITERATIONS=2 NUM_DEMOS=23 runs the same steps at the tests' size (a smoke run on a CPU, ~3-9 minutes).
+#
+# JOB=compare runs Fig. 5 the same way: `experiments.compare --preset paper` on the 17 goals for $METHODS (the
+# names of experiments.compare_methods.METHODS) and $SEEDS (batched into one program per method), its report
+# $RUN/compare_$TAG.json, resumed piece after piece until it holds every method ("compare done"):
+#   JOB=compare TAG=fig5_rpl METHODS="rpl_iril rpl_dapg rpl_npg" SEEDS="0 1 2" SETTINGS=paper BUDGET=540 \
+#     bash experiments/paper_pipeline.sh
 set -u -o pipefail
 SCENE=${SCENE:-stock}
 case "$SCENE" in
@@ -32,7 +38,12 @@ case "$SETTINGS" in
   paper) SETTING_FLAGS="" ;;
   *) echo "SETTINGS must be one of tuned, paper; got '$SETTINGS'" >&2; exit 2 ;;
 esac
-RUN=${RUN:-runs/paper_dapg_$SCENE}
+JOB=${JOB:-rpl_all}
+case "$JOB" in
+  rpl_all) RUN=${RUN:-runs/paper_dapg_$SCENE} ;;
+  compare) RUN=${RUN:-runs/fig5_$SCENE}; TAG=${TAG:-fig5}; METHODS=${METHODS:-rpl_dapg gcbc_npg}; SEEDS=${SEEDS:-0 1} ;;
+  *) echo "JOB must be one of rpl_all, compare; got '$JOB'" >&2; exit 2 ;;
+esac
 DATA=${DATA:-runs/play400_$SCENE.npz}
 BUDGET=${BUDGET:-540}
 PRESET=${PRESET:-paper}
@@ -42,8 +53,19 @@ OUT_DIR=${OUT_DIR:-$RUN/report}
 NUM_DEMOS=${NUM_DEMOS:-400}
 start=$(date +%s)
 
-if [ -f "$RUN/all_goals.json" ]; then
+if [ "$JOB" = rpl_all ] && [ -f "$RUN/all_goals.json" ]; then
   echo "pipeline done: $RUN/all_goals.md"; exit 0
+fi
+report="$RUN/compare_${TAG:-}.json"
+compare_done() {  # the report holds every one of $METHODS
+  [ -f "$report" ] && python - "$report" $METHODS <<'PY'
+import json, sys
+saved = json.load(open(sys.argv[1])).get("methods", {})
+sys.exit(0 if all(m in saved for m in sys.argv[2:]) else 1)
+PY
+}
+if [ "$JOB" = compare ] && compare_done; then
+  echo "compare done: $report"; exit 0
 fi
 if [ ! -f "$DATA" ]; then
   mkdir -p "$(dirname "$DATA")"
@@ -51,16 +73,28 @@ if [ ! -f "$DATA" ]; then
     | tail -1 || exit
 fi
 resume=()
-if [ -n "$(ls -A "$RUN/checkpoints" 2>/dev/null)" ]; then resume=(--resume); fi
 left=$(( BUDGET - ($(date +%s) - start) ))
 [ "$left" -gt 30 ] || { echo "no time left in the budget after the play data; run again"; exit 124; }
-# shellcheck disable=SC2086
-timeout --signal=TERM "$left" python -m experiments.rpl_all --preset "$PRESET" --variant "$VARIANT" \
-  --iterations "$ITERATIONS" --data.dataset "$DATA" --run-dir "$RUN" --out-dir "$OUT_DIR" --no-progress \
-  $PHYSICS_FLAGS $SETTING_FLAGS ${EXTRA:-} "${resume[@]}"
+if [ "$JOB" = rpl_all ]; then
+  if [ -n "$(ls -A "$RUN/checkpoints" 2>/dev/null)" ]; then resume=(--resume); fi
+  # shellcheck disable=SC2086
+  timeout --signal=TERM "$left" python -m experiments.rpl_all --preset "$PRESET" --variant "$VARIANT" \
+    --iterations "$ITERATIONS" --data.dataset "$DATA" --run-dir "$RUN" --out-dir "$OUT_DIR" --no-progress \
+    $PHYSICS_FLAGS $SETTING_FLAGS ${EXTRA:-} "${resume[@]}"
+else
+  if [ -f "$report" ] || [ -n "$(ls -A "$RUN/compare_$TAG.checkpoints" 2>/dev/null)" ]; then resume=(--resume); fi
+  # shellcheck disable=SC2086
+  timeout --signal=TERM "$left" python -m experiments.compare --preset "$PRESET" --tag "$TAG" --methods $METHODS \
+    --seeds $SEEDS --iterations "$ITERATIONS" --data.dataset "$DATA" --out-dir "$RUN" --no-progress \
+    $PHYSICS_FLAGS $SETTING_FLAGS ${EXTRA:-} "${resume[@]}"
+fi
 rc=$?
-if [ "$rc" -eq 0 ]; then
+if [ "$rc" -eq 0 ] && [ "$JOB" = rpl_all ] && [ -f "$RUN/all_goals.json" ]; then
   echo "pipeline done: $RUN/all_goals.md"
+elif [ "$rc" -eq 0 ] && [ "$JOB" = compare ] && compare_done; then
+  echo "compare done: $report"
+elif [ "$rc" -eq 0 ]; then
+  echo "piece ended at its --stop-after; run the same command again to go on"
 elif [ "$rc" -eq 143 ] || [ "$rc" -eq 124 ]; then
   echo "piece ended at the budget ($BUDGET s); run the same command again to go on"
 fi

@@ -395,6 +395,7 @@ def test_last_train_metrics_from_the_metrics_rows(tmp_path):
 @pytest.mark.parametrize("var, value, line", [
     ("SCENE", "stok", "SCENE must be one of stock, edited; got 'stok'"),
     ("SETTINGS", "papr", "SETTINGS must be one of tuned, paper; got 'papr'"),
+    ("JOB", "fig5", "JOB must be one of rpl_all, compare; got 'fig5'"),
 ])
 def test_paper_pipeline_refuses_an_unknown_choice(tmp_path, var, value, line):
     """experiments/paper_pipeline.sh with a mistyped SCENE or SETTINGS: exit 2, one line naming the choices, nothing
