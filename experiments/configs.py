@@ -66,6 +66,8 @@ ADDED_FIELDS: dict[str, Any] = {
     # The engines and the stock scene (before them: the edited scene on MJX's JAX engine, no Warp buffers).
     "data.scene": "edited", "env.model.scene": "edited", "env.model.engine": "auto", "env.model.max_worlds": 2048,
     "env.model.contacts_per_world": 64, "env.model.constraints_per_world": 512, "env.model.warp_graph_mode": "warp",
+    # A goal-conditioned low level (a distillation student's option).
+    "policy.low_sees_goal": False, "distill.goal_input": False,
 }
 
 

@@ -1,18 +1,18 @@
 """Distil a folder of fine-tuned per-goal relay policies into one multi-goal policy, and score every stage.
 
     python -m experiments.distill results/rpl_all_stock_17goals/policies --out runs/distill_20000 \\
-        --distill.steps-per-round 20000 --data.dataset runs/play400_stock.npz
+        --distill.steps-per-round 20000 --dataset runs/play400_stock.npz
 
 The teachers are `experiments.rpl_all`'s final policies, `<run>/policies/<goal>/` (the committed ones of
 results/ included): a distillation needs only them, not the run's fine-tuning checkpoints. Everything else comes
 from the settings the run stored in the teachers' checkpoints (the environment and its physics, the play data, the
 RIL settings, H and the path length), so the student is what `rpl_all` would have distilled with the
-`--distill.*` and `--distill-rollouts` given here: the same RIL initialisation (from the cache, or trained again
-from the same data, settings and the run's seed), the same stage keys (`rpl_all.DISTILL_KEY`, `EVAL_KEY`), the same rounds
-(`rpl_all.distill_teachers`) and the same evaluation (`rpl_all.evaluate_stages`: RIL, each teacher on its goal,
-the student on every goal, policy means).
+`--distill.*` and `--distill-rollouts` given here: the same RIL initialisation (from the cache, or trained
+again from the same data, settings and the run's seed), the same stage keys (`all_goals.DISTILL_KEY`,
+`EVAL_KEY`), the same rounds (`all_goals.distill_teachers`) and the same evaluation (`all_goals.evaluate_stages`:
+RIL, each teacher on its goal, the student on every goal, policy means).
 
-Writes `<out>/student/` (a plain policy checkpoint: `experiments.evaluate` and `experiments.transfer` read it) and
+Writes `<out>/student/` (a plain policy checkpoint: `experiments.evaluate` reads it) and
 `<out>/distill.md` / `.json` (per goal: RIL, fine-tuned and distilled success; the rounds' losses; wall time and
 card). `--out` must be new or empty: an earlier distillation is never overwritten.
 """
@@ -31,7 +31,7 @@ import numpy as np
 import tyro
 
 from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
-from experiments import rpl_all
+from experiments import all_goals as AG
 from experiments.datasets import load_relay_data, make_goals
 from experiments.training import ril_initialisation
 from rpl_jax import kitchen_rules as KR
@@ -44,7 +44,8 @@ class DistillRunConfig:
     """Attributes:
       teachers: a folder with one policy checkpoint folder per goal (`experiments.rpl_all`'s <run>/policies/).
       out: where student/ and distill.md/json go; must not exist or be empty.
-      distill: the distillation's settings (rpl_all's paper preset by default).
+      distill: the distillation's settings (rpl_all's paper preset by default; `--distill.goal-input`: a
+        student whose low level also sees the goal).
       distill_rollouts: rollouts per goal per round.
       eval_rollouts: evaluation rollouts per goal and stage.
       seed: the PRNG root of the distillation's rollouts and minibatches and of the evaluation (-1: the
@@ -57,7 +58,7 @@ class DistillRunConfig:
 
     teachers: Annotated[str, tyro.conf.Positional]
     out: str
-    distill: DistillConfig = DistillConfig()  # noqa: RUF009 (frozen)
+    distill: DistillConfig = AG.PRESETS["paper"].distill  # noqa: RUF009 (frozen)
     distill_rollouts: int = 100
     eval_rollouts: int = 100
     seed: int = -1
@@ -76,7 +77,7 @@ def teacher_folders(config: DistillRunConfig) -> list[Path]:
     return folders
 
 
-def run_config(config: DistillRunConfig, metas: list[dict]) -> rpl_all.RPLAllConfig:
+def run_config(config: DistillRunConfig, metas: list[dict]) -> AG.RPLAllConfig:
     """The teachers' run's RPLAllConfig with this command's distillation, evaluation and data paths (its seed
     stays the run's: it names the RIL initialisation)."""
     stored = [m.get("config") for m in metas]
@@ -90,7 +91,7 @@ def run_config(config: DistillRunConfig, metas: list[dict]) -> rpl_all.RPLAllCon
                    f"the teachers in {config.teachers} come from runs with different settings")
     common.require(len({m.get("data_version") for m in metas}) == 1,
                    f"the teachers in {config.teachers} were trained on different play data")
-    base = common.from_jsonable(rpl_all.RPLAllConfig, stored[0])
+    base = common.from_jsonable(AG.RPLAllConfig, stored[0])
     data = base.data
     if config.dataset:
         data = dataclasses.replace(data, dataset=config.dataset)
@@ -155,7 +156,7 @@ def main(config: DistillRunConfig, env: Any = None) -> dict:
     cfg = run_config(config, [m for _, m in loaded])
     # The run's own goal order (its rollout keys are split over the goal axis): the same teachers and settings give
     # rpl_all's student itself.
-    order = {g: i for i, g in enumerate(rpl_all.goal_names(cfg))}
+    order = {g: i for i, g in enumerate(AG.goal_names(cfg))}
     loaded.sort(key=lambda pm: order.get(KR.parse_goal(pm[1]["goal"]), len(order)))
     metas = [m for _, m in loaded]
     names = [KR.parse_goal(m["goal"]) for m in metas]
@@ -171,8 +172,8 @@ def main(config: DistillRunConfig, env: Any = None) -> dict:
     seed = cfg.seed if config.seed < 0 else config.seed
     root = jax.random.PRNGKey(seed)
     t_d = time.time()
-    student, history = rpl_all.distill_teachers(env, cfg, teachers, ril_params, goals,
-                                                jax.random.fold_in(root, rpl_all.DISTILL_KEY))
+    student, history = AG.distill_teachers(env, cfg, teachers, ril_params, goals,
+                                           jax.random.fold_in(root, AG.DISTILL_KEY))
     distill_seconds = time.time() - t_d
     # Everything is written into a staging folder beside --out and moved into place at the end: an interrupted
     # distillation leaves no half-written --out (the staging folder is removed).
@@ -184,7 +185,7 @@ def main(config: DistillRunConfig, env: Any = None) -> dict:
                  "config": common.to_jsonable(cfg), "teachers": str(config.teachers)}
         common.save_policy(staging / "student", int(metas[0].get("iteration") or 0), student,
                            common.policy_meta(student, goals=[list(g) for g in names], **saved))
-        rows = rpl_all.evaluate_stages(env, cfg, names, goals, ril_params, teachers, student, root)
+        rows = AG.evaluate_stages(env, cfg, names, goals, ril_params, teachers, student, root)
         info = {"command": common.command_line(), "teachers": str(config.teachers), "variant": cfg.rrf.variant,
                 "iterations": metas[0].get("iteration"), "eval_rollouts": cfg.eval_rollouts, "seed": seed,
                 "distill": common.to_jsonable(cfg.distill), "distill_rollouts": cfg.distill_rollouts,

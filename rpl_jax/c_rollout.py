@@ -38,7 +38,7 @@ import numpy as np
 
 from rpl_jax import kitchen_rules as KR
 from rpl_jax.kitchen_c import CKitchen, ReferenceKitchen
-from rpl_jax.networks import HierarchicalParams, PolicyParams, policy_apply, relay_act_fn
+from rpl_jax.networks import HierarchicalParams, low_level_goal, PolicyParams, policy_apply, relay_act_fn
 from rpl_jax.rollout import Rollout, score_worlds
 
 # act(params, states [B, S], goals [B, G], t [], subgoals [B, G]) -> (actions [B, A], subgoals [B, G])
@@ -71,7 +71,7 @@ def policy_step(hierarchical: bool = True, high_period: int = 30) -> ActFn:
         if not hierarchical:
             return apply(params, states, goals), goals
         subgoals = jnp.where(t % high_period == 0, apply(params.high, states, goals), subgoals)
-        return apply(params.low, states, subgoals), subgoals
+        return apply(params.low, states, low_level_goal(params, subgoals, goals)), subgoals
 
     return act
 

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from rpl_jax.networks import HierarchicalParams, fit_step, gaussian_kl, policy_apply
+from rpl_jax.networks import HierarchicalParams, fit_step, gaussian_kl, low_level_goal, policy_apply, with_goal_input
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +42,9 @@ class DistillConfig:
       dagger_rounds: student-rollout rounds after the teacher round.
       steps_per_round: Adam steps after each collection round.
       high_weight: weight of the high-level KL.
+      goal_input: the student's low level also sees the compound goal (`networks.with_goal_input` of the
+        policy it starts from, which acts as before at the start): one low level then need not match at one
+        (state, subgoal) teachers of different goals that ask for different actions there.
     """
 
     batch_size: int = 512
@@ -50,6 +53,7 @@ class DistillConfig:
     dagger_rounds: int = 3
     steps_per_round: int = 2000
     high_weight: float = 1.0
+    goal_input: bool = False
 
     def __post_init__(self):
         for name in ("batch_size", "capacity", "steps_per_round"):
@@ -101,7 +105,7 @@ def label(teacher: HierarchicalParams, states: jax.Array, goal: jax.Array, subgo
       dict of [M, ...] arrays: state, goal, subgoal, low_mean, low_log_std, high_mean, high_log_std.
     """
     goals = jnp.broadcast_to(goal, states.shape)
-    low_mean, low_log_std = policy_apply(teacher.low, states, subgoals)
+    low_mean, low_log_std = policy_apply(teacher.low, states, low_level_goal(teacher, subgoals, goals))
     high_mean, high_log_std = policy_apply(teacher.high, states, goals)
     return dict(state=states, goal=goals, subgoal=subgoals, low_mean=low_mean, low_log_std=low_log_std,
                 high_mean=high_mean, high_log_std=high_log_std)
@@ -141,7 +145,8 @@ def add_samples(buffer: DistillBuffer, samples: dict) -> DistillBuffer:
 
 def distill_loss(student: HierarchicalParams, batch: dict, high_weight: float = 1.0) -> tuple[jax.Array, dict]:
     """Mean KL(teacher || student) of both levels over a batch of labelled samples ([B, ...] dict)."""
-    low_mean, low_log_std = policy_apply(student.low, batch["state"], batch["subgoal"])
+    low_mean, low_log_std = policy_apply(student.low, batch["state"],
+                                         low_level_goal(student, batch["subgoal"], batch["goal"]))
     high_mean, high_log_std = policy_apply(student.high, batch["state"], batch["goal"])
     w = batch["valid"]
     denom = jnp.maximum(w.sum(), 1.0)
@@ -168,13 +173,16 @@ class DistillFunctions(NamedTuple):
 def make_distill(config: DistillConfig) -> DistillFunctions:
     """Pure (init, train_chunk) for the student.
 
-    init(student_params) -> DistillState (the student starts from given params, e.g. the RIL policy).
+    init(student_params) -> DistillState (the student starts from given params, e.g. the RIL policy; with
+      `goal_input`, from `with_goal_input` of them).
     train_chunk(state, buffer, key, num_steps) -> (state, metrics): num_steps (static) Adam steps on uniform
       draws from the filled part of the buffer, under lax.scan; metrics are chunk means.
     """
     optimizer = optax.adam(config.learning_rate)
 
     def init(student: HierarchicalParams) -> DistillState:
+        if config.goal_input:
+            student = with_goal_input(student)
         return DistillState(params=student, opt_state=optimizer.init(student), step=jnp.zeros((), jnp.int32))
 
     def train_chunk(state: DistillState, buffer: DistillBuffer, key: jax.Array, num_steps: int):

@@ -51,6 +51,9 @@ class PolicyConfig:
       act_dim: A, the output size (9 for the low level; S for the high level, see `high_level_config`).
       init_log_std: initial value of the state-independent log-std parameter.
       min_log_std: floor on the log-std parameter (mjrl's min_log_std).
+      low_sees_goal: (a relay low level only) its input is [state, subgoal, goal] instead of [state, subgoal]:
+        a low level conditioned on the compound goal too (a distillation student's option,
+        `DistillConfig.goal_input`; the paper's low level sees the subgoal only). goal_dim stays G.
     """
 
     hidden: tuple[int, ...] = (256, 256)
@@ -59,11 +62,17 @@ class PolicyConfig:
     act_dim: int = 9
     init_log_std: float = 0.0
     min_log_std: float = -3.0
+    low_sees_goal: bool = False
+
+
+def input_dim(config: PolicyConfig) -> int:
+    """The MLP's input size: S + G, or S + 2G for a low level that also sees the goal."""
+    return config.obs_dim + config.goal_dim * (2 if config.low_sees_goal else 1)
 
 
 def high_level_config(config: PolicyConfig) -> PolicyConfig:
     """The high-level config matching a low-level one: it outputs a subgoal of the low level's goal size."""
-    return dataclasses.replace(config, act_dim=config.goal_dim)
+    return dataclasses.replace(config, act_dim=config.goal_dim, low_sees_goal=False)
 
 
 @struct.dataclass
@@ -133,7 +142,7 @@ def _module(config: PolicyConfig) -> GaussianMLP:
 
 def identity_normalizer(config: PolicyConfig) -> Normalizer:
     """The identity `Normalizer` for `config`."""
-    d_in = config.obs_dim + config.goal_dim
+    d_in = input_dim(config)
     return Normalizer(
         in_shift=jnp.zeros((d_in,), jnp.float32),
         in_scale=jnp.ones((d_in,), jnp.float32),
@@ -184,7 +193,7 @@ def fit_normalizer(
 
 def init_policy(key: jax.Array, config: PolicyConfig, normalizer: Normalizer | None = None) -> PolicyParams:
     """Fresh `PolicyParams` (identity normaliser unless one is given)."""
-    x = jnp.zeros((config.obs_dim + config.goal_dim,), jnp.float32)
+    x = jnp.zeros((input_dim(config),), jnp.float32)
     net = _module(config).init(key, x)["params"]
     norm = identity_normalizer(config) if normalizer is None else normalizer
     return PolicyParams(net=net, normalizer=norm, config=config)
@@ -365,8 +374,40 @@ def _relay_draw(params, key, state, goal, t, current_subgoal, high_period, deter
     high = _policy_draw(params.high, k_high, state, goal, det_high)
     is_high = t % high_period == 0
     subgoal = jnp.where(is_high, high[0], current_subgoal)
-    low = _policy_draw(params.low, k_low, state, subgoal, det_low)
+    low = _policy_draw(params.low, k_low, state, low_level_goal(params, subgoal, goal), det_low)
     return (low[0], subgoal), (low, high, is_high)
+
+
+def low_level_goal(params: HierarchicalParams, subgoal: jax.Array, goal: jax.Array) -> jax.Array:
+    """What the low level is conditioned on beside the state: the subgoal [..., G], or [subgoal, goal]
+    [..., 2G] for a low level that also sees the goal (`PolicyConfig.low_sees_goal`; static, so jit-safe)."""
+    if params.low.config.low_sees_goal:
+        return jnp.concatenate([subgoal, jnp.broadcast_to(goal, subgoal.shape)], axis=-1)
+    return subgoal
+
+
+def with_goal_input(params: HierarchicalParams) -> HierarchicalParams:
+    """The same relay policy with a low level that also sees the goal, acting exactly as before: the first layer
+    gets zero weights for the goal's inputs, which are normalised with the high level's goal statistics (so a
+    trained student's goal inputs are on the scale of its state inputs). A policy that sees it already is
+    returned as it is."""
+    low = params.low
+    if low.config.low_sees_goal:
+        return params
+    s, g = low.config.obs_dim, low.config.goal_dim
+    name = "hidden_0" if low.config.hidden else "mean"  # the layer that reads the input
+    layer = dict(low.net[name])
+    layer["kernel"] = jnp.concatenate([layer["kernel"], jnp.zeros((g,) + layer["kernel"].shape[1:],
+                                                                  layer["kernel"].dtype)], axis=0)  # [S + 2G, W]
+    net = dict(low.net)
+    net[name] = layer if isinstance(low.net[name], dict) else type(low.net[name])(layer)
+    net = net if isinstance(low.net, dict) else type(low.net)(net)  # the container type kept, as in set_log_std
+    high_norm = params.high.normalizer
+    norm = low.normalizer.replace(
+        in_shift=jnp.concatenate([low.normalizer.in_shift, high_norm.in_shift[s:s + g]]),
+        in_scale=jnp.concatenate([low.normalizer.in_scale, high_norm.in_scale[s:s + g]]))
+    config = dataclasses.replace(low.config, low_sees_goal=True)
+    return params.replace(low=PolicyParams(net=net, normalizer=norm, config=config))
 
 
 def hierarchical_act(

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from rpl_jax import distill
-from rpl_jax.networks import PolicyConfig, gaussian_kl, init_hierarchical, policy_apply
+from rpl_jax.networks import (PolicyConfig, gaussian_kl, hierarchical_act, init_hierarchical, low_level_goal,
+                              policy_apply, with_goal_input)
 
 _CONFIG = PolicyConfig(hidden=(32, 32), obs_dim=4, goal_dim=4, act_dim=2)
 
@@ -84,6 +85,46 @@ def test_student_learns_two_goal_conditioned_teachers():
         want, _ = policy_apply(t.high, s, goals[k])
         got, _ = policy_apply(state.params.high, s, goals[k])
         np.testing.assert_allclose(got, want, atol=0.15)
+
+
+def test_with_goal_input_acts_as_before():
+    # The goal-conditioned low level starts as the policy it was made from: the same actions on any input.
+    params = _teacher(jax.random.PRNGKey(3), 0.5)
+    wide = with_goal_input(params)
+    assert wide.low.config.low_sees_goal and not wide.high.config.low_sees_goal
+    assert wide.low.net["hidden_0"]["kernel"].shape == (12, 32)  # [S + 2G, W]
+    s, sub, g = jax.random.normal(jax.random.PRNGKey(4), (3, 5, 4))
+    np.testing.assert_allclose(policy_apply(wide.low, s, low_level_goal(wide, sub, g))[0],
+                               policy_apply(params.low, s, sub)[0], atol=1e-6)
+    for t in (0, 7):
+        a = hierarchical_act(params, jax.random.PRNGKey(5), s[0], g[0], jnp.int32(t), sub[0], 30, True)
+        b = hierarchical_act(wide, jax.random.PRNGKey(5), s[0], g[0], jnp.int32(t), sub[0], 30, True)
+        np.testing.assert_allclose(a[0], b[0], atol=1e-6)
+    assert with_goal_input(wide) is wide
+
+
+def test_a_goal_conditioned_low_level_matches_teachers_that_disagree_at_one_subgoal():
+    # Two teachers whose low levels ask for actions 2 apart at the same (state, subgoal): a student whose low level
+    # sees only (state, subgoal) cannot match both (its best is halfway, a KL of ~1 nat with unit stds); with the
+    # goal as input it can.
+    teachers = jax.tree.map(lambda *x: jnp.stack(x), _teacher(jax.random.PRNGKey(0), 1.0),
+                            _teacher(jax.random.PRNGKey(0), -1.0))
+    goals = jnp.stack([jnp.ones(4), -jnp.ones(4)])
+    # the same states and subgoals for both goals: only the goal tells the teachers apart
+    states = jnp.broadcast_to(jax.random.normal(jax.random.PRNGKey(2), (20, 8, 4)), (2, 20, 8, 4))
+    buf = distill.add_samples(distill.empty_buffer(400, 4, 2), distill.label_goals(teachers, states, goals, states))
+    low_kl = {}
+    for goal_input in (False, True):
+        config = distill.DistillConfig(batch_size=64, learning_rate=3e-3, capacity=400, steps_per_round=300,
+                                       goal_input=goal_input)
+        fns = distill.make_distill(config)
+        state = fns.init(init_hierarchical(jax.random.PRNGKey(9), _CONFIG))
+        assert state.params.low.config.low_sees_goal == goal_input
+        train = jax.jit(fns.train_chunk, static_argnums=3)
+        for i in range(6):
+            state, metrics = train(state, buf, jax.random.PRNGKey(10 + i), 300)
+        low_kl[goal_input] = float(metrics["distill/low_kl"])
+    assert low_kl[False] > 0.3 and low_kl[True] < 0.1 * low_kl[False], low_kl
 
 
 def test_config_errors():

@@ -101,3 +101,23 @@ def test_another_seed_keeps_the_teachers_imitation(run, tmp_path):
     assert again["info"]["seed"] == 5
     _, meta = load_policy(tmp_path / "seed5" / "student")
     assert meta["config"]["seed"] == rpl_all.PRESETS["tiny"].seed
+
+
+def test_goal_conditioned_student_saves_loads_and_evaluates(run, tmp_path):
+    # --distill.goal-input: the student's low level also sees the goal; its checkpoint rebuilds that shape and
+    # experiments.evaluate steps it in C MuJoCo (c_rollout's relay rule feeds the goal to the low level too).
+    from experiments import evaluate
+
+    tmp, _ = run
+    cfg = _distill_config(tmp, tmp_path / "goal",
+                          distill=dataclasses.replace(rpl_all.PRESETS["tiny"].distill, goal_input=True))
+    report = distill.main(cfg, env=ToyKitchen())
+    assert len(report["rows"]) == 2
+    params, meta = load_policy(tmp_path / "goal" / "student")
+    assert meta["policy_config"]["low_sees_goal"] is True
+    s, g = params.low.config.obs_dim, params.low.config.goal_dim
+    assert params.low.net["hidden_0"]["kernel"].shape[0] == s + 2 * g
+    assert params.high.net["hidden_0"]["kernel"].shape[0] == s + g
+    out = evaluate.cli([str(tmp_path / "goal" / "student"), "--physics=c", "--eval-rollouts=2", "--seeds=1",
+                        "--num-steps=12"])
+    assert len(out["rows"][0]["per_seed"][0]["per_goal_success"]) == 2

@@ -1,0 +1,127 @@
+"""The K-goal program's configuration and its stages after fine-tuning, shared by `experiments.rpl_all` (the
+whole pipeline) and `experiments.distill` (a finished run's teachers distilled again): the settings
+(`RPLAllConfig`, its presets), the goal list, the distillation rounds and the evaluation of every stage."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Annotated
+
+import jax
+import jax.numpy as jnp
+import tyro
+
+from experiments import common
+from experiments.datasets import DataConfig
+from experiments.evaluation import make_goal_evaluator
+from experiments.finetune_config import FineTuneConfig
+from rpl_jax import kitchen_rules as KR
+from rpl_jax.distill import DistillConfig, add_samples, empty_buffer, label_goals, make_distill
+from rpl_jax.env_mjx import KitchenConfig
+from rpl_jax.pg import NPGConfig
+from rpl_jax.rollout import hierarchical_rollout
+from rpl_jax.rrf import RRFConfig
+
+# fold_in(PRNGKey(seed), .) of each stage after fine-tuning (experiments.distill derives them the same way)
+DISTILL_KEY, EVAL_KEY = 3, 4
+
+
+@dataclasses.dataclass(frozen=True)
+class RPLAllConfig(FineTuneConfig):
+    """RPL on many compound goals at once. Defaults are the `tiny` preset (a CPU smoke run); the settings shared
+    with experiments.rpl are in `FineTuneConfig` (iterations, checkpoints, seed, run_dir, RIL, data, policy, ...).
+
+    Attributes:
+      goals: compound goals (each comma-separated element names); empty: the 17 evaluation goals.
+      num_goals: use only the first N of `goals` (0: all).
+      keep_checkpoints: newest checkpoints kept.
+      success_target: a goal counts as reached at the first iteration whose training success >= this.
+      distill_rollouts: rollouts per goal per distillation round.
+      out_dir: where all_goals.md/json are copied.
+      env: kitchen environment (its episode_length must cover the RRF path length).
+      rrf: fine-tuning settings (flags without prefix: --variant, --num-rollouts, ...).
+      distill: distillation settings.
+    """
+
+    keep_checkpoints: int = 2
+    goals: tuple[str, ...] = ()
+    num_goals: int = 2
+    success_target: float = 0.9
+    distill_rollouts: int = 2
+    out_dir: str = "results"
+    env: KitchenConfig = KitchenConfig(episode_length=30)  # noqa: RUF009 (frozen)
+    rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(  # noqa: RUF009
+        num_rollouts=2, num_steps=30, demo_batch_size=32, iril_capacity=4)
+    distill: DistillConfig = DistillConfig(  # noqa: RUF009 (frozen)
+        batch_size=64, capacity=4096, dagger_rounds=1, steps_per_round=20)
+
+
+PRESETS: dict[str, RPLAllConfig] = {
+    "tiny": RPLAllConfig(),
+    "paper": RPLAllConfig(
+        num_goals=0, iterations=300, iters_per_chunk=5, checkpoint_every=10, eval_rollouts=100,
+        distill_rollouts=100, out_dir="results", ril_steps=20_000, ril_chunk_steps=1_000,
+        data=DataConfig(num_demos=400), env=KitchenConfig(), rrf=RRFConfig(npg=NPGConfig(delta=0.05)),
+        distill=DistillConfig()),
+}
+
+
+def goal_names(config: RPLAllConfig) -> list[tuple[str, ...]]:
+    names = [KR.parse_goal(g) for g in config.goals] if config.goals else [tuple(g) for g in KR.EVAL_GOALS]
+    return names[: config.num_goals] if config.num_goals else names
+
+
+def broadcast_params(params, k: int):
+    """One policy -> the same policy stacked K times, so shared and per-goal policies use one compiled program."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (k,) + x.shape), params)
+
+
+def distill_teachers(env, config: RPLAllConfig, teachers, student, goals, key, log=print):
+    """Round 0 on teacher rollouts, then DAgger rounds on student rollouts; returns (student, metrics list)."""
+    r, t, h = config.distill_rollouts, config.rrf.num_steps, config.rrf.high_period
+    k_goals = goals.state.shape[0]
+
+    def rollouts(params, key):
+        def one(p, g, k):
+            ro = hierarchical_rollout(env, p, k, jax.tree.map(lambda x: jnp.broadcast_to(x, (r,) + x.shape), g),
+                                      t, h, deterministic=False)
+            return ro.states[:-1], ro.subgoals, ro.valid
+
+        return jax.vmap(one)(params, goals, jax.random.split(key, k_goals))
+
+    # One compiled program for both: the student is broadcast to K copies.
+    collect = jax.jit(rollouts)
+    label = jax.jit(lambda states, subgoals, valid: label_goals(teachers, states, goals.state, subgoals, valid))
+    init, train_chunk = make_distill(config.distill)
+    chunk = jax.jit(train_chunk, static_argnames="num_steps")
+    state = init(student)
+    buffer = empty_buffer(config.distill.capacity)
+    history = []
+    for round_ in range(config.distill.dagger_rounds + 1):
+        k_roll, k_train = jax.random.split(jax.random.fold_in(key, round_))
+        states, subgoals, valid = collect(teachers if round_ == 0 else broadcast_params(state.params, k_goals),
+                                          k_roll)
+        buffer = jax.jit(add_samples)(buffer, label(states, subgoals, valid))
+        state, metrics = chunk(state, buffer, k_train, num_steps=config.distill.steps_per_round)
+        m = common.scalars(metrics)
+        history.append({"round": round_, **m})
+        log(f"distill round {round_} ({'teacher' if round_ == 0 else 'student'} rollouts): loss "
+            f"{m['distill/loss']:.3f}, low KL {m['distill/low_kl']:.3f}, high KL {m['distill/high_kl']:.3f}")
+    return state.params, history
+
+
+def evaluate_stages(env, config: RPLAllConfig, names, goals, ril_params, teachers, student, root) -> list[dict]:
+    """Each stage's policy on every goal, policy means, `config.eval_rollouts` worlds per goal and one key
+    (fold_in(root, EVAL_KEY)) for all three: the RIL policy, teacher k on goal k, the student on every goal.
+    Returns one row per goal (`names` [K]): success and step completion of each stage."""
+    k = len(names)
+    evaluate = make_goal_evaluator(env, config.eval_rollouts, config.rrf.num_steps, config.rrf.high_period)
+    k_eval = jax.random.fold_in(root, EVAL_KEY)
+    ev_ril = jax.device_get(evaluate(broadcast_params(ril_params, k), goals, k_eval))
+    ev_ft = jax.device_get(evaluate(teachers, goals, k_eval))
+    ev_st = jax.device_get(evaluate(broadcast_params(student, k), goals, k_eval))
+    return [{"goal": ", ".join(g), "ril_success": float(ev_ril["eval/success"][j]),
+             "finetuned_success": float(ev_ft["eval/success"][j]),
+             "distilled_success": float(ev_st["eval/success"][j]),
+             "finetuned_step_completion": float(ev_ft["eval/step_completion"][j]),
+             "distilled_step_completion": float(ev_st["eval/step_completion"][j])} for j, g in enumerate(names)]
