@@ -306,6 +306,10 @@ def hierarchical_rollout_c(
     )
 
 
+# FrankaKitchen-v1 worlds stepped at once by `evaluate_c` (its envs hold a model each; memory, not speed, sets it).
+REFERENCE_WORLDS = 200
+
+
 def evaluate_c(
     act: ActFn,
     params: HierarchicalParams | PolicyParams,
@@ -356,16 +360,24 @@ def evaluate_c(
     k, b = goals.state.shape[0], goal_states.shape[0]
     qpos = np.zeros((num_steps, b, KR.STATE_SIZE), np.float32)
     invalid = np.zeros((num_steps, b), np.float32)
-    with CWorlds(env.mj_model, b, robot, obj, num_threads, arm, reference=reference) as worlds:
-        states = worlds.reset([np.random.SeedSequence([seed, i]).generate_state(1)[0] for i in range(b)])
-        subgoals = np.zeros_like(goal_states)
-        first = [states[0]]
-        for t in range(num_steps):
-            actions, subgoals = act(params, states, goal_states, np.int32(t), subgoals)
-            actions, subgoals = np.asarray(actions), np.asarray(subgoals)
-            states, qpos[t], ok = worlds.step(actions)
-            first.append(states[0])
-            invalid[t] = ~ok
+    # FrankaKitchen-v1 keeps a model and data per env (~28 MB each: 17 goals x 50 worlds at once took 24 GB), so
+    # its worlds run REFERENCE_WORLDS at a time; world i keeps its seed (seed, i) whatever group it runs in.
+    step = min(b, REFERENCE_WORLDS) if reference else b
+    first = []
+    for lo in range(0, b, step):
+        hi = min(b, lo + step)
+        with CWorlds(env.mj_model, hi - lo, robot, obj, num_threads, arm, reference=reference) as worlds:
+            states = worlds.reset([np.random.SeedSequence([seed, i]).generate_state(1)[0] for i in range(lo, hi)])
+            subgoals = np.zeros_like(goal_states[lo:hi])
+            if lo == 0:
+                first.append(states[0])
+            for t in range(num_steps):
+                actions, subgoals = act(params, states, goal_states[lo:hi], np.int32(t), subgoals)
+                actions, subgoals = np.asarray(actions), np.asarray(subgoals)
+                states, qpos[t, lo:hi], ok = worlds.step(actions)
+                if lo == 0:
+                    first.append(states[0])
+                invalid[t, lo:hi] = ~ok
     _, success, completion = score(jnp.asarray(qpos), jnp.asarray(goal_states), jnp.asarray(elements))
     valid = 1.0 - np.concatenate([np.zeros((1, b), np.float32), invalid[:-1]])  # up to and including the first done
     metrics = score_worlds(success, valid, completion, invalid, k, num_rollouts)

@@ -101,6 +101,32 @@ def test_evaluate_c_shapes_and_seeds(kitchen):
     chex.assert_trees_all_equal(a, b)  # the same seed, the same result
 
 
+def test_reference_worlds_run_in_groups_with_the_same_result(kitchen, monkeypatch):
+    # FrankaKitchen-v1 worlds run c_rollout.REFERENCE_WORLDS at a time (each env holds its own model): world i keeps
+    # its seed in any group, so groups of 4 give what all 6 worlds at once give.
+    from rpl_jax import c_rollout
+
+    params = init_hierarchical(jax.random.PRNGKey(2), PolicyConfig(hidden=(16, 16)))
+    act = jax.jit(policy_step(True))
+    goals = KR.stack_goals([KR.make_goal(SEQ), KR.make_goal(KR.PAPER_GOAL_A)])
+    run = functools.partial(evaluate_c, act, params, kitchen, goals, num_rollouts=3, num_steps=4, seed=1,
+                            score=_score(kitchen), reference=True, first_states=True, reset_noise=0.1)
+    seeds, sizes = [], []
+    reset = c_rollout.CWorlds.reset
+
+    def recording_reset(self, world_seeds):
+        seeds.extend(world_seeds)
+        sizes.append(len(world_seeds))
+        return reset(self, world_seeds)
+
+    monkeypatch.setattr(c_rollout.CWorlds, "reset", recording_reset)
+    whole = run()
+    monkeypatch.setattr(c_rollout, "REFERENCE_WORLDS", 4)
+    grouped = run()
+    assert sizes == [6, 4, 2] and seeds[:6] == seeds[6:]  # two groups, each world with its own seed as before
+    chex.assert_trees_all_close(whole, grouped, atol=1e-6)
+
+
 def test_a_diverging_world_is_frozen_and_marked_invalid(kitchen):
     # World 0 gets a NaN action at step 2 (C MuJoCo would zero it and go on); the other world is untouched.
     def act(params, states, goals, t, subgoals):
