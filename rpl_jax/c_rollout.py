@@ -358,6 +358,35 @@ def evaluate_c(
     goal_states = np.repeat(np.asarray(goals.state, np.float32), num_rollouts, axis=0)  # [B, S]
     elements = np.repeat(np.asarray(goals.elements, np.float32), num_rollouts, axis=0)  # [B, 7]
     k, b = goals.state.shape[0], goal_states.shape[0]
+    qpos, invalid, first = run_c(act, params, env.mj_model, goal_states, num_steps, seed, robot, obj, num_threads,
+                                 arm, reference)
+    _, success, completion = score(jnp.asarray(qpos), jnp.asarray(goal_states), jnp.asarray(elements))
+    valid = 1.0 - np.concatenate([np.zeros((1, b), np.float32), invalid[:-1]])  # up to and including the first done
+    metrics = score_worlds(success, valid, completion, invalid, k, num_rollouts)
+    metrics = {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}
+    return (metrics, first) if first_states else metrics
+
+
+def run_c(
+    act: ActFn,
+    params: HierarchicalParams | PolicyParams,
+    mj_model: Any,
+    goal_states: np.ndarray,
+    num_steps: int,
+    seed: int,
+    robot_noise_ratio: float,
+    object_noise_ratio: float,
+    num_threads: int = 0,
+    reset_noise: float = 0.0,
+    reference: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """B episodes of `act` in C MuJoCo, world i seeded (seed, i), each toward its row of `goal_states` [B, S].
+
+    The rollout loop of `evaluate_c`, kept apart for diagnostics that need the trajectories themselves
+    (`benchmarks.element_gap`). Returns (true qpos [T, B, S], invalid [T, B] (1.0 from a world's divergence on), world 0's observed states
+    [T + 1, S]).
+    """
+    b = goal_states.shape[0]
     qpos = np.zeros((num_steps, b, KR.STATE_SIZE), np.float32)
     invalid = np.zeros((num_steps, b), np.float32)
     # FrankaKitchen-v1 keeps a model and data per env (~28 MB each: 17 goals x 50 worlds at once took 24 GB), so
@@ -366,7 +395,8 @@ def evaluate_c(
     first = []
     for lo in range(0, b, step):
         hi = min(b, lo + step)
-        with CWorlds(env.mj_model, hi - lo, robot, obj, num_threads, arm, reference=reference) as worlds:
+        with CWorlds(mj_model, hi - lo, robot_noise_ratio, object_noise_ratio, num_threads, reset_noise,
+                     reference=reference) as worlds:
             states = worlds.reset([np.random.SeedSequence([seed, i]).generate_state(1)[0] for i in range(lo, hi)])
             subgoals = np.zeros_like(goal_states[lo:hi])
             if lo == 0:
@@ -378,8 +408,4 @@ def evaluate_c(
                 if lo == 0:
                     first.append(states[0])
                 invalid[t, lo:hi] = ~ok
-    _, success, completion = score(jnp.asarray(qpos), jnp.asarray(goal_states), jnp.asarray(elements))
-    valid = 1.0 - np.concatenate([np.zeros((1, b), np.float32), invalid[:-1]])  # up to and including the first done
-    metrics = score_worlds(success, valid, completion, invalid, k, num_rollouts)
-    metrics = {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}
-    return (metrics, np.stack(first)) if first_states else metrics
+    return qpos, invalid, np.stack(first)

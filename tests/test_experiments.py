@@ -341,6 +341,33 @@ def test_evaluate_checkpoint_in_c_mujoco(full_run, tmp_path):
     assert ref["rows"][0]["per_seed"][0]["step_completion"] == float(ev["eval/mean_step_completion"])
 
 
+def test_element_gap_of_the_run_checkpoint(full_run, tmp_path):
+    """benchmarks.element_gap on the RPL run's checkpoint in C MuJoCo: its success is `evaluate_c`'s with the same
+    seed (world i seeded (seed, i) in both), it repeats, and --trace keeps the goal elements' states."""
+    from benchmarks import element_gap
+
+    ckpt = str(full_run["dir"] / "checkpoints")
+    out = tmp_path / "gap.json"
+    args = [ckpt, "--physics", "c", "--rollouts", "3", "--seed", "7", f"--num-steps={STEPS}", "--trace", "2"]
+    report, stdout, _ = run_in_process(element_gap.main, args + ["--out", str(out)])
+    row = report["physics"]["c"]
+    assert json.loads(out.read_text())["physics"]["c"]["elements"] == row["elements"] and "c: success" in stdout
+    assert list(row["elements"]) == list(KR.PAPER_GOAL_A)
+    entries = sorted({i for e in KR.PAPER_GOAL_A for i in KR.ELEMENT_INDICES[e]})
+    assert row["trace"]["entries"] == entries
+    assert np.asarray(row["trace"]["states"]).shape == (STEPS // 10, 2, len(entries))
+    params, meta = common.load_policy(ckpt)
+    play = play_data.load_play_data(meta["config"]["data"]["dataset"])
+    goals = datasets.make_goals([KR.PAPER_GOAL_A], play, "play")
+    env = common.kitchen_env(dataclasses.replace(evaluate.run_env_config(meta), episode_length=STEPS,
+                                                 reset_noise=0.0))
+    act = evaluation._compiled_c_step(common.policy_kind(params) == "hierarchical")
+    ev = c_rollout.evaluate_c(act, params, env, goals, 3, STEPS, seed=7, score=evaluation.c_scorer(env))
+    assert row["success"] == pytest.approx(float(ev["eval/mean_success"]))
+    again, _, _ = run_in_process(element_gap.main, args)
+    assert again["physics"]["c"]["elements"] == row["elements"]
+
+
 def test_evaluate_nearest_neighbour_in_c_mujoco(work):
     """`nearest` replays the demo whose end state is nearest the goal, open loop: in C MuJoCo the same numbers
     as stepping that demo's actions by hand in as many worlds (same seed, same noise), and repeatable."""
