@@ -6,7 +6,8 @@
 `experiments.transfer` says how much success a policy keeps in gymnasium-robotics' FrankaKitchen-v1 against its
 training physics; this says where it goes. One per-goal policy checkpoint, R rollouts of its policy means (the
 drivers' evaluation) in each `--physics` ("c": the run's own model and solver settings stepped by C MuJoCo;
-"reference": FrankaKitchen-v1's own step, control loop, noise and physics), world i seeded (seed, i) in both. For
+"reference": FrankaKitchen-v1's own step, control loop, noise and physics; "c@0.002": the run's model at
+another timestep, to tell a timestep's part in a gap from the rest), world i seeded (seed, i) in each. For
 each goal element it reports the fraction of rollouts that end with it done, that ever had it done, the mean first
 step it was done, and the fraction that did the goal's elements in the goal's order; with --trace N, also the
 element states of the first N worlds every 10 steps, to see a lost element's mechanism (a door that swings back,
@@ -35,6 +36,20 @@ from rpl_jax import kitchen_rules as KR
 PHYSICS = ("c", "reference")
 
 
+def parse_physics(text: str) -> tuple[str, float | None]:
+    """"c", "reference" or "c@<timestep>" (the run's model at another timestep, the same 0.08 s control period:
+    round(0.08 / timestep) substeps) -> (kind, timestep or None). A bad name is a one-line error."""
+    kind, _, dt = text.partition("@")
+    try:
+        timestep = float(dt) if dt else None
+    except ValueError:
+        timestep = -1.0
+    if kind not in PHYSICS or (dt and (kind != "c" or timestep is None or not 0 < timestep <= 0.08)):
+        raise SystemExit(f"unknown physics {text!r}; choose from {list(PHYSICS)} or 'c@<timestep in s>' "
+                         "(e.g. c@0.002)")
+    return kind, timestep
+
+
 def element_done(qpos: np.ndarray, eps: float) -> np.ndarray:
     """[T, B, S] true qpos -> [T, B, 7] bool: each element within eps of its fixed target (the judge's test)."""
     return np.asarray(KR.element_goal_distances(qpos) < eps)
@@ -57,50 +72,57 @@ def summarise(done: np.ndarray, goal: tuple[str, ...]) -> dict:
 
 
 def rollouts(checkpoint: str, physics: str, num: int, seed: int, dataset: str | None, reset_noise: float,
-             num_steps: int = 280) -> tuple[np.ndarray, tuple[str, ...], float]:
-    """The policy means of a per-goal checkpoint, `num` rollouts in `physics` -> (true qpos [T, B, S], goal, eps)."""
+             num_steps: int = 280, allow_other_data: bool = False) -> tuple[np.ndarray, tuple[str, ...], float]:
+    """The policy means of a per-goal checkpoint, `num` rollouts in `physics` (`parse_physics`) -> (true qpos
+    [T, B, S], goal, eps)."""
+    kind, timestep = parse_physics(physics)
     params, meta = common.load_policy(checkpoint)
     stored = meta.get("config", {})
     data = common.from_jsonable(DataConfig, stored.get("data", {}))
     if dataset:
         data = dataclasses.replace(data, dataset=dataset)
     goal = KR.parse_goal(meta["goal"])
-    play, _ = datasets.load_or_generate_play_data(data.dataset or None, data.num_demos, data.data_seed,
-                                                 data.cache_dir, physics=data.physics, scene=data.scene)
-    goals = datasets.make_goals([goal], play, data.goal_state, log=lambda *_: None)
-    env = common.kitchen_env(dataclasses.replace(run_env_config(meta), episode_length=num_steps,
-                                                 reset_noise=reset_noise))
+    goals, _ = datasets.policy_goals(meta, [goal], data, allow_other_data, log=lambda *_: None)
+    env_cfg = run_env_config(meta)
+    if timestep is not None:
+        env_cfg = dataclasses.replace(env_cfg, model=dataclasses.replace(env_cfg.model, timestep=timestep))
+    env = common.kitchen_env(dataclasses.replace(env_cfg, episode_length=num_steps, reset_noise=reset_noise))
     high_period = int(stored.get("rrf", {}).get("high_period", 30))
     act = _compiled_c_step(common.policy_kind(params) == "hierarchical", high_period)
     cfg = env.config
     goal_states = np.repeat(np.asarray(goals.state, np.float32), num, axis=0)
     qpos, _, _ = c_rollout.run_c(act, params, env.mj_model, goal_states, num_steps, seed, cfg.robot_noise_ratio,
-                                 cfg.object_noise_ratio, reset_noise=reset_noise, reference=physics == "reference")
+                                 cfg.object_noise_ratio, reset_noise=reset_noise, reference=kind == "reference")
     return qpos, goal, cfg.eps
 
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint")
-    p.add_argument("--physics", nargs="+", default=list(PHYSICS))
+    p.add_argument("--physics", nargs="+", default=list(PHYSICS),
+                   help="c, reference, or c@<timestep> (the run's model at that timestep)")
     p.add_argument("--rollouts", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--reset-noise", type=float, default=0.0)
     p.add_argument("--num-steps", type=int, default=280)
     p.add_argument("--dataset", default=None, help="the run's play data file (default: as its checkpoint names)")
     p.add_argument("--trace", type=int, default=0, help="also keep the element states of this many worlds")
+    p.add_argument("--allow-other-data", action="store_true",
+                   help="a policy without stored goal states: goal states from play data other than its own")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
-    bad = [x for x in args.physics if x not in PHYSICS]
-    if bad:
-        raise SystemExit(f"unknown physics {bad}; choose from {list(PHYSICS)}")
+    for physics in args.physics:
+        parse_physics(physics)
     report = {"checkpoint": args.checkpoint, "rollouts": args.rollouts, "seed": args.seed,
               "reset_noise": args.reset_noise, "num_steps": args.num_steps, "command": common.command_line(), "commit": common.git_commit(),
               "date": time.strftime("%Y-%m-%d"), "physics": {}}
     for physics in args.physics:
         t0 = time.time()
-        qpos, goal, eps = rollouts(args.checkpoint, physics, args.rollouts, args.seed, args.dataset,
-                                   args.reset_noise, args.num_steps)
+        try:
+            qpos, goal, eps = rollouts(args.checkpoint, physics, args.rollouts, args.seed, args.dataset,
+                                       args.reset_noise, args.num_steps, args.allow_other_data)
+        except datasets.PlayDataMismatch as err:
+            raise SystemExit(f"error: {err}") from None
         row = summarise(element_done(qpos, eps), goal)
         row["seconds"] = time.time() - t0
         if args.trace:

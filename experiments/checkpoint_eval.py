@@ -47,6 +47,8 @@ class EvaluateConfig:
       num_steps: control steps per episode (280: the paper's).
       high_period: a relay policy's H, steps per subgoal; 0: the checkpoint's run's (30 where it stores none).
       out: write the results as JSON here (nothing written if empty).
+      allow_other_data: evaluate a policy that stores no goal states toward goal states made from play data other
+        than its own (its meta's data_version; another goal input than in training), instead of failing.
     """
 
     checkpoint: Annotated[str, tyro.conf.Positional]
@@ -60,6 +62,7 @@ class EvaluateConfig:
     num_steps: int = 280
     high_period: int = 0
     out: str = ""
+    allow_other_data: bool = False
 
 
 def validate(config: EvaluateConfig) -> None:
@@ -85,7 +88,8 @@ def validate(config: EvaluateConfig) -> None:
         goal_list(config, meta)
     if config.dataset:  # read whole, as the training drivers check --data.dataset: one line naming the file
         datasets.check_dataset("--dataset", config.dataset)
-    elif config.checkpoint != NEAREST and meta.get("config", {}).get("data", {}).get("dataset"):
+    elif (config.checkpoint != NEAREST and meta.get("config", {}).get("data", {}).get("dataset")
+          and not datasets.stores_goal_states(meta, goal_list(config, meta))):
         stored = meta["config"]["data"]["dataset"]  # the run's own play data, read again for the goal state
         try:
             datasets.read_dataset(stored)
@@ -125,13 +129,15 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
         data = dataclasses.replace(data, dataset=config.dataset)
     goal_set = goal_list(config, meta)
     goal_names = goal_set[0]
-    play, source = datasets.load_or_generate_play_data(data.dataset or None, data.num_demos, data.data_seed,
-                                                     data.cache_dir, physics=data.physics, scene=data.scene)
-    goals = make_goals(goal_set, play, data.goal_state)  # [K]
     if nearest:
+        play, source = datasets.load_or_generate_play_data(data.dataset or None, data.num_demos, data.data_seed,
+                                                         data.cache_dir, physics=data.physics, scene=data.scene)
+        goals = make_goals(goal_set, play, data.goal_state)  # [K]
         relay = make_relay_data(play.states, play.actions, play.lengths, w_low=data.w_low, w_high=data.w_high)
         params, demo = BL.nearest_neighbour_actions(relay, jax.tree.map(lambda x: x[0], goals))
         meta["demo"] = int(demo)
+    else:
+        goals, source = datasets.policy_goals(meta, goal_set, data, config.allow_other_data)  # [K]
     physics = resolve_physics(config.physics)
     base_env = run_env_config(meta)
     what = (f"nearest neighbour (demo {meta['demo']} replayed open loop)" if nearest else

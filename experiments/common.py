@@ -63,7 +63,7 @@ from experiments.gl import GL_BACKENDS, find_gl_backend  # noqa: F401 (re-export
 from experiments.video import free_camera, render_frames, save_video  # noqa: F401 (re-exported)
 from experiments.configs import (  # noqa: F401 (re-exported: the drivers' names)
     ADDED_FIELDS, config_hash, from_jsonable, to_jsonable, without_added_defaults)
-from experiments.datasets import check_dataset
+from experiments.datasets import PlayDataMismatch, check_dataset
 from rpl_jax.files import atomic_open, atomic_write_bytes, remove_stale_temporaries  # noqa: F401 (atomic_write_bytes re-exported)
 
 # ----------------------------------------------------------------------------------------------- files
@@ -712,6 +712,9 @@ def run_cli(main_fn, config_cls, validate_fn=None, args: list[str] | None = None
         raise SystemExit(2) from None
     try:
         return main_fn(config)
+    except PlayDataMismatch as err:
+        print(f"error: {' '.join(str(err).split())}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
     except CheckpointError as err:
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr, flush=True)
         # The failed save can leave orbax's async write coroutine unawaited; its warning would print at shutdown,

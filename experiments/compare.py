@@ -70,7 +70,7 @@ from experiments.evaluation import make_goal_eval, make_goal_eval_c
 from experiments.compare_report import (_VOLATILE, _info, _results_of, _union, aggregate, merge, output_stem,
                                         read_merge, write_report)
 from experiments.finetune_config import ExperimentConfig
-from experiments.datasets import DataConfig, load_relay_data, make_goals
+from experiments.datasets import DataConfig, goal_states_meta, load_relay_data, make_goals
 from experiments.training import host_chunk
 from rpl_jax.train import DriverState, index_tree, make_chunk, make_goal_batched, run_chunks
 from rpl_jax import baselines as BL
@@ -250,19 +250,21 @@ SAVED_KINDS = ("rpl", "oracle", "flat")
 
 
 def save_final_policies(config: CompareConfig, name: str, seeds: tuple[int, ...], policies: Any,
-                        high_period: int) -> None:
+                        high_period: int, goals: KR.Goal) -> None:
     """Method `name`'s final policies of the seed group `seeds`, [S K] seed-major, one plain checkpoint per (seed,
     goal) under `policies_root` that `experiments.evaluate` loads alone: its meta names the goal, method, seed,
-    physics and this run's settings, with the method's H as rrf.high_period."""
+    physics and this run's settings, with the method's H as rrf.high_period, and the goal's state ([K] `goals`)."""
     names = goal_names(config)
     stored = common.to_jsonable(config)
     stored["rrf"] = {**stored["rrf"], "high_period": high_period}
     host = jax.device_get(policies)
+    states = goal_states_meta(names, goals)["goal_states"]
     for i, seed in enumerate(seeds):
         for j, goal in enumerate(names):
             member = index_tree(host, i * len(names) + j)
             common.save_policy(policies_root(config) / name / f"seed{seed}" / KR.goal_slug(goal), config.iterations,
                                member, common.policy_meta(member, goal=list(goal), method=name, seed=seed,
+                                                          goal_states={",".join(goal): states[",".join(goal)]},
                                                           variant=METHODS[name].variant, physics=config.physics,
                                                           iteration=config.iterations, config=stored))
 
@@ -705,7 +707,7 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...], saved: MethodChe
                 "seconds": seconds, "info": r.info} for i, r in enumerate(runners)]
     final = policy(states if ds is None else ds.rrf)
     if METHODS[name].kind in SAVED_KINDS:
-        save_final_policies(c, name, tuple(seeds), final, runner.high_period or c.rrf.high_period)
+        save_final_policies(c, name, tuple(seeds), final, runner.high_period or c.rrf.high_period, ctx.goals)
     if saved is not None and chunk is not None:
         saved.finish_group(group, seeds, final, results)
     return results

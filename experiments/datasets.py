@@ -197,6 +197,52 @@ def play_data_version(data) -> str:
     return f"{data.generator}-seed{data.seed}-n{data.num}-{digest.hexdigest()[:10]}"
 
 
+class PlayDataMismatch(ValueError):
+    """A saved policy's play data cannot be rebuilt here (found once the data are read, in a driver's main): the
+    CLIs print it as one line, like a validation error, before anything is evaluated or written."""
+
+
+def goal_states_meta(goal_names: list[tuple[str, ...]], goals: KR.Goal) -> dict:
+    """The "goal_states" entry of a saved policy's meta: each goal's policy-facing state [S], by goal name, so that
+    evaluating it later needs no play data (its goal states came from the demos, which are not the same on every
+    processor: BENCHMARKS.md, "Play data")."""
+    states = np.asarray(goals.state, np.float32)  # [K, S]
+    return {"goal_states": {",".join(names): states[k].tolist() for k, names in enumerate(goal_names)}}
+
+
+def stores_goal_states(meta: dict, goal_names: list[tuple[str, ...]]) -> bool:
+    """Whether a saved policy's meta has the goal state of every goal in `goal_names` (`goal_states_meta`)."""
+    stored = meta.get("goal_states") or {}
+    return all(",".join(names) in stored for names in goal_names)
+
+
+def policy_goals(meta: dict, goal_names: list[tuple[str, ...]], data: DataConfig, allow_other_data: bool = False,
+                 log=print) -> tuple[KR.Goal, str]:
+    """[K] goals a saved policy is evaluated toward, and where their states came from.
+
+    The states the policy trained toward where its meta stores them (`goal_states_meta`) for every goal asked;
+    else made from the play data (`make_goals`, generated or read as the run did), which must be the data the
+    policy trained on (meta "data_version"): other demos give it another goal input than in training, so that is
+    `PlayDataMismatch` unless `allow_other_data` (then one log line says so).
+    """
+    if stores_goal_states(meta, goal_names):
+        stored = meta["goal_states"]
+        goals = KR.stack_goals([KR.make_goal(names).replace(state=jax.numpy.asarray(stored[",".join(names)], jax.numpy.float32))
+                                for names in goal_names])
+        return goals, "the checkpoint's goal states"
+    play, source = load_or_generate_play_data(data.dataset or None, data.num_demos, data.data_seed, data.cache_dir,
+                                              physics=data.physics, scene=data.scene)
+    trained_on, version = meta.get("data_version"), play_data_version(play)
+    if trained_on and trained_on != version:
+        if not allow_other_data:
+            raise PlayDataMismatch(
+                f"the play data ({source}: {version}) is not the policy's ({trained_on}), whose goal states came from "
+                "its demos: pass --dataset with that file, or --allow-other-data to evaluate toward this data's goal "
+                "states (another goal input than in training)")
+        log(f"goal states from {version}, not the policy's play data {trained_on} (--allow-other-data)")
+    return make_goals(goal_names, play, data.goal_state, log=log), f"{source} ({version})"
+
+
 def load_relay_data(data_config: DataConfig, capacity: int = 0, horizon: int | None = None, log=print):
     """(RelayData on device, PlayData, data version string) for a DataConfig."""
     play, source = load_or_generate_play_data(

@@ -32,7 +32,7 @@ import tyro
 
 from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
 from experiments import all_goals as AG
-from experiments.datasets import load_relay_data, make_goals
+from experiments.datasets import goal_states_meta, load_relay_data, make_goals
 from experiments.training import ril_initialisation
 from rpl_jax import kitchen_rules as KR
 from rpl_jax.distill import DistillConfig
@@ -184,7 +184,8 @@ def main(config: DistillRunConfig, env: Any = None) -> dict:
                  "iteration": metas[0].get("iteration"), "data_version": version,
                  "config": common.to_jsonable(cfg), "teachers": str(config.teachers)}
         common.save_policy(staging / "student", int(metas[0].get("iteration") or 0), student,
-                           common.policy_meta(student, goals=[list(g) for g in names], **saved))
+                           common.policy_meta(student, goals=[list(g) for g in names], **saved,
+                                              **goal_states_meta(names, goals)))
         rows = AG.evaluate_stages(env, cfg, names, goals, ril_params, teachers, student, root)
         info = {"command": common.command_line(), "teachers": str(config.teachers), "variant": cfg.rrf.variant,
                 "iterations": metas[0].get("iteration"), "eval_rollouts": cfg.eval_rollouts, "seed": seed,

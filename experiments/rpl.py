@@ -54,7 +54,7 @@ import tyro
 
 from experiments import common, logging_tb  # before any rpl_jax import: common sets XLA_FLAGS
 from experiments.finetune_config import FineTuneConfig
-from experiments.datasets import DataConfig, load_relay_data, make_goals
+from experiments.datasets import DataConfig, goal_states_meta, load_relay_data, make_goals
 from experiments.evaluation import make_run_evaluator
 from experiments.physics import PHYSICS, Physics
 from experiments.physics import resolve as resolve_physics
@@ -280,7 +280,8 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
     metrics_log = logging_tb.MetricsLog(metrics_path, "iteration", tensorboard=config.tensorboard)
     meta = {"goal": list(goal_names), "variant": config.rrf.variant, "physics": physics,
             "fingerprint": fingerprint(config),
-            "data_version": version, "ril_init": ril_source, "config": common.to_jsonable(config)}
+            "data_version": version, "ril_init": ril_source, "config": common.to_jsonable(config),
+            **goal_states_meta([goal_names], KR.stack_goals([goal]))}
     common.write_json(run_dir / "config.json", {**meta, "command": common.command_line()})
 
     evaluate = None

@@ -51,6 +51,8 @@ class TransferConfig:
       num_steps: control steps per episode (280: the paper's).
       student: also evaluate the distilled policy.
       out_dir: where the files go; empty: <run_dir>/transfer.
+      allow_other_data: policies that store no goal states, toward goal states made from other play data than
+        their own (`experiments.evaluate --allow-other-data`).
     """
 
     run_dir: Annotated[str, tyro.conf.Positional]
@@ -61,6 +63,7 @@ class TransferConfig:
     num_steps: int = 280
     student: bool = True
     out_dir: str = ""
+    allow_other_data: bool = False
 
 
 def out_dir(config: TransferConfig) -> Path:
@@ -88,7 +91,7 @@ def policies(config: TransferConfig) -> list[tuple[str, Path]]:
 def evaluate_config(config: TransferConfig, checkpoint: Path, physics: str, out: Path) -> EV.EvaluateConfig:
     return EV.EvaluateConfig(checkpoint=str(checkpoint), physics=physics, eval_rollouts=config.eval_rollouts,
                              seeds=config.seeds, reset_noise=tuple(config.reset_noise), num_steps=config.num_steps,
-                             out=str(out))
+                             out=str(out), allow_other_data=config.allow_other_data)
 
 
 def _settings(result: dict) -> tuple:

@@ -349,6 +349,7 @@ def test_every_kind_of_method_in_c_mujoco(tmp_path, monkeypatch):
         params, meta = compare.common.load_policy(root / name / "seed1" / slug)
         assert (compare.common.policy_kind(params), meta["goal"], meta["method"], meta["seed"], meta["iteration"],
                 meta["physics"]) == (kind, list(KR.parse_goal(GOALS[0])), name, 1, 1, "c")
+        assert list(meta["goal_states"]) == [",".join(KR.parse_goal(GOALS[0]))]  # evaluated without play data
     result = checkpoint_eval.main(checkpoint_eval.EvaluateConfig(
         checkpoint=str(root / "rpl_npg" / "seed0" / slug), physics="c", eval_rollouts=2, seeds=1, num_steps=12))
     assert result["goal"] == list(KR.parse_goal(GOALS[0])) and result["high_period"] == 4

@@ -50,6 +50,7 @@ def test_same_settings_give_the_runs_own_student(run, tmp_path):
     for key in ("ril_success", "finetuned_success", "distilled_success", "distilled_step_completion"):
         assert [r[key] for r in again["rows"]] == [r[key] for r in report["rows"]]
     assert meta["goals"] == [r["goal"].split(", ") for r in report["rows"]]
+    assert list(meta["goal_states"]) == [",".join(g) for g in meta["goals"]]
     text = (out / "distill.md").read_text()
     assert "| **mean** |" in text and "command:" in text and (out / "distill.json").exists()
     assert not list(tmp_path.glob(".same.partial-*"))  # the staging folder is gone

@@ -359,6 +359,7 @@ def test_element_gap_of_the_run_checkpoint(full_run, tmp_path):
     params, meta = common.load_policy(ckpt)
     play = play_data.load_play_data(meta["config"]["data"]["dataset"])
     goals = datasets.make_goals([KR.PAPER_GOAL_A], play, "play")
+    assert meta["goal_states"] == {",".join(KR.PAPER_GOAL_A): np.asarray(goals.state)[0].tolist()}
     env = common.kitchen_env(dataclasses.replace(evaluate.run_env_config(meta), episode_length=STEPS,
                                                  reset_noise=0.0))
     act = evaluation._compiled_c_step(common.policy_kind(params) == "hierarchical")

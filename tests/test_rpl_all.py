@@ -209,6 +209,47 @@ def test_final_policies_evaluate_alone(runs, tmp_path):
     assert common.load_policy(again)[1]["note"] == "second"
 
 
+def test_final_policies_store_their_goal_states(runs, tmp_path, capsys):
+    """Every final policy stores the goal states it trained toward, and evaluation uses them; a policy without
+    them whose play data the machine rebuilds otherwise (another data_version) is a one-line error that writes
+    nothing, unless --allow-other-data."""
+    from experiments import common, datasets, evaluate
+    from rpl_jax import kitchen_rules as KR
+
+    full_dir, full, *_ = runs
+    names = [KR.parse_goal(r["goal"]) for r in full["rows"]]
+    _, meta = common.load_policy(full_dir / "run" / "student")
+    data = common.from_jsonable(datasets.DataConfig, meta["config"]["data"])
+    play, _ = datasets.load_or_generate_play_data(data.dataset or None, data.num_demos, data.data_seed,
+                                                 data.cache_dir, physics=data.physics, scene=data.scene)
+    made = np.asarray(datasets.make_goals(names, play, data.goal_state).state)
+    assert list(meta["goal_states"]) == [",".join(g) for g in names]
+    np.testing.assert_array_equal(np.asarray(list(meta["goal_states"].values()), np.float32), made)
+    params, one = common.load_policy(full_dir / "run" / "policies" / KR.goal_slug(names[1]))
+    assert list(one["goal_states"]) == [",".join(names[1])]
+    # The stored states are what the policy is evaluated toward, even where the play data now differ.
+    shifted = {",".join(names[1]): (made[1] + 0.25).tolist()}
+    goals, source = datasets.policy_goals({**one, "goal_states": shifted, "data_version": "other"}, [names[1]], data)
+    np.testing.assert_allclose(np.asarray(goals.state)[0], made[1] + 0.25, rtol=0, atol=1e-6)
+    assert source == "the checkpoint's goal states"
+    assert np.asarray(goals.elements)[0].sum() == len(names[1])
+    # Without stored states: the play data must be the policy's.
+    bare = {k: v for k, v in one.items() if k != "goal_states"}
+    common.save_policy(tmp_path / "bare", 4, params, {**bare, "data_version": "scripted-v2-seed0-n9-0123456789"})
+    args = [str(tmp_path / "bare"), "--physics=c", "--eval-rollouts=2", "--seeds=1", "--num-steps=12",
+            f"--out={tmp_path / 'bare.json'}"]
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        evaluate.cli(args)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and len(err) == 1, err
+    assert "is not the policy's (scripted-v2-seed0-n9-0123456789)" in err[0] and "--allow-other-data" in err[0]
+    assert not (tmp_path / "bare.json").exists()
+    allowed = evaluate.cli(args + ["--allow-other-data"])
+    stored = evaluate.cli([str(full_dir / "run" / "policies" / KR.goal_slug(names[1]))] + args[1:-1])
+    assert allowed["rows"][0]["per_seed"][0]["step_completion"] == stored["rows"][0]["per_seed"][0]["step_completion"]
+
+
 def test_transfer_check_of_every_final_policy(runs, tmp_path, capsys):
     """experiments.transfer evaluates each fine-tuned policy and the student in two physics (C MuJoCo on the run's
     model, FrankaKitchen-v1 itself), one file per pair, and tables them; run again it keeps what it wrote, and a
