@@ -10,6 +10,9 @@
 # play made on that scene (C MuJoCo, FrankaKitchen-v1's own physics); SCENE=edited trains on the package's edited
 # model (faster on MJX's JAX engine, but its policies do not transfer to FrankaKitchen-v1: BENCHMARKS.md, "Trained
 # policies in FrankaKitchen-v1 itself"). The run goes to $RUN (runs/paper_dapg_<scene>), the play data to $DATA.
+# STEP=0.004 or STEP=0.002 (FrankaKitchen-v1's own step, the same 0.08 s control period) trains the stock scene at a
+# finer step: 0.008 s lets some policies learn grasps that FrankaKitchen-v1 does not reproduce
+# (results/rpl_all_stock_17goals, "Where the transfer is lost"), at ~2x / ~3.6x the rollouts' cost.
 #
 # Each invocation makes the play data if $DATA is missing (C MuJoCo on every core), then starts the run or goes on
 # from its newest checkpoint (--resume), and is ended by SIGTERM at the budget: rpl_all then prints one line, keeps
@@ -27,8 +30,13 @@
 #     bash experiments/paper_pipeline.sh
 set -u -o pipefail
 SCENE=${SCENE:-stock}
+STEP=${STEP:-0.008}
+case "$STEP" in
+  0.008|0.004|0.002) ;;
+  *) echo "STEP must be one of 0.008, 0.004, 0.002; got '$STEP'" >&2; exit 2 ;;
+esac
 case "$SCENE" in
-  stock) PHYSICS_FLAGS="--env.model.scene stock --env.model.timestep 0.008 --env.model.iterations 8 --env.model.ls_iterations 16" ;;
+  stock) PHYSICS_FLAGS="--env.model.scene stock --env.model.timestep $STEP --env.model.iterations 8 --env.model.ls_iterations 16" ;;
   edited) PHYSICS_FLAGS="" ;;
   *) echo "SCENE must be one of stock, edited; got '$SCENE'" >&2; exit 2 ;;
 esac
@@ -39,9 +47,10 @@ case "$SETTINGS" in
   *) echo "SETTINGS must be one of tuned, paper; got '$SETTINGS'" >&2; exit 2 ;;
 esac
 JOB=${JOB:-rpl_all}
+STEP_TAG=""; if [ "$SCENE" = stock ] && [ "$STEP" != 0.008 ]; then STEP_TAG="_$STEP"; fi
 case "$JOB" in
-  rpl_all) RUN=${RUN:-runs/paper_dapg_$SCENE} ;;
-  compare) RUN=${RUN:-runs/fig5_$SCENE}; TAG=${TAG:-fig5}; METHODS=${METHODS:-rpl_dapg gcbc_npg}; SEEDS=${SEEDS:-0 1} ;;
+  rpl_all) RUN=${RUN:-runs/paper_dapg_$SCENE$STEP_TAG} ;;
+  compare) RUN=${RUN:-runs/fig5_$SCENE$STEP_TAG}; TAG=${TAG:-fig5}; METHODS=${METHODS:-rpl_dapg gcbc_npg}; SEEDS=${SEEDS:-0 1} ;;
   *) echo "JOB must be one of rpl_all, compare; got '$JOB'" >&2; exit 2 ;;
 esac
 DATA=${DATA:-runs/play400_$SCENE.npz}

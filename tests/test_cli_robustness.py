@@ -396,9 +396,10 @@ def test_last_train_metrics_from_the_metrics_rows(tmp_path):
     ("SCENE", "stok", "SCENE must be one of stock, edited; got 'stok'"),
     ("SETTINGS", "papr", "SETTINGS must be one of tuned, paper; got 'papr'"),
     ("JOB", "fig5", "JOB must be one of rpl_all, compare; got 'fig5'"),
+    ("STEP", "0.01", "STEP must be one of 0.008, 0.004, 0.002; got '0.01'"),
 ])
 def test_paper_pipeline_refuses_an_unknown_choice(tmp_path, var, value, line):
-    """experiments/paper_pipeline.sh with a mistyped SCENE or SETTINGS: exit 2, one line naming the choices, nothing
+    """experiments/paper_pipeline.sh with a mistyped SCENE, SETTINGS, JOB or STEP: exit 2, one line naming the choices, nothing
     created."""
     env = {**os.environ, var: value, "RUN": str(tmp_path / "run"), "DATA": str(tmp_path / "play.npz")}
     out = subprocess.run(["bash", str(REPO / "experiments" / "paper_pipeline.sh")], env=env, cwd=tmp_path,
