@@ -39,5 +39,13 @@ def test_summary_counts_end_ever_first_step_and_order():
 
 
 def test_unknown_physics_is_one_line_error():
-    with pytest.raises(SystemExit, match=r"^unknown physics \['mjx'\]; choose from \['c', 'reference'\]$"):
+    with pytest.raises(SystemExit, match=r"^unknown physics 'mjx'; choose from \['c', 'reference'\] or 'c@<timestep"):
         EG.main(["some/checkpoint", "--physics", "c", "mjx"])
+
+
+def test_physics_names_and_timesteps():
+    assert EG.parse_physics("c") == ("c", None) and EG.parse_physics("reference") == ("reference", None)
+    assert EG.parse_physics("c@0.002") == ("c", 0.002)
+    for bad in ("c@x", "c@0", "c@0.5", "reference@0.002", "mjx"):
+        with pytest.raises(SystemExit, match=r"^unknown physics .*choose from \['c', 'reference'\] or 'c@<timestep"):
+            EG.parse_physics(bad)
