@@ -306,8 +306,9 @@ def hierarchical_rollout_c(
     )
 
 
-# FrankaKitchen-v1 worlds stepped at once by `evaluate_c` (its envs hold a model each; memory, not speed, sets it).
-REFERENCE_WORLDS = 200
+# FrankaKitchen-v1 worlds stepped at once by `run_c` (each env holds a model and data of its own, ~57 MB: memory,
+# not speed, sets it; one group of 100 is ~6 GB).
+REFERENCE_WORLDS = 100
 
 
 def evaluate_c(
@@ -389,8 +390,9 @@ def run_c(
     b = goal_states.shape[0]
     qpos = np.zeros((num_steps, b, KR.STATE_SIZE), np.float32)
     invalid = np.zeros((num_steps, b), np.float32)
-    # FrankaKitchen-v1 keeps a model and data per env (~28 MB each: 17 goals x 50 worlds at once took 24 GB), so
-    # its worlds run REFERENCE_WORLDS at a time; world i keeps its seed (seed, i) whatever group it runs in.
+    # FrankaKitchen-v1 keeps a model and data per env (~57 MB each: 17 goals x 50 worlds at once took 24 GB), so
+    # its worlds run REFERENCE_WORLDS at a time, each group freed before the next is made; world i keeps its seed
+    # (seed, i) whatever group it runs in.
     step = min(b, REFERENCE_WORLDS) if reference else b
     first = []
     for lo in range(0, b, step):
@@ -408,4 +410,5 @@ def run_c(
                 if lo == 0:
                     first.append(states[0])
                 invalid[t, lo:hi] = ~ok
+        del worlds  # before the next group's envs exist (two groups at once ran a 24 GB machine out of memory)
     return qpos, invalid, np.stack(first)

@@ -2,6 +2,7 @@
 the C MuJoCo training rollout (`hierarchical_rollout_c`: the Rollout that RRF's update takes)."""
 
 import functools
+import weakref
 
 import chex
 import jax
@@ -103,7 +104,7 @@ def test_evaluate_c_shapes_and_seeds(kitchen):
 
 def test_reference_worlds_run_in_groups_with_the_same_result(kitchen, monkeypatch):
     # FrankaKitchen-v1 worlds run c_rollout.REFERENCE_WORLDS at a time (each env holds its own model): world i keeps
-    # its seed in any group, so groups of 4 give what all 6 worlds at once give.
+    # its seed in any group, so groups of 4 give what all 6 worlds at once give, one group in memory at a time.
     from rpl_jax import c_rollout
 
     params = init_hierarchical(jax.random.PRNGKey(2), PolicyConfig(hidden=(16, 16)))
@@ -111,8 +112,14 @@ def test_reference_worlds_run_in_groups_with_the_same_result(kitchen, monkeypatc
     goals = KR.stack_goals([KR.make_goal(SEQ), KR.make_goal(KR.PAPER_GOAL_A)])
     run = functools.partial(evaluate_c, act, params, kitchen, goals, num_rollouts=3, num_steps=4, seed=1,
                             score=_score(kitchen), reference=True, first_states=True, reset_noise=0.1)
-    seeds, sizes = [], []
-    reset = c_rollout.CWorlds.reset
+    seeds, sizes, alive = [], [], []
+    reset, init = c_rollout.CWorlds.reset, c_rollout.CWorlds.__init__
+    made = weakref.WeakSet()
+
+    def recording_init(self, *args, **kwargs):
+        alive.append(len(made))  # earlier groups whose envs still exist as this one's are made
+        made.add(self)
+        init(self, *args, **kwargs)
 
     def recording_reset(self, world_seeds):
         seeds.extend(world_seeds)
@@ -120,10 +127,12 @@ def test_reference_worlds_run_in_groups_with_the_same_result(kitchen, monkeypatc
         return reset(self, world_seeds)
 
     monkeypatch.setattr(c_rollout.CWorlds, "reset", recording_reset)
+    monkeypatch.setattr(c_rollout.CWorlds, "__init__", recording_init)
     whole = run()
     monkeypatch.setattr(c_rollout, "REFERENCE_WORLDS", 4)
     grouped = run()
     assert sizes == [6, 4, 2] and seeds[:6] == seeds[6:]  # two groups, each world with its own seed as before
+    assert alive == [0, 0, 0]  # a group's FrankaKitchen-v1 envs (~57 MB each) are freed before the next is made
     chex.assert_trees_all_close(whole, grouped, atol=1e-6)
 
 
