@@ -17,7 +17,8 @@
 # Each invocation makes the play data if $DATA is missing (C MuJoCo on every core), then starts the run or goes on
 # from its newest checkpoint (--resume), and is ended by SIGTERM at the budget: rpl_all then prints one line, keeps
 # its newest checkpoint (every 10 iterations) and exits 143. Copy $RUN along to go on elsewhere: keep the same
-# relative $DATA path (the run's settings name it) or the same play data (made again from its seed, the same file).
+# relative $DATA path (the run's settings name it) and carry $DATA itself: made again from its seed on another
+# processor the stock set can differ (BENCHMARKS.md, "Play data"), and a resume refuses other play data.
 # SETTINGS=tuned (the default) fine-tunes with the three departures from the paper measured to help at its size on goal
 # (a) (results/README.md): the low level's subgoal reward paid at segment ends, its log-std starting at mjrl's floor
 # (-3) and the high level proposing its mean in the training rollouts; SETTINGS=paper runs the Appendix's settings.

@@ -44,8 +44,8 @@ from experiments.all_goals import (  # noqa: F401 (DistillConfig, RRFConfig, bro
     evaluate_stages,
     goal_names,
 )
-from experiments.datasets import goal_states_meta, load_relay_data, make_goals
-from experiments.training import open_run, ril_initialisation, run_finetuning
+from experiments.datasets import PlayDataMismatch, goal_states_meta, load_relay_data, make_goals
+from experiments.training import check_resume_data, open_run, ril_initialisation, run_finetuning
 from rpl_jax.train import (
     DriverState,
     goal_mesh,
@@ -181,12 +181,17 @@ def _run(config: RPLAllConfig, run_dir: Path, done: dict, env: Any = None) -> di
     pieces = run_dir / PIECES
     if not config.resume:
         pieces.unlink(missing_ok=True)
+    refused = False
     try:
         return _pipeline(config, run_dir, done, env, t_start, pieces)
+    except PlayDataMismatch:  # nothing ran: no piece to record
+        refused = True
+        raise
     finally:
-        common.append_metrics(pieces, {"from_iteration": done.get("start"), "to_iteration": done.get("iteration"),
-                                       "stage": done.get("stage"), "seconds": time.time() - t_start,
-                                       "device": jax.devices()[0].device_kind, "commit": common.git_commit()})
+        if not refused:
+            common.append_metrics(pieces, {"from_iteration": done.get("start"), "to_iteration": done.get("iteration"),
+                                           "stage": done.get("stage"), "seconds": time.time() - t_start,
+                                           "device": jax.devices()[0].device_kind, "commit": common.git_commit()})
 
 
 def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start: float, pieces: Path) -> dict:
@@ -194,6 +199,7 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
     common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
     log = print
     relay, play, version, source = load_relay_data(config.data, log=log)
+    check_resume_data(run_dir, config.resume, version)
     ril_params, ril_source = ril_initialisation(config, relay, version, log=log)
 
     env = KitchenEnv(config.env) if env is None else env

@@ -18,6 +18,7 @@ from experiments import common, logging_tb  # common first: it sets XLA_FLAGS
 
 import jax
 
+from experiments.datasets import PlayDataMismatch
 from experiments.evaluation import c_scorer
 from rpl_jax import c_rollout
 from rpl_jax.env_mjx import KitchenEnv
@@ -186,6 +187,19 @@ def restore_driver(ckpt: common.Checkpointer, state: DriverState, rrf_config: RR
         return start, got
     start, got, _ = ckpt.restore_train_state(slim)
     return start, got.replace(rrf=restored_state(got.rrf, state.rrf, rrf_config))
+
+
+def check_resume_data(run_dir: Path, resume: bool, version: str) -> None:
+    """A resumed run goes on with the play data it trained on: its newest checkpoint's data_version must be
+    `version`, since a resume rebuilds DAPG's demos and the goal states from the data (the run's settings name the
+    file, not its contents; the stock set made again from its seed differs between processors). Otherwise
+    `PlayDataMismatch`, before anything trains or is written."""
+    found = common.checkpoint_meta(Path(run_dir) / "checkpoints") if resume else None
+    stored = found[1].get("data_version") if found else None
+    if stored and stored != version:
+        raise PlayDataMismatch(
+            f"{run_dir} trained on play data {stored}, not {version}: resume it with the file it trained on (carry "
+            "the play data with the run; made again on another processor, the same seed can give other demos)")
 
 
 def open_run(run_dir: Path, state: DriverState, rrf_config: RRFConfig, resume: bool, keep: int,

@@ -338,3 +338,21 @@ def test_transfer_table_ratios(tmp_path):
     assert means[("fine-tuned", 0.0)]["goals_at_target"] == 1 and means[("fine-tuned", 0.1)]["goals_at_target"] == 1
     assert means[("distilled", 0.0)]["ratio"] == 0.9 and means[("distilled", 0.0)]["goals_at_target"] == 1
     assert "| distilled | fixed | 50 % | 45 % | 0.90 | 1 of 2 |" in transfer.markdown(s)
+
+
+def test_resume_refuses_other_play_data_under_the_same_name(tmp_path):
+    """A run resumed on other demos under the file name it trained on (its play data made again on another
+    processor) is refused before anything trains or is written: a resume rebuilds DAPG's demos and the goal states
+    from the data, and the run's settings name only the file."""
+    env = ToyKitchen()
+    cfg = _config(tmp_path, stop_after=2)
+    rpl_all.main(cfg, env=env)
+    run = tmp_path / "run"
+    def files():  # the run's files but its lock (each invocation takes it)
+        return {p.name: p.stat().st_mtime_ns for p in run.rglob("*") if p.is_file() and p.name != "run.lock"}
+
+    before = files()
+    write_random_walk_play(tmp_path / "play.npz", num=12, horizon=40, step=0.03)  # other demos, the same name
+    with pytest.raises(datasets.PlayDataMismatch, match=r"trained on play data .* not .*: resume it with the file"):
+        rpl_all.main(dataclasses.replace(cfg, resume=True, stop_after=0), env=env)
+    assert files() == before
