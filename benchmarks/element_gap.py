@@ -1,7 +1,7 @@
 """Which element of a goal a policy loses between two physics: per element, how often and how soon it is done.
 
     python -m benchmarks.element_gap results/rpl_all_stock_17goals/policies/microwave-kettle-hinge_cabinet-slide_cabinet \
-        --dataset runs/play400_stock.npz --rollouts 50 --physics c reference --out gap.json
+        --rollouts 50 --physics c c@0.002 reference --out gap.json
 
 `experiments.transfer` says how much success a policy keeps in gymnasium-robotics' FrankaKitchen-v1 against its
 training physics; this says where it goes. One per-goal policy checkpoint, R rollouts of its policy means (the
@@ -71,29 +71,34 @@ def summarise(done: np.ndarray, goal: tuple[str, ...]) -> dict:
     return {"elements": out, "success": float(done[-1][:, idx].all(1).mean()), "in_order": float(ordered.mean())}
 
 
-def rollouts(checkpoint: str, physics: str, num: int, seed: int, dataset: str | None, reset_noise: float,
-             num_steps: int = 280, allow_other_data: bool = False) -> tuple[np.ndarray, tuple[str, ...], float]:
-    """The policy means of a per-goal checkpoint, `num` rollouts in `physics` (`parse_physics`) -> (true qpos
-    [T, B, S], goal, eps)."""
-    kind, timestep = parse_physics(physics)
+def load(checkpoint: str, dataset: str | None = None, allow_other_data: bool = False) -> tuple:
+    """A per-goal checkpoint -> (params, meta, goal names, [1] goals): read once for every physics."""
     params, meta = common.load_policy(checkpoint)
-    stored = meta.get("config", {})
-    data = common.from_jsonable(DataConfig, stored.get("data", {}))
+    data = common.from_jsonable(DataConfig, meta.get("config", {}).get("data", {}))
     if dataset:
         data = dataclasses.replace(data, dataset=dataset)
     goal = KR.parse_goal(meta["goal"])
     goals, _ = datasets.policy_goals(meta, [goal], data, allow_other_data, log=lambda *_: None)
+    return params, meta, goal, goals
+
+
+def rollouts(loaded: tuple, physics: str, num: int, seed: int, reset_noise: float,
+             num_steps: int = 280) -> tuple[np.ndarray, float]:
+    """The policy means of a `load`ed checkpoint, `num` rollouts in `physics` (`parse_physics`) -> (true qpos
+    [T, B, S], the judge's eps)."""
+    kind, timestep = parse_physics(physics)
+    params, meta, _, goals = loaded
     env_cfg = run_env_config(meta)
     if timestep is not None:
         env_cfg = dataclasses.replace(env_cfg, model=dataclasses.replace(env_cfg.model, timestep=timestep))
     env = common.kitchen_env(dataclasses.replace(env_cfg, episode_length=num_steps, reset_noise=reset_noise))
-    high_period = int(stored.get("rrf", {}).get("high_period", 30))
+    high_period = int(meta.get("config", {}).get("rrf", {}).get("high_period", 30))
     act = _compiled_c_step(common.policy_kind(params) == "hierarchical", high_period)
     cfg = env.config
     goal_states = np.repeat(np.asarray(goals.state, np.float32), num, axis=0)
     qpos, _, _ = c_rollout.run_c(act, params, env.mj_model, goal_states, num_steps, seed, cfg.robot_noise_ratio,
                                  cfg.object_noise_ratio, reset_noise=reset_noise, reference=kind == "reference")
-    return qpos, goal, cfg.eps
+    return qpos, cfg.eps
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -114,15 +119,16 @@ def main(argv: list[str] | None = None) -> dict:
     for physics in args.physics:
         parse_physics(physics)
     report = {"checkpoint": args.checkpoint, "rollouts": args.rollouts, "seed": args.seed,
-              "reset_noise": args.reset_noise, "num_steps": args.num_steps, "command": common.command_line(), "commit": common.git_commit(),
-              "date": time.strftime("%Y-%m-%d"), "physics": {}}
+              "reset_noise": args.reset_noise, "num_steps": args.num_steps, "command": common.command_line(),
+              "commit": common.git_commit(), "date": time.strftime("%Y-%m-%d"), "physics": {}}
+    try:
+        loaded = load(args.checkpoint, args.dataset, args.allow_other_data)
+    except datasets.PlayDataMismatch as err:
+        raise SystemExit(f"error: {err}") from None
+    goal = loaded[2]
     for physics in args.physics:
         t0 = time.time()
-        try:
-            qpos, goal, eps = rollouts(args.checkpoint, physics, args.rollouts, args.seed, args.dataset,
-                                       args.reset_noise, args.num_steps, args.allow_other_data)
-        except datasets.PlayDataMismatch as err:
-            raise SystemExit(f"error: {err}") from None
+        qpos, eps = rollouts(loaded, physics, args.rollouts, args.seed, args.reset_noise, args.num_steps)
         row = summarise(element_done(qpos, eps), goal)
         row["seconds"] = time.time() - t0
         if args.trace:

@@ -8,6 +8,7 @@
 #   OUT=results/engines bash benchmarks/engine_suite.sh graph    # Warp's CUDA-graph modes and fewer substeps
 #   OUT=results/engines bash benchmarks/engine_suite.sh stock_knobs  # the stock pipeline's physics: graph modes,
 #                                                                # buffer sizes, solver iterations
+#   OUT=results/engines PLAY=runs/play400_stock.npz bash benchmarks/engine_suite.sh profile  # the stock step by stage
 # Each part writes its JSON and log under $OUT and fits one 10-minute call (the first Warp call also builds
 # MuJoCo Warp's kernels: ~1 min for the edited model, ~5 min for the stock scene; cached in ~/.cache/warp).
 set -u -o pipefail
@@ -53,5 +54,10 @@ case "${1:-env}" in
     timeout ${T_KNOBS:-300} python -m benchmarks.env_throughput --engines warp --no-c --variants $G --batches 1700 \
       --variant-batches 1700,100 --steps 56 --variant-steps 56 --check --check-variants $G \
       --out "$OUT/env_stock_knobs.json" 2>&1 | quiet | tee "$OUT/env_stock_knobs.log" ;;
-  *) echo "usage: engine_suite.sh env|train|stock|core|graph|stock_knobs" >&2; exit 2 ;;
+  profile)  # where the stock step's time goes, stage by stage (MuJoCo Warp directly), at 1,700 and 100 worlds;
+             # PLAY= a stock play file for the start states (default: the fixed start)
+    timeout ${T_PROF:-400} python -m benchmarks.warp_profile --scene stock --worlds 1700,100 ${PLAY:+--play "$PLAY"} \
+      --variants ${VARIANTS:-default,broadphase_sap_tile,broadphase_sap_segmented,filter_plane_sphere_aabb_obb,no_contacts,ccd_iterations_12} \
+      --out "$OUT/warp_profile_stock.json" 2>&1 | quiet | tee "$OUT/warp_profile_stock.log" ;;
+  *) echo "usage: engine_suite.sh env|train|stock|core|graph|stock_knobs|profile" >&2; exit 2 ;;
 esac
