@@ -56,8 +56,11 @@ case "${1:-env}" in
       --out "$OUT/env_stock_knobs.json" 2>&1 | quiet | tee "$OUT/env_stock_knobs.log" ;;
   profile)  # where the stock step's time goes, stage by stage (MuJoCo Warp directly), at 1,700 and 100 worlds;
              # PLAY= a stock play file for the start states (default: the fixed start)
-    timeout ${T_PROF:-400} python -m benchmarks.warp_profile --scene stock --worlds 1700,100 ${PLAY:+--play "$PLAY"} \
-      --variants ${VARIANTS:-default,broadphase_sap_tile,broadphase_sap_segmented,filter_plane_sphere_aabb_obb,no_contacts,ccd_iterations_12} \
+    # STEP= the physics step (default FrankaKitchen-v1's, the pipeline's); a variant that changes the CCD settings
+    # builds the scene's CCD kernels again (~35-55 s each, minutes in all).
+    timeout ${T_PROF:-400} python -m benchmarks.warp_profile --scene stock --timestep ${STEP:-0.002} --worlds 1700,100 \
+      ${PLAY:+--play "$PLAY"} --trace-depth 6 \
+      --variants ${VARIANTS:-default,exclude_untouchable_links,no_contacts} \
       --out "$OUT/warp_profile_stock.json" 2>&1 | quiet | tee "$OUT/warp_profile_stock.log" ;;
   *) echo "usage: engine_suite.sh env|train|stock|core|graph|stock_knobs|profile" >&2; exit 2 ;;
 esac

@@ -515,12 +515,14 @@ def checkpoint_meta(directory: str | Path, strict: bool = False) -> tuple[int, d
     return intact.step, dict(intact.meta)
 
 
-def load_policy(path: str | Path) -> tuple[Any, dict]:
+def load_policy(path: str | Path, template: Any = None) -> tuple[Any, dict]:
     """Rebuild a policy from a checkpoint alone.
 
     Args:
       path: a `{step:012d}/` checkpoint directory, or a run's checkpoint directory (its newest intact checkpoint;
         each damaged newer one is reported in one line on stderr).
+      template: the policy's structure, for a checkpoint whose meta describes none (a goal-batched run's, which
+        stores its RIL initialisation as its policy); default: the one its meta describes.
 
     Returns:
       (params, meta): `HierarchicalParams` or `PolicyParams` on the default device, and the meta JSON
@@ -534,7 +536,7 @@ def load_policy(path: str | Path) -> tuple[Any, dict]:
     for where, cause in damaged:
         _say(f"warning: checkpoint {where} is damaged ({cause}); loading {intact.path}, the newest intact one")
     try:
-        template = _abstract(policy_template(intact.meta))
+        template = _abstract(policy_template(intact.meta) if template is None else template)
         with _quiet_orbax():
             params = ocp.StandardCheckpointer().restore(intact.path / "policy", template)
     except Exception as err:  # noqa: BLE001 (intact files that do not make this policy: say which, in one line)

@@ -12,11 +12,14 @@
 # policies in FrankaKitchen-v1 itself"). The run goes to $RUN (runs/paper_dapg_<scene>), the play data to $DATA.
 # STEP=0.004 or STEP=0.002 (FrankaKitchen-v1's own step, the same 0.08 s control period) trains the stock scene at a
 # finer step: 0.008 s lets some policies learn grasps that FrankaKitchen-v1 does not reproduce
-# (results/rpl_all_stock_17goals, "Where the transfer is lost"), at ~2x / ~3.6x the rollouts' cost.
+# (results/rpl_all_stock_17goals, "Where the transfer is lost"), at ~2x / 4.3x the cost per iteration (27.4 s at
+# 0.002 s on one H200).
 #
 # Each invocation makes the play data if $DATA is missing (C MuJoCo on every core), then starts the run or goes on
-# from its newest checkpoint (--resume), and is ended by SIGTERM at the budget: rpl_all then prints one line, keeps
-# its newest checkpoint (every 10 iterations) and exits 143. Copy $RUN along to go on elsewhere: keep the same
+# from its newest checkpoint (--resume), and is ended by SIGTERM at the budget (SIGKILL 60 s later, should it be in
+# a call that does not return to Python, e.g. Warp's kernel build): rpl_all then prints one line, keeps its newest
+# checkpoint (rpl_all: every $CHECKPOINT_EVERY = 5 iterations, one chunk, ~2 minutes of the 17 goals at 0.002 s;
+# compare: at its evaluations, every 10) and exits 143. Copy $RUN along to go on elsewhere: keep the same
 # relative $DATA path (the run's settings name it) and carry $DATA itself: made again from its seed on another
 # processor the stock set can differ (BENCHMARKS.md, "Play data"), and a resume refuses other play data.
 # SETTINGS=tuned (the default) fine-tunes with the three departures from the paper measured to help at its size on goal
@@ -61,6 +64,7 @@ VARIANT=${VARIANT:-dapg}
 ITERATIONS=${ITERATIONS:-300}
 OUT_DIR=${OUT_DIR:-$RUN/report}
 NUM_DEMOS=${NUM_DEMOS:-400}
+CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-5}
 start=$(date +%s)
 
 if [ "$JOB" = rpl_all ] && [ -f "$RUN/all_goals.json" ]; then
@@ -88,13 +92,14 @@ left=$(( BUDGET - ($(date +%s) - start) ))
 if [ "$JOB" = rpl_all ]; then
   if [ -n "$(ls -A "$RUN/checkpoints" 2>/dev/null)" ]; then resume=(--resume); fi
   # shellcheck disable=SC2086
-  timeout --signal=TERM "$left" python -m experiments.rpl_all --preset "$PRESET" --variant "$VARIANT" \
+  timeout --signal=TERM --kill-after=60 "$left" python -m experiments.rpl_all --preset "$PRESET" --variant "$VARIANT" \
     --iterations "$ITERATIONS" --data.dataset "$DATA" --run-dir "$RUN" --out-dir "$OUT_DIR" --no-progress \
+    --checkpoint-every "$CHECKPOINT_EVERY" \
     $PHYSICS_FLAGS $SETTING_FLAGS ${EXTRA:-} "${resume[@]}"
 else
   if [ -f "$report" ] || [ -n "$(ls -A "$RUN/compare_$TAG.checkpoints" 2>/dev/null)" ]; then resume=(--resume); fi
   # shellcheck disable=SC2086
-  timeout --signal=TERM "$left" python -m experiments.compare --preset "$PRESET" --tag "$TAG" --methods $METHODS \
+  timeout --signal=TERM --kill-after=60 "$left" python -m experiments.compare --preset "$PRESET" --tag "$TAG" --methods $METHODS \
     --seeds $SEEDS --iterations "$ITERATIONS" --data.dataset "$DATA" --out-dir "$RUN" --no-progress \
     $PHYSICS_FLAGS $SETTING_FLAGS ${EXTRA:-} "${resume[@]}"
 fi
@@ -105,7 +110,7 @@ elif [ "$rc" -eq 0 ] && [ "$JOB" = compare ] && compare_done; then
   echo "compare done: $report"
 elif [ "$rc" -eq 0 ]; then
   echo "piece ended at its --stop-after; run the same command again to go on"
-elif [ "$rc" -eq 143 ] || [ "$rc" -eq 124 ]; then
+elif [ "$rc" -eq 143 ] || [ "$rc" -eq 124 ] || [ "$rc" -eq 137 ]; then
   echo "piece ended at the budget ($BUDGET s); run the same command again to go on"
 fi
 exit "$rc"

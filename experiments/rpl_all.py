@@ -45,7 +45,7 @@ from experiments.all_goals import (  # noqa: F401 (DistillConfig, RRFConfig, bro
     goal_names,
 )
 from experiments.datasets import PlayDataMismatch, goal_states_meta, load_relay_data, make_goals
-from experiments.training import check_resume_data, open_run, ril_initialisation, run_finetuning
+from experiments.training import check_resume_data, open_run, ril_initialisation, run_finetuning, stored_ril
 from rpl_jax.train import (
     DriverState,
     goal_mesh,
@@ -200,7 +200,10 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
     log = print
     relay, play, version, source = load_relay_data(config.data, log=log)
     check_resume_data(run_dir, config.resume, version)
-    ril_params, ril_source = ril_initialisation(config, relay, version, log=log)
+    stored = stored_ril(run_dir, config.policy, config.resume)
+    if stored is not None:
+        log(f"RIL initialisation from the run's checkpoint (first from {stored[1]})")
+    ril_params, ril_source = stored or ril_initialisation(config, relay, version, log=log)
 
     env = KitchenEnv(config.env) if env is None else env
     goals = make_goals(names, play, config.data.goal_state, log=log)

@@ -22,7 +22,7 @@ from experiments.datasets import PlayDataMismatch
 from experiments.evaluation import c_scorer
 from rpl_jax import c_rollout
 from rpl_jax.env_mjx import KitchenEnv
-from rpl_jax.networks import PolicyConfig
+from rpl_jax.networks import PolicyConfig, init_hierarchical
 from rpl_jax.ril import RILConfig, make_ril
 from rpl_jax.rrf import RRFConfig, make_rrf, rollout_key
 from rpl_jax.rrf_store import restored_state, stored_state
@@ -109,6 +109,20 @@ def ril_initialisation(config: Any, relay, version: str, log=print):
         log(f"another run cached the same RIL first; kept {cache}, this run fine-tunes its own (same data, "
             "settings and seed)")
     return params, str(cache)
+
+
+def stored_ril(run_dir: Path, policy_config: PolicyConfig, resume: bool) -> tuple[Any, str] | None:
+    """(RIL params, where they came from) stored in the newest checkpoint of a goal-batched run (`rpl_all` keeps its
+    RIL initialisation there as the checkpoint's policy), for a resume: a run carried to another machine then goes
+    on from its own RIL, not from a cache entry trained again there (on a GPU RIL need not repeat bit for bit, and
+    the distillation starts from it and the report evaluates it). The source is the one the run started from.
+    None without `resume` or a checkpoint."""
+    ckpts = Path(run_dir) / "checkpoints"
+    if not resume or common.checkpoint_meta(ckpts) is None:
+        return None
+    template = jax.eval_shape(lambda: init_hierarchical(jax.random.PRNGKey(0), policy_config))
+    params, meta = common.load_policy(ckpts, template=template)
+    return params, meta.get("ril_init") or str(ckpts)
 
 
 def remove_dead_staging(cache: Path) -> list[Path]:

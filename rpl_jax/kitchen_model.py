@@ -400,14 +400,14 @@ def build_spec(config: KitchenModelConfig = KitchenModelConfig(), render: bool =
             sb.iquat = stock.body_iquat[b].copy()
             sb.inertia = stock.body_inertia[b].copy()
     _edit_collisions(spec, stock, config)
-    _set_options(spec.option, config)
+    set_options(spec.option, config)
     if config.lean and not render:
         spec.compiler.fusestatic = True
         spec.compiler.discardvisual = True
     return spec
 
 
-def _set_options(opt, config: KitchenModelConfig) -> None:
+def set_options(opt, config: KitchenModelConfig) -> None:
     """Solver options of `config` on an MjSpec's or MjModel's option struct."""
     opt.timestep = config.timestep
     opt.iterations = config.iterations
@@ -424,7 +424,7 @@ def build_model(config: KitchenModelConfig = KitchenModelConfig(), render: bool 
     iterations=100, ls_iterations=50)`."""
     if config.scene == "stock":
         model = load_stock_model()
-        _set_options(model.opt, config)
+        set_options(model.opt, config)
         return model
     model = build_spec(config, render=render).compile()
     stock = load_stock_model()
@@ -434,7 +434,9 @@ def build_model(config: KitchenModelConfig = KitchenModelConfig(), render: bool 
 
 
 def candidate_pairs(model: mujoco.MjModel) -> list[tuple[str, str]]:
-    """Geom pairs that contype/conaffinity allow to collide (bodies differ, not parent/child), by body name."""
+    """Geom pairs that contype/conaffinity allow to collide (bodies differ, not welded together, not excluded), by
+    body name."""
+    excluded = set(int(x) for x in model.exclude_signature)
     pairs = []
     for i in range(model.ngeom):
         for j in range(i + 1, model.ngeom):
@@ -445,6 +447,8 @@ def candidate_pairs(model: mujoco.MjModel) -> list[tuple[str, str]]:
                     (model.geom_contype[j] & model.geom_conaffinity[i])):
                 continue
             if model.body_weldid[bi] == model.body_weldid[bj]:
+                continue
+            if (int(min(bi, bj)) << 16) + int(max(bi, bj)) in excluded:
                 continue
             pairs.append((model.body(bi).name, model.body(bj).name))
     return pairs

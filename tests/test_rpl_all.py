@@ -104,6 +104,28 @@ def test_kill_and_resume_is_bit_identical(runs):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+def test_resume_takes_the_ril_from_the_run_not_the_cache(runs, tmp_path, capsys):
+    """A run carried to a machine without its RIL cache (a GPU machine starts bare) resumes from the RIL its
+    checkpoint stores: nothing is trained again, and the student (distilled from that RIL) is the uninterrupted
+    run's, bit for bit."""
+    full_dir, *_ = runs
+    env = ToyKitchen()
+    rpl_all.main(_config(tmp_path, stop_after=2), env=env)
+    shutil.rmtree(tmp_path / "cache" / "ril")
+    capsys.readouterr()
+    rpl_all.main(_config(tmp_path, resume=True), env=env)
+    out = capsys.readouterr().out
+    assert "RIL initialisation from the run's checkpoint" in out and "RIL trained" not in out
+    assert not any((tmp_path / "cache" / "ril").glob("*"))
+    from experiments.common import load_policy
+    import jax
+
+    sa, _ = load_policy(full_dir / "run" / "student")
+    sb, _ = load_policy(tmp_path / "run" / "student")
+    for x, y in zip(jax.tree.leaves(sa), jax.tree.leaves(sb)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 def test_existing_run_is_not_overwritten(runs):
     full_dir, *_ = runs
     cfg = _config(full_dir)
