@@ -5,15 +5,15 @@
 #
 #   BUDGET=540 bash experiments/paper_pipeline.sh     # again and again until "pipeline done"
 #
-# SCENE=stock (the default) trains on gymnasium-robotics' FrankaKitchen-v1 scene itself, unedited, at 0.008 s x 10
-# substeps with NEWTON 8/16 (the physics chosen by speed: BENCHMARKS.md, "The stock scene on the Warp engine"), on
-# play made on that scene (C MuJoCo, FrankaKitchen-v1's own physics); SCENE=edited trains on the package's edited
-# model (faster on MJX's JAX engine, but its policies do not transfer to FrankaKitchen-v1: BENCHMARKS.md, "Trained
-# policies in FrankaKitchen-v1 itself"). The run goes to $RUN (runs/paper_dapg_<scene>), the play data to $DATA.
-# STEP=0.004 or STEP=0.002 (FrankaKitchen-v1's own step, the same 0.08 s control period) trains the stock scene at a
-# finer step: 0.008 s lets some policies learn grasps that FrankaKitchen-v1 does not reproduce
-# (results/rpl_all_stock_17goals, "Where the transfer is lost"), at ~2x / 4.3x the cost per iteration (27.4 s at
-# 0.002 s on one H200).
+# SCENE=stock (the default) trains on gymnasium-robotics' FrankaKitchen-v1 scene itself, unedited, at its own step,
+# 0.002 s x 40 substeps, with NEWTON 8/16, on play made on that scene (C MuJoCo, FrankaKitchen-v1's own physics);
+# SCENE=edited trains on the package's edited model (faster on MJX's JAX engine, but its policies do not transfer to
+# FrankaKitchen-v1: BENCHMARKS.md, "Trained policies in FrankaKitchen-v1 itself"). The run goes to $RUN
+# (runs/paper_dapg_<scene>_<step>; runs/paper_dapg_<scene> at 0.008 s), the play data to $DATA.
+# STEP=0.004 or STEP=0.008 trains the stock scene at a coarser step (the same 0.08 s control period), 2x / 4.3x
+# cheaper per iteration (27.4 s at 0.002 s on one H200, 6.3 s at 0.008 s), but 0.008 s lets some policies learn
+# grasps that FrankaKitchen-v1 does not reproduce, and 0.004 s loses most of the same (results/rpl_all_stock_17goals,
+# "Where the transfer is lost"); the first stock pipeline ran at 0.008 s.
 #
 # Each invocation makes the play data if $DATA is missing (C MuJoCo on every core), then starts the run or goes on
 # from its newest checkpoint (--resume), and is ended by SIGTERM at the budget (SIGKILL 60 s later, should it be in
@@ -34,7 +34,7 @@
 #     bash experiments/paper_pipeline.sh
 set -u -o pipefail
 SCENE=${SCENE:-stock}
-STEP=${STEP:-0.008}
+STEP=${STEP:-0.002}
 case "$STEP" in
   0.008|0.004|0.002) ;;
   *) echo "STEP must be one of 0.008, 0.004, 0.002; got '$STEP'" >&2; exit 2 ;;

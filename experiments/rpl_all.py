@@ -66,7 +66,9 @@ from rpl_jax.rrf_store import stored_state
 # run's student/ and all_goals.*: copy the run directory first to keep both).
 # run_dir and the data's cache_dir name places, not settings: a run copied elsewhere goes on there.
 _LEGACY_VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir", "tensorboard")
-_VOLATILE = _LEGACY_VOLATILE + ("distill", "distill_rollouts", "run_dir")
+# checkpoint_every only spaces the checkpoints (a piece of a wall-clock-limited run checkpoints more often); a run
+# from before it was volatile resumes through its checkpoint's stored settings (accepted_fingerprints).
+_VOLATILE = _LEGACY_VOLATILE + ("distill", "distill_rollouts", "run_dir", "checkpoint_every")
 _VOLATILE_DATA = ("cache_dir",)
 
 

@@ -107,13 +107,14 @@ def test_kill_and_resume_is_bit_identical(runs):
 def test_resume_takes_the_ril_from_the_run_not_the_cache(runs, tmp_path, capsys):
     """A run carried to a machine without its RIL cache (a GPU machine starts bare) resumes from the RIL its
     checkpoint stores: nothing is trained again, and the student (distilled from that RIL) is the uninterrupted
-    run's, bit for bit."""
+    run's, bit for bit. The resume also spaces its checkpoints otherwise (paper_pipeline.sh's pieces checkpoint
+    every chunk), which changes nothing either."""
     full_dir, *_ = runs
     env = ToyKitchen()
     rpl_all.main(_config(tmp_path, stop_after=2), env=env)
     shutil.rmtree(tmp_path / "cache" / "ril")
     capsys.readouterr()
-    rpl_all.main(_config(tmp_path, resume=True), env=env)
+    rpl_all.main(_config(tmp_path, resume=True, checkpoint_every=4), env=env)
     out = capsys.readouterr().out
     assert "RIL initialisation from the run's checkpoint" in out and "RIL trained" not in out
     assert not any((tmp_path / "cache" / "ril").glob("*"))
