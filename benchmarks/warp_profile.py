@@ -20,6 +20,7 @@ leave the physics as it is; the CCD settings change the contacts themselves).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -42,33 +43,16 @@ VARIANTS = {
     "filter_plane_aabb": ["opt.broadphase_filter = plane | aabb"],
     "ccd_iterations_12": ["opt.ccd_iterations = 12"],
     "no_contacts": ["opt.disableflags = contact"],  # a floor: the step without collision or contact rows
-    "exclude_untouchable_links": [],  # the model itself changed: MODEL_EXCLUDES
+    "exclude_untouchable_links": [],  # the model itself changed: MODEL_VARIANTS
 }
 
-# name -> body pairs excluded from collision in the model (MjSpec), for variants that change the model itself.
-MODEL_EXCLUDES = {
-    # Panda link pairs the stock scene tests every step (their meshes' boxes overlap: link0-link1 in every play state,
-    # and link0 is welded to the world, so parent-child filtering keeps that pair) but that cannot touch within the
-    # joint limits (no penetration in 20,000 uniformly random arm poses; link5-link7, which does in 12 % of them,
-    # stays): a cut of the meshes' narrowphase that leaves the physics as it is (BENCHMARKS.md, "Where the stock
-    # step's time goes").
-    "exclude_untouchable_links": (("panda0_link0", "panda0_link1"), ("panda0_link0", "panda0_link3"),
-                                  ("panda0_link1", "panda0_link3"), ("panda0_link2", "panda0_link4"),
-                                  ("panda0_link3", "panda0_link5")),
-}
+# name -> KitchenModelConfig fields set, for variants that change the model itself rather than MuJoCo Warp's options.
+MODEL_VARIANTS = {"exclude_untouchable_links": {"exclude_untouchable_links": True}}
 
 
 def variant_model(config: kitchen_model.KitchenModelConfig, name: str) -> mujoco.MjModel:
-    """The model a variant steps: `config`'s, with MODEL_EXCLUDES[name] excluded from collision if it has any."""
-    if name not in MODEL_EXCLUDES:
-        return kitchen_model.build_model(config)
-    spec = (mujoco.MjSpec.from_file(str(kitchen_model.scene_xml())) if config.scene == "stock"
-            else kitchen_model.build_spec(config))
-    for a, b in MODEL_EXCLUDES[name]:
-        spec.add_exclude(bodyname1=a, bodyname2=b)
-    model = spec.compile()
-    kitchen_model.set_options(model.opt, config)
-    return model
+    """The model a variant steps: `config`'s, with MODEL_VARIANTS[name]'s fields set if it has any."""
+    return kitchen_model.build_model(dataclasses.replace(config, **MODEL_VARIANTS.get(name, {})))
 
 
 def play_starts(path: str | None, worlds: int, seed: int, nq: int) -> tuple[np.ndarray, np.ndarray]:
@@ -179,7 +163,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = kitchen_model.KitchenModelConfig(scene=args.scene, timestep=args.timestep, iterations=args.iterations,
                                            ls_iterations=args.ls_iterations)
     mjm = kitchen_model.build_model(cfg)
-    models = {name: variant_model(cfg, name) if name in MODEL_EXCLUDES else mjm for name in variants}
+    models = {name: variant_model(cfg, name) if name in MODEL_VARIANTS else mjm for name in variants}
     import warp as wp
 
     wp.config.quiet = True

@@ -68,6 +68,8 @@ ADDED_FIELDS: dict[str, Any] = {
     "env.model.contacts_per_world": 64, "env.model.constraints_per_world": 512, "env.model.warp_graph_mode": "warp",
     # A goal-conditioned low level (a distillation student's option).
     "policy.low_sees_goal": False, "distill.goal_input": False,
+    # Contacts of the arm's links that cannot touch, excluded (the same physics, a cheaper stock-scene step).
+    "env.model.exclude_untouchable_links": False,
 }
 
 

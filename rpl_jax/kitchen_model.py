@@ -86,6 +86,15 @@ _KETTLE_BODY = "kettleroot"
 
 _G = mujoco.mjtGeom
 
+# Panda link pairs the stock scene tests for contact every step (their meshes' boxes overlap: link0-link1 in every
+# play state, and link0 is welded to the world, so parent-child filtering keeps that pair) but that cannot touch
+# within the joint limits: none penetrates in 20,000 uniformly random arm poses, where link5-link7 (not here) does
+# in 12 % of them (`benchmarks.narrowphase_pairs`). Excluding them leaves the physics as it is and spares the
+# meshes' narrowphase (`KitchenModelConfig.exclude_untouchable_links`).
+UNTOUCHABLE_LINK_PAIRS = (("panda0_link0", "panda0_link1"), ("panda0_link0", "panda0_link3"),
+                          ("panda0_link1", "panda0_link3"), ("panda0_link2", "panda0_link4"),
+                          ("panda0_link3", "panda0_link5"))
+
 
 SCENES = ("edited", "stock")
 
@@ -108,6 +117,9 @@ class KitchenModelConfig:
       lean: fuse static bodies and drop visual geoms in the physics model (render model keeps them). Edited only.
       max_condim: clamp every colliding geom's contact dimensionality to this (None keeps the stock 3/4/6). Each
         pyramidal contact costs 2 (condim - 1) constraint rows in every solver iteration. Edited only.
+      exclude_untouchable_links: exclude UNTOUCHABLE_LINK_PAIRS from collision (either scene; the edited one
+        collides none of them anyway). The same physics (C MuJoCo trajectories bit for bit), fewer mesh-mesh
+        narrowphase tests on the stock scene.
       max_worlds: Warp engine: the most worlds one jitted call steps (all vmapped axes together); the contact
         pool is sized for it. More worlds than this overflow the pool, and the env marks them invalid.
       contacts_per_world: Warp engine: contact slots per world (naconmax = contacts_per_world x max_worlds, one
@@ -129,6 +141,7 @@ class KitchenModelConfig:
     gripper_vs_furniture: bool = False
     lean: bool = True
     max_condim: int | None = 3
+    exclude_untouchable_links: bool = False
     max_worlds: int = 2048
     contacts_per_world: int = 64
     constraints_per_world: int = 512
@@ -400,11 +413,18 @@ def build_spec(config: KitchenModelConfig = KitchenModelConfig(), render: bool =
             sb.iquat = stock.body_iquat[b].copy()
             sb.inertia = stock.body_inertia[b].copy()
     _edit_collisions(spec, stock, config)
+    if config.exclude_untouchable_links:
+        _exclude_untouchable_links(spec)
     set_options(spec.option, config)
     if config.lean and not render:
         spec.compiler.fusestatic = True
         spec.compiler.discardvisual = True
     return spec
+
+
+def _exclude_untouchable_links(spec: mujoco.MjSpec) -> None:
+    for a, b in UNTOUCHABLE_LINK_PAIRS:
+        spec.add_exclude(bodyname1=a, bodyname2=b)
 
 
 def set_options(opt, config: KitchenModelConfig) -> None:
@@ -423,7 +443,12 @@ def build_model(config: KitchenModelConfig = KitchenModelConfig(), render: bool 
     model). The stock options (0.002 s, NEWTON 100/50) are `KitchenModelConfig(scene="stock", timestep=0.002,
     iterations=100, ls_iterations=50)`."""
     if config.scene == "stock":
-        model = load_stock_model()
+        if config.exclude_untouchable_links:
+            spec = mujoco.MjSpec.from_file(str(scene_xml()))
+            _exclude_untouchable_links(spec)
+            model = spec.compile()
+        else:
+            model = load_stock_model()
         set_options(model.opt, config)
         return model
     model = build_spec(config, render=render).compile()

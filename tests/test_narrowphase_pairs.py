@@ -28,7 +28,7 @@ def test_stock_pairs_broadphase_and_self_contacts(tmp_path):
 
     touching = NP.self_penetration(model, 400, 0)
     assert touching.get("panda0_link5 -- panda0_link7", 0) > 0.05
-    assert not {" -- ".join(p) for p in WP.MODEL_EXCLUDES["exclude_untouchable_links"]} & set(touching)
+    assert not {" -- ".join(p) for p in kitchen_model.UNTOUCHABLE_LINK_PAIRS} & set(touching)
 
     out = tmp_path / "p.json"
     NP.main(["--scene", "stock", "--random-poses", "20", "--out", str(out)])

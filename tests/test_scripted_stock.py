@@ -4,6 +4,8 @@ with `SCENE_TUNINGS["stock"]`, chains that replay open loop in the stock model, 
 The stock model steps ~10x slower than the edited one (~400 env steps/s on one core); this file runs in ~30 s.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -130,3 +132,41 @@ def test_a_stock_demo_succeeds_in_the_reference_through_evaluate_c(stock):
     m = evaluate_c(replay_act, np.asarray(demo.actions), env, goals, 1, 30, robot_noise_ratio=0.0,
                    object_noise_ratio=0.0, score=score, reference=True)
     np.testing.assert_array_equal(m["eval/success"], [0.0, 0.0])
+
+
+def test_excluding_untouchable_links_keeps_the_stock_physics(stock):
+    """`exclude_untouchable_links` drops only its link pairs from the stock scene's collisions; they cannot touch
+    within the joint limits (random poses; link5-link7, kept, does, so the check sees a self-contact where there is
+    one), and a scripted chain stepped in C MuJoCo is bit for bit the same in both models."""
+    import mujoco
+
+    cfg = kitchen_model.KitchenModelConfig(scene="stock", timestep=0.002, iterations=100, ls_iterations=50)
+    cut = kitchen_model.build_model(dataclasses.replace(cfg, exclude_untouchable_links=True))
+    pairs = kitchen_model.UNTOUCHABLE_LINK_PAIRS
+    assert cut.nexclude == len(pairs) and (cut.nq, cut.nv, cut.nu) == (stock.nq, stock.nv, stock.nu)
+    assert len(kitchen_model.candidate_pairs(cut)) == len(kitchen_model.candidate_pairs(stock)) - len(pairs)
+    assert (cut.opt.timestep, cut.opt.iterations) == (stock.opt.timestep, stock.opt.iterations)
+
+    d, rng = mujoco.MjData(stock), np.random.default_rng(0)
+    name = {stock.body(f"panda0_link{i}").id: f"panda0_link{i}" for i in range(8)}
+    touching = set()
+    for _ in range(2000):
+        d.qpos[:] = stock.qpos0
+        d.qpos[:7] = rng.uniform(stock.jnt_range[:7, 0], stock.jnt_range[:7, 1])
+        mujoco.mj_forward(stock, d)
+        for c in d.contact[:d.ncon]:
+            b1, b2 = stock.geom_bodyid[c.geom1], stock.geom_bodyid[c.geom2]
+            if b1 in name and b2 in name and c.dist < 0:
+                touching.add(tuple(sorted((name[b1], name[b2]))))
+    assert ("panda0_link5", "panda0_link7") in touching
+    assert not touching & set(pairs)
+
+    demo = S.run_sequence(stock, KR.SEQUENCES[4], 12, tuning=STOCK, max_steps=40)
+    states = []
+    for model in (stock, cut):
+        sim = CKitchen(model)
+        sim.reset()
+        states.append(sim.rollout(demo.actions.astype(np.float64)))
+    np.testing.assert_array_equal(states[0], states[1])
+    edited = kitchen_model.build_model(kitchen_model.KitchenModelConfig(exclude_untouchable_links=True))
+    assert edited.nexclude == len(pairs)  # harmless there: the edited model collides none of these pairs
