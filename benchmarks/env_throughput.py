@@ -73,6 +73,11 @@ VARIANTS = {
                                     contacts_per_world=c, constraints_per_world=j), True)
        for c, j in ((16, 256), (32, 384))},
     "stock_0.008x10_newton4/8": (KMC(scene="stock", timestep=0.008, iterations=4, ls_iterations=8), True),
+    # The pipeline's physics (FrankaKitchen-v1's step), and the same with the arm's untouchable link pairs excluded
+    # (the same physics: KitchenModelConfig.exclude_untouchable_links).
+    "stock_0.002x40_newton8/16": (KMC(scene="stock", timestep=0.002, iterations=8, ls_iterations=16), True),
+    "stock_0.002x40_newton8/16_exclude": (KMC(scene="stock", timestep=0.002, iterations=8, ls_iterations=16,
+                                              exclude_untouchable_links=True), True),
 }
 
 
