@@ -32,27 +32,6 @@ from rpl_jax import kitchen_rules as KR
 ARM_BODIES = tuple(f"panda0_link{i}" for i in range(8)) + ("panda0_leftfinger", "panda0_rightfinger")
 
 
-def geom_pairs(model: mujoco.MjModel) -> np.ndarray:
-    """[P, 2] geom ids of the pairs MuJoCo may collide: contype/conaffinity match, other welded bodies, not a body
-    with its parent unless the parent is welded to the world, not excluded."""
-    excluded = set(int(x) for x in model.exclude_signature)
-    weld, parent = model.body_weldid, model.body_parentid
-    out = []
-    for i in range(model.ngeom):
-        for j in range(i + 1, model.ngeom):
-            bi, bj = model.geom_bodyid[i], model.geom_bodyid[j]
-            wi, wj = weld[bi], weld[bj]
-            if wi == wj or not ((model.geom_contype[i] & model.geom_conaffinity[j])
-                                or (model.geom_contype[j] & model.geom_conaffinity[i])):
-                continue
-            if wi and wj and (weld[parent[wi]] == wj or weld[parent[wj]] == wi):
-                continue
-            if (int(min(bi, bj)) << 16) + int(max(bi, bj)) in excluded:
-                continue
-            out.append((i, j))
-    return np.asarray(out, np.int64).reshape(-1, 2)
-
-
 def _obb_overlap(ca, ra, ha, cb, rb, hb, margin: float) -> bool:
     """Separating-axis test of two oriented boxes (centres, rotation matrices with the box axes as columns,
     half sizes), `margin` added to the separation."""
@@ -95,7 +74,7 @@ def _bodies(model, a, b) -> str:
 
 def state_report(model: mujoco.MjModel, qpos: np.ndarray) -> dict:
     """Per state of `qpos` [N, nq]: pairs passing the broadphase by geom types and by body pair, and contacts."""
-    data, pairs = mujoco.MjData(model), geom_pairs(model)
+    data, pairs = mujoco.MjData(model), kitchen_model.geom_pairs(model)
     by_type, by_body, touching = collections.Counter(), collections.Counter(), collections.Counter()
     for q in qpos:
         data.qpos[:], data.qvel[:] = q, 0.0

@@ -458,22 +458,29 @@ def build_model(config: KitchenModelConfig = KitchenModelConfig(), render: bool 
     return model
 
 
-def candidate_pairs(model: mujoco.MjModel) -> list[tuple[str, str]]:
-    """Geom pairs that contype/conaffinity allow to collide (bodies differ, not welded together, not excluded), by
-    body name."""
+def geom_pairs(model: mujoco.MjModel) -> np.ndarray:
+    """[P, 2] geom ids of the pairs MuJoCo may collide (its filters, as `mj_collision` applies them): contype /
+    conaffinity match, the bodies welded to different bodies, not a body and its parent unless the parent is welded
+    to the world, not excluded."""
     excluded = set(int(x) for x in model.exclude_signature)
-    pairs = []
+    weld, parent = model.body_weldid, model.body_parentid
+    out = []
     for i in range(model.ngeom):
         for j in range(i + 1, model.ngeom):
             bi, bj = model.geom_bodyid[i], model.geom_bodyid[j]
-            if bi == bj:
+            wi, wj = weld[bi], weld[bj]
+            if wi == wj or not ((model.geom_contype[i] & model.geom_conaffinity[j])
+                                or (model.geom_contype[j] & model.geom_conaffinity[i])):
                 continue
-            if not ((model.geom_contype[i] & model.geom_conaffinity[j]) or
-                    (model.geom_contype[j] & model.geom_conaffinity[i])):
-                continue
-            if model.body_weldid[bi] == model.body_weldid[bj]:
+            if wi and wj and (weld[parent[wi]] == wj or weld[parent[wj]] == wi):
                 continue
             if (int(min(bi, bj)) << 16) + int(max(bi, bj)) in excluded:
                 continue
-            pairs.append((model.body(bi).name, model.body(bj).name))
-    return pairs
+            out.append((i, j))
+    return np.asarray(out, np.int64).reshape(-1, 2)
+
+
+def candidate_pairs(model: mujoco.MjModel) -> list[tuple[str, str]]:
+    """`geom_pairs` by body name."""
+    return [(model.body(model.geom_bodyid[i]).name, model.body(model.geom_bodyid[j]).name)
+            for i, j in geom_pairs(model)]

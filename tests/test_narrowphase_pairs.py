@@ -13,11 +13,11 @@ from rpl_jax import kitchen_rules as KR
 def test_stock_pairs_broadphase_and_self_contacts(tmp_path):
     cfg = kitchen_model.KitchenModelConfig(scene="stock")
     model = kitchen_model.build_model(cfg)
-    pairs = NP.geom_pairs(model)
+    pairs = kitchen_model.geom_pairs(model)
     names = {NP._bodies(model, a, b) for a, b in pairs}
     # link0 is welded to the world, so the parent-child filter keeps link0-link1; link1-link2 it drops
     assert "panda0_link0 -- panda0_link1" in names and "panda0_link1 -- panda0_link2" not in names
-    cut = NP.geom_pairs(WP.variant_model(cfg, "exclude_untouchable_links"))
+    cut = kitchen_model.geom_pairs(WP.variant_model(cfg, "exclude_untouchable_links"))
     assert len(cut) == len(pairs) - 5
     assert "panda0_link0 -- panda0_link1" not in {NP._bodies(model, a, b) for a, b in cut}
 
