@@ -30,7 +30,7 @@
 # JOB=compare runs Fig. 5 the same way: `experiments.compare --preset paper` on the 17 goals for $METHODS (the
 # names of experiments.compare_methods.METHODS) and $SEEDS (batched into one program per method), its report
 # $RUN/compare_$TAG.json, resumed piece after piece until it holds every method ("compare done"):
-#   JOB=compare TAG=fig5_rpl METHODS="rpl_iril rpl_dapg rpl_npg" SEEDS="0 1 2" SETTINGS=paper BUDGET=540 \
+#   JOB=compare STEP=0.008 TAG=fig5_rpl METHODS="rpl_iril rpl_dapg rpl_npg" SEEDS="0 1 2" SETTINGS=paper BUDGET=540 \
 #     bash experiments/paper_pipeline.sh
 set -u -o pipefail
 SCENE=${SCENE:-stock}
