@@ -164,6 +164,7 @@ def main(argv: list[str] | None = None) -> None:
                                            ls_iterations=args.ls_iterations)
     mjm = kitchen_model.build_model(cfg)
     models = {name: variant_model(cfg, name) if name in MODEL_VARIANTS else mjm for name in variants}
+    pairs = {name: len(kitchen_model.candidate_pairs(m)) for name, m in models.items()}
     import warp as wp
 
     wp.config.quiet = True
@@ -189,7 +190,7 @@ def main(argv: list[str] | None = None) -> None:
             ref_qpos = qpos if ref_qpos is None else ref_qpos
             row["max_abs_qpos_vs_first"] = float(np.abs(qpos - ref_qpos).max())
             row["variant"] = name
-            row["candidate_pairs"] = len(kitchen_model.candidate_pairs(models[name]))
+            row["candidate_pairs"] = pairs[name]
             report["rows"].append(row)
             top = sorted(((v, k) for k, v in row["stages_ms"].items() if "/" not in k), reverse=True)[:6]
             print(f"{name} B={b}: {row['ms_per_physics_step']:.3f} ms/physics step, "

@@ -19,6 +19,7 @@ from typing import Literal, get_args
 from experiments import xla_flags  # noqa: F401 (before any device use)
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from experiments.physics import PHYSICS, Physics
@@ -227,7 +228,7 @@ def policy_goals(meta: dict, goal_names: list[tuple[str, ...]], data: DataConfig
     """
     if stores_goal_states(meta, goal_names):
         stored = meta["goal_states"]
-        goals = KR.stack_goals([KR.make_goal(names).replace(state=jax.numpy.asarray(stored[",".join(names)], jax.numpy.float32))
+        goals = KR.stack_goals([KR.make_goal(names).replace(state=jnp.asarray(stored[",".join(names)], jnp.float32))
                                 for names in goal_names])
         return goals, "the checkpoint's goal states"
     play, source = load_or_generate_play_data(data.dataset or None, data.num_demos, data.data_seed, data.cache_dir,
