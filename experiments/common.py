@@ -362,6 +362,9 @@ def validate_driver(config: Any, run_dir: Path, fingerprint: str | Sequence[str]
     for name in ("iterations", "checkpoint_every"):
         require(getattr(config, name) % c == 0,
                 f"--{name.replace('_', '-')} ({getattr(config, name)}) must be a multiple of --iters-per-chunk ({c})")
+    if hasattr(config, "stop_after_seconds"):
+        require(config.stop_after_seconds >= 0,
+                f"--stop-after-seconds must be >= 0 (0: no limit), got {config.stop_after_seconds:g}")
     for name in ("eval_every", "stop_after"):
         if hasattr(config, name):
             v = getattr(config, name)

@@ -80,7 +80,8 @@ from rpl_jax.pg import NPGConfig
 from rpl_jax.rrf import LOW_REWARDS, RRFConfig
 
 # Settings a --resume may change; every other one must be the run's own (`fingerprint`).
-_RESUME_FREE = ("resume", "stop_after", "checkpoint_every", "progress", "physics_threads", "data.cache_dir")
+_RESUME_FREE = ("resume", "stop_after", "stop_after_seconds", "checkpoint_every", "progress", "physics_threads",
+                "data.cache_dir")
 KEEP_CHECKPOINTS = 2  # a method's newest checkpoints kept (one to fall back on if the newest is damaged)
 PHYSICS = ("mjx", "c")
 
@@ -122,6 +123,10 @@ class CompareConfig(ExperimentConfig):
         kept, the method in progress restarts from its newest intact checkpoint, the others run.
       stop_after: end this invocation once it has run this many fine-tuning iterations, all methods together (a
         multiple of eval_every; 0: never), at a chunk's end, as if interrupted: --resume goes on from there.
+      stop_after_seconds: end this invocation, checkpointed, at the last chunk's end that keeps it within this many
+        seconds of its start (0: never): after each chunk it stops if one more, as long as that one, would end past
+        it, and before a method or seed group if its longest chunk so far (a compile included) would. A piece of a
+        wall-clock-limited run (a GPU call's limit) then loses no work to a kill.
       checkpoint_every: iterations between a method's checkpoints (a multiple of eval_every; 0: after every
         chunk); a --stop-after stop checkpoints whatever this says.
       progress: progress bars.
@@ -153,6 +158,7 @@ class CompareConfig(ExperimentConfig):
     out_dir: str = "results"
     resume: bool = False
     stop_after: int = 0
+    stop_after_seconds: float = 0.0
     checkpoint_every: int = 0
     env: KitchenConfig = KitchenConfig(episode_length=30)  # noqa: RUF009 (frozen)
     rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(  # noqa: RUF009
@@ -207,6 +213,8 @@ def validate(config: CompareConfig) -> None:
         v = getattr(config, name)
         req(v >= 0 and v % config.eval_every == 0,
             f"--{name.replace('_', '-')} ({v}) must be 0 or a positive multiple of --eval-every ({config.eval_every})")
+    req(config.stop_after_seconds >= 0,
+        f"--stop-after-seconds must be >= 0 (0: no limit), got {config.stop_after_seconds:g}")
     req(config.oracle_threshold > 0, f"--oracle-threshold must be > 0, got {config.oracle_threshold}")
     req(config.flat_reward in BL.GOAL_REWARDS,
         f"--flat-reward must be one of {', '.join(BL.GOAL_REWARDS)}, got {config.flat_reward!r}")
@@ -443,10 +451,12 @@ def resume_command() -> str:
     return command if "--resume" in shlex.split(command) else f"{command} --resume"
 
 
-def stopped_message(config: CompareConfig, finished: list[str], where: str) -> str:
-    """The line a run ended by --stop-after prints: where it stopped, what is kept, the command that goes on."""
-    return (f"stopped {where} (--stop-after {config.stop_after}); {_kept(config, finished)}; continue with "
-            f"--resume: {resume_command()}")
+def stopped_message(config: CompareConfig, finished: list[str], where: str, counted: bool = True) -> str:
+    """The line a run ended by --stop-after (`counted`) or --stop-after-seconds prints: where it stopped, what is
+    kept, the command that goes on."""
+    why = (f"--stop-after {config.stop_after}" if counted else
+           f"--stop-after-seconds {config.stop_after_seconds:g}: one more chunk would end past it")
+    return f"stopped {where} ({why}); {_kept(config, finished)}; continue with --resume: {resume_command()}"
 
 
 # --------------------------------------------------------------------------------------------- resuming
@@ -464,13 +474,19 @@ def fine_tunes(name: str) -> bool:
 
 
 class StopAfter:
-    """--stop-after's count: the fine-tuning iterations this invocation has run, all methods together."""
+    """This invocation's limits: --stop-after's count (the fine-tuning iterations it has run, all methods together)
+    and --stop-after-seconds' `deadline` (a time.time(); 0: none), with the longest chunk seen so far."""
 
-    def __init__(self, limit: int):
-        self.limit, self.done = limit, 0
+    def __init__(self, limit: int, deadline: float = 0.0):
+        self.limit, self.done, self.deadline, self.longest = limit, 0, deadline, 0.0
+
+    def counted(self) -> bool:
+        return bool(self.limit) and self.done >= self.limit
 
     def reached(self) -> bool:
-        return bool(self.limit) and self.done >= self.limit
+        """Whether to stop before a new method or seed group: the count is reached, or its first chunk (a compile
+        included), taking as long as the longest so far, would end past the deadline."""
+        return self.counted() or bool(self.deadline and self.longest and time.time() + self.longest > self.deadline)
 
 
 @dataclasses.dataclass
@@ -685,6 +701,7 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...], saved: MethodChe
             bar.update(c.eval_every, {"eval/success": float(evals[-1]["success"].mean())})
             if stop is not None:
                 stop.done += c.eval_every
+                stop.longest = max(stop.longest, seconds)
             if saved is not None and it < c.iterations and checkpoint:
                 saved.save(group, seeds, it, policy(ds.rrf), ds.replace(rrf=runner.store(ds.rrf)), evals, train,
                            before + time.time() - t0)
@@ -692,7 +709,7 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...], saved: MethodChe
         try:
             ds, it, stopped = run_chunks(chunk, ds, it, c.iterations, c.eval_every, on_chunk,
                                          checkpoint_every=c.checkpoint_every or c.eval_every, stop_after=left,
-                                         checkpoint_on_stop=True)
+                                         checkpoint_on_stop=True, deadline=stop.deadline if stop is not None else 0.0)
         finally:  # an interruption too: the bar's line ends before the message
             bar.close()
         if stopped:
@@ -762,10 +779,11 @@ def _run(config: CompareConfig, env: Any, finished: list[str], position: Positio
     env = KitchenEnv(config.env) if env is None else env
     goals = make_goals(names, play, config.data.goal_state, log=log)
     ctx = Context(config, env, goals, relay, play, log=log)
-    stop, groups = StopAfter(config.stop_after), seed_groups(config)
+    limit = config.stop_after_seconds
+    stop, groups = StopAfter(config.stop_after, t_start + limit if limit else 0.0), seed_groups(config)
 
     def stopped(where: str) -> dict:
-        log(stopped_message(config, finished, where))
+        log(stopped_message(config, finished, where, counted=stop.counted()))
         return {"stopped_at": {"method": position.method, "iteration": position.iteration or 0},
                 "results": results}
 

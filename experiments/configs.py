@@ -70,6 +70,8 @@ ADDED_FIELDS: dict[str, Any] = {
     "policy.low_sees_goal": False, "distill.goal_input": False,
     # Contacts of the arm's links that cannot touch, excluded (the same physics, a cheaper stock-scene step).
     "env.model.exclude_untouchable_links": False,
+    # A wall-clock limit on one invocation (a volatile setting; left out at its default for the older hashes).
+    "stop_after_seconds": 0.0,
 }
 
 

@@ -46,6 +46,9 @@ class FineTuneConfig(ExperimentConfig):
       run_dir: output directory; empty: a folder under runs/ named after the run's settings.
       resume: continue from the newest checkpoint in run_dir.
       stop_after: stop after this many iterations of this invocation, as if killed (0: never; tests).
+      stop_after_seconds: end this invocation, with a checkpoint, at the last chunk's end that keeps it within this
+        many seconds of its start (0: never): after each chunk it stops if one more, as long as that one, would end
+        past it. A piece of a wall-clock-limited run (a GPU call's limit) then loses no work to a kill.
       ril_steps: Adam steps of the RIL initialisation.
       ril_chunk_steps: RIL steps per jitted chunk.
       ril_checkpoint: initialise from this checkpoint (load_policy) instead of the cached RIL.
@@ -61,6 +64,7 @@ class FineTuneConfig(ExperimentConfig):
     run_dir: str = ""
     resume: bool = False
     stop_after: int = 0
+    stop_after_seconds: float = 0.0
     ril_steps: int = 200
     ril_chunk_steps: int = 100
     ril_checkpoint: str = ""

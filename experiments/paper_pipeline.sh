@@ -16,10 +16,12 @@
 # "Where the transfer is lost"); the first stock pipeline ran at 0.008 s.
 #
 # Each invocation makes the play data if $DATA is missing (C MuJoCo on every core), then starts the run or goes on
-# from its newest checkpoint (--resume), and is ended by SIGTERM at the budget (SIGKILL 60 s later, should it be in
-# a call that does not return to Python, e.g. Warp's kernel build): rpl_all then prints one line, keeps its newest
-# checkpoint (rpl_all: every $CHECKPOINT_EVERY = 5 iterations, one chunk, ~2 minutes of the 17 goals at 0.002 s;
-# compare: at its evaluations, every 10) and exits 143. Copy $RUN along to go on elsewhere: keep the same
+# from its newest checkpoint (--resume). The driver gets --stop-after-seconds (the budget left less $MARGIN = 40 s
+# for its imports and exit): it stops at the last chunk's end that fits, checkpointed, and records its piece. Should
+# it overrun, SIGTERM ends it at the budget (SIGKILL 60 s later, should it be in a call that does not return to
+# Python, e.g. a chunk of Warp steps or Warp's kernel build): it keeps its newest checkpoint (rpl_all: every
+# $CHECKPOINT_EVERY = 5 iterations, one chunk, ~2 minutes of the 17 goals at 0.002 s; compare: at its evaluations,
+# every 10) and exits 143 (137 when killed; the piece's time then goes unrecorded in pieces.jsonl). Copy $RUN along to go on elsewhere: keep the same
 # relative $DATA path (the run's settings name it) and carry $DATA itself: made again from its seed on another
 # processor the stock set can differ (BENCHMARKS.md, "Play data"), and a resume refuses other play data.
 # SETTINGS=tuned (the default) fine-tunes with the three departures from the paper measured to help at its size on goal
@@ -65,6 +67,7 @@ ITERATIONS=${ITERATIONS:-300}
 OUT_DIR=${OUT_DIR:-$RUN/report}
 NUM_DEMOS=${NUM_DEMOS:-400}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-5}
+MARGIN=${MARGIN:-40}
 start=$(date +%s)
 
 if [ "$JOB" = rpl_all ] && [ -f "$RUN/all_goals.json" ]; then
@@ -88,19 +91,20 @@ if [ ! -f "$DATA" ]; then
 fi
 resume=()
 left=$(( BUDGET - ($(date +%s) - start) ))
-[ "$left" -gt 30 ] || { echo "no time left in the budget after the play data; run again"; exit 124; }
+[ "$left" -gt $(( MARGIN + 30 )) ] || { echo "no time left in the budget after the play data; run again"; exit 124; }
+limit=(--stop-after-seconds $(( left - MARGIN )))
 if [ "$JOB" = rpl_all ]; then
   if [ -n "$(ls -A "$RUN/checkpoints" 2>/dev/null)" ]; then resume=(--resume); fi
   # shellcheck disable=SC2086
   timeout --signal=TERM --kill-after=60 "$left" python -m experiments.rpl_all --preset "$PRESET" --variant "$VARIANT" \
     --iterations "$ITERATIONS" --data.dataset "$DATA" --run-dir "$RUN" --out-dir "$OUT_DIR" --no-progress \
-    --checkpoint-every "$CHECKPOINT_EVERY" \
+    --checkpoint-every "$CHECKPOINT_EVERY" "${limit[@]}" \
     $PHYSICS_FLAGS $SETTING_FLAGS ${EXTRA:-} "${resume[@]}"
 else
   if [ -f "$report" ] || [ -n "$(ls -A "$RUN/compare_$TAG.checkpoints" 2>/dev/null)" ]; then resume=(--resume); fi
   # shellcheck disable=SC2086
   timeout --signal=TERM --kill-after=60 "$left" python -m experiments.compare --preset "$PRESET" --tag "$TAG" --methods $METHODS \
-    --seeds $SEEDS --iterations "$ITERATIONS" --data.dataset "$DATA" --out-dir "$RUN" --no-progress \
+    --seeds $SEEDS --iterations "$ITERATIONS" --data.dataset "$DATA" --out-dir "$RUN" --no-progress "${limit[@]}" \
     $PHYSICS_FLAGS $SETTING_FLAGS ${EXTRA:-} "${resume[@]}"
 fi
 rc=$?
@@ -109,7 +113,7 @@ if [ "$rc" -eq 0 ] && [ "$JOB" = rpl_all ] && [ -f "$RUN/all_goals.json" ]; then
 elif [ "$rc" -eq 0 ] && [ "$JOB" = compare ] && compare_done; then
   echo "compare done: $report"
 elif [ "$rc" -eq 0 ]; then
-  echo "piece ended at its --stop-after; run the same command again to go on"
+  echo "piece ended before its budget ($BUDGET s), at a checkpoint; run the same command again to go on"
 elif [ "$rc" -eq 143 ] || [ "$rc" -eq 124 ] || [ "$rc" -eq 137 ]; then
   echo "piece ended at the budget ($BUDGET s); run the same command again to go on"
 fi

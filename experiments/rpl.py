@@ -67,8 +67,8 @@ from rpl_jax.rrf_store import stored_state
 from rpl_jax.train import DriverState
 
 # Settings that do not change a run's result; a resumed run must agree on all the others.
-_VOLATILE = ("resume", "progress", "video", "stop_after", "keep_checkpoints", "iterations", "run_dir",
-             "physics_threads", "tensorboard")
+_VOLATILE = ("resume", "progress", "video", "stop_after", "stop_after_seconds", "keep_checkpoints", "iterations",
+             "run_dir", "physics_threads", "tensorboard")
 _VOLATILE_DATA = ("cache_dir",)
 
 
@@ -320,7 +320,8 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
             ckpt.save(it, state.rrf.params, common.policy_meta(state.rrf.params, **meta, iteration=it),
                       train_state=state.replace(rrf=stored_state(state.rrf, config.rrf)))
 
-    state, it, stopped = run_finetuning(chunk, state, start, config, on_chunk, close=(bar.close, ckpt.close), log=log)
+    state, it, stopped = run_finetuning(chunk, state, start, config, on_chunk, close=(bar.close, ckpt.close), log=log,
+                                        started=t_start)
     if not last and start > 0:  # a resume at the final checkpoint: no iteration trained here
         last = last_train_metrics(run_dir, start)
     if stopped:

@@ -68,7 +68,7 @@ from rpl_jax.rrf_store import stored_state
 _LEGACY_VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir", "tensorboard")
 # checkpoint_every only spaces the checkpoints (a piece of a wall-clock-limited run checkpoints more often); a run
 # from before it was volatile resumes through its checkpoint's stored settings (accepted_fingerprints).
-_VOLATILE = _LEGACY_VOLATILE + ("distill", "distill_rollouts", "run_dir", "checkpoint_every")
+_VOLATILE = _LEGACY_VOLATILE + ("distill", "distill_rollouts", "run_dir", "checkpoint_every", "stop_after_seconds")
 _VOLATILE_DATA = ("cache_dir",)
 
 
@@ -255,7 +255,7 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
                       train_state=jax.device_get(state.replace(rrf=stored_state(state.rrf, config.rrf))))
 
     state, it, stopped = run_finetuning(chunk, state, start, config, on_chunk,
-                                        close=(bar.close, ckpt.close, metrics_log.close), log=log)
+                                        close=(bar.close, ckpt.close, metrics_log.close), log=log, started=t_start)
     if stopped:
         return {"stopped_at": it}
     finetune_seconds = time.time() - t_ft

@@ -230,23 +230,30 @@ def make_host_chunk(env: KitchenEnv, update, sample, score, num_iterations: int,
 
 def run_chunks(chunk: Callable, state: Any, start: int, iterations: int, iters_per_chunk: int,
                on_chunk: Callable, *, checkpoint_every: int = 0, stop_after: int = 0,
-               checkpoint_on_stop: bool = False) -> tuple[Any, int, bool]:
+               checkpoint_on_stop: bool = False, deadline: float = 0.0,
+               clock: Callable[[], float] = time.time) -> tuple[Any, int, bool]:
     """The drivers' host loop: `state, metrics = chunk(state)` from iteration `start` until `iterations`, then
     `on_chunk(it, state, metrics, seconds, checkpoint)` (logging, evaluation, progress, checkpoints: the driver's
     host I/O, between chunks only). `it` counts iterations done, `seconds` is the chunk's wall time (its compile
     included on a first call), `checkpoint` says the driver should checkpoint now: every `checkpoint_every`
     iterations, at the last one, and where `stop_after` ends the invocation if `checkpoint_on_stop`.
     `stop_after` > 0 ends the loop once this invocation has run that many iterations (as if killed: a test and
-    wall-clock-limited pieces use it). Returns (state, it, stopped)."""
-    it = start
+    wall-clock-limited pieces use it). `deadline` > 0 (a `clock()` time) ends it, with a checkpoint, after the
+    chunk whose successor would end past it, predicted to take as long as that chunk and its `on_chunk` (the
+    previous one's): a piece of a wall-clock-limited run stops at a chunk's end instead of being killed in the
+    middle of one. Returns (state, it, stopped)."""
+    it, host = start, 0.0
     while it < iterations:
-        t0 = time.time()
+        t0 = clock()
         state, metrics = chunk(state)
         it += iters_per_chunk
+        t1 = clock()
         stopping = bool(stop_after) and it - start >= stop_after and it < iterations
+        out_of_time = bool(deadline) and it < iterations and t1 + host + (t1 - t0) > deadline
         checkpoint = (it == iterations or bool(checkpoint_every and it % checkpoint_every == 0)
-                      or (stopping and checkpoint_on_stop))
-        on_chunk(it, state, metrics, time.time() - t0, checkpoint)
-        if stopping:
+                      or (stopping and checkpoint_on_stop) or out_of_time)
+        on_chunk(it, state, metrics, t1 - t0, checkpoint)
+        host = clock() - t1
+        if stopping or out_of_time:
             return state, it, True
     return state, it, False

@@ -449,6 +449,24 @@ def test_stop_after_and_resume_give_the_uninterrupted_runs_numbers(smoke, tmp_pa
 
 
 
+def test_a_time_limited_piece_stops_checkpointed_and_resumes_to_the_same_numbers(smoke, tmp_path, monkeypatch,
+                                                                                 capsys):
+    # --stop-after-seconds (paper_pipeline.sh's pieces) with a limit the first chunk already uses up: the run stops
+    # after it, in rpl_npg, checkpointed, and says why; the resume gives the uninterrupted run's report.
+    monkeypatch.setattr(compare.common, "git_commit", lambda: "abc1234")
+    piece = _config(tmp_path, tag="timed", stop_after_seconds=1e-3)
+    capsys.readouterr()
+    report = compare.main(piece, env=ToyKitchen())
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert report["stopped_at"] == {"method": "rpl_npg", "iteration": 1}
+    assert line.startswith("stopped in method rpl_npg after iteration 1 of 2 (--stop-after-seconds 0.001: one more "
+                           "chunk would end past it); none of the 3 methods finished; continue with --resume"), line
+    assert (tmp_path / "results" / "compare_timed.checkpoints" / "rpl_npg").is_dir()
+    compare.main(dataclasses.replace(piece, resume=True, stop_after_seconds=1e6), env=ToyKitchen())
+    assert (_report_curves(tmp_path / "results" / "compare_timed.json")
+            == _report_curves(Path(smoke[1]["paths"]["json"])))
+
+
 def test_interrupted_lines_say_where_a_resume_goes_on(tmp_path):
     config = _config(tmp_path, methods=("nearest", "rpl_npg", "hiro"), iterations=4)
     report = tmp_path / "results" / "compare_smoke.json"

@@ -127,6 +127,32 @@ def test_resume_takes_the_ril_from_the_run_not_the_cache(runs, tmp_path, capsys)
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+def test_a_time_limited_piece_stops_at_a_chunk_end_checkpointed(runs, tmp_path, capsys):
+    """--stop-after-seconds (paper_pipeline.sh's pieces): with a limit the first chunk already uses up, the run
+    stops after it with a checkpoint there, though --checkpoint-every would not write one, records its piece and
+    says why; the resume finishes the run with the uninterrupted run's student, bit for bit."""
+    full_dir, *_ = runs
+    env = ToyKitchen()
+    capsys.readouterr()
+    stopped = rpl_all.main(_config(tmp_path, stop_after_seconds=1e-3, checkpoint_every=4), env=env)
+    out = capsys.readouterr().out
+    assert stopped == {"stopped_at": 2}
+    assert "stopped after iteration 2 (--stop-after-seconds 0.001: one more chunk would end past it" in out
+    assert sorted(int(p.name) for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit()) == [2]
+    pieces = [json.loads(line) for line in (tmp_path / "run" / "pieces.jsonl").read_text().splitlines()]
+    assert [(p["from_iteration"], p["to_iteration"]) for p in pieces] == [(0, 2)]
+    report = rpl_all.main(_config(tmp_path, resume=True, stop_after_seconds=1e6, checkpoint_every=4), env=env)
+    assert report["info"]["pieces"] == 2
+    import jax
+
+    from experiments.common import load_policy
+
+    sa, _ = load_policy(full_dir / "run" / "student")
+    sb, _ = load_policy(tmp_path / "run" / "student")
+    for x, y in zip(jax.tree.leaves(sa), jax.tree.leaves(sb)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 def test_existing_run_is_not_overwritten(runs):
     full_dir, *_ = runs
     cfg = _config(full_dir)
@@ -189,7 +215,8 @@ def test_run_with_the_older_fingerprint_still_resumes(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("flag,needle", [("--goals=kettle,lamp", "valid"), ("--variant=ppo", "dapg"),
-                                         ("--preset=huge", "tiny, paper"), ("--iterations=3", "multiple")])
+                                         ("--preset=huge", "tiny, paper"), ("--iterations=3", "multiple"),
+                                         ("--stop-after-seconds=-5", "--stop-after-seconds must be >= 0")])
 def test_bad_flags_fail_in_one_line(flag, needle, tmp_path, capsys, monkeypatch):
     # In process with main replaced (no flag may reach it), and the first case also as the real command line.
     args = [flag, "--run-dir", str(tmp_path / "r")] + (["--iters-per-chunk=2"] if flag.startswith("--iter") else [])

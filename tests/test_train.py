@@ -58,3 +58,46 @@ def test_run_chunks_resumes_where_it_started():
     calls.clear()
     state, it, stopped = run_chunks(chunk, first, 6, 6, 2, _record(calls))
     assert calls == [] and it == 6 and not stopped and state is first
+
+
+class _Clock:
+    """A fake time.time() that the chunk and the host work advance: chunks of `chunk_s` seconds (the first also
+    `compile_s`), `host_s` seconds of on_chunk work after each."""
+
+    def __init__(self, chunk_s=10.0, compile_s=30.0, host_s=2.0):
+        self.now, self.chunk_s, self.compile_s, self.host_s, self.chunks = 0.0, chunk_s, compile_s, host_s, 0
+
+    def __call__(self):
+        return self.now
+
+    def chunk(self, inner):
+        def run(state):
+            self.now += self.chunk_s + (self.compile_s if self.chunks == 0 else 0.0)
+            self.chunks += 1
+            return inner(state)
+        return run
+
+    def on_chunk(self, record):
+        def on_chunk(*args):
+            record(*args)
+            self.now += self.host_s
+        return on_chunk
+
+
+@pytest.mark.parametrize("deadline,expected,stopped", [
+    # chunk ends at 40 (compile), 52, 64, 76, 88, 100: after the one at 100 another would end at 112 > 100
+    (100.0, [(2, False), (4, True), (6, False), (8, True), (10, False), (12, True)], True),
+    # the first chunk's compile counts in its prediction: 40 + 40 > 75, so it stops after one, checkpointed
+    (75.0, [(2, True)], True),
+    # a deadline past the run's end changes nothing; one the last chunk would pass is not a stop either
+    (1e9, [(2 * i, i % 2 == 0 or i == 10) for i in range(1, 11)], False),
+    (148.0, [(2 * i, i % 2 == 0 or i == 10) for i in range(1, 11)], False),
+])
+def test_run_chunks_stops_at_the_last_chunk_that_fits_the_deadline(deadline, expected, stopped):
+    clock, calls = _Clock(), []
+    chunk = clock.chunk(jax.jit(make_chunk(_iteration, 2)))
+    state, it, was_stopped = run_chunks(chunk, _start(), 0, 20, 2, clock.on_chunk(_record(calls)),
+                                        checkpoint_every=4, deadline=deadline, clock=clock)
+    assert calls == expected and was_stopped is stopped and it == expected[-1][0] == int(state.rrf["n"])
+    if stopped:  # it ended before the deadline, not past it
+        assert clock.now <= deadline + clock.host_s
