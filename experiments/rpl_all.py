@@ -254,6 +254,8 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
             ckpt.save(it, ril_params, {**meta, "iteration": it},
                       train_state=jax.device_get(state.replace(rrf=stored_state(state.rrf, config.rrf))))
 
+    # What a piece pays before its first chunk (imports excluded): data, RIL, env, restore; the compile is in the chunk.
+    log(f"fine-tuning from iteration {start}, {time.time() - t_start:.0f} s after the start")
     state, it, stopped = run_finetuning(chunk, state, start, config, on_chunk,
                                         close=(bar.close, ckpt.close, metrics_log.close), log=log, started=t_start)
     if stopped:
