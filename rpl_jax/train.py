@@ -245,7 +245,7 @@ def run_chunks(chunk: Callable, state: Any, start: int, iterations: int, iters_p
     it, host = start, 0.0
     while it < iterations:
         t0 = clock()
-        state, metrics = chunk(state)
+        state, metrics = jax.block_until_ready(chunk(state))  # else `seconds` is the dispatch's, not the chunk's
         it += iters_per_chunk
         t1 = clock()
         stopping = bool(stop_after) and it - start >= stop_after and it < iterations

@@ -101,3 +101,21 @@ def test_run_chunks_stops_at_the_last_chunk_that_fits_the_deadline(deadline, exp
     assert calls == expected and was_stopped is stopped and it == expected[-1][0] == int(state.rrf["n"])
     if stopped:  # it ended before the deadline, not past it
         assert clock.now <= deadline + clock.host_s
+
+
+def test_run_chunks_times_the_chunk_not_its_dispatch():
+    """A jitted chunk returns as soon as it is dispatched (JAX runs it asynchronously, on a CPU too); the seconds
+    that on_chunk gets, and that --stop-after-seconds predicts from, must include its computation."""
+    import time
+
+    class Pending:  # a result whose computation ends 0.2 s after it is handed back
+        def block_until_ready(self):
+            time.sleep(0.2)
+            return self
+
+    def chunk(state):
+        return state, {"n": Pending()}
+
+    seen = []
+    run_chunks(chunk, _start(), 0, 2, 1, lambda it, s, m, seconds, c: seen.append(seconds))
+    assert len(seen) == 2 and min(seen) >= 0.2, seen
