@@ -54,7 +54,7 @@ from rpl_jax.train import (
     make_chunk,
     make_goal_batched,
     pad_goals,
-    shard_goals,
+    place_driver_state,
 )
 from rpl_jax import kitchen_rules as KR
 from rpl_jax.env_mjx import KitchenEnv
@@ -221,14 +221,14 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
     metrics_path = run_dir / "metrics.jsonl"
     done.update(iteration=start, start=start, stage="fine-tuning")
     metrics_log = logging_tb.MetricsLog(metrics_path, "iteration", tensorboard=config.tensorboard)
-    state = state.replace(rrf=shard_goals(state.rrf, mesh)[0])
+    state, shardings, _ = place_driver_state(state, mesh)
     meta = {"kind": "goal_batched_rrf", "goals": [list(g) for g in names], "variant": config.rrf.variant,
             "fingerprint": fingerprint(config), "data_version": version, "ril_init": ril_source,
             "config": common.to_jsonable(config)}
     common.write_json(run_dir / "config.json", {**meta, "command": common.command_line()})
 
     iteration = make_goal_batched(train_iteration, mesh if mesh.size > 1 else None)
-    chunk = jax.jit(make_chunk(iteration, config.iters_per_chunk), donate_argnums=0)
+    chunk = jax.jit(make_chunk(iteration, config.iters_per_chunk), donate_argnums=0, out_shardings=(shardings, None))
     bar = common.Progress(config.iterations, desc=f"rpl_all {config.rrf.variant} x{k}", initial=start,
                           disable=not config.progress)
     t_ft, chunk_times = time.time(), []

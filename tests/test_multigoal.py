@@ -87,6 +87,30 @@ def test_single_device_mesh_is_plain_vmap(setup):
         np.testing.assert_array_equal(x, y)
 
 
+def _chunk_traces(train_iteration, states, mesh, pinned: bool) -> int:
+    """How many programs the driver's chunk (rpl_all's way: `place_driver_state`, `make_chunk` of the goal-batched
+    iteration, the state donated) builds over three chunks, with its outputs pinned to the inputs' placement or
+    left to XLA."""
+    states = jax.tree.map(lambda x: x.copy(), states)  # the chunk donates its input: the caller's stays whole
+    state, shardings, _ = train.place_driver_state(train.DriverState(rrf=states, key=jax.random.PRNGKey(5)), mesh)
+    kw = {"out_shardings": (shardings, None)} if pinned else {}
+    chunk = jax.jit(train.make_chunk(train.make_goal_batched(train_iteration, mesh if mesh.size > 1 else None), 1),
+                    donate_argnums=0, **kw)
+    for _ in range(3):
+        state, _ = chunk(state)
+    assert jax.tree.map(lambda x: x.sharding, state) == shardings or not pinned
+    return chunk._cache_size()
+
+
+def test_the_drivers_chunk_compiles_once(setup):
+    """Left to XLA, the state comes back placed otherwise (the key on the mesh, weights replicated) and the second
+    chunk traces and compiles everything again; pinned to its input's placement, it does once."""
+    _, train_iteration, _, states = setup
+    mesh = train.goal_mesh(jax.devices()[:1])
+    assert _chunk_traces(train_iteration, states, mesh, pinned=False) == 2
+    assert _chunk_traces(train_iteration, states, mesh, pinned=True) == 1
+
+
 _SHARDED_SCRIPT = textwrap.dedent("""
     import json, sys
     import jax, numpy as np
@@ -104,7 +128,10 @@ _SHARDED_SCRIPT = textwrap.dedent("""
         sharded, metrics = fn(sharded, jax.random.fold_in(key, i))
     out = train.index_tree(jax.device_get(sharded), slice(0, 3))
     np.savez({out!r}, *[np.asarray(x) for x in jax.tree.leaves(out)])
-    print(json.dumps({{"valid": valid.tolist(), "success": np.asarray(metrics["rrf/success"]).tolist()}}))
+    from test_multigoal import _chunk_traces
+    traces = _chunk_traces(train_iteration, states, mesh, pinned=True)
+    print(json.dumps({{"valid": valid.tolist(), "success": np.asarray(metrics["rrf/success"]).tolist(),
+                      "traces": traces}}))
 """)
 
 
@@ -117,7 +144,7 @@ def test_sharded_over_two_cpu_devices_equals_single_device(setup, tmp_path):
     proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert report["valid"] == [True, True, True, False]
+    assert report["valid"] == [True, True, True, False] and report["traces"] == 1
     fn = jax.jit(train.make_goal_batched(train_iteration))
     key = jax.random.PRNGKey(11)
     start = states
