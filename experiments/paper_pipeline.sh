@@ -20,8 +20,10 @@
 # for its imports and exit): it stops at the last chunk's end that fits, checkpointed, and records its piece. Should
 # it overrun, SIGTERM ends it at the budget (SIGKILL 60 s later, should it be in a call that does not return to
 # Python, e.g. a chunk of Warp steps or Warp's kernel build): it keeps its newest checkpoint (rpl_all: every
-# $CHECKPOINT_EVERY = 5 iterations, one chunk, ~2 minutes of the 17 goals at 0.002 s; compare: at its evaluations,
-# every 10) and exits 143 (137 when killed; the piece's time then goes unrecorded in pieces.jsonl). Copy $RUN along to go on elsewhere: keep the same
+# $CHECKPOINT_EVERY = 5 iterations, ~2 minutes of the 17 goals at 0.002 s; compare: at its evaluations, every 10)
+# and exits 143 (137 when killed; the piece's time then goes unrecorded in pieces.jsonl). rpl_all runs one
+# iteration per jitted chunk ($ITERS_PER_CHUNK = 1: the same keys as any other cut), so a piece stops within an
+# iteration (~25 s at 0.002 s) of its budget. Copy $RUN along to go on elsewhere: keep the same
 # relative $DATA path (the run's settings name it) and carry $DATA itself: made again from its seed on another
 # processor the stock set can differ (BENCHMARKS.md, "Play data"), and a resume refuses other play data.
 # SETTINGS=tuned (the default) fine-tunes with the three departures from the paper measured to help at its size on goal
@@ -67,6 +69,7 @@ ITERATIONS=${ITERATIONS:-300}
 OUT_DIR=${OUT_DIR:-$RUN/report}
 NUM_DEMOS=${NUM_DEMOS:-400}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-5}
+ITERS_PER_CHUNK=${ITERS_PER_CHUNK:-1}
 MARGIN=${MARGIN:-40}
 start=$(date +%s)
 
@@ -98,7 +101,7 @@ if [ "$JOB" = rpl_all ]; then
   # shellcheck disable=SC2086
   timeout --signal=TERM --kill-after=60 "$left" python -m experiments.rpl_all --preset "$PRESET" --variant "$VARIANT" \
     --iterations "$ITERATIONS" --data.dataset "$DATA" --run-dir "$RUN" --out-dir "$OUT_DIR" --no-progress \
-    --checkpoint-every "$CHECKPOINT_EVERY" "${limit[@]}" \
+    --checkpoint-every "$CHECKPOINT_EVERY" --iters-per-chunk "$ITERS_PER_CHUNK" "${limit[@]}" \
     $PHYSICS_FLAGS $SETTING_FLAGS ${EXTRA:-} "${resume[@]}"
 else
   if [ -f "$report" ] || [ -n "$(ls -A "$RUN/compare_$TAG.checkpoints" 2>/dev/null)" ]; then resume=(--resume); fi

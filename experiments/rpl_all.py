@@ -66,9 +66,11 @@ from rpl_jax.rrf_store import stored_state
 # run's student/ and all_goals.*: copy the run directory first to keep both).
 # run_dir and the data's cache_dir name places, not settings: a run copied elsewhere goes on there.
 _LEGACY_VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "iterations", "out_dir", "tensorboard")
-# checkpoint_every only spaces the checkpoints (a piece of a wall-clock-limited run checkpoints more often); a run
-# from before it was volatile resumes through its checkpoint's stored settings (accepted_fingerprints).
-_VOLATILE = _LEGACY_VOLATILE + ("distill", "distill_rollouts", "run_dir", "checkpoint_every", "stop_after_seconds")
+# checkpoint_every only spaces the checkpoints (a piece of a wall-clock-limited run checkpoints more often), and
+# iters_per_chunk only cuts the iterations into jitted calls (the key travels in the state: any cut draws the same
+# keys); a run from before they were volatile resumes through its checkpoint's stored settings (accepted_fingerprints).
+_VOLATILE = _LEGACY_VOLATILE + ("distill", "distill_rollouts", "run_dir", "checkpoint_every", "iters_per_chunk",
+                                "stop_after_seconds")
 _VOLATILE_DATA = ("cache_dir",)
 
 

@@ -130,7 +130,8 @@ def test_resume_takes_the_ril_from_the_run_not_the_cache(runs, tmp_path, capsys)
 def test_a_time_limited_piece_stops_at_a_chunk_end_checkpointed(runs, tmp_path, capsys):
     """--stop-after-seconds (paper_pipeline.sh's pieces): with a limit the first chunk already uses up, the run
     stops after it with a checkpoint there, though --checkpoint-every would not write one, records its piece and
-    says why; the resume finishes the run with the uninterrupted run's student, bit for bit."""
+    says why; the resume, in chunks of one iteration (the pipeline's cut), finishes the run with the uninterrupted
+    run's student, bit for bit."""
     full_dir, *_ = runs
     env = ToyKitchen()
     capsys.readouterr()
@@ -141,7 +142,8 @@ def test_a_time_limited_piece_stops_at_a_chunk_end_checkpointed(runs, tmp_path, 
     assert sorted(int(p.name) for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit()) == [2]
     pieces = [json.loads(line) for line in (tmp_path / "run" / "pieces.jsonl").read_text().splitlines()]
     assert [(p["from_iteration"], p["to_iteration"]) for p in pieces] == [(0, 2)]
-    report = rpl_all.main(_config(tmp_path, resume=True, stop_after_seconds=1e6, checkpoint_every=4), env=env)
+    report = rpl_all.main(_config(tmp_path, resume=True, stop_after_seconds=1e6, checkpoint_every=4,
+                                  iters_per_chunk=1), env=env)
     assert report["info"]["pieces"] == 2
     import jax
 
