@@ -25,6 +25,7 @@ it stopped and that --resume continues it (exit status 130 / 143).
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -177,14 +178,38 @@ def main(config: RPLAllConfig, env: Any = None) -> dict:
 PIECES = "pieces.jsonl"
 
 
+class Pieces:
+    """A run's invocations in `<run_dir>/pieces.jsonl`, one row each (iterations from / to, stage, wall seconds,
+    device, commit), so that a run made in pieces reports its whole cost (info's `pipeline_seconds`).
+
+    `earlier` holds the rows of the invocations before this one. This one's row is written, with "open": true and
+    its seconds so far, at every checkpoint (`record`), and without "open" when it ends however it ends in Python
+    (`record(final=True)`): a piece killed outright (SIGKILL, a machine taken back) keeps the row of its last
+    checkpoint, and counts until then. A fresh start (no --resume) clears the file."""
+
+    def __init__(self, run_dir: Path, resume: bool, started: float):
+        self.path, self.started = Path(run_dir) / PIECES, started
+        if not resume:
+            self.path.unlink(missing_ok=True)
+        self.earlier = common.read_metrics(self.path)
+
+    def record(self, done: dict, final: bool = False) -> None:
+        row = {"from_iteration": done.get("start"), "to_iteration": done.get("iteration"), "stage": done.get("stage"),
+               "seconds": time.time() - self.started, "device": jax.devices()[0].device_kind,
+               "commit": common.git_commit(), **({} if final else {"open": True})}
+        common.atomic_write_text(self.path, "".join(json.dumps(common.to_jsonable(r)) + "\n"
+                                                    for r in [*self.earlier, row]))
+
+    def seconds(self) -> float:
+        """The wall time of the earlier invocations and of this one so far."""
+        return sum(r["seconds"] for r in self.earlier) + time.time() - self.started
+
+
 def _run(config: RPLAllConfig, run_dir: Path, done: dict, env: Any = None) -> dict:
     """The pipeline of `main` in a locked `run_dir`; `done` follows the iterations done and the stage. Every
-    invocation, finished, stopped or interrupted, appends its wall time to `run_dir/pieces.jsonl`, so that a run
-    made in pieces reports its whole cost (info's `pipeline_seconds`); a fresh start (no --resume) clears it."""
+    invocation, finished, stopped or interrupted, records its wall time in `run_dir/pieces.jsonl` (`Pieces`)."""
     t_start = time.time()
-    pieces = run_dir / PIECES
-    if not config.resume:
-        pieces.unlink(missing_ok=True)
+    pieces = Pieces(run_dir, config.resume, t_start)
     refused = False
     try:
         return _pipeline(config, run_dir, done, env, t_start, pieces)
@@ -193,12 +218,10 @@ def _run(config: RPLAllConfig, run_dir: Path, done: dict, env: Any = None) -> di
         raise
     finally:
         if not refused:
-            common.append_metrics(pieces, {"from_iteration": done.get("start"), "to_iteration": done.get("iteration"),
-                                           "stage": done.get("stage"), "seconds": time.time() - t_start,
-                                           "device": jax.devices()[0].device_kind, "commit": common.git_commit()})
+            pieces.record(done, final=True)
 
 
-def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start: float, pieces: Path) -> dict:
+def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start: float, pieces: Pieces) -> dict:
     names = goal_names(config)
     common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
     log = print
@@ -255,6 +278,7 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
         if checkpoint:
             ckpt.save(it, ril_params, {**meta, "iteration": it},
                       train_state=jax.device_get(state.replace(rrf=stored_state(state.rrf, config.rrf))))
+            pieces.record(done)
 
     # What a piece pays before its first chunk (imports excluded): data, RIL, env, restore; the compile is in the chunk.
     log(f"fine-tuning from iteration {start}, {time.time() - t_start:.0f} s after the start")
@@ -289,7 +313,6 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
     for j, row in enumerate(rows):
         row["iterations_to_target"] = next(
             (r["iteration"] for r in history if r["rrf/success"][j] >= config.success_target), None)
-    earlier = common.read_metrics(pieces)  # the earlier invocations of this run
     info = {"command": common.command_line(), "iterations": config.iterations, "variant": config.rrf.variant,
             "num_rollouts": config.rrf.num_rollouts, "num_steps": config.rrf.num_steps,
             "eval_rollouts": config.eval_rollouts, "success_target": config.success_target,
@@ -298,8 +321,8 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
             "seconds_per_iteration": float(np.median(chunk_times[1:] or chunk_times or [float("nan")])),
             "seconds": time.time() - t_start, "device": jax.devices()[0].device_kind, "devices": mesh.size,
             # this invocation and every earlier piece of the run (pieces.jsonl): the pipeline's whole cost
-            "pipeline_seconds": sum(r["seconds"] for r in earlier) + time.time() - t_start,
-            "pieces": len(earlier) + 1,
+            "pipeline_seconds": pieces.seconds(),
+            "pieces": len(pieces.earlier) + 1,
             "data_version": version, "data_source": source, "num_demos": play.num, "seed": config.seed,
             "commit": common.git_commit(),
             "distill_history": distill_history}

@@ -4,6 +4,7 @@ bit-for-bit, and one-line errors before any compile. The MJX kitchen path of the
 
 import dataclasses
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -153,6 +154,43 @@ def test_a_time_limited_piece_stops_at_a_chunk_end_checkpointed(runs, tmp_path, 
     sb, _ = load_policy(tmp_path / "run" / "student")
     for x, y in zip(jax.tree.leaves(sa), jax.tree.leaves(sb)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+_KILLED = """
+import os, sys
+sys.path.insert(0, {tests!r})
+from pathlib import Path
+from experiments import rpl_all
+from test_rpl_all import ToyKitchen, _config
+
+record = rpl_all.Pieces.record
+def record_then_die(self, done, final=False):  # SIGKILL's effect: no Python runs after the checkpoint of 2
+    record(self, done, final)
+    if done["iteration"] == 2 and not final:
+        os._exit(137)
+rpl_all.Pieces.record = record_then_die
+rpl_all.main(_config(Path({tmp!r})), env=ToyKitchen())
+"""
+
+
+def test_a_killed_piece_still_counts_up_to_its_last_checkpoint(tmp_path):
+    """A piece killed outright (SIGKILL at the budget, a machine taken back) leaves its pieces.jsonl row as of its
+    last checkpoint, open; the resume keeps that row, closes its own, and reports both pieces' time."""
+    script = _KILLED.format(tests=str(Path(__file__).parent), tmp=str(tmp_path))
+    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert proc.returncode == 137, proc.stderr[-3000:]
+    path = tmp_path / "run" / "pieces.jsonl"
+    killed = [json.loads(line) for line in path.read_text().splitlines()]
+    assert len(killed) == 1 and killed[0]["open"] is True
+    assert (killed[0]["from_iteration"], killed[0]["to_iteration"]) == (0, 2)
+    assert killed[0]["seconds"] > 0
+    report = rpl_all.main(_config(tmp_path, resume=True), env=ToyKitchen())
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    assert rows[0] == killed[0] and "open" not in rows[1]
+    assert (rows[1]["from_iteration"], rows[1]["to_iteration"]) == (2, 4)
+    assert report["info"]["pieces"] == 2
+    assert report["info"]["pipeline_seconds"] >= killed[0]["seconds"] + report["info"]["seconds"] - 1e-6
 
 
 def test_existing_run_is_not_overwritten(runs):
