@@ -80,8 +80,8 @@ from rpl_jax.pg import NPGConfig
 from rpl_jax.rrf import LOW_REWARDS, RRFConfig
 
 # Settings a --resume may change; every other one must be the run's own (`fingerprint`).
-_RESUME_FREE = ("resume", "stop_after", "stop_after_seconds", "checkpoint_every", "progress", "physics_threads",
-                "data.cache_dir")
+_RESUME_FREE = ("resume", "stop_after", "stop_after_seconds", "checkpoint_every", "iters_per_chunk", "progress",
+                "physics_threads", "data.cache_dir")
 KEEP_CHECKPOINTS = 2  # a method's newest checkpoints kept (one to fall back on if the newest is damaged)
 PHYSICS = ("mjx", "c")
 
@@ -99,7 +99,10 @@ class CompareConfig(ExperimentConfig):
       batch_seeds: fine-tune all seeds' (seed, goal) problems as one goal-batched program (faster on an
         accelerator; a seed's random stream then depends on the seeds beside it) instead of one seed after another.
       iterations: fine-tuning iterations per goal (a multiple of eval_every).
-      eval_every: iterations between evaluations (one jitted chunk each).
+      eval_every: iterations between evaluations.
+      iters_per_chunk: fine-tuning iterations per jitted chunk (a divisor of eval_every; 0: eval_every, one chunk per
+        evaluation). The key travels in the state, so any cut gives the same run; a smaller one lets
+        --stop-after-seconds stop nearer its limit.
       eval_rollouts: evaluation worlds per goal (policy means).
       imitation_steps: Adam steps of every imitation initialisation (RIL, GCBC, BC, oracle).
       imitation_chunk_steps: imitation steps per jitted chunk.
@@ -144,6 +147,7 @@ class CompareConfig(ExperimentConfig):
     seeds: tuple[int, ...] = (0,)
     batch_seeds: bool = True
     eval_every: int = 1
+    iters_per_chunk: int = 0
     imitation_steps: int = 200
     imitation_chunk_steps: int = 100
     oracle_threshold: float = 0.3
@@ -213,6 +217,9 @@ def validate(config: CompareConfig) -> None:
         v = getattr(config, name)
         req(v >= 0 and v % config.eval_every == 0,
             f"--{name.replace('_', '-')} ({v}) must be 0 or a positive multiple of --eval-every ({config.eval_every})")
+    per_chunk = config.iters_per_chunk
+    req(per_chunk >= 0 and (per_chunk == 0 or config.eval_every % per_chunk == 0),
+        f"--iters-per-chunk ({config.iters_per_chunk}) must be 0 or a divisor of --eval-every ({config.eval_every})")
     req(config.stop_after_seconds >= 0,
         f"--stop-after-seconds must be >= 0 (0: no limit), got {config.stop_after_seconds:g}")
     req(config.oracle_threshold > 0, f"--oracle-threshold must be > 0, got {config.oracle_threshold}")
@@ -648,6 +655,7 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...], saved: MethodChe
     ends it (returning None) and at its end when another group follows; `position` follows its iterations.
     """
     c = ctx.config
+    per_chunk = c.iters_per_chunk or c.eval_every  # fine-tuning iterations per jitted chunk
     t0 = time.time()
     position = Position(name) if position is None else position
     position.seeds, position.iteration = tuple(seeds), None
@@ -665,14 +673,14 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...], saved: MethodChe
     if name not in ctx.programs and c.physics == "c":
         chunk = None
         if runner.update is not None:
-            chunk = host_chunk(ctx.env, runner.update, c.eval_every, c.rrf.num_rollouts, c.rrf.num_steps,
+            chunk = host_chunk(ctx.env, runner.update, per_chunk, c.rrf.num_rollouts, c.rrf.num_steps,
                                runner.high_period, roll_key=runner.roll_key, sample_of=runner.sample_of,
                                num_threads=c.physics_threads, members=True, high_mean=runner.high_mean)
         ctx.programs[name] = (chunk, make_goal_eval_c(ctx.env, runner.act, c.eval_rollouts))
     if name not in ctx.programs:
         chunk = None
         if runner.iteration is not None:
-            chunk = jax.jit(make_chunk(make_goal_batched(runner.iteration), c.eval_every), donate_argnums=0)
+            chunk = jax.jit(make_chunk(make_goal_batched(runner.iteration), per_chunk), donate_argnums=0)
         ctx.programs[name] = (chunk, make_goal_eval(runner.rollout, c.eval_rollouts))
     chunk, evaluate = ctx.programs[name]
     eval_root = jax.random.fold_in(jax.random.PRNGKey(seeds[0]), 0x5EED)  # the same keys for every method
@@ -696,18 +704,19 @@ def run_method(name: str, ctx: Context, seeds: tuple[int, ...], saved: MethodChe
 
         def on_chunk(it, ds, metrics, seconds, checkpoint):
             train.append(np.asarray(jax.device_get(metrics[runner.train_success]), np.float64))  # [C, S K]
-            evals.append(eval_at(it, ds.rrf))
+            if it % c.eval_every == 0:
+                evals.append(eval_at(it, ds.rrf))
             position.iteration = it
-            bar.update(c.eval_every, {"eval/success": float(evals[-1]["success"].mean())})
+            bar.update(per_chunk, {"eval/success": float(evals[-1]["success"].mean())})
             if stop is not None:
-                stop.done += c.eval_every
+                stop.done += per_chunk
                 stop.longest = max(stop.longest, seconds)
             if saved is not None and it < c.iterations and checkpoint:
                 saved.save(group, seeds, it, policy(ds.rrf), ds.replace(rrf=runner.store(ds.rrf)), evals, train,
                            before + time.time() - t0)
 
         try:
-            ds, it, stopped = run_chunks(chunk, ds, it, c.iterations, c.eval_every, on_chunk,
+            ds, it, stopped = run_chunks(chunk, ds, it, c.iterations, per_chunk, on_chunk,
                                          checkpoint_every=c.checkpoint_every or c.eval_every, stop_after=left,
                                          checkpoint_on_stop=True, deadline=stop.deadline if stop is not None else 0.0)
         finally:  # an interruption too: the bar's line ends before the message

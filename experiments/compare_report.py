@@ -24,7 +24,7 @@ from experiments.compare_methods import METHODS
 
 # Settings that change neither a run's numbers nor its report's name (`output_stem`).
 _VOLATILE = ("progress", "out_dir", "tag", "merge", "resume", "stop_after", "stop_after_seconds",
-             "checkpoint_every")
+             "checkpoint_every", "iters_per_chunk")
 # What runs must share to be merged into one table: the same comparison, apart from the methods.
 _MERGE_KEYS = ("seeds", "batch_seeds", "goals", "iterations", "num_rollouts", "num_steps", "eval_rollouts",
                "imitation_steps", "data_version", "physics")

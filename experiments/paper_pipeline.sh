@@ -21,9 +21,9 @@
 # it overrun, SIGTERM ends it at the budget (SIGKILL 60 s later, should it be in a call that does not return to
 # Python, e.g. a chunk of Warp steps or Warp's kernel build): it keeps its newest checkpoint (rpl_all: every
 # $CHECKPOINT_EVERY = 5 iterations, ~2 minutes of the 17 goals at 0.002 s; compare: at its evaluations, every 10)
-# and exits 143 (137 when killed; its pieces.jsonl row then counts to its last checkpoint). rpl_all runs one
-# iteration per jitted chunk ($ITERS_PER_CHUNK = 1: the same keys as any other cut), so a piece stops within an
-# iteration (~25 s at 0.002 s) of its budget. Copy $RUN along to go on elsewhere: keep the same
+# and exits 143 (137 when killed; its pieces.jsonl row then counts to its last checkpoint). Both drivers run one
+# iteration per jitted chunk ($ITERS_PER_CHUNK = 1: the same keys as any other cut; compare still evaluates every
+# 10), so a piece stops within an iteration (~25 s at 0.002 s) of its budget. Copy $RUN along to go on elsewhere: keep the same
 # relative $DATA path (the run's settings name it) and carry $DATA itself: made again from its seed on another
 # processor the stock set can differ (BENCHMARKS.md, "Play data"), and a resume refuses other play data.
 # SETTINGS=tuned (the default) fine-tunes with the three departures from the paper measured to help at its size on goal
@@ -108,6 +108,7 @@ else
   # shellcheck disable=SC2086
   timeout --signal=TERM --kill-after=60 "$left" python -m experiments.compare --preset "$PRESET" --tag "$TAG" --methods $METHODS \
     --seeds $SEEDS --iterations "$ITERATIONS" --data.dataset "$DATA" --out-dir "$RUN" --no-progress "${limit[@]}" \
+    --iters-per-chunk "$ITERS_PER_CHUNK" \
     $PHYSICS_FLAGS $SETTING_FLAGS ${EXTRA:-} "${resume[@]}"
 fi
 rc=$?

@@ -467,6 +467,24 @@ def test_a_time_limited_piece_stops_checkpointed_and_resumes_to_the_same_numbers
             == _report_curves(Path(smoke[1]["paths"]["json"])))
 
 
+def test_chunks_smaller_than_the_evaluation_spacing_give_the_same_run(tmp_path, monkeypatch, capsys):
+    # Evaluations every 2 iterations, one jitted chunk each (the default) against chunks of one iteration
+    # (paper_pipeline.sh's cut), the latter stopped by --stop-after-seconds after iteration 1, between two
+    # evaluations, and resumed: the same curves, number for number (CPU).
+    monkeypatch.setattr(compare.common, "git_commit", lambda: "abc1234")
+    base = _config(tmp_path, methods=("rpl_npg",), seeds=(0,), eval_every=2, iterations=4)
+    out = tmp_path / "results"
+    compare.main(dataclasses.replace(base, tag="whole"), env=ToyKitchen())
+    cut = dataclasses.replace(base, tag="cut", iters_per_chunk=1)
+    capsys.readouterr()
+    report = compare.main(dataclasses.replace(cut, stop_after_seconds=1e-3), env=ToyKitchen())
+    assert report["stopped_at"] == {"method": "rpl_npg", "iteration": 1}, capsys.readouterr().out
+    compare.main(dataclasses.replace(cut, resume=True), env=ToyKitchen())
+    assert _report_curves(out / "compare_cut.json") == _report_curves(out / "compare_whole.json")
+    with pytest.raises(ValueError, match=r"--iters-per-chunk \(3\) must be 0 or a divisor of --eval-every \(2\)"):
+        compare.validate(dataclasses.replace(base, iters_per_chunk=3))
+
+
 def test_interrupted_lines_say_where_a_resume_goes_on(tmp_path):
     config = _config(tmp_path, methods=("nearest", "rpl_npg", "hiro"), iterations=4)
     report = tmp_path / "results" / "compare_smoke.json"
