@@ -18,8 +18,6 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import os
-import subprocess
 import sys
 import time
 
@@ -132,11 +130,11 @@ def main(argv: list[str] | None = None) -> dict:
         qpos = states[demo, (rng.random(args.states) * lengths[demo]).astype(int), :model.nq]
     else:
         qpos = np.asarray(KR.INIT_QPOS)[None]
-    commit = os.environ.get("RPL_COMMIT") or subprocess.run(["git", "rev-parse", "--short", "HEAD"],
-                                                            capture_output=True, text=True).stdout.strip()
+    from experiments.common import git_commit
+
     report = {"command": " ".join(["python -m benchmarks.narrowphase_pairs"] + (argv if argv is not None else
                                                                               sys.argv[1:])),
-              "commit": commit, "date": time.strftime("%Y-%m-%d"), "scene": args.scene, "play": args.play,
+              "commit": git_commit(), "date": time.strftime("%Y-%m-%d"), "scene": args.scene, "play": args.play,
               **state_report(model, qpos.astype(np.float64))}
     print(f"{report['states']} states, {report['candidate_pairs']} candidate pairs, "
           f"{report['passing_per_state']:.2f} pass the broadphase per state")

@@ -346,6 +346,11 @@ def run_preset_cli(main_fn, config_cls, validate_fn, presets: Mapping[str, Any],
     return run_cli(main_fn, config_cls, validate_fn, args=rest, default=presets[preset], description=description)
 
 
+def require_time_limit(seconds: float) -> None:
+    """--stop-after-seconds' rule, for every driver that has it."""
+    require(seconds >= 0, f"--stop-after-seconds must be >= 0 (0: no limit), got {seconds:g}")
+
+
 def validate_driver(config: Any, run_dir: Path, fingerprint: str | Sequence[str], volatile: Sequence[str],
                     positive: Sequence[str]) -> None:
     """The checks the fine-tuning drivers (experiments.rpl, experiments.rpl_all) share, all before any compile:
@@ -362,9 +367,7 @@ def validate_driver(config: Any, run_dir: Path, fingerprint: str | Sequence[str]
     for name in ("iterations", "checkpoint_every"):
         require(getattr(config, name) % c == 0,
                 f"--{name.replace('_', '-')} ({getattr(config, name)}) must be a multiple of --iters-per-chunk ({c})")
-    if hasattr(config, "stop_after_seconds"):
-        require(config.stop_after_seconds >= 0,
-                f"--stop-after-seconds must be >= 0 (0: no limit), got {config.stop_after_seconds:g}")
+    require_time_limit(config.stop_after_seconds)
     for name in ("eval_every", "stop_after"):
         if hasattr(config, name):
             v = getattr(config, name)

@@ -220,8 +220,7 @@ def validate(config: CompareConfig) -> None:
     per_chunk = config.iters_per_chunk
     req(per_chunk >= 0 and (per_chunk == 0 or config.eval_every % per_chunk == 0),
         f"--iters-per-chunk ({config.iters_per_chunk}) must be 0 or a divisor of --eval-every ({config.eval_every})")
-    req(config.stop_after_seconds >= 0,
-        f"--stop-after-seconds must be >= 0 (0: no limit), got {config.stop_after_seconds:g}")
+    common.require_time_limit(config.stop_after_seconds)
     req(config.oracle_threshold > 0, f"--oracle-threshold must be > 0, got {config.oracle_threshold}")
     req(config.flat_reward in BL.GOAL_REWARDS,
         f"--flat-reward must be one of {', '.join(BL.GOAL_REWARDS)}, got {config.flat_reward!r}")

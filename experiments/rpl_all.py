@@ -246,7 +246,7 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
     metrics_path = run_dir / "metrics.jsonl"
     done.update(iteration=start, start=start, stage="fine-tuning")
     metrics_log = logging_tb.MetricsLog(metrics_path, "iteration", tensorboard=config.tensorboard)
-    state, shardings, _ = place_driver_state(state, mesh)
+    state, shardings = place_driver_state(state, mesh)
     meta = {"kind": "goal_batched_rrf", "goals": [list(g) for g in names], "variant": config.rrf.variant,
             "fingerprint": fingerprint(config), "data_version": version, "ril_init": ril_source,
             "config": common.to_jsonable(config)}

@@ -243,15 +243,14 @@ def _stores_whole_relay_data(ckpt: common.Checkpointer) -> bool:
 
 
 def run_finetuning(chunk: Callable, state: Any, start: int, config: Any, on_chunk: Callable,
-                   close: Sequence[Callable[[], Any]], log=print, started: float | None = None
-                   ) -> tuple[Any, int, bool]:
+                   close: Sequence[Callable[[], Any]], *, started: float, log=print) -> tuple[Any, int, bool]:
     """A fine-tuning driver's loop (`train.run_chunks` over `config`'s iterations, chunk size, checkpoint spacing,
     --stop-after and --stop-after-seconds, counted from `started`, the invocation's `time.time()` at its start), then
     `close` (progress bar, checkpoint manager, ...) whatever ends it, an interruption too: the bar's line ends before
     any message and the manager's threads stop. A stop logs why and how to go on. Returns (state, iterations done,
     stopped)."""
-    limit = getattr(config, "stop_after_seconds", 0.0)
-    deadline = (time.time() if started is None else started) + limit if limit else 0.0
+    limit = config.stop_after_seconds
+    deadline = started + limit if limit else 0.0
     try:
         state, it, stopped = run_chunks(chunk, state, start, config.iterations, config.iters_per_chunk, on_chunk,
                                         checkpoint_every=config.checkpoint_every, stop_after=config.stop_after,

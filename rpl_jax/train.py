@@ -139,16 +139,14 @@ def shard_goals(tree: Any, mesh: Mesh) -> tuple[Any, np.ndarray]:
     return jax.device_put(tree, sharding), valid
 
 
-def place_driver_state(state: DriverState, mesh: Mesh) -> tuple[DriverState, Any, np.ndarray]:
+def place_driver_state(state: DriverState, mesh: Mesh) -> tuple[DriverState, Any]:
     """`state` with its goal-batched `rrf` [K] padded and sharded over `mesh` (`shard_goals`) and its key
     replicated there, and the tree of its leaves' shardings, for the chunk's `jax.jit(...,
     out_shardings=(shardings, None))`: a chunk that hands the state back placed as it came is traced and compiled
     once. Left to XLA, the outputs come back placed otherwise (the key on the mesh, some weights replicated), and
-    the second chunk traces and compiles everything again (~20 s of tracing on a CPU). Returns (state, shardings,
-    valid [K'] bool)."""
-    rrf, valid = shard_goals(state.rrf, mesh)
-    state = state.replace(rrf=rrf, key=jax.device_put(state.key, NamedSharding(mesh, P())))
-    return state, jax.tree.map(lambda x: x.sharding, state), valid
+    the second chunk traces and compiles everything again (~20 s of tracing on a CPU). Returns (state, shardings)."""
+    state = state.replace(rrf=shard_goals(state.rrf, mesh)[0], key=jax.device_put(state.key, NamedSharding(mesh, P())))
+    return state, jax.tree.map(lambda x: x.sharding, state)
 
 
 def make_goal_batched(train_iteration: Callable, mesh: Mesh | None = None) -> Callable:

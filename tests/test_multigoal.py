@@ -92,7 +92,7 @@ def _chunk_traces(train_iteration, states, mesh, pinned: bool) -> int:
     iteration, the state donated) builds over three chunks, with its outputs pinned to the inputs' placement or
     left to XLA."""
     states = jax.tree.map(lambda x: x.copy(), states)  # the chunk donates its input: the caller's stays whole
-    state, shardings, _ = train.place_driver_state(train.DriverState(rrf=states, key=jax.random.PRNGKey(5)), mesh)
+    state, shardings = train.place_driver_state(train.DriverState(rrf=states, key=jax.random.PRNGKey(5)), mesh)
     kw = {"out_shardings": (shardings, None)} if pinned else {}
     chunk = jax.jit(train.make_chunk(train.make_goal_batched(train_iteration, mesh if mesh.size > 1 else None), 1),
                     donate_argnums=0, **kw)
