@@ -25,6 +25,7 @@ import jax
 import numpy as np
 
 from benchmarks.env_throughput import random_rollout
+from experiments.common import git_commit
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 from rpl_jax.kitchen_model import KitchenModelConfig
 
@@ -51,7 +52,7 @@ def main():
     a = np.asarray(fn(key))
     first_s = time.perf_counter() - t0
     b = np.asarray(fn(key))
-    res = {"date": time.strftime("%Y-%m-%d"), "commit": os.environ.get("RPL_COMMIT", "unknown"),
+    res = {"date": time.strftime("%Y-%m-%d"), "commit": git_commit(),
            "device": str(jax.devices()[0].device_kind), "engine": env.engine, "batch": args.batch,
            "steps": args.steps, "seed": args.seed, "first_call_s": first_s,
            "in_process_bitwise": bool(np.array_equal(a, b)), "in_process_max_diff": float(np.abs(a - b).max()),

@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.common import git_commit
 from rpl_jax import kitchen_c, kitchen_model
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
 
@@ -274,9 +275,7 @@ def main():
         with open(args.out, "w") as f:
             json.dump(done, f)
         return
-    commit = os.environ.get("RPL_COMMIT") or subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()
-    result = {"date": time.strftime("%Y-%m-%d"), "commit": commit or "unknown",
+    result = {"date": time.strftime("%Y-%m-%d"), "commit": git_commit(),
               "cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(), "c": [], "mjx": []}
 
     def save():

@@ -29,6 +29,7 @@ import time
 import jax
 
 from benchmarks.env_throughput import time_c
+from experiments.common import git_commit
 from rpl_jax.env_mjx import KitchenConfig
 from rpl_jax.files import atomic_write_bytes
 from rpl_jax.kitchen_model import KitchenModelConfig
@@ -76,7 +77,7 @@ def run(args: argparse.Namespace, write=None) -> dict:
         out = {"goal": args.goal, "device": str(jax.devices()[0].device_kind), "engine": env.kitchen.engine,
                "physics": dataclasses.asdict(env.kitchen.config.model), "reward": args.reward, "seed": args.seed,
                "ppo": cfg, "curve": list(curve), "complete": complete,
-               "commit": os.environ.get("RPL_COMMIT", "unknown"), "date": time.strftime("%Y-%m-%d")}
+               "commit": git_commit(), "date": time.strftime("%Y-%m-%d")}
         if curve:
             out["compile_s"] = curve[0]["wall_s"]
             out["final_success"] = curve[-1].get("first_success")

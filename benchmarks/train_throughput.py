@@ -20,13 +20,13 @@ import argparse
 import dataclasses
 import json
 import os
-import subprocess
 import time
 
 import jax
 import numpy as np
 
 from benchmarks.env_throughput import time_c
+from experiments.common import git_commit
 from rpl_jax import kitchen_rules as KR
 from rpl_jax import train
 from rpl_jax.env_mjx import KitchenConfig, KitchenEnv
@@ -187,10 +187,7 @@ def main():
         demos, length, ril_steps, rollouts, steps, goals, iters, eval_rollouts = 8, 40, 50, 2, 12, 2, 1, 2
     else:
         demos, length, ril_steps, rollouts, steps, goals, iters, eval_rollouts = 400, 280, 2000, 100, 280, 17, 3, 100
-    # $RPL_COMMIT first: the device's copy of the tree carries stale git metadata.
-    commit = os.environ.get("RPL_COMMIT") or subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()
-    res = {"date": time.strftime("%Y-%m-%d"), "commit": commit or "unknown",
+    res = {"date": time.strftime("%Y-%m-%d"), "commit": git_commit(),
            "device": str(jax.devices()[0].device_kind), "num_devices": jax.device_count(),
            "cpu_count": os.cpu_count()}
 

@@ -22,15 +22,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import platform
-import subprocess
 import sys
 import time
 
 import mujoco
 import numpy as np
 
+from experiments.common import git_commit
 from rpl_jax import kitchen_model
 from rpl_jax import kitchen_rules as KR
 
@@ -168,9 +167,7 @@ def main(argv: list[str] | None = None) -> None:
     import warp as wp
 
     wp.config.quiet = True
-    commit = os.environ.get("RPL_COMMIT") or subprocess.run(["git", "rev-parse", "--short", "HEAD"],
-                                                            capture_output=True, text=True).stdout.strip()
-    report = dict(command=" ".join(["python -m benchmarks.warp_profile"] + (argv or sys.argv[1:])), commit=commit,
+    report = dict(command=" ".join(["python -m benchmarks.warp_profile"] + (argv or sys.argv[1:])), commit=git_commit(),
                   date=time.strftime("%Y-%m-%d"), device=wp.get_device().name, host=platform.node(),
                   model=dict(scene=args.scene, timestep=args.timestep, iterations=args.iterations,
                              ls_iterations=args.ls_iterations, ngeom=mjm.ngeom,
