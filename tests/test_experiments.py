@@ -138,10 +138,17 @@ def resumed_run(work, full_run) -> dict:
     with open(run_dir / "metrics.jsonl", "a") as f:
         f.write('{"iteration": 2, "npg/kl": 0.0')
     planted = {"tmp": tmp, "newest_before_resume": common._resolve_checkpoint(ckpts).name}
-    second, out2, s2 = run_in_process(rpl.cli, args + ["--resume"])
+    ril_init = json.loads((run_dir / "config.json").read_text())["ril_init"]
+
+    def no_ril(*_, **__):
+        raise AssertionError("a resume restores the whole state: it needs no RIL trained or loaded")
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(rpl, "ril_initialisation", no_ril)
+        second, out2, s2 = run_in_process(rpl.cli, args + ["--resume"])
     print(f"stopped run {s1:.0f}s, resumed run {s2:.0f}s")
     return {"dir": run_dir, "after_stop": after_stop, "planted": planted, "summary": second, "stdout": out2,
-            "seconds": (s1, s2)}
+            "seconds": (s1, s2), "ril_init": ril_init}
 
 
 @pytest.fixture(scope="module")
@@ -242,6 +249,8 @@ def test_stop_then_resume_is_bit_for_bit(full_run, resumed_run):
     assert len((resumed_run["dir"] / "metrics.jsonl").read_text().splitlines()) == 3
     summary = json.loads((resumed_run["dir"] / "summary.json").read_text())
     assert summary["final_eval"] == full_run["summary"]["final_eval"] and summary["video"] is None
+    # The resume kept the RIL source the run started from (it trained no RIL of its own: the fixture forbids it).
+    assert json.loads((resumed_run["dir"] / "config.json").read_text())["ril_init"] == resumed_run["ril_init"]
 
 
 def test_c_physics_run_stops_and_resumes_bit_for_bit(work):
