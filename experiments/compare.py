@@ -272,13 +272,12 @@ def save_final_policies(config: CompareConfig, name: str, seeds: tuple[int, ...]
     stored = common.to_jsonable(config)
     stored["rrf"] = {**stored["rrf"], "high_period": high_period}
     host = jax.device_get(policies)
-    states = goal_states_meta(names, goals)["goal_states"]
     for i, seed in enumerate(seeds):
         for j, goal in enumerate(names):
             member = index_tree(host, i * len(names) + j)
             common.save_policy(policies_root(config) / name / f"seed{seed}" / KR.goal_slug(goal), config.iterations,
                                member, common.policy_meta(member, goal=list(goal), method=name, seed=seed,
-                                                          goal_states={",".join(goal): states[",".join(goal)]},
+                                                          **goal_states_meta(names, goals, only=j),
                                                           variant=METHODS[name].variant, physics=config.physics,
                                                           iteration=config.iterations, config=stored))
 

@@ -203,12 +203,13 @@ class PlayDataMismatch(ValueError):
     CLIs print it as one line, like a validation error, before anything is evaluated or written."""
 
 
-def goal_states_meta(goal_names: list[tuple[str, ...]], goals: KR.Goal) -> dict:
+def goal_states_meta(goal_names: list[tuple[str, ...]], goals: KR.Goal, only: int | None = None) -> dict:
     """The "goal_states" entry of a saved policy's meta: each goal's policy-facing state [S], by goal name, so that
     evaluating it later needs no play data (its goal states came from the demos, which are not the same on every
-    processor: BENCHMARKS.md, "Play data")."""
+    processor: BENCHMARKS.md, "Play data"). `only`: goal k alone (a policy fine-tuned for that goal)."""
     states = np.asarray(goals.state, np.float32)  # [K, S]
-    return {"goal_states": {",".join(names): states[k].tolist() for k, names in enumerate(goal_names)}}
+    keep = range(len(goal_names)) if only is None else [only]
+    return {"goal_states": {",".join(goal_names[k]): states[k].tolist() for k in keep}}
 
 
 def stores_goal_states(meta: dict, goal_names: list[tuple[str, ...]]) -> bool:

@@ -294,18 +294,18 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
     # H from its meta): the fine-tuned one of each goal, policies/<goal>/, and the distilled one, student/.
     saved = {"variant": config.rrf.variant, "physics": "mjx", "iteration": config.iterations,
              "data_version": version, "config": common.to_jsonable(config)}
-    states = goal_states_meta(names, goals)["goal_states"]
     for j, g in enumerate(names):
         teacher = index_tree(teachers, j)
         common.save_policy(run_dir / "policies" / KR.goal_slug(g), config.iterations, teacher,
-                           common.policy_meta(teacher, goal=list(g), goal_states={",".join(g): states[",".join(g)]},
+                           common.policy_meta(teacher, goal=list(g), **goal_states_meta(names, goals, only=j),
                                               **saved))
     t_d = time.time()
     student, distill_history = distill_teachers(env, config, teachers, ril_params, goals,
                                                 jax.random.fold_in(root, DISTILL_KEY), log=log)
     distill_seconds = time.time() - t_d
     common.save_policy(run_dir / "student", config.iterations, student,
-                       common.policy_meta(student, goals=[list(g) for g in names], goal_states=states, **saved))
+                       common.policy_meta(student, goals=[list(g) for g in names], **goal_states_meta(names, goals),
+                                          **saved))
 
     done["stage"] = "evaluation"
     rows = evaluate_stages(env, config, names, goals, ril_params, teachers, student, root)
