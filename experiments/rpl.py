@@ -59,7 +59,7 @@ from experiments.evaluation import make_run_evaluator
 from experiments.physics import PHYSICS, Physics
 from experiments.physics import resolve as resolve_physics
 from experiments.training import (check_resume_data, compiled_rrf, host_rrf, open_run, ril_initialisation,
-                                  run_finetuning, stored_ril)
+                                  resume_placeholder, run_finetuning)
 from rpl_jax import kitchen_rules as KR
 from rpl_jax.env_mjx import KitchenConfig
 from rpl_jax.pg import NPGConfig
@@ -264,9 +264,7 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
     jit_cache = common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
     relay, play, version, source = load_relay_data(config.data, log=log)
     check_resume_data(run_dir, config.resume, version)
-    # A resume restores the whole fine-tuning state over init's, so init needs only a policy of the right shapes:
-    # the checkpoint's own, not the RIL trained again where its cache entry is not (another machine).
-    ril_params, ril_source = (stored_ril(run_dir, config.policy, config.resume)
+    ril_params, ril_source = (resume_placeholder(run_dir, config.policy, config.resume)
                               or ril_initialisation(config, relay, version, log=log))
 
     env = common.kitchen_env(config.env)

@@ -112,17 +112,28 @@ def ril_initialisation(config: Any, relay, version: str, log=print):
 
 
 def stored_ril(run_dir: Path, policy_config: PolicyConfig, resume: bool) -> tuple[Any, str] | None:
-    """(the newest checkpoint's policy, the RIL source the run started from), for a resume: a run carried to another
-    machine then goes on without a cache entry trained again there. `rpl_all` keeps its RIL initialisation as the
-    checkpoint's policy (on a GPU RIL need not repeat bit for bit, and the distillation starts from it and the
-    report evaluates it); experiments.rpl's is the fine-tuned policy, the shapes init needs before the checkpoint's
-    state is restored over it. None without `resume` or a checkpoint."""
+    """(RIL params, where they came from) stored in the newest checkpoint of a goal-batched run (`rpl_all` keeps its
+    RIL initialisation there as the checkpoint's policy), for a resume: a run carried to another machine then goes
+    on from its own RIL, not from a cache entry trained again there (on a GPU RIL need not repeat bit for bit, and
+    the distillation starts from it and the report evaluates it). The source is the one the run started from.
+    None without `resume` or a checkpoint."""
     ckpts = Path(run_dir) / "checkpoints"
     if not resume or common.checkpoint_meta(ckpts) is None:
         return None
     template = jax.eval_shape(lambda: init_hierarchical(jax.random.PRNGKey(0), policy_config))
     params, meta = common.load_policy(ckpts, template=template)
     return params, meta.get("ril_init") or str(ckpts)
+
+
+def resume_placeholder(run_dir: Path, policy_config: PolicyConfig, resume: bool) -> tuple[Any, str] | None:
+    """(a policy of the RIL's shapes, the RIL source the run started from) for a one-goal run's resume, whose
+    checkpoint holds the whole fine-tuning state: init only needs the shapes before that state is restored over
+    it, so no RIL is trained again where its cache entry is not (another machine) and nothing is read but the
+    newest intact checkpoint's meta. None without `resume` or a checkpoint."""
+    found = common.checkpoint_meta(Path(run_dir) / "checkpoints") if resume else None
+    if found is None:
+        return None
+    return init_hierarchical(jax.random.PRNGKey(0), policy_config), found[1].get("ril_init", "unknown")
 
 
 def remove_dead_staging(cache: Path) -> list[Path]:
