@@ -62,7 +62,9 @@ PRESETS: dict[str, RPLAllConfig] = {
         num_goals=0, iterations=300, iters_per_chunk=5, checkpoint_every=10, eval_rollouts=100,
         distill_rollouts=100, out_dir="results", ril_steps=20_000, ril_chunk_steps=1_000,
         data=DataConfig(num_demos=400), env=KitchenConfig(), rrf=RRFConfig(npg=NPGConfig(delta=0.05)),
-        distill=DistillConfig()),
+        # 20,000 Adam steps per round, not DistillConfig's 2,000: on the stock run's 17 teachers 2,000 left the
+        # student at 22.5-31 % and 20,000 reached 38 % (100,000: 36 %; results/distill_stock_17goals).
+        distill=DistillConfig(steps_per_round=20_000)),
 }
 
 

@@ -11,6 +11,7 @@ import dataclasses
 import pytest
 
 from experiments import rpl, rpl_all
+from rpl_jax.distill import DistillConfig
 from rpl_jax.kitchen_model import KitchenModelConfig
 
 OLD = {  # computed at d55aa95
@@ -23,9 +24,21 @@ OLD = {  # computed at d55aa95
 def test_old_runs_keep_their_fingerprint(driver, preset):
     # rpl_all's hash left out more settings later (its run_dir, cache and distillation): its older definition
     # (`legacy`, accepted on resume beside the current one) is the one such runs carry.
+    # The paper preset distilled with DistillConfig's defaults then (20,000 steps per round since; the current hash
+    # leaves the distillation out, and accepted_fingerprints takes such a run through its stored settings).
     mod = {"rpl": rpl, "rpl_all": rpl_all}[driver]
-    kw = {"legacy": True} if driver == "rpl_all" else {}
-    assert mod.fingerprint(mod.PRESETS[preset], **kw) == OLD[(driver, preset)]
+    config, kw = mod.PRESETS[preset], {}
+    if driver == "rpl_all":
+        kw = {"legacy": True}
+        if preset == "paper":
+            config = dataclasses.replace(config, distill=DistillConfig())
+    assert mod.fingerprint(config, **kw) == OLD[(driver, preset)]
+
+
+def test_the_paper_presets_distillation_leaves_the_current_fingerprint():
+    old = dataclasses.replace(rpl_all.PRESETS["paper"], distill=DistillConfig())
+    assert rpl_all.PRESETS["paper"].distill.steps_per_round == 20_000
+    assert rpl_all.fingerprint(rpl_all.PRESETS["paper"]) == rpl_all.fingerprint(old)
 
 
 def test_a_changed_model_setting_changes_the_fingerprint():
