@@ -105,13 +105,17 @@ def start_child(module: str, args: list[str], ready, what: str) -> subprocess.Po
             child.kill()
             pytest.fail(f"no {what} within 400 s")
         time.sleep(0.05)
+    # Held (SIGSTOP) until `interrupt`: a child that ran on while the test checked the lock could finish first
+    # and exit 0 (seen on a busy 2-core machine); a stopped process still holds its run directory.
+    child.send_signal(signal.SIGSTOP)
     return child
 
 
 def interrupt(child: subprocess.Popen, signum) -> str:
     """Send `signum`; the child must end with the signal's status and one stderr line without a traceback."""
     try:
-        child.send_signal(signum)
+        child.send_signal(signum)  # pending while the child is stopped, handled as it goes on
+        child.send_signal(signal.SIGCONT)
         _, err = child.communicate(timeout=180)
     finally:
         if child.poll() is None:
