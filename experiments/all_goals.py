@@ -5,6 +5,7 @@ whole pipeline) and `experiments.distill` (a finished run's teachers distilled a
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Annotated
 
 import jax
@@ -12,7 +13,7 @@ import jax.numpy as jnp
 import tyro
 
 from experiments import common
-from experiments.datasets import DataConfig
+from experiments.datasets import DataConfig, goal_states_meta
 from experiments.evaluation import make_goal_evaluator
 from experiments.finetune_config import FineTuneConfig
 from rpl_jax import kitchen_rules as KR
@@ -21,6 +22,7 @@ from rpl_jax.env_mjx import KitchenConfig
 from rpl_jax.pg import NPGConfig
 from rpl_jax.rollout import hierarchical_rollout
 from rpl_jax.rrf import RRFConfig
+from rpl_jax.train import index_tree
 
 # fold_in(PRNGKey(seed), .) of each stage after fine-tuning (experiments.distill derives them the same way)
 DISTILL_KEY, EVAL_KEY = 3, 4
@@ -127,3 +129,14 @@ def evaluate_stages(env, config: RPLAllConfig, names, goals, ril_params, teacher
              "distilled_success": float(ev_st["eval/success"][j]),
              "finetuned_step_completion": float(ev_ft["eval/step_completion"][j]),
              "distilled_step_completion": float(ev_st["eval/step_completion"][j])} for j, g in enumerate(names)]
+
+
+def save_goal_policies(root, names: list[tuple[str, ...]], goals: KR.Goal, policies, meta: dict) -> None:
+    """Each goal's policy of `policies` ([K] stacked, the goals `names` / `goals` in order) as a plain policy
+    checkpoint `root/<goal slug>/` at step meta["iteration"], with `meta` plus its goal and goal state: what
+    `experiments.evaluate` and `experiments.transfer` load alone, without the play data."""
+    host = jax.device_get(policies)
+    for j, g in enumerate(names):
+        policy = index_tree(host, j)
+        common.save_policy(Path(root) / KR.goal_slug(g), meta["iteration"], policy,
+                           common.policy_meta(policy, goal=list(g), **goal_states_meta(names, goals, only=j), **meta))

@@ -515,6 +515,17 @@ def checkpoint_meta(directory: str | Path, strict: bool = False) -> tuple[int, d
     return intact.step, dict(intact.meta)
 
 
+def read_train_state(step_dir: str | Path) -> Any:
+    """The train_state item of an intact `{step:012d}/` checkpoint restored without a template: nested dicts of
+    numpy arrays, for a tool that reads part of a run's state (`experiments.goal_policies`: a goal-batched run's
+    per-goal policies) without rebuilding the rest of it."""
+    try:
+        with _quiet_orbax():
+            return _ocp().StandardCheckpointer().restore(Path(step_dir).absolute() / "train_state")
+    except Exception as err:  # noqa: BLE001 (one line naming the checkpoint and the cause)
+        raise CheckpointError(f"cannot read the training state of checkpoint {step_dir}: {_one_line(err)}") from err
+
+
 def load_policy(path: str | Path, template: Any = None) -> tuple[Any, dict]:
     """Rebuild a policy from a checkpoint alone.
 

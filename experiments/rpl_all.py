@@ -44,6 +44,7 @@ from experiments.all_goals import (  # noqa: F401 (DistillConfig, RRFConfig, bro
     distill_teachers,
     evaluate_stages,
     goal_names,
+    save_goal_policies,
 )
 from experiments.datasets import PlayDataMismatch, goal_states_meta, load_relay_data, make_goals
 from experiments.training import check_resume_data, open_run, ril_initialisation, run_finetuning, stored_ril
@@ -57,7 +58,6 @@ from rpl_jax.train import (
     pad_goals,
     place_driver_state,
 )
-from rpl_jax import kitchen_rules as KR
 from rpl_jax.env_mjx import KitchenEnv
 from rpl_jax.rrf import VARIANTS, make_rrf
 from rpl_jax.rrf_store import stored_state
@@ -294,11 +294,7 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
     # H from its meta): the fine-tuned one of each goal, policies/<goal>/, and the distilled one, student/.
     saved = {"variant": config.rrf.variant, "physics": "mjx", "iteration": config.iterations,
              "data_version": version, "config": common.to_jsonable(config)}
-    for j, g in enumerate(names):
-        teacher = index_tree(teachers, j)
-        common.save_policy(run_dir / "policies" / KR.goal_slug(g), config.iterations, teacher,
-                           common.policy_meta(teacher, goal=list(g), **goal_states_meta(names, goals, only=j),
-                                              **saved))
+    save_goal_policies(run_dir / "policies", names, goals, teachers, saved)
     t_d = time.time()
     student, distill_history = distill_teachers(env, config, teachers, ril_params, goals,
                                                 jax.random.fold_in(root, DISTILL_KEY), log=log)

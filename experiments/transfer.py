@@ -112,8 +112,8 @@ def validate(config: TransferConfig) -> None:
     req(bool(goal_dirs) and (goal_policy_root(run) != run
                              or any(common.checkpoint_meta(path) is not None for path in goal_dirs)),
         f"{config.run_dir} has no policies/<goal>/ checkpoints: not a finished experiments.rpl_all run "
-        f"(it writes them after fine-tuning), nor a folder of per-goal policy checkpoints (experiments.compare's "
-        f"<tag>.policies/<method>/seed<S>/)")
+        f"(it writes them after fine-tuning; a run in progress: experiments.goal_policies writes its checkpoint's), "
+        f"nor a folder of per-goal policy checkpoints (experiments.compare's <tag>.policies/<method>/seed<S>/)")
     if config.student:
         req((run / STUDENT).is_dir(), f"{config.run_dir} has no {STUDENT}/ (the distillation has not run): "
                                       f"pass --no-student to check the fine-tuned policies alone")

@@ -72,8 +72,8 @@ def test_the_import_parser_sees_imports():
 
 EXPERIMENTS = ROOT.parent / "experiments"
 # Entry points run as `python -m experiments.X`; video is the render child that experiments.video.save_video starts.
-COMMANDS = {"compare", "distill", "evaluate", "imitation", "make_play_data", "plot_runs", "render_play", "rpl", "rpl_all",
-            "transfer"}
+COMMANDS = {"compare", "distill", "evaluate", "goal_policies", "imitation", "make_play_data", "plot_runs", "render_play",
+            "rpl", "rpl_all", "transfer"}
 CHILD_ENTRIES = {"video"}
 
 

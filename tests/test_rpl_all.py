@@ -299,6 +299,55 @@ def test_final_policies_evaluate_alone(runs, tmp_path):
     assert common.load_policy(again)[1]["note"] == "second"
 
 
+def test_a_checkpoints_goal_policies_are_the_runs_own(runs, tmp_path, capsys):
+    """experiments.goal_policies writes each goal's policy of a checkpoint as a plain policy checkpoint: at the
+    last iteration they are the run's final policies/<goal>/ (arrays, goal, goal state), at an earlier one another
+    policy; experiments.evaluate loads them alone. Bad input is one line that writes nothing."""
+    import jax
+
+    from experiments import common, evaluate, goal_policies
+    from rpl_jax import kitchen_rules as KR
+    from synthetic import one_error_line
+
+    full_dir, full, *_ = runs
+    run = full_dir / "run"
+    names = [KR.parse_goal(r["goal"]) for r in full["rows"]]
+    shutil.rmtree(run / "checkpoint_policies", ignore_errors=True)
+    capsys.readouterr()
+    newest = goal_policies.cli([str(run)])
+    assert newest == run / "checkpoint_policies" / "000004"
+    assert "iteration 4" in capsys.readouterr().out
+    assert sorted(p.name for p in newest.iterdir()) == sorted(KR.goal_slug(g) for g in names)
+    for g in names:
+        got, meta = common.load_policy(newest / KR.goal_slug(g))
+        final, final_meta = common.load_policy(run / "policies" / KR.goal_slug(g))
+        assert all(np.array_equal(np.asarray(a), np.asarray(b))
+                   for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(final)))
+        assert meta["goal"] == final_meta["goal"] == list(g) and meta["goal_states"] == final_meta["goal_states"]
+        assert meta["iteration"] == 4 and meta["variant"] == "dapg" and meta["config"] == final_meta["config"]
+    earlier = goal_policies.cli([str(run), "--iteration=2", f"--out={tmp_path / 'at2'}"])
+    at2, meta2 = common.load_policy(earlier / KR.goal_slug(names[0]))
+    final, _ = common.load_policy(run / "policies" / KR.goal_slug(names[0]))
+    assert meta2["iteration"] == 2 and not all(np.array_equal(np.asarray(a), np.asarray(b))
+                                               for a, b in zip(jax.tree.leaves(at2), jax.tree.leaves(final)))
+    named = goal_policies.cli([str(run / "checkpoints" / f"{2:012d}"), f"--out={tmp_path / 'named'}"])
+    assert common.load_policy(named / KR.goal_slug(names[0]))[1]["iteration"] == 2
+    one = evaluate.cli([str(earlier / KR.goal_slug(names[1])), "--physics=c", "--eval-rollouts=2", "--seeds=1",
+                        "--num-steps=12", f"--out={tmp_path / 'one.json'}"])
+    assert one["goals"] == [list(names[1])] and one["iteration"] == 2
+    # One line each, nothing written: the folder exists, no such checkpoint, not a goal-batched run, no run.
+    before = sorted(p.name for p in (run / "checkpoint_policies").iterdir())
+    bad = [([str(run)], "exists"), ([str(run), "--iteration=3"], "has no such checkpoint; it has 2, 4"),
+           ([str(run / "student")], "'hierarchical' checkpoint, not an experiments.rpl_all run's"),
+           ([str(tmp_path / "nothing")], "no checkpoints/ folder"), ([str(run), "--iteration=-1"], ">= 0")]
+    for args, needle in bad:
+        with pytest.raises(SystemExit) as err:
+            goal_policies.cli(args)
+        one_error_line(err, capsys, needle)
+    assert sorted(p.name for p in (run / "checkpoint_policies").iterdir()) == before
+    assert not (tmp_path / "nothing").exists()
+
+
 def test_final_policies_store_their_goal_states(runs, tmp_path, capsys):
     """Every final policy stores the goal states it trained toward, and evaluation uses them; a policy without
     them whose play data the machine rebuilds otherwise (another data_version) is a one-line error that writes
