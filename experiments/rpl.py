@@ -264,7 +264,7 @@ def _run(config: RPLConfig, run_dir: Path, done: dict) -> dict:
     jit_cache = common.enable_compilation_cache(Path(config.data.cache_dir) / "jax")
     relay, play, version, source = load_relay_data(config.data, log=log)
     check_resume_data(run_dir, config.resume, version)
-    ril_params, ril_source = (resume_placeholder(run_dir, config.policy, config.resume)
+    ril_params, ril_source = (resume_placeholder(run_dir, config.resume)
                               or ril_initialisation(config, relay, version, log=log))
 
     env = common.kitchen_env(config.env)

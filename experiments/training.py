@@ -125,15 +125,17 @@ def stored_ril(run_dir: Path, policy_config: PolicyConfig, resume: bool) -> tupl
     return params, meta.get("ril_init") or str(ckpts)
 
 
-def resume_placeholder(run_dir: Path, policy_config: PolicyConfig, resume: bool) -> tuple[Any, str] | None:
-    """(a policy of the RIL's shapes, the RIL source the run started from) for a one-goal run's resume, whose
-    checkpoint holds the whole fine-tuning state: init only needs the shapes before that state is restored over
-    it, so no RIL is trained again where its cache entry is not (another machine) and nothing is read but the
-    newest intact checkpoint's meta. None without `resume` or a checkpoint."""
+def resume_placeholder(run_dir: Path, resume: bool) -> tuple[Any, str] | None:
+    """(zeros in the shapes of the newest intact checkpoint's policy, the RIL source the run started from) for a
+    one-goal run's resume, whose checkpoint holds the whole fine-tuning state: init only needs the shapes before
+    that state is restored over it, so no RIL is trained again where its cache entry is not (another machine) and
+    nothing is read but the checkpoint's meta. The shapes are the checkpoint's own (a --ril-checkpoint's policy may
+    have other sizes than --policy). None without `resume` or a checkpoint."""
     found = common.checkpoint_meta(Path(run_dir) / "checkpoints") if resume else None
     if found is None:
         return None
-    return init_hierarchical(jax.random.PRNGKey(0), policy_config), found[1].get("ril_init", "unknown")
+    template = common.policy_template(found[1])
+    return jax.tree.map(lambda s: jax.numpy.zeros(s.shape, s.dtype), template), found[1].get("ril_init", "unknown")
 
 
 def remove_dead_staging(cache: Path) -> list[Path]:

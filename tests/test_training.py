@@ -65,3 +65,20 @@ def test_ril_cache_entry_appears_whole_and_a_concurrent_winner_is_kept(tmp_path,
     _, where2 = training.ril_initialisation(seed2, relay, "v1", log=logs.append)
     assert Path(where2) == stale and common.checkpoint_meta(stale / "checkpoints") is not None
     assert [p for p in cache.parent.iterdir() if p.name.startswith(".")] == [live]
+
+
+def test_a_resume_placeholder_has_the_checkpoints_shapes_and_ril_source(tmp_path):
+    # A one-goal run's resume needs no RIL: its checkpoint holds the whole state. The placeholder takes the
+    # checkpoint's own policy sizes (a --ril-checkpoint's may differ from --policy) and keeps the RIL source.
+    from rpl_jax.networks import PolicyConfig, init_hierarchical
+
+    run = tmp_path / "run"
+    assert training.resume_placeholder(run, resume=True) is None  # nothing to resume
+    small = init_hierarchical(jax.random.PRNGKey(1), PolicyConfig(hidden=(16, 8)))
+    common.save_policy(run / "checkpoints", 3, small, common.policy_meta(small, ril_init="cache/ril/x", iteration=3))
+    assert training.resume_placeholder(run, resume=False) is None
+    params, source = training.resume_placeholder(run, resume=True)
+    assert source == "cache/ril/x"
+    assert jax.tree.structure(params) == jax.tree.structure(small)
+    assert [x.shape for x in jax.tree.leaves(params)] == [x.shape for x in jax.tree.leaves(small)]
+    assert all(not np.any(np.asarray(x)) for x in jax.tree.leaves(params))
