@@ -65,6 +65,16 @@ class EvaluateConfig:
     allow_other_data: bool = False
 
 
+
+def _task_counts(ev: dict) -> dict:
+    """FrankaKitchen-v1's own count of one evaluation (`rollout.score_worlds`' "success_tasks", "tasks_completed":
+    every goal element reached at some step, each counted when first reached), where its path gives them."""
+    if "eval/mean_success_tasks" not in ev:
+        return {}
+    return {"success_tasks": 100.0 * float(ev["eval/mean_success_tasks"]),
+            "tasks_completed": float(ev["eval/mean_tasks_completed"]),
+            "per_goal_success_tasks": [100.0 * float(x) for x in np.atleast_1d(ev["eval/success_tasks"])]}
+
 def validate(config: EvaluateConfig) -> None:
     req = common.require
     req(config.physics in EVAL_PHYSICS, f"--physics must be one of {', '.join(EVAL_PHYSICS)}, got {config.physics!r}")
@@ -160,18 +170,26 @@ def main(config: EvaluateConfig) -> dict[str, Any]:
             per_seed.append({"seed": config.seed + s, "success": 100.0 * float(ev["eval/mean_success"]),
                              "step_completion": float(ev["eval/mean_step_completion"]),
                              "per_goal_success": [100.0 * float(x) for x in np.atleast_1d(ev["eval/success"])],
-                             "seconds": time.time() - t0})
+                             **_task_counts(ev), "seconds": time.time() - t0})
+        tasks = [r["success_tasks"] for r in per_seed if "success_tasks" in r]
         succ = np.array([r["success"] for r in per_seed])
         comp = np.array([r["step_completion"] for r in per_seed])
         per_goal = np.array([r["per_goal_success"] for r in per_seed]).mean(axis=0)  # [K], mean over seeds
         row = {"reset_noise": float(noise), "success_mean": float(succ.mean()), "success_std": float(succ.std()),
                "step_completion_mean": float(comp.mean()), "per_goal_success_mean": per_goal.tolist(),
                "per_seed": per_seed}
+        if tasks:  # FrankaKitchen-v1's own count (every goal element reached at some step), where the path gives it
+            row["success_tasks_mean"] = float(np.mean(tasks))
+            row["tasks_completed_mean"] = float(np.mean([r["tasks_completed"] for r in per_seed]))
+            row["per_goal_success_tasks_mean"] = np.mean([r["per_goal_success_tasks"] for r in per_seed],
+                                                         axis=0).tolist()
         rows.append(row)
         print(f"  reset noise {noise:g} rad: success {row['success_mean']:.1f} +- {row['success_std']:.1f} % "
               f"(seeds: {', '.join(f'{v:.0f}' for v in succ)}), step completion {comp.mean():.2f} of "
               f"{len(goal_names)}" + ("" if len(goal_set) == 1 else
-                                      f"; lowest goal {per_goal.min():.0f} % ({', '.join(goal_set[int(per_goal.argmin())])})"),
+                                      f"; lowest goal {per_goal.min():.0f} % ({', '.join(goal_set[int(per_goal.argmin())])})")
+              + ("" if not tasks else f"; FrankaKitchen-v1's task count (each element when first reached): success "
+                                      f"{row['success_tasks_mean']:.1f} %, {row['tasks_completed_mean']:.2f} tasks"),
               flush=True)
     result = {"checkpoint": str(config.checkpoint), "iteration": meta.get("iteration"), "demo": meta.get("demo"),
               "trained_physics": meta.get("physics", "mjx"), "physics": physics, "goal": list(goal_names),

@@ -89,7 +89,7 @@ def make_evaluator(env: Any, num_rollouts: int, num_steps: int, high_period: int
         else:
             ro = rollout.flat_rollout(env, params, key, tiled, num_steps, deterministic=True)
         metrics = rollout.score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, k, num_rollouts,
-                                       ro.solver_limit, ro.overflow_bits)
+                                       ro.solver_limit, ro.overflow_bits, ro.elements_done, ro.goal_elements)
         return metrics, ro.states[:, 0]
 
     return jax.jit(evaluate)

@@ -140,10 +140,14 @@ def validate(config: TransferConfig) -> None:
                     f"against {_wanted(config)}); give another --out-dir or remove it")
 
 
-def _per_goal(result: dict) -> dict[tuple[str, ...], list[float]]:
-    """goal -> success (%) per noise level, mean over the seeds."""
+def _per_goal(result: dict, key: str = "per_goal_success_mean") -> dict[tuple[str, ...], list[float]]:
+    """goal -> success (%) per noise level, mean over the seeds (`key`: FrankaKitchen-v1's own count,
+    "per_goal_success_tasks_mean", where the evaluation gives it)."""
     goals = [tuple(g) for g in result["goals"]]
-    return {g: [row["per_goal_success_mean"][k] for row in result["rows"]] for k, g in enumerate(goals)}
+    return {g: [row[key][k] for row in result["rows"]] for k, g in enumerate(goals)}
+
+
+TASKS = "per_goal_success_tasks_mean"
 
 
 def summarise(config: TransferConfig, results: dict[tuple[str, str], dict]) -> dict[str, Any]:
@@ -152,17 +156,24 @@ def summarise(config: TransferConfig, results: dict[tuple[str, str], dict]) -> d
     kinds = [("fine-tuned", [n for n, _ in policies(config) if n != STUDENT])]
     if config.student:
         kinds.append(("distilled", [STUDENT]))
+    # The last physics' success as FrankaKitchen-v1 itself counts it (every goal element reached at some step),
+    # where all its evaluations give it (checkpoint_eval: the C MuJoCo and reference paths, the MJX kitchen).
+    tasks = all(TASKS in row for (_, p), res in results.items() if p == last for row in res["rows"])
     rows = []
     for kind, names in kinds:
         per_physics = {p: {} for p in config.physics}
+        per_tasks = {}
         for name in names:
             for p in config.physics:
                 per_physics[p].update(_per_goal(results[(name, p)]))
+            if tasks:
+                per_tasks.update(_per_goal(results[(name, last)], TASKS))
         for goal in per_physics[first]:
             for k, noise in enumerate(config.reset_noise):
                 s = {p: per_physics[p][goal][k] for p in config.physics}
                 rows.append({"policy": kind, "goal": list(goal), "reset_noise": float(noise), "success": s,
-                             "ratio": s[last] / s[first] if s[first] > 0 else None})
+                             "ratio": s[last] / s[first] if s[first] > 0 else None,
+                             **({"tasks": per_tasks[goal][k]} if tasks else {})})
     means = []
     for kind, _ in kinds:
         for noise in config.reset_noise:
@@ -171,7 +182,8 @@ def summarise(config: TransferConfig, results: dict[tuple[str, str], dict]) -> d
             means.append({"policy": kind, "reset_noise": float(noise), "success": m,
                           "ratio": m[last] / m[first] if m[first] > 0 else None,
                           "goals_at_target": sum(r["ratio"] is not None and r["ratio"] >= 0.9 for r in sel),
-                          "goals": len(sel)})
+                          "goals": len(sel),
+                          **({"tasks": float(np.mean([r["tasks"] for r in sel]))} if tasks else {})})
     return {"run_dir": config.run_dir, "physics": list(config.physics), "reset_noise": list(config.reset_noise),
             "seeds": config.seeds, "eval_rollouts": config.eval_rollouts, "num_steps": config.num_steps,
             "rows": rows, "means": means, "command": common.command_line(), "commit": common.git_commit(),
@@ -188,22 +200,29 @@ def markdown(summary: dict) -> str:
     def ratio(v):
         return "-" if v is None else f"{v:.2f}"
 
+    tasks = bool(summary["rows"]) and "tasks" in summary["rows"][0]
+    extra = f" | {last}, FrankaKitchen-v1's count" if tasks else ""
     lines = [f"# Transfer: {summary['run_dir']}", "",
              f"{summary['date']}, commit {summary['commit']}: success of the policy means, {summary['eval_rollouts']} "
              f"rollouts x {summary['seeds']} seed(s) of {summary['num_steps']} steps per goal and start; ratio = "
-             f"{last} / {first} (target >= 0.9).", "", f"    {summary['command']}", ""]
-    head = "| policy | start | " + " | ".join(physics) + " | ratio | goals at >= 0.9x |"
-    lines += ["Means over the goals:", "", head, "|" + "---|" * (len(physics) + 4)]
+             f"{last} / {first} (target >= 0.9). Success: every goal element at its target at the episode's end"
+             + ("; FrankaKitchen-v1's count: every goal element reached at some step, each counted when first "
+                "reached (its remove_task_when_completed=True)." if tasks else "."),
+             "", f"    {summary['command']}", ""]
+    head = "| policy | start | " + " | ".join(physics) + " | ratio | goals at >= 0.9x" + extra + " |"
+    lines += ["Means over the goals:", "", head, "|" + "---|" * (len(physics) + 4 + tasks)]
     for m in summary["means"]:
         start = "fixed" if m["reset_noise"] == 0 else f"{m['reset_noise']:g} rad"
         lines.append(f"| {m['policy']} | {start} | " + " | ".join(pct(m["success"][p]) for p in physics)
-                     + f" | {ratio(m['ratio'])} | {m['goals_at_target']} of {m['goals']} |")
-    lines += ["", "Per goal:", "", "| policy | goal | start | " + " | ".join(physics) + " | ratio |",
-              "|" + "---|" * (len(physics) + 4)]
+                     + f" | {ratio(m['ratio'])} | {m['goals_at_target']} of {m['goals']}"
+                     + (f" | {pct(m['tasks'])}" if tasks else "") + " |")
+    lines += ["", "Per goal:", "", "| policy | goal | start | " + " | ".join(physics) + " | ratio" + extra + " |",
+              "|" + "---|" * (len(physics) + 4 + tasks)]
     for r in summary["rows"]:
         start = "fixed" if r["reset_noise"] == 0 else f"{r['reset_noise']:g} rad"
         lines.append(f"| {r['policy']} | {', '.join(r['goal'])} | {start} | "
-                     + " | ".join(pct(r["success"][p]) for p in physics) + f" | {ratio(r['ratio'])} |")
+                     + " | ".join(pct(r["success"][p]) for p in physics) + f" | {ratio(r['ratio'])}"
+                     + (f" | {pct(r['tasks'])}" if tasks else "") + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -227,7 +246,9 @@ def main(config: TransferConfig) -> dict[str, Any]:
         start = "fixed start" if m["reset_noise"] == 0 else f"{m['reset_noise']:g} rad"
         ratio = "-" if m["ratio"] is None else f"{m['ratio']:.2f}"
         print(f"{m['policy']}, {start}: " + ", ".join(f"{p} {m['success'][p]:.1f} %" for p in config.physics)
-              + f"; ratio {ratio}, {m['goals_at_target']} of {m['goals']} goals at >= 0.9x")
+              + f"; ratio {ratio}, {m['goals_at_target']} of {m['goals']} goals at >= 0.9x"
+              + (f"; {config.physics[-1]} as FrankaKitchen-v1 counts (each task once reached) {m['tasks']:.1f} %"
+                 if "tasks" in m else ""))
     print(f"wrote {out / 'transfer.md'}")
     return summary
 

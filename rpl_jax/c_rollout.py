@@ -349,7 +349,8 @@ def evaluate_c(
 
     Returns:
       `rollout.evaluate`'s keys as numpy: per goal [K] "eval/success", "eval/success_ever",
-      "eval/step_completion", "eval/step_completion_std", "eval/invalid", and the scalars "eval/mean_...";
+      "eval/step_completion", "eval/step_completion_std", "eval/invalid", FrankaKitchen-v1's own count
+      "eval/tasks_completed" and "eval/success_tasks" (`rollout.score_worlds`), and the scalars "eval/mean_...";
       with first_states, (those metrics, states [T + 1, S]).
     """
     config = env.config
@@ -363,7 +364,10 @@ def evaluate_c(
                                  arm, reference)
     _, success, completion = score(jnp.asarray(qpos), jnp.asarray(goal_states), jnp.asarray(elements))
     valid = 1.0 - np.concatenate([np.zeros((1, b), np.float32), invalid[:-1]])  # up to and including the first done
-    metrics = score_worlds(success, valid, completion, invalid, k, num_rollouts)
+    # Each element's completion at each step, as the scorer judges it (true qpos, fixed targets, the env's eps).
+    done = (np.asarray(KR.element_goal_distances(jnp.asarray(qpos))) < env.config.eps).astype(np.float32)
+    metrics = score_worlds(success, valid, completion, invalid, k, num_rollouts, elements_done=done,
+                           goal_elements=elements)
     metrics = {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}
     return (metrics, first) if first_states else metrics
 

@@ -54,6 +54,8 @@ INIT_QPOS = np.array([
 ], dtype=np.float64)
 
 ELEMENTS = ("bottom burner", "top burner", "light switch", "slide cabinet", "hinge cabinet", "microwave", "kettle")
+# The metrics naming each element's completion ("element/<name>", `reward_and_metrics`), in ELEMENTS order.
+ELEMENT_METRICS = tuple(f"element/{e.replace(' ', '_')}" for e in ELEMENTS)
 ELEMENT_INDICES = {
     "bottom burner": (11, 12),
     "top burner": (15, 16),
@@ -253,8 +255,8 @@ def reward_and_metrics(qpos: jnp.ndarray, goal: Goal, reward: str, eps: float) -
         value = -jnp.sqrt((entry_mask * (qpos[:STATE_SIZE] - jnp.asarray(target_state())) ** 2).sum())
     metrics = {"success": success, "step_completion": completed}
     # Per-element completion, whatever the compound goal is.
-    for k, e in enumerate(ELEMENTS):
-        metrics[f"element/{e.replace(' ', '_')}"] = done_fixed[k].astype(jnp.float32)
+    for k, name in enumerate(ELEMENT_METRICS):
+        metrics[name] = done_fixed[k].astype(jnp.float32)
     return value.astype(jnp.float32), metrics
 
 

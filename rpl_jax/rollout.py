@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rpl_jax.kitchen_rules import Goal, valid_mask
+from rpl_jax.kitchen_rules import ELEMENT_METRICS, Goal, valid_mask
 from rpl_jax.networks import ActFn, HierarchicalParams, PolicyParams, flat_act_fn, relay_act_fn
 
 
@@ -52,6 +52,9 @@ class Rollout:
         where the physics solver stopped at its iteration limit), or None where the env does not report it.
       overflow_bits: [T, B] env metrics["overflow_bits"] after each action (the OR so far of MuJoCo Warp's capacity
         bits, `engine.CAPACITY_BITS`, as float32; 0 where the env does not report it), or None.
+      elements_done: [T, B, 7] env metrics["element/<name>"] after each action (1 where that element is at its
+        target; `kitchen_rules.ELEMENTS` order), or None where the env does not report them.
+      goal_elements: [B, 7] which elements each world's goal holds (with `elements_done`), or None.
     """
 
     states: jax.Array
@@ -70,6 +73,8 @@ class Rollout:
     high_log_probs: jax.Array
     solver_limit: jax.Array | None = None
     overflow_bits: jax.Array | None = None
+    elements_done: jax.Array | None = None
+    goal_elements: jax.Array | None = None
 
 
 def _scan(env: Any, act: ActFn, key: jax.Array, goal: Goal, num_steps: int, record: bool):
@@ -99,6 +104,8 @@ def _scan(env: Any, act: ActFn, key: jax.Array, goal: Goal, num_steps: int, reco
             "solver_limit": env_state.metrics.get("solver_limit", jnp.zeros_like(env_state.done)),
             "overflow_bits": env_state.metrics.get("overflow_bits", jnp.zeros_like(env_state.done)),
         }
+        if all(name in env_state.metrics for name in ELEMENT_METRICS):  # the kitchen (a toy env may not say)
+            out["elements_done"] = jnp.stack([env_state.metrics[name] for name in ELEMENT_METRICS], axis=-1)
         if record:
             out.update(states=obs_state, actions=action, subgoals=subgoal, rewards=env_state.reward,
                        log_probs=logp, high_log_probs=high_logp)
@@ -131,6 +138,8 @@ def _to_rollout(out: dict, final_state: jax.Array, goal: Goal, init_completion: 
         high_log_probs=out["high_log_probs"],
         solver_limit=out["solver_limit"],
         overflow_bits=out["overflow_bits"],
+        elements_done=out.get("elements_done"),
+        goal_elements=goal.elements if "elements_done" in out else None,
     )
 
 
@@ -260,16 +269,25 @@ def evaluate(
             raise ValueError("hierarchical=False needs the flat policy's PolicyParams")
         act = flat_act_fn(params, deterministic)
     out, _, _ = _scan(env, act, key, tiled, num_steps, record=False)
+    has_elements = "elements_done" in out
     return score_worlds(out["success"], valid_mask(out["dones"]), out["step_completion"], out["invalid"], k,
-                        num_rollouts, out["solver_limit"], out["overflow_bits"])
+                        num_rollouts, out["solver_limit"], out["overflow_bits"], out.get("elements_done"),
+                        tiled.elements if has_elements else None)
 
 
 def score_worlds(success: jax.Array, valid: jax.Array, step_completion: jax.Array, invalid: jax.Array,
                  num_goals: int, num_rollouts: int, solver_limit: jax.Array | None = None,
-                 overflow_bits: jax.Array | None = None) -> dict[str, jax.Array]:
+                 overflow_bits: jax.Array | None = None, elements_done: jax.Array | None = None,
+                 goal_elements: jax.Array | None = None) -> dict[str, jax.Array]:
     """`evaluate`'s metrics from per-step [T, K R] success, valid mask, step completion and invalid flags
     (world i evaluates goal i // R), and optionally the [T, K R] solver-limit flags and cumulative overflow bits:
-    per goal [K] and over all worlds (scalars); see `evaluate`."""
+    per goal [K] and over all worlds (scalars); see `evaluate`.
+
+    With the per-step element flags `elements_done` [T, K R, 7] and each world's `goal_elements` [K R, 7], also
+    FrankaKitchen-v1's own count: "tasks_completed", the goal's elements each reached at some valid step (as its
+    default `remove_task_when_completed=True` counts a task once, when first reached, whatever happens to it after),
+    and "success_tasks", 1 where that is every goal element. "success" asks more: every goal element at its target
+    at the episode's end."""
     per_world = {
         "success": success[-1],
         # After a done the kitchen's metrics are those of a frozen or timed-out world: do not count them.
@@ -277,6 +295,11 @@ def score_worlds(success: jax.Array, valid: jax.Array, step_completion: jax.Arra
         "step_completion": step_completion[-1],
         "invalid": invalid[-1],
     }
+    if elements_done is not None:
+        reached = jnp.max(elements_done * valid[..., None], axis=0) * goal_elements  # [K R, 7]
+        per_world["tasks_completed"] = reached.sum(axis=-1)
+        per_world["success_tasks"] = (per_world["tasks_completed"]
+                                      >= jnp.maximum(goal_elements.sum(axis=-1), 1.0)).astype(jnp.float32)
     grouped = jax.tree.map(lambda x: x.reshape(num_goals, num_rollouts), per_world)
     metrics = {f"eval/{name}": jnp.mean(v, axis=1) for name, v in grouped.items()}
     metrics["eval/step_completion_std"] = jnp.std(grouped["step_completion"], axis=1)

@@ -97,9 +97,13 @@ def test_evaluate_c_shapes_and_seeds(kitchen):
     goals = KR.stack_goals([KR.make_goal(SEQ), KR.make_goal(KR.PAPER_GOAL_A)])
     a = evaluate_c(act, params, kitchen, goals, num_rollouts=2, num_steps=4, seed=1, score=_score(kitchen))
     b = evaluate_c(act, params, kitchen, goals, num_rollouts=2, num_steps=4, seed=1, score=_score(kitchen))
-    for name in ("success", "success_ever", "step_completion", "step_completion_std", "invalid"):
+    for name in ("success", "success_ever", "step_completion", "step_completion_std", "invalid", "tasks_completed",
+                 "success_tasks"):
         chex.assert_shape(a[f"eval/{name}"], (2,))
     chex.assert_trees_all_equal(a, b)  # the same seed, the same result
+    # FrankaKitchen-v1's count never falls below the count at the end (a task reached stays counted).
+    assert np.all(a["eval/tasks_completed"] >= a["eval/step_completion"] - 1e-6)
+    assert np.all(a["eval/success_tasks"] >= a["eval/success"])
 
 
 def test_reference_worlds_run_in_groups_with_the_same_result(kitchen, monkeypatch):

@@ -22,7 +22,7 @@ from rpl_jax.networks import (
     init_policy,
     policy_apply,
 )
-from rpl_jax.rollout import evaluate, flat_rollout, hierarchical_rollout
+from rpl_jax.rollout import evaluate, flat_rollout, hierarchical_rollout, score_worlds
 
 S, A = 30, 9
 _P = np.zeros((A, S), np.float32)
@@ -49,7 +49,8 @@ class ToyKitchen:
         done_e = (KR.element_distances(pos, goal_state) < self.eps).astype(jnp.float32)
         completed = jnp.sum(done_e * elements)
         success = (completed >= jnp.maximum(elements.sum(), 1.0)).astype(jnp.float32)
-        return success, {"success": success, "step_completion": completed}
+        return success, {"success": success, "step_completion": completed,
+                         **{name: done_e[i] for i, name in enumerate(KR.ELEMENT_METRICS)}}
 
     def reset(self, rng, goal):
         pos = self.noise * jax.random.normal(rng, (S,))
@@ -245,6 +246,10 @@ def test_evaluate_on_toy(env):
         lambda x: jnp.repeat(x, 4, axis=0), goals2), 6, 3, deterministic=True)
     np.testing.assert_allclose(m2["eval/step_completion"], ro.step_completion[-1].reshape(2, 4).mean(1))
     np.testing.assert_allclose(m2["eval/success_ever"], ro.success.max(0).reshape(2, 4).mean(1))
+    # FrankaKitchen-v1's count from the same rollout's element flags (the toy env reports them as the kitchen does).
+    reached = (ro.elements_done * ro.valid[..., None]).max(0) * ro.goal_elements
+    np.testing.assert_allclose(m2["eval/tasks_completed"], reached.sum(-1).reshape(2, 4).mean(1))
+    assert np.all(m2["eval/success_tasks"] >= m2["eval/success"])
 
 
 def test_evaluate_flat_and_type_errors(env):
@@ -254,3 +259,32 @@ def test_evaluate_flat_and_type_errors(env):
     chex.assert_shape(m["eval/success"], (2,))
     with pytest.raises(ValueError, match="HierarchicalParams"):
         evaluate(env, flat, jax.random.PRNGKey(0), goals, 2, num_steps=3)
+
+
+def test_score_worlds_counts_frankakitchen_tasks_once_reached():
+    # FrankaKitchen-v1 (remove_task_when_completed=True) counts a task when first reached, whatever follows; our
+    # "success" asks every goal element at its target at the end. World 0 reaches its two elements one after the
+    # other and loses the first: 2 tasks, success_tasks 1, success 0. World 1 reaches one, then its episode ends
+    # (invalid) before the other is reached on a step that does not count. World 2's non-goal element is ignored.
+    t, b = 4, 3
+    done = np.zeros((t, b, 7), np.float32)
+    goal_el = np.zeros((b, 7), np.float32)
+    goal_el[:, [3, 4]] = 1.0  # slide cabinet, hinge cabinet
+    done[1, 0, 4] = 1.0
+    done[2:, 0, 3] = 1.0
+    done[:, 1, 3] = 1.0
+    done[3, 1, 4] = 1.0  # after world 1's done: not counted
+    done[:, 2, 0] = 1.0  # bottom burner: not in the goal
+    completed = (done * goal_el[None]).sum(-1)
+    success = (completed >= 2).astype(np.float32)
+    dones = np.zeros((t, b), np.float32)
+    dones[1:, 1] = 1.0
+    m = score_worlds(jnp.asarray(success), KR.valid_mask(jnp.asarray(dones)), jnp.asarray(completed),
+                     jnp.asarray(dones), 3, 1, elements_done=jnp.asarray(done), goal_elements=jnp.asarray(goal_el))
+    np.testing.assert_array_equal(m["eval/tasks_completed"], [2.0, 1.0, 0.0])
+    np.testing.assert_array_equal(m["eval/success_tasks"], [1.0, 0.0, 0.0])
+    assert m["eval/success"][0] == 0.0  # world 0 ends with one goal element undone
+    np.testing.assert_allclose(m["eval/mean_success_tasks"], 1 / 3, rtol=1e-6)
+    # Without the element flags the keys are absent (a toy env reports none).
+    assert "eval/success_tasks" not in score_worlds(jnp.asarray(success), jnp.ones((t, b)), jnp.asarray(completed),
+                                                     jnp.asarray(dones), 3, 1)

@@ -410,8 +410,11 @@ def test_transfer_check_of_every_final_policy(runs, tmp_path, capsys):
     for r in summary["rows"]:
         assert set(r["success"]) == {"c", "reference"} and all(0 <= v <= 100 for v in r["success"].values())
         assert r["ratio"] is None or r["ratio"] == r["success"]["reference"] / r["success"]["c"]
+        # FrankaKitchen-v1's own count (each task once reached) is never below the success at the end.
+        assert r["tasks"] >= r["success"]["reference"]
     text = (out / "transfer.md").read_text()
     assert "| fine-tuned | fixed |" in text and "| distilled | 0.1 rad |" in text
+    assert "reference, FrankaKitchen-v1's count" in text
     stamps = {p.name: p.stat().st_mtime_ns for p in out.glob("*.*.json")}
     capsys.readouterr()
     again = transfer.cli(args)
