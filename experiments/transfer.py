@@ -33,6 +33,7 @@ import tyro
 
 from experiments import common  # before any rpl_jax import: it sets XLA_FLAGS before a backend starts
 from experiments import checkpoint_eval as EV
+from experiments import checkpoints
 from experiments.physics import EVAL_PHYSICS
 
 STUDENT = "student"
@@ -81,8 +82,11 @@ def policies(config: TransferConfig) -> list[tuple[str, Path]]:
     run = Path(config.run_dir)
     root = goal_policy_root(run)
     out = out_dir(config).absolute()  # a folder of per-goal checkpoints holds the default out-dir, transfer/
+    # A folder of per-goal checkpoints may hold other folders (an earlier check's transfer/): only those with
+    # checkpoints are policies.
     found = sorted((p.name, p) for p in root.iterdir()
-                   if p.is_dir() and p.name != STUDENT and p.absolute() != out) if root.is_dir() else []
+                   if p.is_dir() and p.name != STUDENT and p.absolute() != out
+                   and checkpoints.step_dirs(p)) if root.is_dir() else []
     if config.student:
         found.append((STUDENT, run / STUDENT))
     return found

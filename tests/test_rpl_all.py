@@ -332,6 +332,12 @@ def test_a_checkpoints_goal_policies_are_the_runs_own(runs, tmp_path, capsys):
                                                for a, b in zip(jax.tree.leaves(at2), jax.tree.leaves(final)))
     named = goal_policies.cli([str(run / "checkpoints" / f"{2:012d}"), f"--out={tmp_path / 'named'}"])
     assert common.load_policy(named / KR.goal_slug(names[0]))[1]["iteration"] == 2
+    # transfer lists only the folders that hold checkpoints (an earlier check's transfer/ is none of them).
+    from experiments import transfer
+
+    (earlier / "transfer").mkdir()
+    listed = transfer.policies(transfer.TransferConfig(str(earlier), student=False, out_dir=str(tmp_path / "t")))
+    assert [name for name, _ in listed] == sorted(KR.goal_slug(g) for g in names)
     one = evaluate.cli([str(earlier / KR.goal_slug(names[1])), "--physics=c", "--eval-rollouts=2", "--seeds=1",
                         "--num-steps=12", f"--out={tmp_path / 'one.json'}"])
     assert one["goals"] == [list(names[1])] and one["iteration"] == 2
@@ -457,7 +463,7 @@ def test_transfer_table_ratios(tmp_path):
 
     run = tmp_path / "run"
     for g in ("a", "b"):
-        (run / "policies" / g).mkdir(parents=True)
+        (run / "policies" / g / f"{1:012d}").mkdir(parents=True)  # a folder with a checkpoint step: a policy
     (run / "student").mkdir()
     config = transfer.TransferConfig(run_dir=str(run), physics=("c", "reference"), reset_noise=(0.0, 0.1))
 
