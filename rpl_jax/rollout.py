@@ -233,7 +233,9 @@ def evaluate(
     """Success and step completion of K goals x R rollouts, all K R worlds in one vmapped scan.
 
     An episode succeeds if every goal element is done at its final step ("success"); "success_ever"
-    counts it if that held at any step. A world whose physics diverged is frozen at its last good state by
+    counts it if that held at any step; where the env reports its elements (the kitchen), "success_tasks" counts it
+    if every goal element was reached at some step, each when first reached, as FrankaKitchen-v1 counts its tasks
+    ("tasks_completed": how many; `score_worlds`). A world whose physics diverged is frozen at its last good state by
     the kitchen, so its final metrics are those of that state; "invalid" reports how often it happened.
 
     Args:
@@ -249,7 +251,8 @@ def evaluate(
 
     Returns:
       Per goal, [K] arrays: "eval/success", "eval/success_ever", "eval/step_completion" (mean at the final
-      step), "eval/step_completion_std", "eval/invalid"; over all K R worlds, scalars:
+      step), "eval/step_completion_std", "eval/invalid" (and "eval/tasks_completed", "eval/success_tasks" where
+      the env reports its elements); over all K R worlds, scalars:
       "eval/mean_success", "eval/mean_success_ever", "eval/mean_step_completion",
       "eval/std_step_completion", "eval/mean_invalid", and "eval/solver_limit" (fraction of world-steps at which
       the physics solver stopped at its iteration limit; 0 where the env does not report it), "eval/overflow"
