@@ -124,11 +124,16 @@ def evaluate_stages(env, config: RPLAllConfig, names, goals, ril_params, teacher
     ev_ril = jax.device_get(evaluate(broadcast_params(ril_params, k), goals, k_eval))
     ev_ft = jax.device_get(evaluate(teachers, goals, k_eval))
     ev_st = jax.device_get(evaluate(broadcast_params(student, k), goals, k_eval))
+    tasks = "eval/success_tasks" in ev_ft  # FrankaKitchen-v1's own count, where the env reports its elements
     return [{"goal": ", ".join(g), "ril_success": float(ev_ril["eval/success"][j]),
              "finetuned_success": float(ev_ft["eval/success"][j]),
              "distilled_success": float(ev_st["eval/success"][j]),
              "finetuned_step_completion": float(ev_ft["eval/step_completion"][j]),
-             "distilled_step_completion": float(ev_st["eval/step_completion"][j])} for j, g in enumerate(names)]
+             "distilled_step_completion": float(ev_st["eval/step_completion"][j]),
+             **({"ril_success_tasks": float(ev_ril["eval/success_tasks"][j]),
+                 "finetuned_success_tasks": float(ev_ft["eval/success_tasks"][j]),
+                 "distilled_success_tasks": float(ev_st["eval/success_tasks"][j])} if tasks else {})}
+            for j, g in enumerate(names)]
 
 
 def save_goal_policies(root, names: list[tuple[str, ...]], goals: KR.Goal, policies, meta: dict) -> None:

@@ -26,6 +26,8 @@ from rpl_jax.rollout import score_worlds
 
 # The per-goal metrics of the member-per-goal evaluations (`make_goal_evaluator`, `make_goal_eval`, `_c`).
 GOAL_METRICS = ("eval/success", "eval/success_ever", "eval/step_completion")
+# FrankaKitchen-v1's own count (`rollout.score_worlds`), where the evaluation's env reports its elements.
+TASK_METRICS = ("eval/success_tasks", "eval/tasks_completed")
 
 
 @functools.lru_cache(maxsize=4)
@@ -103,7 +105,7 @@ def make_goal_evaluator(env, rollouts: int, steps: int, high_period: int):
     def one(params, goal, key):
         out = evaluate(env, params, key, jax.tree.map(lambda x: x[None], goal), rollouts, steps,
                        high_period=high_period)
-        return {k: out[k][0] for k in GOAL_METRICS}
+        return {k: out[k][0] for k in GOAL_METRICS + TASK_METRICS if k in out}
 
     return _over_goals(one)
 

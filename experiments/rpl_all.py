@@ -140,6 +140,11 @@ def format_table(rows: list[dict], info: dict) -> str:
     mean = lambda k: 100 * float(np.mean([r[k] for r in rows]))  # noqa: E731
     lines.append(f"| **mean** | {mean('ril_success'):.1f} % | {mean('finetuned_success'):.1f} % | "
                  f"{mean('distilled_success'):.1f} % | | |")
+    if rows and "finetuned_success_tasks" in rows[0]:
+        lines += ["", "Success as FrankaKitchen-v1 counts it (every goal element reached at some step, each counted "
+                  "once, its remove_task_when_completed=True; the table above asks all four at the episode's end), "
+                  f"mean over the goals: RIL {mean('ril_success_tasks'):.1f} %, fine-tuned "
+                  f"{mean('finetuned_success_tasks'):.1f} %, distilled {mean('distilled_success_tasks'):.1f} %."]
     lines += ["", f"- {len(rows)} goals, {info['eval_rollouts']} evaluation rollouts per goal (policy means), "
               f"{info['iterations']} {info['variant']}-RPL iterations of {info['num_rollouts']} rollouts x "
               f"{info['num_steps']} steps per goal; iterations to target: first iteration whose training success "

@@ -60,6 +60,11 @@ def test_pipeline_writes_table_and_student(runs):
             assert 0.0 <= row[k] <= 1.0
     text = (full_dir / "results" / "all_goals.md").read_text()
     assert "| **mean** |" in text and "command:" in text
+    # FrankaKitchen-v1's own count beside it (the toy env reports its elements as the kitchen does).
+    assert "Success as FrankaKitchen-v1 counts it" in text
+    for row in full["rows"]:
+        for stage in ("ril", "finetuned", "distilled"):
+            assert row[f"{stage}_success_tasks"] >= row[f"{stage}_success"]
     history = full["info"]["distill_history"]
     assert len(history) == 2  # teacher round + 1 DAgger round
     # Distillation did something: the DAgger round's loss is far below the first round's (2.93 -> 0.28 on this
