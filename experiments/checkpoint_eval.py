@@ -65,7 +65,6 @@ class EvaluateConfig:
     allow_other_data: bool = False
 
 
-
 def _task_counts(ev: dict) -> dict:
     """FrankaKitchen-v1's own count of one evaluation (`rollout.score_worlds`' "success_tasks", "tasks_completed":
     every goal element reached at some step, each counted when first reached), where its path gives them."""
@@ -74,6 +73,7 @@ def _task_counts(ev: dict) -> dict:
     return {"success_tasks": 100.0 * float(ev["eval/mean_success_tasks"]),
             "tasks_completed": float(ev["eval/mean_tasks_completed"]),
             "per_goal_success_tasks": [100.0 * float(x) for x in np.atleast_1d(ev["eval/success_tasks"])]}
+
 
 def validate(config: EvaluateConfig) -> None:
     req = common.require

@@ -208,8 +208,9 @@ def mean_step(act_of: Callable) -> ActFn:
     return act
 
 
-# score(qpos [T, B, S], goal_states [B, S], elements [B, 7]) -> (reward, success, step_completion), each [T, B]
-ScoreFn = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array, jax.Array]]
+# score(qpos [T, B, S], goal_states [B, S], elements [B, 7]) -> (reward, success, step_completion), each [T, B],
+# and the per-step completion of every element [T, B, 7] (`kitchen_rules.ELEMENT_METRICS` order)
+ScoreFn = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array, jax.Array, jax.Array]]
 
 
 def scorer(env: Any) -> ScoreFn:
@@ -222,7 +223,7 @@ def scorer(env: Any) -> ScoreFn:
         goal = KR.Goal(state=goal_states, elements=elements)
         per_world = jax.vmap(lambda q, g: KR.reward_and_metrics(q, g, reward, eps))
         r, m = jax.vmap(lambda q: per_world(q, goal))(qpos)
-        return r, m["success"], m["step_completion"]
+        return r, m["success"], m["step_completion"], jnp.stack([m[name] for name in KR.ELEMENT_METRICS], axis=-1)
 
     return score
 
@@ -280,7 +281,7 @@ def hierarchical_rollout_c(
         for name, v in zip(out, (action, subgoal, logp, high_logp), strict=True):
             out[name].append(v)
         states[t + 1], qpos[t + 1], ok[t] = worlds.step(np.asarray(action))
-    reward, success, completion = score(jnp.asarray(qpos), goal_states, jnp.asarray(goal.elements))
+    reward, success, completion, _ = score(jnp.asarray(qpos), goal_states, jnp.asarray(goal.elements))
     invalid = jnp.asarray(~ok, jnp.float32)  # cumulative: a world never recovers
     truncation = (jnp.arange(1, num_steps + 1) >= env.config.episode_length).astype(jnp.float32)[:, None]
     dones = jnp.maximum(truncation, invalid)
@@ -362,10 +363,8 @@ def evaluate_c(
     k, b = goals.state.shape[0], goal_states.shape[0]
     qpos, invalid, first = run_c(act, params, env.mj_model, goal_states, num_steps, seed, robot, obj, num_threads,
                                  arm, reference)
-    _, success, completion = score(jnp.asarray(qpos), jnp.asarray(goal_states), jnp.asarray(elements))
+    _, success, completion, done = score(jnp.asarray(qpos), jnp.asarray(goal_states), jnp.asarray(elements))
     valid = 1.0 - np.concatenate([np.zeros((1, b), np.float32), invalid[:-1]])  # up to and including the first done
-    # Each element's completion at each step, as the scorer judges it (true qpos, fixed targets, the env's eps).
-    done = (np.asarray(KR.element_goal_distances(jnp.asarray(qpos))) < env.config.eps).astype(np.float32)
     metrics = score_worlds(success, valid, completion, invalid, k, num_rollouts, elements_done=done,
                            goal_elements=elements)
     metrics = {name: np.asarray(v, np.float64) for name, v in jax.device_get(metrics).items()}
