@@ -21,7 +21,8 @@ rpl_w60, rpl_w120 (W_l of imitation and the high-level period of fine-tuning) an
 rpl_sparse, rpl_euclidean, rpl_elementwise (Appendix B) and rpl_sparse_end (the sparse reward paid only at each
 segment's last step, `RRFConfig.low_reward_timing`; not in the paper).
 
-Writes `<out-dir>/compare_<tag>.md` (summary table), `.png` (success and step completion vs iteration: mean and
+Writes `<out-dir>/compare_<tag>.md` (summary table; the final success also as FrankaKitchen-v1 counts its tasks,
+`evaluation.TASK_METRICS`), `.png` (success and step completion vs iteration: mean and
 +- one std over goals x seeds) and `.json` (every curve), each with the command and the commit, after every
 method (a run killed part-way keeps the methods it finished). Methods run in separate processes or on separate
 machines (same goals, seeds, budget, evaluation and data) are combined into one report by `--merge`. Each

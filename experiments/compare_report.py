@@ -48,10 +48,15 @@ def output_stem(config: Any) -> str:
 
 
 def aggregate(per_seed: list[dict]) -> dict:
-    """Runs of one method over seeds -> curves [S K, P] and mean / std over goals x seeds."""
+    """Runs of one method over seeds -> curves [S K, P] and mean / std over goals x seeds. FrankaKitchen-v1's task
+    count ("success_tasks") comes along where every seed's evaluation reported it (the kitchen; not a toy env, not
+    a method checkpointed before compare recorded it)."""
     out = {"points": per_seed[0]["points"], "seconds": float(sum(r["seconds"] for r in per_seed)),
            "info": [r["info"] for r in per_seed]}
-    for k in ("success", "success_ever", "step_completion", "train_success"):
+    keys = ["success", "success_ever", "step_completion", "train_success"]
+    if all("success_tasks" in r["curves"] for r in per_seed):
+        keys.append("success_tasks")
+    for k in keys:
         runs = np.concatenate([r["curves"][k] for r in per_seed], axis=0)
         out[k] = runs
         out[f"{k}_mean"] = runs.mean(axis=0) if runs.size else np.zeros(runs.shape[1])
@@ -62,8 +67,9 @@ def aggregate(per_seed: list[dict]) -> dict:
 def format_table(results: dict[str, dict], info: dict) -> str:
     lines = [f"# {info['title']}", "",
              ("| method | success at iteration 0 | final success | change in success | best success | "
+              "final success, tasks counted as FrankaKitchen-v1 | "
               "final step completion | change in step completion | last training success | seconds |"),
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
 
     def pm(r, k, i, scale=100.0, unit=" %"):
         return f"{scale * r[f'{k}_mean'][i]:.1f} +- {scale * r[f'{k}_std'][i]:.1f}{unit}"
@@ -78,15 +84,18 @@ def format_table(results: dict[str, dict], info: dict) -> str:
     for name, r in results.items():
         best = int(np.argmax(r["success_mean"]))
         train = (f"{100 * r['train_success_mean'][-1]:.1f} %" if r["train_success"].shape[1] else "-")
+        tasks = pm(r, "success_tasks", -1) if "success_tasks" in r else "-"
         lines.append(f"| {METHODS[name].label} (`{name}`) | {pm(r, 'success', 0)} | {pm(r, 'success', -1)} | "
                      f"{change(r, 'success')} | {100 * r['success_mean'][best]:.1f} % (it. {r['points'][best]}) | "
+                     f"{tasks} | "
                      f"{pm(r, 'step_completion', -1, 1.0, '')} | {change(r, 'step_completion', 1.0, '', 2)} | "
                      f"{train} | {r['seconds']:.0f} |")
     seeds = ", ".join(map(str, info["seeds"]))
     lines += ["", (f"- {info['num_goals']} goals x {len(info['seeds'])} seeds ({seeds}); mean +- std over goals x "
                    "seeds; success: every goal element done at the last step of an evaluation episode "
                    f"({info['eval_rollouts']} worlds per goal, policy means; the same evaluation keys for every "
-                   "method)"),
+                   "method); tasks counted as FrankaKitchen-v1: every goal element reached at some step of the "
+                   "episode, each once when first reached (its remove_task_when_completed=True)"),
               (f"- fine-tuning budget per goal: {info['iterations']} iterations x {info['num_rollouts']} rollouts x "
                f"{info['num_steps']} steps; imitation: {info['imitation_steps']} Adam steps"),
               f"- goals: {'; '.join(info['goals'])}",

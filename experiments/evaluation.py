@@ -149,7 +149,7 @@ def _replay_evaluator(env, num_rollouts: int, num_steps: int):
         tiled = jax.tree.map(lambda x: jnp.repeat(x, num_rollouts, axis=0), goals)
         ro = BL.replay_rollout(env, actions, key, tiled, num_steps)
         return score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, 1, num_rollouts, ro.solver_limit,
-                            ro.overflow_bits)
+                            ro.overflow_bits, ro.elements_done, ro.goal_elements)
 
     return jax.jit(run)
 
@@ -165,23 +165,28 @@ def evaluate_replay(env, actions, key, goals: KR.Goal, num_rollouts: int, physic
 
 
 def make_goal_eval(rollout: Callable, num_rollouts: int) -> Callable:
-    """Jitted (policies [K], goals [K], key) -> {"eval/success", "eval/success_ever", "eval/step_completion"} [K]."""
+    """Jitted (policies [K], goals [K], key) -> {"eval/success", "eval/success_ever", "eval/step_completion"} [K],
+    and FrankaKitchen-v1's task count (`TASK_METRICS`) where the rollout records the kitchen's element flags; each
+    member's `Rollout` scored by `score_worlds`, as every other evaluation is."""
     def one(policy, goal, key):
         ro = rollout(policy, key, jax.tree.map(lambda x: jnp.broadcast_to(x, (num_rollouts,) + x.shape), goal))
-        out = BL.episode_metrics(ro, "eval")
-        return {k: out[k] for k in GOAL_METRICS}
+        out = score_worlds(ro.success, ro.valid, ro.step_completion, ro.invalid, 1, num_rollouts,
+                           elements_done=ro.elements_done, goal_elements=ro.goal_elements)
+        return {k: out[k][0] for k in GOAL_METRICS + TASK_METRICS if k in out}
 
     return _over_goals(one)
 
 
 def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
-    """`make_goal_eval` in C MuJoCo: (policies [K], goals [K], key) -> the same metrics [K] as numpy, member k
+    """`make_goal_eval` in C MuJoCo: (policies [K], goals [K], key) -> the same metrics [K] as numpy (the task count
+    included: the C scorer reports the elements), member k
     evaluated by `evaluate_act_c` with the k-th of split(key, K) (so the seeds differ from MJX's)."""
     def evaluate(policies, goals, key):
         keys = jax.random.split(key, goals.state.shape[0])
         rows = [evaluate_act_c(env, act, jax.device_get(train.index_tree(policies, i)), k_i,
                                train.stack_trees([train.index_tree(goals, i)]), num_rollouts)
                 for i, k_i in enumerate(keys)]
-        return {name: np.concatenate([r[name] for r in rows]) for name in GOAL_METRICS}
+        return {name: np.concatenate([r[name] for r in rows]) for name in GOAL_METRICS + TASK_METRICS
+                if name in rows[0]}
 
     return evaluate

@@ -81,6 +81,13 @@ def test_smoke_run_writes_curves_table_and_png(smoke):
             np.testing.assert_allclose(r[f"{k}_mean"], arr.mean(0))
             np.testing.assert_allclose(r[f"{k}_std"], arr.std(0))
         assert np.asarray(r["train_success"]).shape == ((4, 2) if name != "nearest" else (4, 0))
+        # FrankaKitchen-v1's task count: every goal element reached at some step, so never below the success at the
+        # episode's end (the toy env reports its elements as the kitchen does).
+        tasks = np.asarray(r["success_tasks"])
+        assert tasks.shape == (4, 3) and np.all((tasks >= 0) & (tasks <= 1))
+        assert np.all(tasks >= np.asarray(r["success"]) - 1e-6), name
+        np.testing.assert_allclose(r["success_tasks_mean"], tasks.mean(0))
+    assert "| final success, tasks counted as FrankaKitchen-v1 |" in text
     assert saved["methods"]["rpl_npg"]["info"][0] == {"high_period": 4}
     assert len(saved["methods"]["nearest"]["info"][0]["demos"]) == 2
 
@@ -336,6 +343,11 @@ def test_every_kind_of_method_in_c_mujoco(tmp_path, monkeypatch):
     key = jax.random.split(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(0), 0x5EED), 0), 2)[1]
     ev = evaluate_act_c(env, c_rollout.replay_act, np.asarray(actions), key, goals, config.eval_rollouts)
     assert saved["methods"]["nearest"]["step_completion"][1][0] == pytest.approx(float(ev["eval/step_completion"][0]))
+    # The task count comes from the C scorer's element flags, as in MJX.
+    assert saved["methods"]["nearest"]["success_tasks"][1][0] == pytest.approx(float(ev["eval/success_tasks"][0]))
+    for name in ("rpl_npg", "dapg_gcbc", "hiro", "nearest"):
+        r = saved["methods"][name]
+        assert np.all(np.asarray(r["success_tasks"]) >= np.asarray(r["success"])), name
 
     # The final policies of the methods experiments.evaluate runs as compare does, one plain checkpoint per (seed,
     # goal); HIRO (its own action rule) and nearest neighbour (no policy) have none. experiments.evaluate reads one
@@ -373,6 +385,17 @@ def test_table_reports_each_members_change_from_its_own_iteration_0():
     assert cells["change in success"] == "+10.0 +- 20.0 pts"
     assert cells["change in step completion"] == "+0.20 +- 0.30"  # +0.5 and -0.1
     assert cells["best success"] == "20.0 % (it. 2)" and cells["seconds"] == "3"
+    assert cells["final success, tasks counted as FrankaKitchen-v1"] == "-"  # not recorded: a dash, not a zero
+    with_tasks = compare.aggregate([{"points": [0, 1, 2], "curves": {**curves, "success_tasks": np.array(
+        [[0.2, 0.3, 0.4], [0.0, 0.1, 0.6]])}, "seconds": 3.0, "info": {}}])
+    row = compare_report.format_table({"rpl_npg": with_tasks}, info).splitlines()[4]
+    assert dict(zip(cells, [c.strip() for c in row.split("|")[1:-1]]))[
+        "final success, tasks counted as FrankaKitchen-v1"] == "50.0 +- 10.0 %"
+    # A seed without the count (a method checkpointed before compare recorded it) leaves the column out whole.
+    mixed = compare.aggregate([{"points": [0, 1, 2], "curves": curves, "seconds": 1.0, "info": {}},
+                               {"points": [0, 1, 2], "curves": {**curves, "success_tasks": curves["success"]},
+                                "seconds": 1.0, "info": {}}])
+    assert "success_tasks" not in mixed
     flat = dict(r, success=np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2 - 1e-9]]))
     assert "| +0.0 +- 0.0 pts |" in compare_report.format_table({"rpl_npg": flat}, info)  # not "-0.0"
 
