@@ -131,11 +131,11 @@ CLI_PRESET = "cpu"  # `python -m experiments.rpl` without --preset; RPLConfig() 
 # What a run of each preset's size reaches, for the end-of-run summary (measured on goal (a), seed 0).
 EXPECTED = {
     "tiny": "a smoke test of the pipeline (23 demos, 2 rollouts x 60 steps): 0 % success is expected; the CLI's "
-            "default (--preset cpu) is the smallest size that learns",
-    "cpu": "on this goal seed 0 (the default) went RIL 27 % -> 67 % (iteration 5) -> 80 % (20) on a 2-core AMD "
-           "EPYC; seed 1 (--seed 1) went RIL 17 % -> 0 %: a seed whose fine-tuning loses the imitation's success "
-           "does not win it back at this size, the policy means' success swings by tens of points between "
-           "checkpoints, and another processor gives other numbers (results/cpu_main_job)",
+            "default (--preset cpu) is the smallest size at which fine-tuning can learn",
+    "cpu": "on this goal the imitation decides the run, and the processor the imitation: on one 2-core AMD EPYC "
+           "seed 0 (the default) went RIL 27 % -> 80 % and seed 1 17 % -> 0 %; on another, seed 0 went 0 % -> 0 %, "
+           "seed 1 10 % -> 13 % and seed 2 20 % -> 27 %; the policy means' success swings by tens of points between "
+           "checkpoints (results/cpu_main_job)",
     "paper": "on a GPU DAPG-RPL reached 42 % at iteration 10 (MJX, the paper's per-step subgoal reward); with "
              "--low-reward-timing segment_end --finetune-log-std -3 DAPG-RPL 86 % at 40 and IRIL-RPL 92 % from "
              "150 on (C MuJoCo; results/README.md)",
