@@ -38,6 +38,28 @@ def test_make_evaluator_is_rollout_evaluate_for_both_policy_kinds():
         assert states.shape == (13, goals.state.shape[1])
 
 
+def test_compares_member_evaluation_scores_as_the_drivers_evaluation_does():
+    # compare's member-per-goal evaluation (`make_goal_eval`, over any method's rollout function) and rpl_all's
+    # (`make_goal_evaluator`, over `rollout.evaluate`) score one relay policy per goal alike: the same worlds and keys
+    # give the same success, step completion and FrankaKitchen-v1 task count (one scorer, `rollout.score_worlds`).
+    from test_rollout import ToyKitchen, toy_goal
+
+    from rpl_jax import rollout, train
+
+    env = ToyKitchen()
+    goals = KR.stack_goals([toy_goal(np.full(9, 0.2)), toy_goal(np.full(9, -0.3))])
+    small = PolicyConfig(hidden=(8,))
+    params = train.stack_trees([init_hierarchical(jax.random.PRNGKey(i), small) for i in (1, 2)])
+    key = jax.random.PRNGKey(7)
+    got = evaluation.make_goal_eval(
+        lambda p, k, g: rollout.hierarchical_rollout(env, p, k, g, 12, 5, deterministic=True), 3)(params, goals, key)
+    want = evaluation.make_goal_evaluator(env, 3, 12, 5)(params, goals, key)
+    assert set(got) == set(want) == set(evaluation.GOAL_METRICS + evaluation.TASK_METRICS)
+    for k in want:
+        np.testing.assert_allclose(got[k], want[k], atol=1e-6, err_msg=k)
+    assert np.all(np.asarray(got["eval/success_tasks"]) >= np.asarray(got["eval/success"]))
+
+
 def test_replay_act_steps_through_the_actions_then_zeros():
     actions = np.arange(6, dtype=np.float32).reshape(3, 2)
     states, subgoals = np.zeros((4, 30)), np.ones((4, 30))
