@@ -178,9 +178,9 @@ def make_goal_eval(rollout: Callable, num_rollouts: int) -> Callable:
 
 
 def make_goal_eval_c(env: Any, act: Callable, num_rollouts: int) -> Callable:
-    """`make_goal_eval` in C MuJoCo: (policies [K], goals [K], key) -> the same metrics [K] as numpy (the task count
-    included: the C scorer reports the elements), member k
-    evaluated by `evaluate_act_c` with the k-th of split(key, K) (so the seeds differ from MJX's)."""
+    """`make_goal_eval` in C MuJoCo: (policies [K], goals [K], key) -> the same metrics [K] as numpy, the task count
+    included (the C scorer reports the elements), member k evaluated by `evaluate_act_c` with the k-th of
+    split(key, K) (so the seeds differ from MJX's)."""
     def evaluate(policies, goals, key):
         keys = jax.random.split(key, goals.state.shape[0])
         rows = [evaluate_act_c(env, act, jax.device_get(train.index_tree(policies, i)), k_i,

@@ -128,7 +128,7 @@ PRESETS: dict[str, RPLConfig] = {
 }
 CLI_PRESET = "cpu"  # `python -m experiments.rpl` without --preset; RPLConfig() itself is `tiny` (the tests' size)
 
-# What a run of each preset's size reaches, for the end-of-run summary (measured on goal (a), seed 0).
+# What a run of each preset's size reaches, for the end-of-run summary (measured on goal (a)).
 EXPECTED = {
     "tiny": "a smoke test of the pipeline (23 demos, 2 rollouts x 60 steps): 0 % success is expected; the CLI's "
             "default (--preset cpu) is the smallest size at which fine-tuning can learn",
