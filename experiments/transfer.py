@@ -37,6 +37,7 @@ from experiments import checkpoints
 from experiments.physics import EVAL_PHYSICS
 
 STUDENT = "student"
+TASKS = "per_goal_success_tasks_mean"  # checkpoint_eval's per-goal FrankaKitchen-v1 count
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,8 +151,6 @@ def _per_goal(result: dict, key: str = "per_goal_success_mean") -> dict[tuple[st
     goals = [tuple(g) for g in result["goals"]]
     return {g: [row[key][k] for row in result["rows"]] for k, g in enumerate(goals)}
 
-
-TASKS = "per_goal_success_tasks_mean"
 
 
 def summarise(config: TransferConfig, results: dict[tuple[str, str], dict]) -> dict[str, Any]:

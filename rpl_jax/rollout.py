@@ -272,10 +272,9 @@ def evaluate(
             raise ValueError("hierarchical=False needs the flat policy's PolicyParams")
         act = flat_act_fn(params, deterministic)
     out, _, _ = _scan(env, act, key, tiled, num_steps, record=False)
-    has_elements = "elements_done" in out
     return score_worlds(out["success"], valid_mask(out["dones"]), out["step_completion"], out["invalid"], k,
                         num_rollouts, out["solver_limit"], out["overflow_bits"], out.get("elements_done"),
-                        tiled.elements if has_elements else None)
+                        tiled.elements if "elements_done" in out else None)
 
 
 def score_worlds(success: jax.Array, valid: jax.Array, step_completion: jax.Array, invalid: jax.Array,
