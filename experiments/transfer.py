@@ -152,7 +152,6 @@ def _per_goal(result: dict, key: str = "per_goal_success_mean") -> dict[tuple[st
     return {g: [row[key][k] for row in result["rows"]] for k, g in enumerate(goals)}
 
 
-
 def summarise(config: TransferConfig, results: dict[tuple[str, str], dict]) -> dict[str, Any]:
     """The table: per goal x noise level, each policy kind's success in each physics and last / first."""
     first, last = config.physics[0], config.physics[-1]
