@@ -30,7 +30,9 @@ NEAREST = "nearest"
 
 @dataclasses.dataclass(frozen=True)
 class EvaluateConfig:
-    """Attributes:
+    """The evaluation of one saved policy.
+
+    Attributes:
       checkpoint: a run's checkpoint folder (its newest checkpoint is used), one checkpoint, or "nearest" (the
         nearest-neighbour baseline on --goal).
       goal: compound goal (comma-separated element names); empty: the one stored with the checkpoint, or every goal

@@ -41,7 +41,9 @@ from rpl_jax.env_mjx import KitchenEnv
 
 @dataclasses.dataclass(frozen=True)
 class DistillRunConfig:
-    """Attributes:
+    """A distillation of a run's per-goal policies into one multi-goal policy.
+
+    Attributes:
       teachers: a folder with one policy checkpoint folder per goal (`experiments.rpl_all`'s <run>/policies/).
       out: where student/ and distill.md/json go; must not exist or be empty.
       distill: the distillation's settings (rpl_all's paper preset by default; `--distill.goal-input`: a

@@ -38,7 +38,9 @@ GOAL_BATCHED = "goal_batched_rrf"
 
 @dataclasses.dataclass(frozen=True)
 class GoalPoliciesConfig:
-    """Attributes:
+    """The per-goal policies of one checkpoint of an rpl_all run.
+
+    Attributes:
       run_dir: an `experiments.rpl_all` run folder (its checkpoints/), its checkpoints/, or one `{step:012d}/`
         checkpoint.
       iteration: the checkpoint of this iteration (0: the newest intact one).

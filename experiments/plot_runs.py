@@ -23,7 +23,9 @@ DEFAULT_KEYS = ("eval/mean_success", "eval/mean_step_completion", "rrf/low_rewar
 
 @dataclasses.dataclass(frozen=True)
 class PlotConfig:
-    """Attributes:
+    """Overlaid learning curves of several runs.
+
+    Attributes:
       runs: PATH[:LABEL] of each run's metrics.jsonl.
       keys: the metrics to plot, one panel each.
       out: the PNG to write.

@@ -48,7 +48,8 @@ class Config:
       out_dir: where the GIFs and the plot go.
       seed: seed of the scripted demos (style and observation noise).
       sequence: index into goals.SEQUENCES of the demo whose element distances are plotted.
-      width, height: GIF frame size in pixels.
+      width: GIF frame width in pixels.
+      height: GIF frame height in pixels.
       fps: GIF frame rate (one frame per control step of 0.08 s: 12 fps is about real time).
       elements: elements to film (default: all seven).
       backend: MUJOCO_GL to use; default $MUJOCO_GL, else the first of egl, osmesa that renders here.

@@ -42,7 +42,9 @@ TASKS = "per_goal_success_tasks_mean"  # checkpoint_eval's per-goal FrankaKitche
 
 @dataclasses.dataclass(frozen=True)
 class TransferConfig:
-    """Attributes:
+    """Every final policy of a run evaluated in several physics.
+
+    Attributes:
       run_dir: a finished `experiments.rpl_all` run (its policies/<goal>/ and student/ checkpoints), or a folder
         of per-goal policy checkpoints (one seed of `experiments.compare`'s final policies,
         <tag>.policies/<method>/seed<S>/; with --no-student).
