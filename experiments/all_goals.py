@@ -40,6 +40,10 @@ class RPLAllConfig(FineTuneConfig):
       success_target: a goal counts as reached at the first iteration whose training success >= this.
       distill_rollouts: rollouts per goal per distillation round.
       out_dir: where all_goals.md/json are copied.
+      final_stage_seconds: with stop_after_seconds, the seconds the distillation and the final evaluations need (one
+        stage that cannot stop midway); an invocation whose fine-tuning ends with less than this left of its limit
+        stops there, the last iteration checkpointed, and the next (--resume) does only them, whatever its limit (0:
+        always go on).
       env: kitchen environment (its episode_length must cover the RRF path length).
       rrf: fine-tuning settings (flags without prefix: --variant, --num-rollouts, ...).
       distill: distillation settings.
@@ -51,6 +55,7 @@ class RPLAllConfig(FineTuneConfig):
     success_target: float = 0.9
     distill_rollouts: int = 2
     out_dir: str = "results"
+    final_stage_seconds: float = 0.0
     env: KitchenConfig = KitchenConfig(episode_length=30)  # noqa: RUF009 (frozen)
     rrf: Annotated[RRFConfig, tyro.conf.OmitArgPrefixes, tyro.conf.AvoidSubcommands] = RRFConfig(  # noqa: RUF009
         num_rollouts=2, num_steps=30, demo_batch_size=32, iril_capacity=4)

@@ -71,7 +71,7 @@ ADDED_FIELDS: dict[str, Any] = {
     # Contacts of the arm's links that cannot touch, excluded (the same physics, a cheaper stock-scene step).
     "env.model.exclude_untouchable_links": False,
     # A wall-clock limit on one invocation (a volatile setting; left out at its default for the older hashes).
-    "stop_after_seconds": 0.0,
+    "stop_after_seconds": 0.0, "final_stage_seconds": 0.0,
 }
 
 

@@ -21,7 +21,10 @@
 # it overrun, SIGTERM ends it at the budget (SIGKILL 60 s later, should it be in a call that does not return to
 # Python, e.g. a chunk of Warp steps or Warp's kernel build): it keeps its newest checkpoint (rpl_all: every
 # $CHECKPOINT_EVERY = 5 iterations, ~2 minutes of the 17 goals at 0.002 s; compare: at its evaluations, every 10)
-# and exits 143 (137 when killed; its pieces.jsonl row then counts to its last checkpoint). Both drivers run one
+# and exits 143 (137 when killed; its pieces.jsonl row then counts to its last checkpoint). rpl_all's distillation and
+# evaluations after the last iteration are one stage that cannot stop midway: a piece whose fine-tuning ends with
+# less than $FINAL_STAGE = 360 s of its limit left stops there, checkpointed, and the next piece does only them
+# (--final-stage-seconds; ~3-4 minutes at 0.002 s, 1-2 at 0.008 s). Both drivers run one
 # iteration per jitted chunk ($ITERS_PER_CHUNK = 1: the same keys as any other cut; compare still evaluates every
 # 10), so a piece stops within an iteration (~25 s at 0.002 s) of its budget. Copy $RUN along to go on elsewhere: keep the same
 # relative $DATA path (the run's settings name it) and carry $DATA itself: made again from its seed on another
@@ -71,6 +74,7 @@ NUM_DEMOS=${NUM_DEMOS:-400}
 CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-5}
 ITERS_PER_CHUNK=${ITERS_PER_CHUNK:-1}
 MARGIN=${MARGIN:-40}
+FINAL_STAGE=${FINAL_STAGE:-360}
 start=$(date +%s)
 
 if [ "$JOB" = rpl_all ] && [ -f "$RUN/all_goals.json" ]; then
@@ -102,7 +106,7 @@ if [ "$JOB" = rpl_all ]; then
   timeout --signal=TERM --kill-after=60 "$left" python -m experiments.rpl_all --preset "$PRESET" --variant "$VARIANT" \
     --iterations "$ITERATIONS" --data.dataset "$DATA" --run-dir "$RUN" --out-dir "$OUT_DIR" --no-progress \
     --checkpoint-every "$CHECKPOINT_EVERY" --iters-per-chunk "$ITERS_PER_CHUNK" "${limit[@]}" \
-    $PHYSICS_FLAGS $SETTING_FLAGS ${EXTRA:-} "${resume[@]}"
+    --final-stage-seconds "$FINAL_STAGE" $PHYSICS_FLAGS $SETTING_FLAGS ${EXTRA:-} "${resume[@]}"
 else
   if [ -f "$report" ] || [ -n "$(ls -A "$RUN/compare_$TAG.checkpoints" 2>/dev/null)" ]; then resume=(--resume); fi
   # shellcheck disable=SC2086

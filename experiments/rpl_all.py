@@ -71,7 +71,7 @@ _LEGACY_VOLATILE = ("resume", "progress", "stop_after", "keep_checkpoints", "ite
 # iters_per_chunk only cuts the iterations into jitted calls (the key travels in the state: any cut draws the same
 # keys); a run from before they were volatile resumes through its checkpoint's stored settings (accepted_fingerprints).
 _VOLATILE = _LEGACY_VOLATILE + ("distill", "distill_rollouts", "run_dir", "checkpoint_every", "iters_per_chunk",
-                                "stop_after_seconds")
+                                "stop_after_seconds", "final_stage_seconds")
 _VOLATILE_DATA = ("cache_dir",)
 
 
@@ -117,6 +117,9 @@ def validate(config: RPLAllConfig) -> None:
     req(len(set(names)) == len(names), f"goals repeat: {[', '.join(g) for g in names]}")
     req(bool(names), "no goals")
     req(config.num_goals >= 0, f"--num-goals must be >= 0, got {config.num_goals}")
+    req(config.final_stage_seconds >= 0, f"--final-stage-seconds must be >= 0, got {config.final_stage_seconds:g}")
+    req(not config.final_stage_seconds or config.stop_after_seconds > 0,
+        "--final-stage-seconds needs --stop-after-seconds (the limit it leaves time in)")
     req(config.rrf.variant in VARIANTS, f"--variant must be one of {', '.join(VARIANTS)}, got {config.rrf.variant!r}")
     req(config.ril.method == "ril", f"--ril.method must be 'ril' for RPL (got {config.ril.method!r})")
     samples = len(names) * config.distill_rollouts * config.rrf.num_steps
@@ -290,6 +293,14 @@ def _pipeline(config: RPLAllConfig, run_dir: Path, done: dict, env: Any, t_start
     state, it, stopped = run_finetuning(chunk, state, start, config, on_chunk,
                                         close=(bar.close, ckpt.close, metrics_log.close), log=log, started=t_start)
     if stopped:
+        return {"stopped_at": it}
+    # The distillation and the evaluations cannot stop midway: a piece that fine-tuned and has less than
+    # final_stage_seconds left stops here; one that only distils goes on whatever its limit (the next could do no more).
+    left = t_start + config.stop_after_seconds - time.time()
+    if config.final_stage_seconds and it > start and left < config.final_stage_seconds:
+        log(f"fine-tuning done at iteration {it}, checkpointed; stopped before the distillation and the evaluations "
+            f"({left:.0f} s left of --stop-after-seconds, --final-stage-seconds {config.final_stage_seconds:g}); "
+            "continue with --resume")
         return {"stopped_at": it}
     finetune_seconds = time.time() - t_ft
     done["stage"] = "distillation"

@@ -161,6 +161,33 @@ def test_a_time_limited_piece_stops_at_a_chunk_end_checkpointed(runs, tmp_path, 
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+
+def test_a_piece_short_of_the_final_stage_stops_after_the_last_iteration(runs, tmp_path, capsys):
+    """--final-stage-seconds (paper_pipeline.sh's FINAL_STAGE): a piece that finishes the fine-tuning with less than
+    that left of its --stop-after-seconds stops there, the last iteration checkpointed, no policy or report written;
+    the next piece, which only distils, goes on under the same limit and ends with the uninterrupted run's student,
+    bit for bit."""
+    full_dir, *_ = runs
+    env = ToyKitchen()
+    capsys.readouterr()
+    limited = dict(stop_after_seconds=1e6, final_stage_seconds=2e6)
+    stopped = rpl_all.main(_config(tmp_path, **limited), env=env)
+    out = capsys.readouterr().out
+    assert stopped == {"stopped_at": 4}
+    assert "fine-tuning done at iteration 4, checkpointed; stopped before the distillation" in out
+    assert 4 in [int(p.name) for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit()]
+    assert not (tmp_path / "run" / "student").exists() and not (tmp_path / "run" / "all_goals.json").exists()
+    report = rpl_all.main(_config(tmp_path, resume=True, **limited), env=env)
+    assert report["info"]["pieces"] == 2
+    import jax
+
+    from experiments.common import load_policy
+
+    sa, _ = load_policy(full_dir / "run" / "student")
+    sb, _ = load_policy(tmp_path / "run" / "student")
+    for x, y in zip(jax.tree.leaves(sa), jax.tree.leaves(sb)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
 _KILLED = """
 import os, sys
 sys.path.insert(0, {tests!r})
@@ -261,7 +288,9 @@ def test_run_with_the_older_fingerprint_still_resumes(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("flag,needle", [("--goals=kettle,lamp", "valid"), ("--variant=ppo", "dapg"),
                                          ("--preset=huge", "tiny, paper"), ("--iterations=3", "multiple"),
-                                         ("--stop-after-seconds=-5", "--stop-after-seconds must be >= 0")])
+                                         ("--stop-after-seconds=-5", "--stop-after-seconds must be >= 0"),
+                                         ("--final-stage-seconds=-1", "--final-stage-seconds must be >= 0"),
+                                         ("--final-stage-seconds=300", "needs --stop-after-seconds")])
 def test_bad_flags_fail_in_one_line(flag, needle, tmp_path, capsys, monkeypatch):
     # In process with main replaced (no flag may reach it), and the first case also as the real command line.
     args = [flag, "--run-dir", str(tmp_path / "r")] + (["--iters-per-chunk=2"] if flag.startswith("--iter") else [])
