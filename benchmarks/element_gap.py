@@ -103,18 +103,19 @@ def rollouts(loaded: tuple, physics: str, num: int, seed: int, reset_noise: floa
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoint")
+    p.add_argument("checkpoint", help="a policy checkpoint folder (experiments.evaluate loads the same)")
     p.add_argument("--physics", nargs="+", default=list(PHYSICS),
                    help="c, reference, or c@<timestep> (the run's model at that timestep)")
-    p.add_argument("--rollouts", type=int, default=50)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--reset-noise", type=float, default=0.0)
-    p.add_argument("--num-steps", type=int, default=280)
+    p.add_argument("--rollouts", type=int, default=50, help="rollouts per physics (the same seeds in each)")
+    p.add_argument("--seed", type=int, default=0, help="world i is seeded (seed, i): its observation and start noise")
+    p.add_argument("--reset-noise", type=float, default=0.0,
+                   help="arm-joint noise at reset, radians (0: FrankaKitchen-v1's fixed start)")
+    p.add_argument("--num-steps", type=int, default=280, help="control steps per episode (280: the paper's)")
     p.add_argument("--dataset", default=None, help="the run's play data file (default: as its checkpoint names)")
     p.add_argument("--trace", type=int, default=0, help="also keep the element states of this many worlds")
     p.add_argument("--allow-other-data", action="store_true",
                    help="a policy without stored goal states: goal states from play data other than its own")
-    p.add_argument("--out", default=None)
+    p.add_argument("--out", default=None, help="write the report as JSON here")
     args = p.parse_args(argv)
     for physics in args.physics:
         parse_physics(physics)
