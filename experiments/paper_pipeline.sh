@@ -24,7 +24,7 @@
 # and exits 143 (137 when killed; its pieces.jsonl row then counts to its last checkpoint). rpl_all's distillation and
 # evaluations after the last iteration are one stage that cannot stop midway: a piece whose fine-tuning ends with
 # less than $FINAL_STAGE = 360 s of its limit left stops there, checkpointed, and the next piece does only them
-# (--final-stage-seconds; ~3-4 minutes at 0.002 s, 1-2 at 0.008 s). Both drivers run one
+# (--final-stage-seconds; 1-2 minutes measured at 0.008 s, an estimated 3-4 at 0.002 s). Both drivers run one
 # iteration per jitted chunk ($ITERS_PER_CHUNK = 1: the same keys as any other cut; compare still evaluates every
 # 10), so a piece stops within an iteration (~25 s at 0.002 s) of its budget. Copy $RUN along to go on elsewhere: keep the same
 # relative $DATA path (the run's settings name it) and carry $DATA itself: made again from its seed on another
