@@ -32,11 +32,12 @@ from rpl_jax.kitchen_model import KitchenModelConfig
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--engine", default="auto", choices=["auto", "jax", "warp"])
-    p.add_argument("--batch", type=int, default=1700)
-    p.add_argument("--steps", type=int, default=56)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="engine_repeatability.json")
+    p.add_argument("--engine", default="auto", choices=["auto", "jax", "warp"], help="MJX engine (rpl_jax.engine)")
+    p.add_argument("--batch", type=int, default=1700, help="worlds B")
+    p.add_argument("--steps", type=int, default=56, help="env steps T of the rollout")
+    p.add_argument("--seed", type=int, default=0, help="the key of the resets and the actions")
+    p.add_argument("--out", default="engine_repeatability.json",
+                   help="the report JSON (the final qpos as .npy beside it)")
     p.add_argument("--against", default="", help="another process's --out JSON (its .npy beside it)")
     args = p.parse_args()
     if args.batch < 1 or args.steps < 1:

@@ -239,13 +239,14 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batches", default="1,100,1700,8192", help="batches of the default physics")
     p.add_argument("--variant-batches", default="100,1700", help="batches timed for the other variants")
-    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--variants", default=",".join(VARIANTS),
+                   help=f"physics variants, comma-separated: {', '.join(VARIANTS)}")
     p.add_argument("--engines", default="jax", help="MJX engines, comma-separated: jax, warp")
     p.add_argument("--warp-batches", default="", help="batches of the default physics on Warp (default: --batches)")
-    p.add_argument("--steps", type=int, default=280)
-    p.add_argument("--variant-steps", type=int, default=56)
+    p.add_argument("--steps", type=int, default=280, help="control steps per scan of the default physics")
+    p.add_argument("--variant-steps", type=int, default=56, help="control steps per scan of the other variants")
     p.add_argument("--big-steps", type=int, default=56, help="scan length for B >= 4096")
-    p.add_argument("--c-steps", type=int, default=280)
+    p.add_argument("--c-steps", type=int, default=280, help="C MuJoCo env steps per process")
     p.add_argument("--jobs", type=int, default=1, help="compile worker processes (1: compile while timing)")
     p.add_argument("--cache", default="/tmp/rpl_env_bench_cache", help="persistent compilation cache for --jobs")
     p.add_argument("--check", action="store_true", help="also compare MJX with C MuJoCo over the slide push")
@@ -255,7 +256,7 @@ def main():
                    "workers, e.g. another GPU job that must not overlap the timings")
     p.add_argument("--compile-only", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--time-only", type=int, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--out", default="env_throughput.json")
+    p.add_argument("--out", default="env_throughput.json", help="the report JSON, rewritten after every row")
     args = p.parse_args()
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)  # before the run, not after it
     bad = [v for v in args.variants.split(",") if v not in VARIANTS]

@@ -111,11 +111,12 @@ def self_penetration(model: mujoco.MjModel, poses: int, seed: int) -> dict[str, 
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scene", default="stock", choices=list(kitchen_model.SCENES))
+    p.add_argument("--scene", default="stock", choices=list(kitchen_model.SCENES), help="kitchen model")
     p.add_argument("--play", default=None, help="play data .npz for the states (default: FrankaKitchen-v1's start)")
     p.add_argument("--states", type=int, default=1500, help="demo states sampled from the play data")
-    p.add_argument("--random-poses", type=int, default=0)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--random-poses", type=int, default=0,
+                   help="random arm poses checked for link-link penetration (0: none)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the state sample and the random poses")
     p.add_argument("--top", type=int, default=12, help="body pairs printed")
     p.add_argument("--out", default=None, help="JSON file")
     args = p.parse_args(argv)

@@ -53,15 +53,15 @@ def _replay_c(model, data) -> np.ndarray:
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--num", type=int, default=23)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--engine", default="auto", choices=["auto", "jax", "warp"])
-    p.add_argument("--scene", default="edited", choices=["edited", "stock"])
-    p.add_argument("--timestep", type=float, default=0.008)
-    p.add_argument("--iterations", type=int, default=4)
-    p.add_argument("--ls-iterations", type=int, default=8)
+    p.add_argument("--num", type=int, default=23, help="demos generated (spread over the 23 sequences)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the demos and of the replays' resets")
+    p.add_argument("--engine", default="auto", choices=["auto", "jax", "warp"], help="MJX engine of the replay")
+    p.add_argument("--scene", default="edited", choices=["edited", "stock"], help="kitchen model of the replay")
+    p.add_argument("--timestep", type=float, default=0.008, help="physics step, s (the control period stays 0.08 s)")
+    p.add_argument("--iterations", type=int, default=4, help="NEWTON solver iterations")
+    p.add_argument("--ls-iterations", type=int, default=8, help="NEWTON line-search iterations")
     p.add_argument("--no-c", action="store_true", help="skip the C MuJoCo replays")
-    p.add_argument("--out", default="play_mjx_gate.json")
+    p.add_argument("--out", default="play_mjx_gate.json", help="the report JSON")
     args = p.parse_args()
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)  # before the run, not after it
     data, report = play_generation.generate_play_data(args.num, args.seed, max_tries=3)

@@ -118,13 +118,14 @@ def _writer(path: str):
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--goal", default="microwave", help="one compound goal, CLI form (e.g. 'microwave')")
-    p.add_argument("--scene", default="stock", choices=("stock", "edited"))
-    p.add_argument("--engine", default="auto", choices=("auto", "jax", "warp"))
-    p.add_argument("--timestep", type=float, default=0.008)
-    p.add_argument("--iterations", type=int, default=8)
-    p.add_argument("--ls-iterations", type=int, default=16)
-    p.add_argument("--reward", default="elementwise", choices=("sparse", "euclidean", "elementwise"))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scene", default="stock", choices=("stock", "edited"), help="kitchen model")
+    p.add_argument("--engine", default="auto", choices=("auto", "jax", "warp"), help="MJX engine")
+    p.add_argument("--timestep", type=float, default=0.008, help="physics step, s (the control period stays 0.08 s)")
+    p.add_argument("--iterations", type=int, default=8, help="NEWTON solver iterations")
+    p.add_argument("--ls-iterations", type=int, default=16, help="NEWTON line-search iterations")
+    p.add_argument("--reward", default="elementwise", choices=("sparse", "euclidean", "elementwise"),
+                   help="the flat reward PPO maximises")
+    p.add_argument("--seed", type=int, default=0, help="PPO's seed")
     p.add_argument("--small", action="store_true", help="CPU smoke sizes (tests/test_brax.py's)")
     for name in SIZE_FLAGS:
         p.add_argument("--" + name.replace("_", "-"), type=int, default=None, help=f"default {PPO[name]}")

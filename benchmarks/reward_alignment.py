@@ -78,11 +78,11 @@ def pull_pairs(states: np.ndarray, actions: np.ndarray, lengths: np.ndarray, w: 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", default=".data/play_closed384.npz")
-    p.add_argument("--window", type=int, default=30)
-    p.add_argument("--reach", type=int, default=10)
-    p.add_argument("--stride", type=int, default=10)
-    p.add_argument("--eps", type=float, default=BONUS_THRESH)
+    p.add_argument("--data", default=".data/play_closed384.npz", help="play data .npz")
+    p.add_argument("--window", type=int, default=30, help="W: steps from a window's start to its subgoal")
+    p.add_argument("--reach", type=int, default=10, help="steps in which hover reaches the subgoal's arm pose")
+    p.add_argument("--stride", type=int, default=10, help="steps between window starts")
+    p.add_argument("--eps", type=float, default=BONUS_THRESH, help="the reward's element completion threshold")
     p.add_argument("--policy", action="append", default=[], help="PATH[:LABEL] of a hierarchical checkpoint")
     args = p.parse_args()
     d = np.load(args.data)

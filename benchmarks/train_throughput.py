@@ -160,7 +160,7 @@ def main():
     p.add_argument("--small", action="store_true", help="CPU smoke sizes")
     p.add_argument("--engine", default="auto", choices=["auto", "jax", "warp"], help="MJX engine (rpl_jax.engine)")
     p.add_argument("--scene", default="edited", choices=["edited", "stock"], help="kitchen model (stock: Warp only)")
-    p.add_argument("--variants", default="npg,dapg,iril")
+    p.add_argument("--variants", default="npg,dapg,iril", help="RRF variants timed, comma-separated")
     p.add_argument("--skip", default="", help="comma list of ril,eval,rrf,multigoal,c to skip")
     p.add_argument("--multigoal-iterations", type=int, default=0,
                    help="iterations per timed call of the 17-goal program (0: the size's default)")
@@ -172,7 +172,7 @@ def main():
     p.add_argument("--tuned", action="store_true",
                    help="the 17-goal iteration with paper_pipeline.sh's SETTINGS=tuned (segment-end subgoal reward, "
                         "high-level mean in the rollouts)")
-    p.add_argument("--out", default="train_throughput.json")
+    p.add_argument("--out", default="train_throughput.json", help="the report JSON")
     args = p.parse_args()
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)  # before the run, not after it
     variants = [v for v in args.variants.split(",") if v]

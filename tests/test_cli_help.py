@@ -1,14 +1,16 @@
-"""Every flag of every command-line job has a description in its --help.
+"""Every flag of every command-line job and benchmark has a description in its --help.
 
 tyro takes a flag's help text from the config class's Google-style docstring (`Attributes:`), and only when the
 docstring begins with a summary line: a docstring that opens with "Attributes:" gives every flag a bare
-"(default: ...)". This checks the rendered help of each job's config class, in process (nothing is compiled).
+"(default: ...)". This checks the rendered help of each job's config class, and the argparse help of each
+benchmark (its `main` with `--help`, which exits before any work), in process (nothing is compiled).
 """
 
 from __future__ import annotations
 
 import importlib
 import re
+import sys
 
 import pytest
 import tyro
@@ -67,3 +69,35 @@ def test_the_check_sees_a_flag_without_description(monkeypatch, capsys):
     with pytest.raises(SystemExit):
         tyro.cli(NoSummary, args=["--help"])
     assert [m.group(1) for m in BARE.finditer(capsys.readouterr().out)] == ["--rollouts INT"]
+
+
+# Every benchmark with an argparse command line (the others are tyro jobs above, or take experiments.compare's).
+BENCHMARKS = ["element_gap", "engine_repeatability", "env_throughput", "kill_trials", "narrowphase_pairs", "parity",
+              "play_mjx_gate", "ppo_kitchen", "reward_alignment", "trace_files", "train_throughput", "warp_profile"]
+
+# argparse: an option (or positional) alone on its line, with no help after it on the line or wrapped below it.
+ARGPARSE_BARE = re.compile(r"^  (-[^ ]+(?: [A-Z_{][^ ]*)*|[a-z_]+)\n(?! {8,}\S)", re.MULTILINE)
+
+
+@pytest.mark.parametrize("name", BENCHMARKS)
+def test_every_benchmark_option_has_a_description(name, monkeypatch, capsys):
+    module = importlib.import_module(f"benchmarks.{name}")
+    monkeypatch.setenv("COLUMNS", "100")
+    monkeypatch.setattr(sys, "argv", [f"{name}.py", "--help"])
+    with pytest.raises(SystemExit) as exit_:
+        module.main()
+    text = capsys.readouterr().out
+    assert exit_.value.code == 0 and "--help" in text
+    bare = [m.group(1) for m in ARGPARSE_BARE.finditer(text) if not m.group(1).startswith("-h")]
+    assert not bare, f"benchmarks.{name}: options without a description: {bare}"
+
+
+def test_the_benchmark_check_sees_an_option_without_description(monkeypatch, capsys):
+    import argparse
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--rollouts", type=int, default=3)
+    p.add_argument("--seed", type=int, default=0, help="the evaluation seed")
+    monkeypatch.setenv("COLUMNS", "100")
+    p.print_help()
+    assert [m.group(1) for m in ARGPARSE_BARE.finditer(capsys.readouterr().out)] == ["--rollouts ROLLOUTS"]
