@@ -8,6 +8,8 @@ benchmark (its `main` with `--help`, which exits before any work), in process (n
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import importlib
 import re
 import sys
@@ -55,8 +57,6 @@ def test_every_flag_has_a_description(module, cls, monkeypatch, capsys):
 
 
 def test_the_check_sees_a_flag_without_description(monkeypatch, capsys):
-    import dataclasses
-
     @dataclasses.dataclass(frozen=True)
     class NoSummary:
         """Attributes:
@@ -88,13 +88,11 @@ def test_every_benchmark_option_has_a_description(name, monkeypatch, capsys):
         module.main()
     text = capsys.readouterr().out
     assert exit_.value.code == 0 and "--help" in text
-    bare = [m.group(1) for m in ARGPARSE_BARE.finditer(text) if not m.group(1).startswith("-h")]
+    bare = [m.group(1) for m in ARGPARSE_BARE.finditer(text)]
     assert not bare, f"benchmarks.{name}: options without a description: {bare}"
 
 
 def test_the_benchmark_check_sees_an_option_without_description(monkeypatch, capsys):
-    import argparse
-
     p = argparse.ArgumentParser()
     p.add_argument("--rollouts", type=int, default=3)
     p.add_argument("--seed", type=int, default=0, help="the evaluation seed")

@@ -41,6 +41,18 @@ def _config(tmp: Path, **kw) -> rpl_all.RPLAllConfig:
     return dataclasses.replace(base, **fields)
 
 
+def _assert_same_student(a: Path, b: Path) -> None:
+    """The distilled policies of the runs under `a` and `b` are equal, bit for bit."""
+    import jax
+
+    from experiments.common import load_policy
+
+    sa, _ = load_policy(a / "run" / "student")
+    sb, _ = load_policy(b / "run" / "student")
+    for x, y in zip(jax.tree.leaves(sa), jax.tree.leaves(sb)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     env = ToyKitchen()
@@ -100,14 +112,7 @@ def test_kill_and_resume_is_bit_identical(runs):
     assert resumed["info"]["pipeline_seconds"] >= pieces[0]["seconds"] + resumed["info"]["seconds"] - 1e-6
     assert "over 2 invocations" in (part_dir / "results" / "all_goals.md").read_text()
     assert len((full_dir / "run" / "pieces.jsonl").read_text().splitlines()) == 1
-    from experiments.common import load_policy
-
-    sa, _ = load_policy(full_dir / "run" / "student")
-    sb, _ = load_policy(part_dir / "run" / "student")
-    import jax
-
-    for x, y in zip(jax.tree.leaves(sa), jax.tree.leaves(sb)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    _assert_same_student(full_dir, part_dir)
 
 
 def test_resume_takes_the_ril_from_the_run_not_the_cache(runs, tmp_path, capsys):
@@ -124,13 +129,7 @@ def test_resume_takes_the_ril_from_the_run_not_the_cache(runs, tmp_path, capsys)
     out = capsys.readouterr().out
     assert "RIL initialisation from the run's checkpoint" in out and "RIL trained" not in out
     assert not any((tmp_path / "cache" / "ril").glob("*"))
-    from experiments.common import load_policy
-    import jax
-
-    sa, _ = load_policy(full_dir / "run" / "student")
-    sb, _ = load_policy(tmp_path / "run" / "student")
-    for x, y in zip(jax.tree.leaves(sa), jax.tree.leaves(sb)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    _assert_same_student(full_dir, tmp_path)
 
 
 def test_a_time_limited_piece_stops_at_a_chunk_end_checkpointed(runs, tmp_path, capsys):
@@ -151,15 +150,7 @@ def test_a_time_limited_piece_stops_at_a_chunk_end_checkpointed(runs, tmp_path, 
     report = rpl_all.main(_config(tmp_path, resume=True, stop_after_seconds=1e6, checkpoint_every=4,
                                   iters_per_chunk=1), env=env)
     assert report["info"]["pieces"] == 2
-    import jax
-
-    from experiments.common import load_policy
-
-    sa, _ = load_policy(full_dir / "run" / "student")
-    sb, _ = load_policy(tmp_path / "run" / "student")
-    for x, y in zip(jax.tree.leaves(sa), jax.tree.leaves(sb)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-
+    _assert_same_student(full_dir, tmp_path)
 
 
 def test_a_piece_short_of_the_final_stage_stops_after_the_last_iteration(runs, tmp_path, capsys):
@@ -179,14 +170,8 @@ def test_a_piece_short_of_the_final_stage_stops_after_the_last_iteration(runs, t
     assert not (tmp_path / "run" / "student").exists() and not (tmp_path / "run" / "all_goals.json").exists()
     report = rpl_all.main(_config(tmp_path, resume=True, **limited), env=env)
     assert report["info"]["pieces"] == 2
-    import jax
+    _assert_same_student(full_dir, tmp_path)
 
-    from experiments.common import load_policy
-
-    sa, _ = load_policy(full_dir / "run" / "student")
-    sb, _ = load_policy(tmp_path / "run" / "student")
-    for x, y in zip(jax.tree.leaves(sa), jax.tree.leaves(sb)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 _KILLED = """
 import os, sys
